@@ -1,0 +1,18 @@
+//! Yonder's core: the thesis's internet control architecture as pure, deterministic code.
+//!
+//! Every component is a plain struct: `new(params)` allocates what it needs, `step(..)` is
+//! deterministic, reads no clock, does no I/O and does not allocate. The same code runs inside
+//! the robot PC's services and inside the deterministic simulation ([`sim`]), so what the
+//! simulation shows is what the robot runs.
+//!
+//! This crate must never read the clock, touch a file, socket or thread, or log.
+//!
+//! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
+
+pub mod kinematics;
+pub mod robot;
+pub mod time;
+pub mod validate;
+
+pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
+pub use robot::{RobotLoop, RobotParams};
