@@ -9,6 +9,9 @@
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
+pub mod devs;
+pub mod estimator;
+pub mod filter;
 pub mod kinematics;
 pub mod robot;
 pub mod time;
