@@ -9,10 +9,13 @@
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
+pub mod delay;
 pub mod kinematics;
 pub mod robot;
+pub mod stats;
 pub mod time;
 pub mod validate;
 
+pub use delay::{Link, LinkSpec};
 pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
 pub use robot::{RobotLoop, RobotParams};
