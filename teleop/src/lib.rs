@@ -9,13 +9,16 @@
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
+pub mod delay;
 pub mod devs;
 pub mod estimator;
 pub mod filter;
 pub mod kinematics;
 pub mod robot;
+pub mod stats;
 pub mod time;
 pub mod validate;
 
+pub use delay::{Link, LinkSpec};
 pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
 pub use robot::{RobotLoop, RobotParams};
