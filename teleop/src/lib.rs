@@ -9,8 +9,10 @@
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
+pub mod env;
 pub mod kinematics;
 pub mod robot;
+pub mod supervisor;
 pub mod time;
 pub mod validate;
 
