@@ -11,11 +11,13 @@
 
 pub mod delay;
 pub mod devs;
+pub mod env;
 pub mod estimator;
 pub mod filter;
 pub mod kinematics;
 pub mod robot;
 pub mod stats;
+pub mod supervisor;
 pub mod time;
 pub mod validate;
 
