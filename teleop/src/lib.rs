@@ -10,6 +10,8 @@
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
 pub mod kinematics;
+pub mod operator;
+pub mod planner;
 pub mod robot;
 pub mod time;
 pub mod validate;
