@@ -15,6 +15,8 @@ pub mod env;
 pub mod estimator;
 pub mod filter;
 pub mod kinematics;
+pub mod operator;
+pub mod planner;
 pub mod robot;
 pub mod stats;
 pub mod supervisor;
