@@ -1,0 +1,529 @@
+//! The remote robot's execution of commands (spec §7.5, §10, [R-8]): what the control loop does
+//! every T_r in each architecture, with the obstacle guard of §9.2 and the safety rules of the
+//! link (epochs, stale and missing commands, blocked paths).
+//!
+//! The same [`Controller`] runs in the deterministic simulation and in the `control` service.
+//! It reads no clock: every call gets `now_ns`.
+//!
+//! Epochs: the remote site owns the epoch. Whenever the path the robot holds can no longer be
+//! trusted (an operator stop, a path blocked by an obstacle, a missing or stale command) the
+//! controller drops everything, restarts the path at the robot's posture, increments the epoch
+//! and asks for a re-synchronising feedback. Commands of older epochs are never executed; the
+//! operator adopts the new epoch and re-synchronises its virtual robot to the reported posture.
+
+use crate::env::Ranges;
+use crate::kinematics::{Pose, Twist};
+use crate::path::{FollowMode, PathParams, PathTracker};
+use crate::robot::RobotParams;
+use crate::supervisor::{ObstacleGuard, ObstacleGuardParams};
+use crate::time::s_to_ns;
+use crate::validate::Violations;
+use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
+
+/// How the robot executes the commands it receives.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ExecutionMode {
+    /// Architectures direct and I: apply each command when it arrives, hold it until the next.
+    HoldOnArrival,
+    /// Architecture II: run each filter output for exactly T from its emission; stop when
+    /// starved.
+    FixedWindow,
+    /// Architectures III and final: Path Generator and uni-vector Path Follower (§8).
+    PathFollowing,
+}
+
+/// Why the controller dropped its commands and started a new epoch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ResyncReason {
+    /// An operator stop (it bypasses the command queue).
+    OperatorStop,
+    /// The obstacle guard held the robot while path remained, for `blocked-after-s`.
+    Blocked,
+    /// A command index was skipped: the path would continue from the wrong place.
+    MissingCommand,
+    /// A command was older than `max-command-age-s` when it became available.
+    StaleCommand,
+}
+
+/// Controller parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct ControlParams {
+    /// How long the obstacle guard's stop may hold the robot while path remains before the path
+    /// is declared blocked and dropped (s) [A-11: our choice; the thesis has no such rule].
+    pub blocked_after_s: f64,
+    /// A command older than this (issue to availability, s) is not executed and starts a new
+    /// epoch; 0 disables the rule.
+    pub max_command_age_s: f64,
+    /// Restart the path when a command index is skipped (path following only).
+    pub resync_on_gap: bool,
+}
+
+impl Default for ControlParams {
+    fn default() -> Self {
+        Self { blocked_after_s: 1.0, max_command_age_s: 0.0, resync_on_gap: true }
+    }
+}
+
+impl ControlParams {
+    pub fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range(prefix, "blocked-after-s", self.blocked_after_s, 0.05, 600.0);
+        v.range(prefix, "max-command-age-s", self.max_command_age_s, 0.0, 3_600.0);
+    }
+}
+
+/// A command as it becomes available to the controller: on arrival (hold-on-arrival) or when
+/// the Command Filter emits it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Available {
+    pub index: u32,
+    pub epoch: u32,
+    pub twist: Twist,
+    /// The operator's issue time on this site's clock (for the age rule).
+    pub issue_ns: i64,
+    /// When it became available.
+    pub at_ns: i64,
+}
+
+/// Up to [`Started::CAPACITY`] commands that started in one tick, in order.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Started {
+    list: [u32; Started::CAPACITY],
+    len: usize,
+    /// Starts beyond the capacity (their feedback is skipped; the next one covers them).
+    pub overflow: u32,
+}
+
+impl Started {
+    pub const CAPACITY: usize = 32;
+
+    fn push(&mut self, k: u32) {
+        if self.len < Self::CAPACITY {
+            self.list[self.len] = k;
+            self.len += 1;
+        } else {
+            self.overflow += 1;
+        }
+    }
+
+    pub fn as_slice(&self) -> &[u32] {
+        &self.list[..self.len]
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn last(&self) -> Option<u32> {
+        self.as_slice().last().copied()
+    }
+}
+
+/// What one tick decided.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ControlOutput {
+    /// The twist asked of the robot, before the robot loop's rate limits.
+    pub target: Twist,
+    /// Forward speed cap from the obstacle guard (∞ when inactive).
+    pub forward_cap_cm_s: f64,
+    /// Commands that started this tick: send feedback (k, P_r, d_r) for each.
+    pub started: Started,
+    /// The command being executed (or whose path segment is active).
+    pub active: Option<u32>,
+    /// Path follower's lateral error (0 when not following a path).
+    pub lateral_error_cm: f64,
+    /// Set when this tick started a new epoch: send a re-synchronising feedback with the
+    /// robot's posture and the new epoch.
+    pub resync: Option<ResyncReason>,
+    pub epoch: u32,
+    /// The guard's hard stop is active.
+    pub safety_stop: bool,
+    /// The guard's speed limit U_l is active.
+    pub speed_limited: bool,
+}
+
+/// Counters for health reporting.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct ControlCounters {
+    pub started: u64,
+    pub stale_epoch: u64,
+    pub too_old: u64,
+    pub gaps: u64,
+    pub blocked: u64,
+    pub stops: u64,
+    pub path_full: u64,
+    pub out_of_order: u64,
+}
+
+/// The remote robot's command execution. See the module documentation.
+#[derive(Debug, Clone)]
+pub struct Controller {
+    mode: ExecutionMode,
+    params: ControlParams,
+    period_ns: i64,
+    command_period_ns: i64,
+    tracker: PathTracker,
+    guard: Option<ObstacleGuard>,
+    epoch: u32,
+    /// Last index accepted in this epoch.
+    last_index: Option<u32>,
+    /// Commands available but not yet started (hold-on-arrival and fixed window).
+    waiting: VecDeque<Available>,
+    /// The command being executed: (index, twist, end of its window for fixed window).
+    current: Option<(u32, Twist, i64)>,
+    blocked_ticks: u32,
+    pending_resync: Option<ResyncReason>,
+    counters: ControlCounters,
+}
+
+impl Controller {
+    /// `guard: None` runs without the obstacle guard (architectures without sensors).
+    pub fn new(
+        mode: ExecutionMode,
+        params: ControlParams,
+        robot: &RobotParams,
+        path: &PathParams,
+        guard: Option<ObstacleGuardParams>,
+        command_period_s: f64,
+        start: Pose,
+    ) -> Result<Self, Violations> {
+        let mut v = Violations::new();
+        params.validate("control", &mut v);
+        robot.validate("robot", &mut v);
+        path.validate("path", &mut v);
+        v.into_result()?;
+        let guard = guard.map(ObstacleGuard::new).transpose()?;
+        Ok(Self {
+            mode,
+            params,
+            period_ns: s_to_ns(robot.period_s),
+            command_period_ns: s_to_ns(command_period_s),
+            tracker: PathTracker::new(path, robot, command_period_s, start),
+            guard,
+            epoch: 0,
+            last_index: None,
+            waiting: VecDeque::with_capacity(1024),
+            current: None,
+            blocked_ticks: 0,
+            pending_resync: None,
+            counters: ControlCounters::default(),
+        })
+    }
+
+    pub fn mode(&self) -> ExecutionMode {
+        self.mode
+    }
+
+    pub fn epoch(&self) -> u32 {
+        self.epoch
+    }
+
+    pub fn counters(&self) -> ControlCounters {
+        self.counters
+    }
+
+    pub fn tracker(&self) -> &PathTracker {
+        &self.tracker
+    }
+
+    /// True when the controller has nothing to execute (the robot should be at rest).
+    pub fn idle(&self) -> bool {
+        match self.mode {
+            ExecutionMode::HoldOnArrival => self.waiting.is_empty(),
+            ExecutionMode::FixedWindow => self.waiting.is_empty() && self.current.is_none(),
+            ExecutionMode::PathFollowing => self.tracker.generator().pending_len() == 0 && self.current.is_none(),
+        }
+    }
+
+    /// The start vertex of the next command's path (path following), for metrics.
+    pub fn path_end(&self) -> Pose {
+        self.tracker.generator().end_pose()
+    }
+
+    /// A command became available. Returns false when it was not accepted.
+    pub fn command(&mut self, c: Available) -> bool {
+        if c.epoch < self.epoch {
+            self.counters.stale_epoch += 1;
+            return false;
+        }
+        if c.epoch > self.epoch {
+            // Only this site starts epochs; a newer one is a protocol error of the peer.
+            self.counters.stale_epoch += 1;
+            return false;
+        }
+        if let Some(last) = self.last_index
+            && c.index <= last
+        {
+            self.counters.out_of_order += 1;
+            return false;
+        }
+        if self.params.max_command_age_s > 0.0 && c.at_ns - c.issue_ns > s_to_ns(self.params.max_command_age_s) {
+            self.counters.too_old += 1;
+            self.request_resync(ResyncReason::StaleCommand);
+            return false;
+        }
+        let gap = self.last_index.is_some_and(|last| c.index > last + 1);
+        if gap && self.mode == ExecutionMode::PathFollowing && self.params.resync_on_gap {
+            self.counters.gaps += 1;
+            self.request_resync(ResyncReason::MissingCommand);
+            return false;
+        }
+        self.last_index = Some(c.index);
+        match self.mode {
+            ExecutionMode::HoldOnArrival | ExecutionMode::FixedWindow => {
+                if self.waiting.len() == self.waiting.capacity() {
+                    self.waiting.pop_front();
+                }
+                self.waiting.push_back(c);
+                true
+            }
+            ExecutionMode::PathFollowing => match self.tracker.push(c.index, c.twist) {
+                Ok(()) => true,
+                Err(_) => {
+                    self.counters.path_full += 1;
+                    false
+                }
+            },
+        }
+    }
+
+    /// An operator stop: halt at once and start a new epoch at the next tick.
+    pub fn stop(&mut self) {
+        self.counters.stops += 1;
+        self.request_resync(ResyncReason::OperatorStop);
+    }
+
+    fn request_resync(&mut self, reason: ResyncReason) {
+        // The first reason wins until the tick carries it out.
+        self.pending_resync.get_or_insert(reason);
+    }
+
+    fn resync(&mut self, at: Pose) {
+        self.tracker.reset(at);
+        self.waiting.clear();
+        self.current = None;
+        self.last_index = None;
+        self.blocked_ticks = 0;
+        self.epoch = self.epoch.wrapping_add(1);
+    }
+
+    /// One control tick at `now_ns` with the measured posture and ranges.
+    pub fn tick(&mut self, now_ns: i64, measured: Pose, ranges: &Ranges, v_max_cm_s: f64) -> ControlOutput {
+        let (cap, safety_stop, speed_limited) = match &self.guard {
+            Some(g) => {
+                let cap = g.forward_cap_cm_s(ranges, v_max_cm_s);
+                (cap, cap <= 0.0, cap.is_finite() && cap > 0.0)
+            }
+            None => (f64::INFINITY, false, false),
+        };
+        let mut out = ControlOutput {
+            target: Twist::ZERO,
+            forward_cap_cm_s: cap,
+            started: Started::default(),
+            active: None,
+            lateral_error_cm: 0.0,
+            resync: None,
+            epoch: self.epoch,
+            safety_stop,
+            speed_limited,
+        };
+        if let Some(reason) = self.pending_resync.take() {
+            self.resync(measured);
+            out.resync = Some(reason);
+            out.epoch = self.epoch;
+            return out;
+        }
+        let wants_forward;
+        match self.mode {
+            ExecutionMode::HoldOnArrival => {
+                while let Some(c) = self.waiting.front().copied().filter(|c| c.at_ns <= now_ns) {
+                    self.waiting.pop_front();
+                    out.started.push(c.index);
+                    self.current = Some((c.index, c.twist, i64::MAX));
+                }
+                if let Some((k, t, _)) = self.current {
+                    out.target = t;
+                    out.active = Some(k);
+                }
+                wants_forward = out.target.v > 0.0;
+            }
+            ExecutionMode::FixedWindow => {
+                while let Some(c) = self.waiting.front().copied().filter(|c| c.at_ns <= now_ns) {
+                    self.waiting.pop_front();
+                    out.started.push(c.index);
+                    self.current = Some((c.index, c.twist, c.at_ns + self.command_period_ns));
+                }
+                if self.current.is_some_and(|(_, _, end)| now_ns >= end) {
+                    self.current = None;
+                }
+                if let Some((k, t, _)) = self.current {
+                    out.target = t;
+                    out.active = Some(k);
+                }
+                wants_forward = out.target.v > 0.0;
+            }
+            ExecutionMode::PathFollowing => {
+                let f = self.tracker.step(measured, cap);
+                if let Some(span) = f.started_commands {
+                    for k in span.first..=span.last {
+                        out.started.push(k);
+                    }
+                }
+                out.target = f.target;
+                out.active = f.active_command;
+                out.lateral_error_cm = f.lateral_error_cm;
+                wants_forward = f.mode == FollowMode::Line && f.remaining_cm > 1.0;
+            }
+        }
+        self.counters.started += out.started.as_slice().len() as u64 + out.started.overflow as u64;
+        if !out.safety_stop {
+            out.target.v = out.target.v.min(cap);
+        }
+        // A guard stop that holds the robot while it still has somewhere to go blocks the path.
+        if safety_stop && wants_forward {
+            self.blocked_ticks += 1;
+            if self.blocked_ticks as i64 * self.period_ns >= s_to_ns(self.params.blocked_after_s) {
+                self.counters.blocked += 1;
+                self.request_resync(ResyncReason::Blocked);
+            }
+        } else {
+            self.blocked_ticks = 0;
+        }
+        if safety_stop {
+            out.target.v = out.target.v.min(0.0);
+        }
+        out
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::N_SENSORS;
+
+    const CLEAR: Ranges = [40.0; N_SENSORS];
+    const TR: i64 = 50_000_000;
+    const T: i64 = 400_000_000;
+
+    fn controller(mode: ExecutionMode, guard: bool) -> Controller {
+        Controller::new(
+            mode,
+            ControlParams::default(),
+            &RobotParams::table_4_4(),
+            &PathParams::default(),
+            guard.then(ObstacleGuardParams::default),
+            0.4,
+            Pose::default(),
+        )
+        .unwrap()
+    }
+
+    fn cmd(index: u32, v: f64, at_ns: i64) -> Available {
+        Available { index, epoch: 0, twist: Twist::new(v, 0.0), issue_ns: index as i64 * T, at_ns }
+    }
+
+    #[test]
+    fn hold_on_arrival_applies_the_latest_arrival_and_holds_it() {
+        let mut c = controller(ExecutionMode::HoldOnArrival, false);
+        c.command(cmd(0, 10.0, 5));
+        c.command(cmd(1, 20.0, 6));
+        let out = c.tick(TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(out.started.as_slice(), &[0, 1]);
+        assert_eq!(out.target.v, 20.0);
+        let later = c.tick(100 * TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(later.target.v, 20.0);
+        assert!(later.started.is_empty());
+    }
+
+    #[test]
+    fn fixed_window_runs_each_command_for_exactly_t_then_stops() {
+        let mut c = controller(ExecutionMode::FixedWindow, false);
+        c.command(cmd(0, 10.0, 0));
+        let mut moving = 0;
+        for s in 0..20 {
+            if c.tick(s * TR, Pose::default(), &CLEAR, 30.0).target.v > 0.0 {
+                moving += 1;
+            }
+        }
+        assert_eq!(moving, 8, "T / T_r ticks");
+    }
+
+    #[test]
+    fn older_epoch_and_repeated_indices_are_not_executed() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        assert!(c.command(cmd(0, 10.0, 0)));
+        assert!(!c.command(cmd(0, 10.0, 0)));
+        c.stop();
+        let out = c.tick(TR, Pose::new(1.0, 2.0, 0.0), &CLEAR, 30.0);
+        assert_eq!(out.resync, Some(ResyncReason::OperatorStop));
+        assert_eq!(out.epoch, 1);
+        assert!(!c.command(cmd(1, 10.0, 2 * TR)), "epoch 0 after the stop");
+        let mut fresh = cmd(5, 10.0, 2 * TR);
+        fresh.epoch = 1;
+        assert!(c.command(fresh), "a new epoch starts with any index");
+        assert_eq!(c.counters().stale_epoch, 1);
+    }
+
+    #[test]
+    fn missing_command_restarts_the_path() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.command(cmd(0, 10.0, 0));
+        assert!(!c.command(cmd(2, 10.0, T)));
+        let out = c.tick(TR, Pose::new(3.0, 0.0, 0.0), &CLEAR, 30.0);
+        assert_eq!(out.resync, Some(ResyncReason::MissingCommand));
+        assert_eq!(c.path_end(), Pose::new(3.0, 0.0, 0.0));
+    }
+
+    #[test]
+    fn stale_command_is_refused_and_reported() {
+        let mut c = Controller::new(
+            ExecutionMode::PathFollowing,
+            ControlParams { max_command_age_s: 1.0, ..ControlParams::default() },
+            &RobotParams::table_4_4(),
+            &PathParams::default(),
+            None,
+            0.4,
+            Pose::default(),
+        )
+        .unwrap();
+        assert!(!c.command(Available { index: 0, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, at_ns: 2 * 1_000_000_000 }));
+        assert_eq!(c.tick(TR, Pose::default(), &CLEAR, 30.0).resync, Some(ResyncReason::StaleCommand));
+    }
+
+    #[test]
+    fn guard_stop_blocks_the_path_after_the_timeout() {
+        let mut c = controller(ExecutionMode::PathFollowing, true);
+        for k in 0..10 {
+            c.command(cmd(k, 20.0, 0));
+        }
+        let wall = [3.0; N_SENSORS];
+        let mut resync_at = None;
+        for s in 0..40 {
+            let out = c.tick(s * TR, Pose::default(), &wall, 30.0);
+            assert!(out.target.v <= 0.0, "never forward into an obstacle closer than the stop distance");
+            if out.resync.is_some() {
+                resync_at = Some(s);
+                break;
+            }
+        }
+        // 1 s of blocked ticks, then the resync tick.
+        assert_eq!(resync_at, Some(20));
+        assert_eq!(c.epoch(), 1);
+        assert!(c.idle());
+    }
+
+    #[test]
+    fn guard_limits_speed_near_obstacles_in_every_mode() {
+        for mode in [ExecutionMode::HoldOnArrival, ExecutionMode::FixedWindow] {
+            let mut c = controller(mode, true);
+            c.command(cmd(0, 30.0, 0));
+            let near = [15.0; N_SENSORS];
+            let out = c.tick(TR, Pose::default(), &near, 30.0);
+            assert_eq!(out.target.v, 10.0);
+            assert!(out.speed_limited);
+        }
+    }
+}

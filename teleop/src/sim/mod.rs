@@ -1,0 +1,744 @@
+//! Deterministic simulation of the whole architecture (spec §10, §15): the operator and the
+//! local simulator, the link in each direction, and the remote site (Command Filter, Path
+//! Generator, Path Follower, obstacle guard and plant at T_r) on one virtual clock.
+//!
+//! The components are the same structs the services run. Every random draw comes from the
+//! scenario's seed, so the same scenario, architecture and seed give a bit-identical
+//! [`Trace`] (its [`Trace::hash`] is the determinism contract).
+//!
+//! Order of events that fall on the same nanosecond: the local tick (which sends), arrivals at
+//! the remote site, Command Filter emissions, the remote tick (which sends feedback), arrivals
+//! at the local site. With zero delay, command i therefore starts at the remote tick at iT and
+//! its feedback is applied at local step i + 1.
+
+pub mod metrics;
+pub mod trace;
+
+pub use metrics::Metrics;
+pub use trace::{CommandRecord, LocalRecord, PacketRecord, TickRecord, Trace};
+
+use crate::delay::Link;
+use crate::env::{Map, Ranges, scan};
+use crate::estimator::{Feedback, PostureEstimator};
+use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
+use crate::kinematics::{Pose, Twist};
+use crate::operator::{Operator, OperatorAction, OperatorView, ScriptOperator, WaypointOperator};
+use crate::path::PathTracker;
+use crate::robot::RobotLoop;
+use crate::scenario::{OperatorSpec, Scenario, SineSpec};
+use crate::supervisor::{EnvironmentSupervisor, ObstacleGuard};
+use crate::time::s_to_ns;
+use rand::{Rng, SeedableRng};
+use rand_pcg::Pcg64Mcg;
+use std::cmp::Reverse;
+use std::collections::BinaryHeap;
+use std::fmt;
+use std::str::FromStr;
+
+/// The architectures of spec §1.3 / §10, plus `direct` as the baseline without estimator.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Architecture {
+    /// No estimator: the virtual robot dead-reckons the commands; the robot applies each command
+    /// on arrival and holds it.
+    Direct,
+    /// Posture Estimator at the local site; commands applied on arrival (§10.1).
+    I,
+    /// Plus the Command Filter with ta = T; each command runs for exactly T (§10.2, [R-8]).
+    II,
+    /// Filter with ta = T_p, Path Generator and uni-vector Path Follower (§10.3).
+    III,
+    /// Plus the Virtual Environment Supervisor, range feedback and the obstacle guard (§10.4).
+    Final,
+}
+
+impl Architecture {
+    pub const ALL: [Architecture; 5] =
+        [Architecture::Direct, Architecture::I, Architecture::II, Architecture::III, Architecture::Final];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Architecture::Direct => "direct",
+            Architecture::I => "I",
+            Architecture::II => "II",
+            Architecture::III => "III",
+            Architecture::Final => "final",
+        }
+    }
+
+    fn uses_estimator(self) -> bool {
+        self != Architecture::Direct
+    }
+
+    fn uses_filter(self) -> bool {
+        matches!(self, Architecture::II | Architecture::III | Architecture::Final)
+    }
+
+    fn uses_path_follower(self) -> bool {
+        matches!(self, Architecture::III | Architecture::Final)
+    }
+}
+
+impl fmt::Display for Architecture {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// An architecture name that is not one of `direct`, `I`, `II`, `III`, `final`.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown architecture `{0}`: expected one of direct, I, II, III, final")]
+pub struct UnknownArchitecture(pub String);
+
+impl FromStr for Architecture {
+    type Err = UnknownArchitecture;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s.to_ascii_lowercase().as_str() {
+            "direct" | "0" => Ok(Architecture::Direct),
+            "i" | "1" => Ok(Architecture::I),
+            "ii" | "2" => Ok(Architecture::II),
+            "iii" | "3" => Ok(Architecture::III),
+            "final" | "iv" | "4" => Ok(Architecture::Final),
+            _ => Err(UnknownArchitecture(s.to_string())),
+        }
+    }
+}
+
+/// SplitMix64: derives independent seeds for each random stream from the scenario's seed.
+fn mix(seed: u64, stream: u64) -> u64 {
+    let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// What travels from the local site to the remote site.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Uplink {
+    Command { k: u32, twist: Twist },
+    Stop,
+}
+
+/// What travels back: the feedback of spec §1.2 (j, P_r(j), d_r(j)).
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct Downlink {
+    j: u32,
+    pose: Pose,
+    ranges: Ranges,
+    measured_ns: i64,
+}
+
+/// Packets in flight, ordered by arrival time then by send order (deterministic ties).
+#[derive(Debug)]
+struct InFlight<T> {
+    heap: BinaryHeap<Reverse<(i64, u64, usize)>>,
+    payloads: Vec<T>,
+    seq: u64,
+}
+
+impl<T: Copy> InFlight<T> {
+    fn new() -> Self {
+        Self { heap: BinaryHeap::new(), payloads: Vec::new(), seq: 0 }
+    }
+    fn push(&mut self, arrival_ns: i64, payload: T) {
+        self.payloads.push(payload);
+        self.heap.push(Reverse((arrival_ns, self.seq, self.payloads.len() - 1)));
+        self.seq += 1;
+    }
+    fn next_ns(&self) -> Option<i64> {
+        self.heap.peek().map(|Reverse((t, _, _))| *t)
+    }
+    fn pop_due(&mut self, now_ns: i64) -> Option<T> {
+        match self.heap.peek() {
+            Some(Reverse((t, _, _))) if *t <= now_ns => {
+                let Reverse((_, _, idx)) = self.heap.pop()?;
+                Some(self.payloads[idx])
+            }
+            _ => None,
+        }
+    }
+}
+
+/// The operator of a scenario.
+enum ScenarioOperator {
+    Script(ScriptOperator),
+    Waypoint(Box<WaypointOperator>),
+    Sine { spec: SineSpec, period_s: f64 },
+}
+
+impl ScenarioOperator {
+    fn next(&mut self, i: u32, pe: Pose, view: &dyn OperatorView) -> OperatorAction {
+        match self {
+            ScenarioOperator::Script(s) => s.next_command(i, pe, view),
+            ScenarioOperator::Waypoint(w) => w.next_command(i, pe, view),
+            ScenarioOperator::Sine { spec, period_s } => {
+                if i >= spec.periods {
+                    return OperatorAction::Done;
+                }
+                let t = i as f64 * *period_s;
+                let v = spec.amplitude_cm_s * (2.0 * std::f64::consts::PI * spec.frequency_hz * t).sin() + spec.offset_cm_s;
+                OperatorAction::Drive(Twist::new(v, spec.omega_rad_s))
+            }
+        }
+    }
+
+    fn goals_reached(&self) -> u32 {
+        match self {
+            ScenarioOperator::Waypoint(w) => w.goals_reached(),
+            _ => 0,
+        }
+    }
+}
+
+/// The operator's view of the world: the static virtual map plus the supervisor's cells.
+struct SimView<'a> {
+    map: &'a Map,
+    supervisor: Option<&'a EnvironmentSupervisor>,
+    now_ns: i64,
+    version: u64,
+}
+
+impl OperatorView for SimView<'_> {
+    fn blocked(&self, x_cm: f64, y_cm: f64) -> bool {
+        self.map.point_blocked(x_cm, y_cm)
+    }
+    fn for_each_reported_cell(&self, f: &mut dyn FnMut(f64, f64)) {
+        if let Some(s) = self.supervisor {
+            let c = s.params().cell_cm;
+            s.for_each_occupied(self.now_ns, |p, q| f((p as f64 + 0.5) * c, (q as f64 + 0.5) * c));
+        }
+    }
+    fn reported_cells_version(&self) -> u64 {
+        self.version
+    }
+    fn map_size_cm(&self) -> (f64, f64) {
+        (self.map.width_cm(), self.map.height_cm())
+    }
+}
+
+/// An order-independent signature of the occupied cell set.
+fn cells_signature(s: &EnvironmentSupervisor, now_ns: i64) -> u64 {
+    let mut sig = 0u64;
+    let mut n = 0u64;
+    s.for_each_occupied(now_ns, |p, q| {
+        sig ^= mix((p as u32 as u64) << 32 | q as u32 as u64, 7);
+        n += 1;
+    });
+    sig ^ mix(n, 11)
+}
+
+/// A command whose start at the robot is still to be detected.
+#[derive(Debug, Clone, Copy)]
+struct PendingEntry {
+    k: u32,
+    /// The start vertex A_k of the command's path.
+    vertex: Pose,
+    /// Unit vector normal to the crossing line through A_k (the direction of travel into it);
+    /// None when the path has no length there (rotation in place, zero command).
+    direction: Option<(f64, f64)>,
+    /// Emission time: the command cannot start before it exists.
+    emit_ns: i64,
+}
+
+/// Runs `scenario` under `arch` with `seed`.
+pub fn run(scenario: &Scenario, arch: Architecture, seed: u64) -> Trace {
+    Simulation::new(scenario, arch, seed).run()
+}
+
+struct Simulation<'a> {
+    sc: &'a Scenario,
+    arch: Architecture,
+    t_ns: i64,
+    local_period_ns: i64,
+    remote_period_ns: i64,
+    end_issue_ns: i64,
+    hard_end_ns: i64,
+    // Local site.
+    estimator: PostureEstimator,
+    operator: ScenarioOperator,
+    supervisor: Option<EnvironmentSupervisor>,
+    cells_version: u64,
+    cells_sig: u64,
+    next_local_ns: i64,
+    local_i: u32,
+    operator_done: bool,
+    inbox: Vec<Feedback>,
+    // Link.
+    uplink: Link,
+    downlink: Link,
+    to_remote: InFlight<Uplink>,
+    to_local: InFlight<Downlink>,
+    // Remote site.
+    robot: RobotLoop,
+    filter: CommandFilter,
+    tracker: PathTracker,
+    guard: Option<ObstacleGuard>,
+    next_remote_ns: i64,
+    /// Architectures direct/I: the latest arrived command and those waiting for the next tick.
+    held: Option<(u32, Twist)>,
+    arrived_since_tick: Vec<u32>,
+    /// Architecture II: the emitted commands not yet started, and the active window.
+    emitted: Vec<FilteredCommand>,
+    window: Option<(u32, Twist, i64)>,
+    pending_entries: Vec<PendingEntry>,
+    last_true: Option<(i64, Pose)>,
+    colliding: bool,
+    noise: Pcg64Mcg,
+    trace: Trace,
+}
+
+impl<'a> Simulation<'a> {
+    fn new(sc: &'a Scenario, arch: Architecture, seed: u64) -> Self {
+        let f = &sc.file;
+        let start = sc.start();
+        let local_period_ns = s_to_ns(f.local.period_s);
+        let remote_period_ns = s_to_ns(f.remote.robot.period_s);
+        let mut est_params = f.local.estimator;
+        est_params.period_s = f.local.period_s;
+        let supervisor = (arch == Architecture::Final).then(|| {
+            EnvironmentSupervisor::new(sc.virtual_map.clone(), f.remote.sensors, f.local.supervisor)
+                .expect("scenario validated the supervisor parameters")
+        });
+        let view = SimView { map: &sc.virtual_map, supervisor: None, now_ns: 0, version: 0 };
+        let operator = match &f.operator {
+            OperatorSpec::Script { segments } => ScenarioOperator::Script(ScriptOperator::new(segments.clone())),
+            OperatorSpec::Waypoint { goals, params } => {
+                let mut p = *params;
+                p.period_s = f.local.period_s;
+                ScenarioOperator::Waypoint(Box::new(WaypointOperator::new(&p, goals, &view)))
+            }
+            OperatorSpec::Sine(spec) => ScenarioOperator::Sine { spec: *spec, period_s: f.local.period_s },
+        };
+        let generator_period_s = match arch {
+            Architecture::III | Architecture::Final => f.remote.filter.processing_time_s,
+            _ => f.local.period_s,
+        };
+        let filter_params = FilterParams { generator_period_s, queue_capacity: f.remote.filter.queue_capacity };
+        let guard = (arch == Architecture::Final)
+            .then(|| ObstacleGuard::new(f.remote.guard).expect("scenario validated the guard parameters"));
+        let goals = match &f.operator {
+            OperatorSpec::Waypoint { goals, .. } => goals.iter().map(|g| (g.x_cm, g.y_cm)).collect(),
+            _ => Vec::new(),
+        };
+        let end_issue_ns = s_to_ns(f.duration_s);
+        Simulation {
+            sc,
+            arch,
+            t_ns: 0,
+            local_period_ns,
+            remote_period_ns,
+            end_issue_ns,
+            hard_end_ns: end_issue_ns + s_to_ns(f.drain_s),
+            estimator: PostureEstimator::new(est_params, start),
+            operator,
+            supervisor,
+            cells_version: 0,
+            cells_sig: 0,
+            next_local_ns: 0,
+            local_i: 0,
+            operator_done: false,
+            inbox: Vec::with_capacity(256),
+            uplink: Link::new(&f.link.local_to_remote, mix(seed, 1)),
+            downlink: Link::new(&f.link.remote_to_local, mix(seed, 2)),
+            to_remote: InFlight::new(),
+            to_local: InFlight::new(),
+            robot: RobotLoop::new(f.remote.robot, start),
+            filter: CommandFilter::new(filter_params, 0),
+            tracker: PathTracker::new(&f.remote.path, &f.remote.robot, f.local.period_s, start),
+            guard,
+            next_remote_ns: 0,
+            held: None,
+            arrived_since_tick: Vec::with_capacity(64),
+            emitted: Vec::with_capacity(64),
+            window: None,
+            pending_entries: Vec::with_capacity(64),
+            last_true: None,
+            colliding: false,
+            noise: Pcg64Mcg::seed_from_u64(mix(seed, 3)),
+            trace: Trace {
+                goals,
+                min_clearance_cm: f64::INFINITY,
+                remote_period_ns,
+                local_period_ns,
+                ..Trace::default()
+            },
+        }
+    }
+
+    fn run(mut self) -> Trace {
+        loop {
+            let next = [
+                (!self.operator_done).then_some(self.next_local_ns),
+                Some(self.next_remote_ns),
+                self.to_remote.next_ns(),
+                self.to_local.next_ns(),
+                self.filter.next_event_ns(),
+            ]
+            .into_iter()
+            .flatten()
+            .min()
+            .expect("the remote tick is always scheduled");
+            if next > self.hard_end_ns || (self.operator_done && self.finished()) {
+                break;
+            }
+            self.t_ns = next;
+            if !self.operator_done && self.next_local_ns == next {
+                self.local_tick();
+                self.next_local_ns += self.local_period_ns;
+            }
+            while let Some(p) = self.to_remote.pop_due(next) {
+                self.remote_receive(p);
+            }
+            let mut out = Vec::new();
+            self.filter.advance_to(next, &mut |c| out.push(c));
+            for c in out {
+                self.remote_emit(c);
+            }
+            if self.next_remote_ns == next {
+                self.remote_tick();
+                self.next_remote_ns += self.remote_period_ns;
+            }
+            while let Some(fb) = self.to_local.pop_due(next) {
+                self.local_receive(fb);
+            }
+        }
+        self.finish()
+    }
+
+    /// Everything issued has been resolved and the robot stands still.
+    fn finished(&self) -> bool {
+        let resolved = self.trace.commands.iter().all(|c| c.start_ns.is_some() || c.arrival_ns.is_none());
+        let in_flight = self.to_remote.next_ns().is_some() || self.to_local.next_ns().is_some();
+        let twist = self.robot.twist();
+        let still = twist.v.abs() < 1e-6 && twist.omega.abs() < 1e-6;
+        let path_idle = !self.arch.uses_path_follower() || self.pending_entries.is_empty();
+        resolved && !in_flight && still && self.filter.backlog() == 0 && self.window.is_none() && path_idle
+    }
+
+    // ----- local site ---------------------------------------------------------------------
+
+    fn local_tick(&mut self) {
+        let now = self.t_ns;
+        if now >= self.end_issue_ns {
+            self.operator_done = true;
+            return;
+        }
+        let applied_before = self.estimator.counters().applied;
+        let pe = if self.arch.uses_estimator() {
+            self.estimator.estimate(&mut self.inbox)
+        } else {
+            self.estimator.estimate(&mut [])
+        };
+        self.inbox.clear();
+        let feedback_applied = (self.estimator.counters().applied - applied_before) as u32;
+        let mut occupied = 0u32;
+        if let Some(s) = self.supervisor.as_mut() {
+            s.expire(now);
+            let sig = cells_signature(s, now);
+            if sig != self.cells_sig {
+                self.cells_sig = sig;
+                self.cells_version += 1;
+            }
+            s.for_each_occupied(now, |_, _| occupied += 1);
+        }
+        let view = SimView {
+            map: &self.sc.virtual_map,
+            supervisor: self.supervisor.as_ref(),
+            now_ns: now,
+            version: self.cells_version,
+        };
+        let i = self.local_i;
+        let action = self.operator.next(i, pe, &view);
+        self.trace.local.push(LocalRecord { i, t_ns: now, virtual_pose: pe, feedback_applied, occupied_cells: occupied });
+        match action {
+            OperatorAction::Drive(twist) => {
+                self.estimator.push_command(twist);
+                let arrival = self.uplink.send(now);
+                self.trace.local_to_remote.push(PacketRecord { index: i, send_ns: now, arrival_ns: arrival });
+                self.trace.commands.push(CommandRecord {
+                    k: i,
+                    twist,
+                    issue_ns: now,
+                    virtual_pose: pe,
+                    arrival_ns: arrival,
+                    emit_ns: None,
+                    start_ns: None,
+                    start_pose: None,
+                });
+                if let Some(a) = arrival {
+                    self.to_remote.push(a, Uplink::Command { k: i, twist });
+                }
+            }
+            OperatorAction::Stop => {
+                self.estimator.push_command(Twist::ZERO);
+                if let Some(a) = self.uplink.send(now) {
+                    self.to_remote.push(a, Uplink::Stop);
+                }
+            }
+            OperatorAction::Done => {
+                self.estimator.push_command(Twist::ZERO);
+                self.operator_done = true;
+            }
+        }
+        self.local_i += 1;
+    }
+
+    fn local_receive(&mut self, fb: Downlink) {
+        if self.inbox.len() < self.inbox.capacity() {
+            self.inbox.push(Feedback { j: fb.j, pose: fb.pose });
+        }
+        if let Some(s) = self.supervisor.as_mut() {
+            s.on_feedback_at(fb.pose, &fb.ranges, self.t_ns, fb.measured_ns);
+        }
+    }
+
+    // ----- remote site --------------------------------------------------------------------
+
+    fn remote_receive(&mut self, p: Uplink) {
+        let now = self.t_ns;
+        match p {
+            Uplink::Command { k, twist } => {
+                if let Some(rec) = self.trace.commands.get_mut(k as usize) {
+                    debug_assert_eq!(rec.k, k);
+                    rec.arrival_ns = Some(now);
+                }
+                if self.arch.uses_filter() {
+                    let mut out = Vec::new();
+                    self.filter.arrive(QueuedCommand { index: k, twist, arrival_ns: now }, &mut |c| out.push(c));
+                    for c in out {
+                        self.remote_emit(c);
+                    }
+                } else if self.held.is_none_or(|(h, _)| k > h) {
+                    // Apply on arrival; an older command overtaken on a reordering link is void.
+                    self.held = Some((k, twist));
+                    self.arrived_since_tick.push(k);
+                }
+            }
+            Uplink::Stop => {
+                self.filter.flush(now);
+                self.held = None;
+                self.arrived_since_tick.clear();
+                self.emitted.clear();
+                self.window = None;
+                self.pending_entries.clear();
+                self.tracker.reset(self.robot.pose());
+            }
+        }
+    }
+
+    fn remote_emit(&mut self, c: FilteredCommand) {
+        if let Some(rec) = self.trace.commands.get_mut(c.index as usize) {
+            rec.emit_ns = Some(c.emit_ns);
+        }
+        if self.arch.uses_path_follower() {
+            let vertex = self.tracker.generator().end_pose();
+            let tr = self.remote_period_ns as f64 * 1e-9;
+            let direction = self.entry_direction(vertex, c.twist, tr);
+            if self.tracker.push(c.index, c.twist).is_ok() {
+                self.pending_entries.push(PendingEntry { k: c.index, vertex, direction, emit_ns: c.emit_ns });
+            }
+        } else {
+            self.emitted.push(c);
+        }
+    }
+
+    /// Direction of travel through the start vertex of a new command: along the last sub-step
+    /// of the path so far, or along the new command's first sub-step.
+    fn entry_direction(&self, vertex: Pose, twist: Twist, tr_s: f64) -> Option<(f64, f64)> {
+        let prev = self.pending_entries.last().map(|e| e.k).and_then(|k| self.trace.commands.get(k as usize)).map(|c| c.twist);
+        let chord = |heading: f64, v: f64| {
+            let h = if v < 0.0 { heading + std::f64::consts::PI } else { heading };
+            (h.cos(), h.sin())
+        };
+        match prev {
+            Some(p) if p.v.abs() > 1e-9 => Some(chord(vertex.theta - p.omega * tr_s / 2.0, p.v)),
+            _ if twist.v.abs() > 1e-9 => Some(chord(vertex.theta + twist.omega * tr_s / 2.0, twist.v)),
+            _ => None,
+        }
+    }
+
+    fn measured_pose(&mut self, truth: Pose) -> Pose {
+        let n = self.sc.file.remote.noise;
+        if n.pose_cm == 0.0 && n.heading_rad == 0.0 {
+            return truth;
+        }
+        let dx = self.noise.random_range(-1.0..=1.0) * n.pose_cm;
+        let dy = self.noise.random_range(-1.0..=1.0) * n.pose_cm;
+        let dth = self.noise.random_range(-1.0..=1.0) * n.heading_rad;
+        Pose::new(truth.x + dx, truth.y + dy, crate::wrap_angle(truth.theta + dth))
+    }
+
+    fn measured_ranges(&mut self, truth: Pose) -> Ranges {
+        let sensors = &self.sc.file.remote.sensors;
+        let mut r = scan(&self.sc.real_map, truth, sensors);
+        let noise = self.sc.file.remote.noise.range_cm;
+        if noise > 0.0 {
+            for x in r.iter_mut() {
+                if *x < sensors.max_range_cm {
+                    *x = (*x + self.noise.random_range(-1.0..=1.0) * noise).clamp(sensors.min_range_cm, sensors.max_range_cm);
+                }
+            }
+        }
+        r
+    }
+
+    fn send_feedback(&mut self, j: u32, pose: Pose, ranges: Ranges) {
+        let now = self.t_ns;
+        let arrival = self.downlink.send(now);
+        self.trace.remote_to_local.push(PacketRecord { index: j, send_ns: now, arrival_ns: arrival });
+        if let Some(a) = arrival {
+            self.to_local.push(a, Downlink { j, pose, ranges, measured_ns: now });
+        }
+    }
+
+    fn record_start(&mut self, k: u32, t_ns: i64, pose: Pose) {
+        if let Some(rec) = self.trace.commands.get_mut(k as usize)
+            && rec.start_ns.is_none()
+        {
+            rec.start_ns = Some(t_ns);
+            rec.start_pose = Some(pose);
+        }
+    }
+
+    fn remote_tick(&mut self) {
+        let now = self.t_ns;
+        let truth = self.robot.pose();
+        let measured = self.measured_pose(truth);
+        let ranges = self.measured_ranges(truth);
+        let v_max = self.robot.params().v_max_cm_s;
+        let cap = self.guard.as_ref().map_or(f64::INFINITY, |g| g.forward_cap_cm_s(&ranges, v_max));
+        let mut lateral = 0.0;
+        let (target, active) = match self.arch {
+            Architecture::Direct | Architecture::I => {
+                let started: Vec<u32> = self.arrived_since_tick.drain(..).collect();
+                for k in started {
+                    self.record_start(k, now, truth);
+                    self.send_feedback(k, measured, ranges);
+                }
+                (self.held.map_or(Twist::ZERO, |(_, t)| t), self.held.map(|(k, _)| k))
+            }
+            Architecture::II => {
+                // run u_c(k) for exactly T from o_k; stop when starved.
+                let due: Vec<FilteredCommand> = {
+                    let n = self.emitted.iter().take_while(|c| c.emit_ns <= now).count();
+                    self.emitted.drain(..n).collect()
+                };
+                for c in due {
+                    self.window = Some((c.index, c.twist, c.emit_ns + self.local_period_ns));
+                    self.record_start(c.index, now, truth);
+                    self.send_feedback(c.index, measured, ranges);
+                }
+                if self.window.is_some_and(|(_, _, end)| now >= end) {
+                    self.window = None;
+                }
+                (self.window.map_or(Twist::ZERO, |(_, t, _)| t), self.window.map(|(k, _, _)| k))
+            }
+            Architecture::III | Architecture::Final => {
+                let out = self.tracker.step(measured, cap);
+                lateral = out.lateral_error_cm;
+                if let Some(span) = out.started_commands {
+                    for k in span.first..=span.last {
+                        self.send_feedback(k, measured, ranges);
+                    }
+                }
+                self.detect_entries(now, truth, out.started_commands.map(|s| s.last));
+                (out.target, out.active_command)
+            }
+        };
+        let prev = truth;
+        let next = self.robot.step(target, cap);
+        let body = self.robot.params().body_cm;
+        let hit = self.sc.real_map.collides(next, body);
+        if hit {
+            self.robot.set_pose(prev);
+            self.robot.halt();
+            if !self.colliding {
+                self.trace.collisions += 1;
+            }
+        }
+        self.colliding = hit;
+        let pose = self.robot.pose();
+        self.trace.min_clearance_cm = self.trace.min_clearance_cm.min(self.sc.real_map.clearance_cm(pose, body));
+        self.last_true = Some((now, truth));
+        self.trace.ticks.push(TickRecord {
+            t_ns: now,
+            pose,
+            target,
+            executed: self.robot.twist(),
+            active,
+            backlog: self.filter.backlog() as u32,
+            min_range_cm: ranges.iter().copied().fold(f64::INFINITY, f64::min),
+            forward_cap_cm_s: cap,
+            lateral_error_cm: lateral,
+            colliding: hit,
+        });
+    }
+
+    /// Segment entry of spec §15: the first command still pending starts when the robot
+    /// crosses the line through its start vertex, interpolated between this tick and the
+    /// previous one; commands without length start at the tick the follower activates them.
+    fn detect_entries(&mut self, now: i64, truth: Pose, started_up_to: Option<u32>) {
+        let prev = self.last_true;
+        let mut n = 0;
+        for e in self.pending_entries.iter() {
+            let start = match e.direction {
+                Some((dx, dy)) => {
+                    let tau = (truth.x - e.vertex.x) * dx + (truth.y - e.vertex.y) * dy;
+                    if tau < 0.0 && started_up_to.is_none_or(|s| s < e.k) {
+                        break;
+                    }
+                    match prev {
+                        Some((pt, pp)) if pt >= e.emit_ns => {
+                            let tau0 = (pp.x - e.vertex.x) * dx + (pp.y - e.vertex.y) * dy;
+                            if tau0 < 0.0 && tau >= 0.0 {
+                                let f = -tau0 / (tau - tau0);
+                                let t = pt + ((now - pt) as f64 * f).round() as i64;
+                                let pose = Pose::new(pp.x + (truth.x - pp.x) * f, pp.y + (truth.y - pp.y) * f, truth.theta);
+                                (t, pose)
+                            } else {
+                                (now, truth)
+                            }
+                        }
+                        // Already past the line when the command appeared: it starts now.
+                        _ => (now, truth),
+                    }
+                }
+                None => {
+                    if started_up_to.is_none_or(|s| s < e.k) {
+                        break;
+                    }
+                    (now, truth)
+                }
+            };
+            let (t, pose) = start;
+            let k = e.k;
+            n += 1;
+            if let Some(rec) = self.trace.commands.get_mut(k as usize)
+                && rec.start_ns.is_none()
+            {
+                rec.start_ns = Some(t);
+                rec.start_pose = Some(pose);
+            }
+        }
+        self.pending_entries.drain(..n);
+    }
+
+    fn finish(mut self) -> Trace {
+        self.trace.goals_reached = self.operator.goals_reached();
+        self.trace.refused = self.filter.refused();
+        if let Some(s) = self.supervisor.as_ref() {
+            let mut hit: Vec<(i32, i32, i64)> = Vec::new();
+            s.for_each_cell(|p, q, t0| hit.push((p, q, t0)));
+            hit.sort_unstable_by_key(|&(p, q, t0)| (t0, p, q));
+            self.trace.cells_hit = hit.into_iter().map(|(p, q, _)| (p, q)).collect();
+            let mut fin = Vec::new();
+            s.for_each_occupied(self.t_ns, |p, q| fin.push((p, q)));
+            fin.sort_unstable();
+            self.trace.cells_final = fin;
+        }
+        if !self.trace.min_clearance_cm.is_finite() {
+            self.trace.min_clearance_cm = 0.0;
+        }
+        self.trace
+    }
+}
+
