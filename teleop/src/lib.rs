@@ -10,9 +10,11 @@
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
 pub mod kinematics;
+pub mod path;
 pub mod robot;
 pub mod time;
 pub mod validate;
 
 pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
+pub use path::{PathFollower, PathGenerator, PathParams, PathTracker};
 pub use robot::{RobotLoop, RobotParams};
