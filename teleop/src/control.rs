@@ -64,14 +64,24 @@ pub struct ControlParams {
 
 impl Default for ControlParams {
     fn default() -> Self {
-        Self { blocked_after_s: 1.0, max_command_age_s: 0.0, resync_on_gap: true }
+        Self {
+            blocked_after_s: 1.0,
+            max_command_age_s: 0.0,
+            resync_on_gap: true,
+        }
     }
 }
 
 impl ControlParams {
     pub fn validate(&self, prefix: &str, v: &mut Violations) {
         v.range(prefix, "blocked-after-s", self.blocked_after_s, 0.05, 600.0);
-        v.range(prefix, "max-command-age-s", self.max_command_age_s, 0.0, 3_600.0);
+        v.range(
+            prefix,
+            "max-command-age-s",
+            self.max_command_age_s,
+            0.0,
+            3_600.0,
+        );
     }
 }
 
@@ -234,7 +244,9 @@ impl Controller {
         match self.mode {
             ExecutionMode::HoldOnArrival => self.waiting.is_empty(),
             ExecutionMode::FixedWindow => self.waiting.is_empty() && self.current.is_none(),
-            ExecutionMode::PathFollowing => self.tracker.generator().pending_len() == 0 && self.current.is_none(),
+            ExecutionMode::PathFollowing => {
+                self.tracker.generator().pending_len() == 0 && self.current.is_none()
+            }
         }
     }
 
@@ -260,7 +272,9 @@ impl Controller {
             self.counters.out_of_order += 1;
             return false;
         }
-        if self.params.max_command_age_s > 0.0 && c.at_ns - c.issue_ns > s_to_ns(self.params.max_command_age_s) {
+        if self.params.max_command_age_s > 0.0
+            && c.at_ns - c.issue_ns > s_to_ns(self.params.max_command_age_s)
+        {
             self.counters.too_old += 1;
             self.request_resync(ResyncReason::StaleCommand);
             return false;
@@ -311,7 +325,13 @@ impl Controller {
     }
 
     /// One control tick at `now_ns` with the measured posture and ranges.
-    pub fn tick(&mut self, now_ns: i64, measured: Pose, ranges: &Ranges, v_max_cm_s: f64) -> ControlOutput {
+    pub fn tick(
+        &mut self,
+        now_ns: i64,
+        measured: Pose,
+        ranges: &Ranges,
+        v_max_cm_s: f64,
+    ) -> ControlOutput {
         let (cap, safety_stop, speed_limited) = match &self.guard {
             Some(g) => {
                 let cap = g.forward_cap_cm_s(ranges, v_max_cm_s);
@@ -422,7 +442,13 @@ mod tests {
     }
 
     fn cmd(index: u32, v: f64, at_ns: i64) -> Available {
-        Available { index, epoch: 0, twist: Twist::new(v, 0.0), issue_ns: index as i64 * T, at_ns }
+        Available {
+            index,
+            epoch: 0,
+            twist: Twist::new(v, 0.0),
+            issue_ns: index as i64 * T,
+            at_ns,
+        }
     }
 
     #[test]
@@ -481,7 +507,10 @@ mod tests {
     fn stale_command_is_refused_and_reported() {
         let mut c = Controller::new(
             ExecutionMode::PathFollowing,
-            ControlParams { max_command_age_s: 1.0, ..ControlParams::default() },
+            ControlParams {
+                max_command_age_s: 1.0,
+                ..ControlParams::default()
+            },
             &RobotParams::table_4_4(),
             &PathParams::default(),
             None,
@@ -489,8 +518,17 @@ mod tests {
             Pose::default(),
         )
         .unwrap();
-        assert!(!c.command(Available { index: 0, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, at_ns: 2 * 1_000_000_000 }));
-        assert_eq!(c.tick(TR, Pose::default(), &CLEAR, 30.0).resync, Some(ResyncReason::StaleCommand));
+        assert!(!c.command(Available {
+            index: 0,
+            epoch: 0,
+            twist: Twist::new(10.0, 0.0),
+            issue_ns: 0,
+            at_ns: 2 * 1_000_000_000
+        }));
+        assert_eq!(
+            c.tick(TR, Pose::default(), &CLEAR, 30.0).resync,
+            Some(ResyncReason::StaleCommand)
+        );
     }
 
     #[test]
@@ -503,7 +541,10 @@ mod tests {
         let mut resync_at = None;
         for s in 0..40 {
             let out = c.tick(s * TR, Pose::default(), &wall, 30.0);
-            assert!(out.target.v <= 0.0, "never forward into an obstacle closer than the stop distance");
+            assert!(
+                out.target.v <= 0.0,
+                "never forward into an obstacle closer than the stop distance"
+            );
             if out.resync.is_some() {
                 resync_at = Some(s);
                 break;

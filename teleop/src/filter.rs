@@ -16,7 +16,11 @@ use std::collections::VecDeque;
 pub struct QueuedCommand {
     /// The operator's command index i.
     pub index: u32,
+    /// The link epoch the command was issued in (carried through unchanged).
+    pub epoch: u32,
     pub twist: Twist,
+    /// The operator's issue time on this site's clock (carried through unchanged).
+    pub issue_ns: i64,
     /// Arrival time a_k at the filter.
     pub arrival_ns: i64,
 }
@@ -25,7 +29,9 @@ pub struct QueuedCommand {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilteredCommand {
     pub index: u32,
+    pub epoch: u32,
     pub twist: Twist,
+    pub issue_ns: i64,
     pub arrival_ns: i64,
     /// o_k: emission time.
     pub emit_ns: i64,
@@ -304,7 +310,9 @@ impl Atomic for CommandFilterModel {
                     .output()
                     .map(|(c, accept_ns)| FilteredCommand {
                         index: c.index,
+                        epoch: c.epoch,
                         twist: c.twist,
+                        issue_ns: c.issue_ns,
                         arrival_ns: c.arrival_ns,
                         emit_ns: t,
                         accept_ns,
@@ -415,7 +423,9 @@ mod tests {
             f.arrive(
                 QueuedCommand {
                     index: k as u32,
+                    epoch: 0,
                     twist: Twist::new(k as f64, 0.0),
+                    issue_ns: 0,
                     arrival_ns: a,
                 },
                 &mut |c| out.push(c),
@@ -564,7 +574,9 @@ mod tests {
             f.arrive(
                 QueuedCommand {
                     index: k,
+                    epoch: 0,
                     twist: Twist::ZERO,
+                    issue_ns: 0,
                     arrival_ns: 0,
                 },
                 &mut |c| out.push(c),
@@ -587,7 +599,9 @@ mod tests {
             f.arrive(
                 QueuedCommand {
                     index: k,
+                    epoch: 0,
                     twist: Twist::ZERO,
+                    issue_ns: 0,
                     arrival_ns: 10,
                 },
                 &mut |c| out.push(c),
@@ -600,7 +614,9 @@ mod tests {
         f.arrive(
             QueuedCommand {
                 index: 9,
+                epoch: 0,
                 twist: Twist::ZERO,
+                issue_ns: 0,
                 arrival_ns: s_to_ns(11.0),
             },
             &mut |c| out.push(c),

@@ -9,12 +9,24 @@
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
 
+pub mod control;
+pub mod delay;
+pub mod devs;
+pub mod env;
+pub mod estimator;
+pub mod filter;
 pub mod kinematics;
+pub mod operator;
 pub mod path;
+pub mod planner;
 pub mod robot;
+pub mod scenario;
+pub mod sim;
+pub mod stats;
+pub mod supervisor;
 pub mod time;
 pub mod validate;
 
+pub use delay::{Link, LinkSpec};
 pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
-pub use path::{PathFollower, PathGenerator, PathParams, PathTracker};
 pub use robot::{RobotLoop, RobotParams};

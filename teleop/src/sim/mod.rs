@@ -17,16 +17,16 @@ pub mod trace;
 pub use metrics::Metrics;
 pub use trace::{CommandRecord, LocalRecord, PacketRecord, TickRecord, Trace};
 
+use crate::control::{Available, Controller, ExecutionMode};
 use crate::delay::Link;
 use crate::env::{Map, Ranges, scan};
 use crate::estimator::{Feedback, PostureEstimator};
 use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
 use crate::kinematics::{Pose, Twist};
 use crate::operator::{Operator, OperatorAction, OperatorView, ScriptOperator, WaypointOperator};
-use crate::path::PathTracker;
 use crate::robot::RobotLoop;
 use crate::scenario::{OperatorSpec, Scenario, SineSpec};
-use crate::supervisor::{EnvironmentSupervisor, ObstacleGuard};
+use crate::supervisor::EnvironmentSupervisor;
 use crate::time::s_to_ns;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -52,8 +52,13 @@ pub enum Architecture {
 }
 
 impl Architecture {
-    pub const ALL: [Architecture; 5] =
-        [Architecture::Direct, Architecture::I, Architecture::II, Architecture::III, Architecture::Final];
+    pub const ALL: [Architecture; 5] = [
+        Architecture::Direct,
+        Architecture::I,
+        Architecture::II,
+        Architecture::III,
+        Architecture::Final,
+    ];
 
     pub fn name(self) -> &'static str {
         match self {
@@ -70,7 +75,10 @@ impl Architecture {
     }
 
     fn uses_filter(self) -> bool {
-        matches!(self, Architecture::II | Architecture::III | Architecture::Final)
+        matches!(
+            self,
+            Architecture::II | Architecture::III | Architecture::Final
+        )
     }
 
     fn uses_path_follower(self) -> bool {
@@ -103,6 +111,40 @@ impl FromStr for Architecture {
     }
 }
 
+/// The path follower's options of spec §8.6 as scenario variants, thesis law first, so that an
+/// experiment can show the effect of each on the same delays.
+pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> {
+    use crate::path::{PathRelease, SpeedLaw};
+    let with = |f: &dyn Fn(&mut crate::path::PathParams)| {
+        let mut s = base.clone();
+        f(&mut s.file.remote.path);
+        s
+    };
+    vec![
+        ("thesis law", base.clone()),
+        (
+            "progressive release",
+            with(&|p| p.release = PathRelease::Progressive),
+        ),
+        (
+            "speed feed-forward",
+            with(&|p| p.speed_law = SpeedLaw::FeedForward),
+        ),
+        (
+            "curvature feed-forward",
+            with(&|p| p.curvature_feed_forward = true),
+        ),
+        (
+            "all three",
+            with(&|p| {
+                p.release = PathRelease::Progressive;
+                p.speed_law = SpeedLaw::FeedForward;
+                p.curvature_feed_forward = true;
+            }),
+        ),
+    ]
+}
+
 /// SplitMix64: derives independent seeds for each random stream from the scenario's seed.
 fn mix(seed: u64, stream: u64) -> u64 {
     let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15);
@@ -114,17 +156,25 @@ fn mix(seed: u64, stream: u64) -> u64 {
 /// What travels from the local site to the remote site.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Uplink {
-    Command { k: u32, twist: Twist },
+    Command {
+        k: u32,
+        epoch: u32,
+        twist: Twist,
+        issue_ns: i64,
+    },
     Stop,
 }
 
-/// What travels back: the feedback of spec §1.2 (j, P_r(j), d_r(j)).
+/// What travels back: the feedback of spec §1.2 (j, P_r(j), d_r(j)), with the link epoch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Downlink {
     j: u32,
+    epoch: u32,
     pose: Pose,
     ranges: Ranges,
     measured_ns: i64,
+    /// The remote site started a new epoch at this posture: re-synchronise.
+    resync: bool,
 }
 
 /// Packets in flight, ordered by arrival time then by send order (deterministic ties).
@@ -137,11 +187,16 @@ struct InFlight<T> {
 
 impl<T: Copy> InFlight<T> {
     fn new() -> Self {
-        Self { heap: BinaryHeap::new(), payloads: Vec::new(), seq: 0 }
+        Self {
+            heap: BinaryHeap::new(),
+            payloads: Vec::new(),
+            seq: 0,
+        }
     }
     fn push(&mut self, arrival_ns: i64, payload: T) {
         self.payloads.push(payload);
-        self.heap.push(Reverse((arrival_ns, self.seq, self.payloads.len() - 1)));
+        self.heap
+            .push(Reverse((arrival_ns, self.seq, self.payloads.len() - 1)));
         self.seq += 1;
     }
     fn next_ns(&self) -> Option<i64> {
@@ -175,7 +230,9 @@ impl ScenarioOperator {
                     return OperatorAction::Done;
                 }
                 let t = i as f64 * *period_s;
-                let v = spec.amplitude_cm_s * (2.0 * std::f64::consts::PI * spec.frequency_hz * t).sin() + spec.offset_cm_s;
+                let v = spec.amplitude_cm_s
+                    * (2.0 * std::f64::consts::PI * spec.frequency_hz * t).sin()
+                    + spec.offset_cm_s;
                 OperatorAction::Drive(Twist::new(v, spec.omega_rad_s))
             }
         }
@@ -204,7 +261,9 @@ impl OperatorView for SimView<'_> {
     fn for_each_reported_cell(&self, f: &mut dyn FnMut(f64, f64)) {
         if let Some(s) = self.supervisor {
             let c = s.params().cell_cm;
-            s.for_each_occupied(self.now_ns, |p, q| f((p as f64 + 0.5) * c, (q as f64 + 0.5) * c));
+            s.for_each_occupied(self.now_ns, |p, q| {
+                f((p as f64 + 0.5) * c, (q as f64 + 0.5) * c)
+            });
         }
     }
     fn reported_cells_version(&self) -> u64 {
@@ -270,19 +329,19 @@ struct Simulation<'a> {
     // Remote site.
     robot: RobotLoop,
     filter: CommandFilter,
-    tracker: PathTracker,
-    guard: Option<ObstacleGuard>,
+    controller: Controller,
     next_remote_ns: i64,
-    /// Architectures direct/I: the latest arrived command and those waiting for the next tick.
-    held: Option<(u32, Twist)>,
-    arrived_since_tick: Vec<u32>,
-    /// Architecture II: the emitted commands not yet started, and the active window.
-    emitted: Vec<FilteredCommand>,
-    window: Option<(u32, Twist, i64)>,
     pending_entries: Vec<PendingEntry>,
     last_true: Option<(i64, Pose)>,
     colliding: bool,
     noise: Pcg64Mcg,
+    /// The link epoch the local site issues commands in, and a pending re-synchronisation.
+    local_epoch: u32,
+    pending_resync: Option<Pose>,
+    /// Every cell ever hit, to record each once.
+    cells_seen: std::collections::BTreeSet<(i32, i32)>,
+    next_goal_real: usize,
+    goal_tolerance_cm: f64,
     trace: Trace,
 }
 
@@ -298,25 +357,54 @@ impl<'a> Simulation<'a> {
             EnvironmentSupervisor::new(sc.virtual_map.clone(), f.remote.sensors, f.local.supervisor)
                 .expect("scenario validated the supervisor parameters")
         });
-        let view = SimView { map: &sc.virtual_map, supervisor: None, now_ns: 0, version: 0 };
+        let view = SimView {
+            map: &sc.virtual_map,
+            supervisor: None,
+            now_ns: 0,
+            version: 0,
+        };
         let operator = match &f.operator {
-            OperatorSpec::Script { segments } => ScenarioOperator::Script(ScriptOperator::new(segments.clone())),
+            OperatorSpec::Script { segments } => {
+                ScenarioOperator::Script(ScriptOperator::new(segments.clone()))
+            }
             OperatorSpec::Waypoint { goals, params } => {
                 let mut p = *params;
                 p.period_s = f.local.period_s;
                 ScenarioOperator::Waypoint(Box::new(WaypointOperator::new(&p, goals, &view)))
             }
-            OperatorSpec::Sine(spec) => ScenarioOperator::Sine { spec: *spec, period_s: f.local.period_s },
+            OperatorSpec::Sine(spec) => ScenarioOperator::Sine {
+                spec: *spec,
+                period_s: f.local.period_s,
+            },
         };
         let generator_period_s = match arch {
             Architecture::III | Architecture::Final => f.remote.filter.processing_time_s,
             _ => f.local.period_s,
         };
-        let filter_params = FilterParams { generator_period_s, queue_capacity: f.remote.filter.queue_capacity };
-        let guard = (arch == Architecture::Final)
-            .then(|| ObstacleGuard::new(f.remote.guard).expect("scenario validated the guard parameters"));
+        let filter_params = FilterParams {
+            generator_period_s,
+            queue_capacity: f.remote.filter.queue_capacity,
+        };
+        let mode = match arch {
+            Architecture::Direct | Architecture::I => ExecutionMode::HoldOnArrival,
+            Architecture::II => ExecutionMode::FixedWindow,
+            Architecture::III | Architecture::Final => ExecutionMode::PathFollowing,
+        };
+        let guard = (arch == Architecture::Final).then_some(f.remote.guard);
+        let controller = Controller::new(
+            mode,
+            f.remote.control,
+            &f.remote.robot,
+            &f.remote.path,
+            guard,
+            f.local.period_s,
+            start,
+        )
+        .expect("scenario validated the remote parameters");
         let goals = match &f.operator {
-            OperatorSpec::Waypoint { goals, .. } => goals.iter().map(|g| (g.x_cm, g.y_cm)).collect(),
+            OperatorSpec::Waypoint { goals, .. } => {
+                goals.iter().map(|g| (g.x_cm, g.y_cm)).collect()
+            }
             _ => Vec::new(),
         };
         let end_issue_ns = s_to_ns(f.duration_s);
@@ -343,17 +431,20 @@ impl<'a> Simulation<'a> {
             to_local: InFlight::new(),
             robot: RobotLoop::new(f.remote.robot, start),
             filter: CommandFilter::new(filter_params, 0),
-            tracker: PathTracker::new(&f.remote.path, &f.remote.robot, f.local.period_s, start),
-            guard,
+            controller,
             next_remote_ns: 0,
-            held: None,
-            arrived_since_tick: Vec::with_capacity(64),
-            emitted: Vec::with_capacity(64),
-            window: None,
             pending_entries: Vec::with_capacity(64),
             last_true: None,
             colliding: false,
             noise: Pcg64Mcg::seed_from_u64(mix(seed, 3)),
+            local_epoch: 0,
+            pending_resync: None,
+            cells_seen: Default::default(),
+            next_goal_real: 0,
+            goal_tolerance_cm: match &f.operator {
+                OperatorSpec::Waypoint { params, .. } => params.goal_tolerance_cm + 5.0,
+                _ => 0.0,
+            },
             trace: Trace {
                 goals,
                 min_clearance_cm: f64::INFINITY,
@@ -406,12 +497,15 @@ impl<'a> Simulation<'a> {
 
     /// Everything issued has been resolved and the robot stands still.
     fn finished(&self) -> bool {
-        let resolved = self.trace.commands.iter().all(|c| c.start_ns.is_some() || c.arrival_ns.is_none());
+        let resolved = self
+            .trace
+            .commands
+            .iter()
+            .all(|c| c.start_ns.is_some() || c.arrival_ns.is_none());
         let in_flight = self.to_remote.next_ns().is_some() || self.to_local.next_ns().is_some();
         let twist = self.robot.twist();
         let still = twist.v.abs() < 1e-6 && twist.omega.abs() < 1e-6;
-        let path_idle = !self.arch.uses_path_follower() || self.pending_entries.is_empty();
-        resolved && !in_flight && still && self.filter.backlog() == 0 && self.window.is_none() && path_idle
+        resolved && !in_flight && still && self.filter.backlog() == 0 && self.controller.idle()
     }
 
     // ----- local site ---------------------------------------------------------------------
@@ -421,6 +515,10 @@ impl<'a> Simulation<'a> {
         if now >= self.end_issue_ns {
             self.operator_done = true;
             return;
+        }
+        if let Some(pose) = self.pending_resync.take() {
+            self.estimator.resync(pose);
+            self.trace.resyncs += 1;
         }
         let applied_before = self.estimator.counters().applied;
         let pe = if self.arch.uses_estimator() {
@@ -448,12 +546,22 @@ impl<'a> Simulation<'a> {
         };
         let i = self.local_i;
         let action = self.operator.next(i, pe, &view);
-        self.trace.local.push(LocalRecord { i, t_ns: now, virtual_pose: pe, feedback_applied, occupied_cells: occupied });
+        self.trace.local.push(LocalRecord {
+            i,
+            t_ns: now,
+            virtual_pose: pe,
+            feedback_applied,
+            occupied_cells: occupied,
+        });
         match action {
             OperatorAction::Drive(twist) => {
                 self.estimator.push_command(twist);
                 let arrival = self.uplink.send(now);
-                self.trace.local_to_remote.push(PacketRecord { index: i, send_ns: now, arrival_ns: arrival });
+                self.trace.local_to_remote.push(PacketRecord {
+                    index: i,
+                    send_ns: now,
+                    arrival_ns: arrival,
+                });
                 self.trace.commands.push(CommandRecord {
                     k: i,
                     twist,
@@ -465,7 +573,15 @@ impl<'a> Simulation<'a> {
                     start_pose: None,
                 });
                 if let Some(a) = arrival {
-                    self.to_remote.push(a, Uplink::Command { k: i, twist });
+                    self.to_remote.push(
+                        a,
+                        Uplink::Command {
+                            k: i,
+                            epoch: self.local_epoch,
+                            twist,
+                            issue_ns: now,
+                        },
+                    );
                 }
             }
             OperatorAction::Stop => {
@@ -483,11 +599,31 @@ impl<'a> Simulation<'a> {
     }
 
     fn local_receive(&mut self, fb: Downlink) {
-        if self.inbox.len() < self.inbox.capacity() {
-            self.inbox.push(Feedback { j: fb.j, pose: fb.pose });
+        if fb.epoch > self.local_epoch && fb.resync {
+            // The remote site dropped its path and restarted it at this posture.
+            self.local_epoch = fb.epoch;
+            self.pending_resync = Some(fb.pose);
+            self.inbox.clear();
+        } else if fb.epoch == self.local_epoch
+            && !fb.resync
+            && self.inbox.len() < self.inbox.capacity()
+        {
+            self.inbox.push(Feedback {
+                j: fb.j,
+                pose: fb.pose,
+            });
         }
-        if let Some(s) = self.supervisor.as_mut() {
-            s.on_feedback_at(fb.pose, &fb.ranges, self.t_ns, fb.measured_ns);
+        if let Some(s) = self.supervisor.as_mut()
+            && s.on_feedback_at(fb.pose, &fb.ranges, self.t_ns, fb.measured_ns) > 0
+        {
+            let (now, measured) = (self.t_ns, fb.measured_ns);
+            let seen = &mut self.cells_seen;
+            let hit = &mut self.trace.cells_hit;
+            s.for_each_cell(|p, q, t0| {
+                if (t0 == now || t0 == measured) && seen.insert((p, q)) {
+                    hit.push((p, q));
+                }
+            });
         }
     }
 
@@ -496,31 +632,42 @@ impl<'a> Simulation<'a> {
     fn remote_receive(&mut self, p: Uplink) {
         let now = self.t_ns;
         match p {
-            Uplink::Command { k, twist } => {
+            Uplink::Command {
+                k,
+                epoch,
+                twist,
+                issue_ns,
+            } => {
                 if let Some(rec) = self.trace.commands.get_mut(k as usize) {
                     debug_assert_eq!(rec.k, k);
                     rec.arrival_ns = Some(now);
                 }
                 if self.arch.uses_filter() {
                     let mut out = Vec::new();
-                    self.filter.arrive(QueuedCommand { index: k, twist, arrival_ns: now }, &mut |c| out.push(c));
+                    let q = QueuedCommand {
+                        index: k,
+                        epoch,
+                        twist,
+                        issue_ns,
+                        arrival_ns: now,
+                    };
+                    self.filter.arrive(q, &mut |c| out.push(c));
                     for c in out {
                         self.remote_emit(c);
                     }
-                } else if self.held.is_none_or(|(h, _)| k > h) {
-                    // Apply on arrival; an older command overtaken on a reordering link is void.
-                    self.held = Some((k, twist));
-                    self.arrived_since_tick.push(k);
+                } else {
+                    self.controller.command(Available {
+                        index: k,
+                        epoch,
+                        twist,
+                        issue_ns,
+                        at_ns: now,
+                    });
                 }
             }
             Uplink::Stop => {
                 self.filter.flush(now);
-                self.held = None;
-                self.arrived_since_tick.clear();
-                self.emitted.clear();
-                self.window = None;
-                self.pending_entries.clear();
-                self.tracker.reset(self.robot.pose());
+                self.controller.stop();
             }
         }
     }
@@ -529,29 +676,48 @@ impl<'a> Simulation<'a> {
         if let Some(rec) = self.trace.commands.get_mut(c.index as usize) {
             rec.emit_ns = Some(c.emit_ns);
         }
-        if self.arch.uses_path_follower() {
-            let vertex = self.tracker.generator().end_pose();
-            let tr = self.remote_period_ns as f64 * 1e-9;
-            let direction = self.entry_direction(vertex, c.twist, tr);
-            if self.tracker.push(c.index, c.twist).is_ok() {
-                self.pending_entries.push(PendingEntry { k: c.index, vertex, direction, emit_ns: c.emit_ns });
-            }
-        } else {
-            self.emitted.push(c);
+        let vertex = self.controller.path_end();
+        let tr = self.remote_period_ns as f64 * 1e-9;
+        let direction = self.entry_direction(vertex, c.twist, tr);
+        let available = Available {
+            index: c.index,
+            epoch: c.epoch,
+            twist: c.twist,
+            issue_ns: c.issue_ns,
+            at_ns: c.emit_ns,
+        };
+        if self.controller.command(available) && self.arch.uses_path_follower() {
+            self.pending_entries.push(PendingEntry {
+                k: c.index,
+                vertex,
+                direction,
+                emit_ns: c.emit_ns,
+            });
         }
     }
 
     /// Direction of travel through the start vertex of a new command: along the last sub-step
     /// of the path so far, or along the new command's first sub-step.
     fn entry_direction(&self, vertex: Pose, twist: Twist, tr_s: f64) -> Option<(f64, f64)> {
-        let prev = self.pending_entries.last().map(|e| e.k).and_then(|k| self.trace.commands.get(k as usize)).map(|c| c.twist);
+        let prev = self
+            .pending_entries
+            .last()
+            .map(|e| e.k)
+            .and_then(|k| self.trace.commands.get(k as usize))
+            .map(|c| c.twist);
         let chord = |heading: f64, v: f64| {
-            let h = if v < 0.0 { heading + std::f64::consts::PI } else { heading };
+            let h = if v < 0.0 {
+                heading + std::f64::consts::PI
+            } else {
+                heading
+            };
             (h.cos(), h.sin())
         };
         match prev {
             Some(p) if p.v.abs() > 1e-9 => Some(chord(vertex.theta - p.omega * tr_s / 2.0, p.v)),
-            _ if twist.v.abs() > 1e-9 => Some(chord(vertex.theta + twist.omega * tr_s / 2.0, twist.v)),
+            _ if twist.v.abs() > 1e-9 => {
+                Some(chord(vertex.theta + twist.omega * tr_s / 2.0, twist.v))
+            }
             _ => None,
         }
     }
@@ -564,7 +730,11 @@ impl<'a> Simulation<'a> {
         let dx = self.noise.random_range(-1.0..=1.0) * n.pose_cm;
         let dy = self.noise.random_range(-1.0..=1.0) * n.pose_cm;
         let dth = self.noise.random_range(-1.0..=1.0) * n.heading_rad;
-        Pose::new(truth.x + dx, truth.y + dy, crate::wrap_angle(truth.theta + dth))
+        Pose::new(
+            truth.x + dx,
+            truth.y + dy,
+            crate::wrap_angle(truth.theta + dth),
+        )
     }
 
     fn measured_ranges(&mut self, truth: Pose) -> Ranges {
@@ -574,19 +744,34 @@ impl<'a> Simulation<'a> {
         if noise > 0.0 {
             for x in r.iter_mut() {
                 if *x < sensors.max_range_cm {
-                    *x = (*x + self.noise.random_range(-1.0..=1.0) * noise).clamp(sensors.min_range_cm, sensors.max_range_cm);
+                    *x = (*x + self.noise.random_range(-1.0..=1.0) * noise)
+                        .clamp(sensors.min_range_cm, sensors.max_range_cm);
                 }
             }
         }
         r
     }
 
-    fn send_feedback(&mut self, j: u32, pose: Pose, ranges: Ranges) {
+    fn send_feedback(&mut self, j: u32, epoch: u32, pose: Pose, ranges: Ranges, resync: bool) {
         let now = self.t_ns;
         let arrival = self.downlink.send(now);
-        self.trace.remote_to_local.push(PacketRecord { index: j, send_ns: now, arrival_ns: arrival });
+        self.trace.remote_to_local.push(PacketRecord {
+            index: j,
+            send_ns: now,
+            arrival_ns: arrival,
+        });
         if let Some(a) = arrival {
-            self.to_local.push(a, Downlink { j, pose, ranges, measured_ns: now });
+            self.to_local.push(
+                a,
+                Downlink {
+                    j,
+                    epoch,
+                    pose,
+                    ranges,
+                    measured_ns: now,
+                    resync,
+                },
+            );
         }
     }
 
@@ -605,45 +790,28 @@ impl<'a> Simulation<'a> {
         let measured = self.measured_pose(truth);
         let ranges = self.measured_ranges(truth);
         let v_max = self.robot.params().v_max_cm_s;
-        let cap = self.guard.as_ref().map_or(f64::INFINITY, |g| g.forward_cap_cm_s(&ranges, v_max));
-        let mut lateral = 0.0;
-        let (target, active) = match self.arch {
-            Architecture::Direct | Architecture::I => {
-                let started: Vec<u32> = self.arrived_since_tick.drain(..).collect();
-                for k in started {
-                    self.record_start(k, now, truth);
-                    self.send_feedback(k, measured, ranges);
-                }
-                (self.held.map_or(Twist::ZERO, |(_, t)| t), self.held.map(|(k, _)| k))
+        let out = self.controller.tick(now, measured, &ranges, v_max);
+        for &k in out.started.as_slice() {
+            self.send_feedback(k, out.epoch, measured, ranges, false);
+            if !self.arch.uses_path_follower() {
+                self.record_start(k, now, truth);
             }
-            Architecture::II => {
-                // run u_c(k) for exactly T from o_k; stop when starved.
-                let due: Vec<FilteredCommand> = {
-                    let n = self.emitted.iter().take_while(|c| c.emit_ns <= now).count();
-                    self.emitted.drain(..n).collect()
-                };
-                for c in due {
-                    self.window = Some((c.index, c.twist, c.emit_ns + self.local_period_ns));
-                    self.record_start(c.index, now, truth);
-                    self.send_feedback(c.index, measured, ranges);
-                }
-                if self.window.is_some_and(|(_, _, end)| now >= end) {
-                    self.window = None;
-                }
-                (self.window.map_or(Twist::ZERO, |(_, t, _)| t), self.window.map(|(k, _, _)| k))
-            }
-            Architecture::III | Architecture::Final => {
-                let out = self.tracker.step(measured, cap);
-                lateral = out.lateral_error_cm;
-                if let Some(span) = out.started_commands {
-                    for k in span.first..=span.last {
-                        self.send_feedback(k, measured, ranges);
-                    }
-                }
-                self.detect_entries(now, truth, out.started_commands.map(|s| s.last));
-                (out.target, out.active_command)
-            }
-        };
+        }
+        if self.arch.uses_path_follower() {
+            self.detect_entries(now, truth, out.started.last());
+        }
+        if out.resync.is_some() {
+            self.filter.flush(now);
+            self.pending_entries.clear();
+            let j = self.trace.commands.last().map_or(0, |c| c.k);
+            self.send_feedback(j, out.epoch, measured, ranges, true);
+        }
+        let (target, cap, active, lateral) = (
+            out.target,
+            out.forward_cap_cm_s,
+            out.active,
+            out.lateral_error_cm,
+        );
         let prev = truth;
         let next = self.robot.step(target, cap);
         let body = self.robot.params().body_cm;
@@ -657,7 +825,15 @@ impl<'a> Simulation<'a> {
         }
         self.colliding = hit;
         let pose = self.robot.pose();
-        self.trace.min_clearance_cm = self.trace.min_clearance_cm.min(self.sc.real_map.clearance_cm(pose, body));
+        if let Some(&(gx, gy)) = self.trace.goals.get(self.next_goal_real)
+            && (pose.x - gx).hypot(pose.y - gy) <= self.goal_tolerance_cm
+        {
+            self.next_goal_real += 1;
+        }
+        self.trace.min_clearance_cm = self
+            .trace
+            .min_clearance_cm
+            .min(self.sc.real_map.clearance_cm(pose, body));
         self.last_true = Some((now, truth));
         self.trace.ticks.push(TickRecord {
             t_ns: now,
@@ -692,7 +868,11 @@ impl<'a> Simulation<'a> {
                             if tau0 < 0.0 && tau >= 0.0 {
                                 let f = -tau0 / (tau - tau0);
                                 let t = pt + ((now - pt) as f64 * f).round() as i64;
-                                let pose = Pose::new(pp.x + (truth.x - pp.x) * f, pp.y + (truth.y - pp.y) * f, truth.theta);
+                                let pose = Pose::new(
+                                    pp.x + (truth.x - pp.x) * f,
+                                    pp.y + (truth.y - pp.y) * f,
+                                    truth.theta,
+                                );
                                 (t, pose)
                             } else {
                                 (now, truth)
@@ -723,13 +903,10 @@ impl<'a> Simulation<'a> {
     }
 
     fn finish(mut self) -> Trace {
-        self.trace.goals_reached = self.operator.goals_reached();
+        self.trace.goals_reached = self.next_goal_real as u32;
+        self.trace.goals_reached_virtual = self.operator.goals_reached();
         self.trace.refused = self.filter.refused();
         if let Some(s) = self.supervisor.as_ref() {
-            let mut hit: Vec<(i32, i32, i64)> = Vec::new();
-            s.for_each_cell(|p, q, t0| hit.push((p, q, t0)));
-            hit.sort_unstable_by_key(|&(p, q, t0)| (t0, p, q));
-            self.trace.cells_hit = hit.into_iter().map(|(p, q, _)| (p, q)).collect();
             let mut fin = Vec::new();
             s.for_each_occupied(self.t_ns, |p, q| fin.push((p, q)));
             fin.sort_unstable();
@@ -741,4 +918,3 @@ impl<'a> Simulation<'a> {
         self.trace
     }
 }
-

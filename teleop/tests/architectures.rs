@@ -1,0 +1,192 @@
+//! The thesis's claims on the shipped scenarios, as assertions on the simulation's metrics
+//! (spec §7.4, §8.1, §15; the foundation issue's acceptance list).
+
+mod common;
+
+use teleop::sim::{Architecture, Metrics, Trace, run};
+use teleop::time::ns_to_s;
+
+fn metrics(name: &str, arch: Architecture) -> (Metrics, Trace) {
+    let sc = common::load(name);
+    let trace = run(&sc, arch, sc.file.seed);
+    (Metrics::from_trace(arch.name(), &trace), trace)
+}
+
+/// §7.4 / P10 on the simulated link: architecture II emits command k at
+/// kT + T + max_{m≤k} d_m exactly, and the robot starts it at the next control tick.
+#[test]
+fn thesis_sim_architecture_ii_time_difference_is_running_max_delay_plus_t() {
+    let (m, trace) = metrics("thesis-sim", Architecture::II);
+    let t = trace.local_period_ns;
+    let mut running = i64::MIN;
+    let mut max_delay = 0i64;
+    for c in &trace.commands {
+        let a = c.arrival_ns.expect("lossless link");
+        running = running.max(a - c.issue_ns);
+        max_delay = max_delay.max(a - c.issue_ns);
+        assert_eq!(
+            c.emit_ns.unwrap() - c.issue_ns,
+            running + t,
+            "command {}",
+            c.k
+        );
+        let start = c.start_ns.unwrap();
+        assert!(
+            (0..trace.remote_period_ns).contains(&(start - c.emit_ns.unwrap())),
+            "command {} starts at the next tick",
+            c.k
+        );
+    }
+    // The burst's peak stays as a permanent time difference.
+    assert!(
+        max_delay > 1_000_000_000,
+        "the burst delays commands by more than 1 s"
+    );
+    assert!((m.time_diff_final_s - ns_to_s(max_delay + t)).abs() < ns_to_s(trace.remote_period_ns));
+}
+
+/// Architecture III releases the backlog faster (T_p < T) and recovers the time difference.
+#[test]
+fn thesis_sim_architecture_iii_recovers_the_time_difference() {
+    let (ii, _) = metrics("thesis-sim", Architecture::II);
+    let (iii, _) = metrics("thesis-sim", Architecture::III);
+    assert!(
+        iii.time_diff_final_s < ii.time_diff_final_s - 0.5,
+        "III {} vs II {}",
+        iii.time_diff_final_s,
+        ii.time_diff_final_s
+    );
+    assert!(iii.time_diff_max_s > 1.0, "III still felt the burst");
+    assert!(iii.time_diff_final_s < 0.6);
+}
+
+/// The final architecture's path error RMS is at most 1/5 of architecture I's.
+#[test]
+fn thesis_sim_final_path_error_is_at_most_a_fifth_of_architecture_i() {
+    let (i, _) = metrics("thesis-sim", Architecture::I);
+    let (fin, _) = metrics("thesis-sim", Architecture::Final);
+    assert!(
+        fin.path_error_rms_cm * 5.0 <= i.path_error_rms_cm,
+        "final {} vs I {}",
+        fin.path_error_rms_cm,
+        i.path_error_rms_cm
+    );
+    assert_eq!(fin.collisions, 0);
+    assert_eq!(fin.commands_executed, fin.commands_issued);
+}
+
+/// The ordering the thesis reports: each architecture improves the geometry of the previous.
+#[test]
+fn thesis_sim_architectures_order_by_path_error() {
+    let rms: Vec<f64> = Architecture::ALL
+        .iter()
+        .map(|&a| metrics("thesis-sim", a).0.path_error_rms_cm)
+        .collect();
+    for w in rms.windows(2) {
+        assert!(
+            w[1] < w[0],
+            "path error RMS should fall direct > I > II > III > final: {rms:?}"
+        );
+    }
+}
+
+/// The map has no unmodelled obstacle, so the supervisor creates no cell (P18 at scale).
+#[test]
+fn thesis_sim_final_supervisor_creates_no_cell_without_unmodelled_obstacles() {
+    let (m, _) = metrics("thesis-sim", Architecture::Final);
+    assert_eq!(m.cells_hit, 0);
+}
+
+/// The final architecture finds the unknown box, never touches it, and reaches every goal;
+/// without the supervisor and the obstacle guard the robot runs into it.
+#[test]
+fn unknown_obstacle_final_has_no_collision_and_reaches_the_goal() {
+    let (fin, trace) = metrics("unknown-obstacle", Architecture::Final);
+    assert_eq!(fin.collisions, 0);
+    assert_eq!(fin.goal_reached, Some(true));
+    assert!(fin.cells_hit > 0, "the box was detected");
+    // Hit points lie on the beam axis (4.16) while the echo may come from anywhere in the 25°
+    // beam, so cells smear sideways by up to d·sin(12.5°): all within 10 cm of the box
+    // (x 145–167, y 55–95), most within 3 cm.
+    let distance_to_box = |p: i32, q: i32| {
+        let (x, y) = (p as f64 + 0.5, q as f64 + 0.5);
+        let dx = (145.0 - x).max(x - 167.0).max(0.0);
+        let dy = (55.0 - y).max(y - 95.0).max(0.0);
+        dx.hypot(dy)
+    };
+    let near = trace
+        .cells_hit
+        .iter()
+        .filter(|&&(p, q)| distance_to_box(p, q) <= 3.0)
+        .count();
+    for &(p, q) in &trace.cells_hit {
+        assert!(
+            distance_to_box(p, q) <= 10.0,
+            "cell ({p}, {q}) is not near the box: {:?}",
+            trace.cells_hit
+        );
+    }
+    assert!(
+        near * 10 >= trace.cells_hit.len() * 7,
+        "{near} of {} cells within 3 cm of the box",
+        trace.cells_hit.len()
+    );
+    for arch in [Architecture::I, Architecture::II, Architecture::III] {
+        let (m, _) = metrics("unknown-obstacle", arch);
+        assert!(m.collisions > 0, "{arch} should hit the box it cannot see");
+    }
+}
+
+/// Sine experiment: the Command Filter restores the sample durations that the bursty link
+/// distorts (spec §4).
+#[test]
+fn sine_command_filter_removes_duration_distortion() {
+    let (i, _) = metrics("sine", Architecture::I);
+    let (ii, _) = metrics("sine", Architecture::II);
+    assert!(
+        ii.duration_error_rms_s * 2.0 < i.duration_error_rms_s,
+        "II {} vs I {}",
+        ii.duration_error_rms_s,
+        i.duration_error_rms_s
+    );
+}
+
+/// Determinism: the same scenario and seed give the same trace bit for bit; another seed does
+/// not.
+#[test]
+fn same_seed_same_trace_hash() {
+    for name in ["thesis-sim", "unknown-obstacle", "thesis-exp"] {
+        let sc = common::load(name);
+        for arch in Architecture::ALL {
+            let a = run(&sc, arch, 11).hash();
+            let b = run(&sc, arch, 11).hash();
+            assert_eq!(a, b, "{name} {arch}: seed 11 must reproduce");
+            let c = run(&sc, arch, 12).hash();
+            assert_ne!(a, c, "{name} {arch}: another seed must change the delays");
+        }
+    }
+}
+
+/// The §8.6 options act on the same delays (architecture III): progressive release and the
+/// speed feed-forward reduce the speed ripple, curvature feed-forward reduces the lateral error.
+#[test]
+fn thesis_sim_path_follower_options_show_their_effect() {
+    let sc = common::load("thesis-sim");
+    let rows: Vec<(&str, Metrics)> = teleop::sim::path_follower_variants(&sc)
+        .into_iter()
+        .map(|(name, s)| {
+            (
+                name,
+                Metrics::from_trace(name, &run(&s, Architecture::III, s.file.seed)),
+            )
+        })
+        .collect();
+    let get = |n: &str| &rows.iter().find(|(name, _)| *name == n).unwrap().1;
+    let thesis = get("thesis law");
+    assert!(get("progressive release").speed_ripple_cm_s < thesis.speed_ripple_cm_s);
+    assert!(get("speed feed-forward").speed_ripple_cm_s < thesis.speed_ripple_cm_s);
+    assert!(get("curvature feed-forward").lateral_error_rms_cm < thesis.lateral_error_rms_cm);
+    for (name, m) in &rows {
+        assert_eq!(m.collisions, 0, "{name}");
+    }
+}
