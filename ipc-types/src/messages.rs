@@ -1,0 +1,693 @@
+//! The version-1 message of every topic. Field order is chosen so that no implicit padding
+//! is needed (8-byte fields first, then 4-, then 1-byte fields, then explicit `_pad`), and
+//! `layout_tests` pins every offset: changing one is a new version, never an edit.
+
+use crate::Header;
+use crate::fixed_str::{read_fixed_str, write_fixed_str};
+use iceoryx2_bb_derive_macros::ZeroCopySend;
+use iceoryx2_bb_elementary_traits::zero_copy_send::ZeroCopySend;
+
+/// Number of IR range sensors; index `i` holds sensor `m = i − 2` (m = −2..=2).
+pub const RANGE_SENSORS: usize = 5;
+
+message! {
+    /// `vision/pose`: the robot posture measured by the overhead camera.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::VisionPose")]
+    pub struct VisionPoseV1 {
+        /// Common header; `origin_ns` = `capture_ns`.
+        pub header: Header,
+        /// Position x, cm.
+        pub x_cm: f64,
+        /// Position y, cm.
+        pub y_cm: f64,
+        /// Heading, rad, wrapped to (−π, π].
+        pub theta_rad: f64,
+        /// Camera frame number (monotonic per camera run).
+        pub frame: u64,
+        /// `CLOCK_MONOTONIC` ns when the frame was captured.
+        pub capture_ns: u64,
+        /// Detection quality 0..=100 (0 = no detection; the pose fields are then stale).
+        pub quality: u8,
+        /// Always zero.
+        pub _pad: [u8; 7],
+    }
+}
+has_header!(VisionPoseV1, "yonder::v1::VisionPose");
+
+message! {
+    /// `robot/ranges`: the five IR range readings.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::RobotRanges")]
+    pub struct RobotRangesV1 {
+        /// Common header; `origin_ns` = when the sensor frame was read.
+        pub header: Header,
+        /// Ranges, cm, sensor m = −2..=2 in order (index = m + 2).
+        pub ranges_cm: [f64; RANGE_SENSORS],
+        /// Bit `i` ([`RobotRangesV1::invalid_bit`]) = sensor i's reading is invalid or
+        /// saturated; [`RobotRangesV1::STALE`] = no fresh frame, values repeated.
+        pub status: u32,
+        /// Always zero.
+        pub _pad: u32,
+    }
+}
+has_header!(RobotRangesV1, "yonder::v1::RobotRanges");
+
+impl RobotRangesV1 {
+    /// `status` bit: the sensor link delivered no fresh frame; the values are the last ones.
+    pub const STALE: u32 = 1 << 8;
+
+    /// `status` bit marking sensor index `i` (0..5) invalid.
+    pub const fn invalid_bit(i: usize) -> u32 {
+        assert!(i < RANGE_SENSORS);
+        1 << i
+    }
+}
+
+message! {
+    /// `robot/wheel_cmd`: the control loop's output to the plant.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::WheelCmd")]
+    pub struct WheelCmdV1 {
+        /// Common header; `origin_ns` = the control tick's start.
+        pub header: Header,
+        /// Linear velocity, cm/s.
+        pub v_cm_s: f64,
+        /// Angular velocity, rad/s.
+        pub omega_rad_s: f64,
+        /// Left wheel speed, cm/s.
+        pub left_cm_s: f64,
+        /// Right wheel speed, cm/s.
+        pub right_cm_s: f64,
+        /// `origin_ns` (capture stamp) of the pose this command was computed from; 0 if none.
+        pub pose_origin_ns: u64,
+        /// Control tick number.
+        pub tick: u64,
+        /// [`WheelCmdV1::STOP`] | [`WheelCmdV1::SAFETY_STOP`] | [`WheelCmdV1::SPEED_LIMITED`]
+        /// | [`WheelCmdV1::NO_POSE`].
+        pub flags: u32,
+        /// Always zero.
+        pub _pad: u32,
+    }
+}
+has_header!(WheelCmdV1, "yonder::v1::WheelCmd");
+
+impl WheelCmdV1 {
+    /// The robot is commanded to stand still (path done, operator stop, no path).
+    pub const STOP: u32 = 1 << 0;
+    /// Stopped by the environment supervisor (obstacle).
+    pub const SAFETY_STOP: u32 = 1 << 1;
+    /// Speeds were clipped to the configured limits.
+    pub const SPEED_LIMITED: u32 = 1 << 2;
+    /// No usable pose (missing or too old): the command is a stop.
+    pub const NO_POSE: u32 = 1 << 3;
+}
+
+/// What an [`OperatorCommandV1`] asks for. Zero is deliberately not a kind, so that a zeroed
+/// sample is rejected.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandKind {
+    /// A motion command u_r(i) for the command filter.
+    Command = 1,
+    /// Stop now: bypasses the command queue.
+    Stop = 2,
+    /// Re-synchronise: the operator's virtual robot restarts from the real robot's state.
+    Resync = 3,
+}
+
+impl CommandKind {
+    /// The kind for a wire value, or `None` for an unknown value.
+    pub const fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            1 => Some(Self::Command),
+            2 => Some(Self::Stop),
+            3 => Some(Self::Resync),
+            _ => None,
+        }
+    }
+}
+
+message! {
+    /// `operator/command`: a command u_r(i) as it arrived from the operator.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::OperatorCommand")]
+    pub struct OperatorCommandV1 {
+        /// Common header; `origin_ns` = `arrival_ns`.
+        pub header: Header,
+        /// Send stamp on the operator PC's clock, ns.
+        pub operator_send_ns: u64,
+        /// Arrival stamp at the gateway, robot `CLOCK_MONOTONIC` ns.
+        pub arrival_ns: u64,
+        /// Estimated issue time on the robot clock (send − clock offset), ns; can be negative.
+        pub issue_ns: i64,
+        /// Linear velocity, cm/s.
+        pub v_cm_s: f64,
+        /// Angular velocity, rad/s.
+        pub omega_rad_s: f64,
+        /// Operator session id (changes when the operator restarts).
+        pub session: u32,
+        /// Epoch: incremented by every resync.
+        pub epoch: u32,
+        /// Command index i within the epoch.
+        pub index: u32,
+        /// [`OperatorCommandV1::CLOCK_UNSYNCED`].
+        pub flags: u32,
+        /// [`CommandKind`] as `u8`.
+        pub kind: u8,
+        /// Always zero.
+        pub _pad: [u8; 7],
+    }
+}
+has_header!(OperatorCommandV1, "yonder::v1::OperatorCommand");
+
+impl OperatorCommandV1 {
+    /// `issue_ns` was estimated without a valid clock-offset estimate.
+    pub const CLOCK_UNSYNCED: u32 = 1 << 0;
+
+    /// The decoded kind, or `None` for an unknown wire value.
+    pub const fn kind(&self) -> Option<CommandKind> {
+        CommandKind::from_u8(self.kind)
+    }
+}
+
+message! {
+    /// `filter/command`: the command filter's output u_c(k).
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::FilterCommand")]
+    pub struct FilterCommandV1 {
+        /// Common header; `origin_ns` = `emit_ns`.
+        pub header: Header,
+        /// When the filter emitted the command (o_k), robot ns.
+        pub emit_ns: u64,
+        /// Linear velocity, cm/s.
+        pub v_cm_s: f64,
+        /// Angular velocity, rad/s.
+        pub omega_rad_s: f64,
+        /// Command index.
+        pub index: u32,
+        /// Epoch of the command.
+        pub epoch: u32,
+        /// Commands waiting in the filter's queue after this one.
+        pub backlog: u32,
+        /// 1 when emitted at the catch-up period T_p instead of T, else 0.
+        pub catch_up: u8,
+        /// Always zero.
+        pub _pad: [u8; 3],
+    }
+}
+has_header!(FilterCommandV1, "yonder::v1::FilterCommand");
+
+message! {
+    /// `remote/feedback`: j, P_r(j) and d_r(j), published when command j starts.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+    #[type_name("yonder::v1::RemoteFeedback")]
+    pub struct RemoteFeedbackV1 {
+        /// Common header; `origin_ns` = `pose_ns`.
+        pub header: Header,
+        /// Capture stamp of the pose, robot ns.
+        pub pose_ns: u64,
+        /// Position x, cm.
+        pub x_cm: f64,
+        /// Position y, cm.
+        pub y_cm: f64,
+        /// Heading, rad.
+        pub theta_rad: f64,
+        /// Ranges d_r(j), cm, sensor m = −2..=2 in order.
+        pub ranges_cm: [f64; RANGE_SENSORS],
+        /// Command index j.
+        pub index: u32,
+        /// Epoch of command j.
+        pub epoch: u32,
+        /// [`RemoteFeedbackV1::BLOCKED`] | [`RemoteFeedbackV1::SAFETY_STOP`] |
+        /// [`RemoteFeedbackV1::PATH_DONE`].
+        pub flags: u32,
+        /// Always zero.
+        pub _pad: u32,
+    }
+}
+has_header!(RemoteFeedbackV1, "yonder::v1::RemoteFeedback");
+
+impl RemoteFeedbackV1 {
+    /// The path ahead is blocked by an obstacle.
+    pub const BLOCKED: u32 = 1 << 0;
+    /// The robot is stopped by the environment supervisor.
+    pub const SAFETY_STOP: u32 = 1 << 1;
+    /// The robot reached the end of the received path.
+    pub const PATH_DONE: u32 = 1 << 2;
+}
+
+/// Life-cycle state of a service in [`HealthV1::state`]. Zero is not a state.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceState {
+    /// Initialising; not yet in its loop.
+    Starting = 1,
+    /// In its loop and healthy.
+    Running = 2,
+    /// In its loop, but an input is missing or stale, or errors are counted.
+    Degraded = 3,
+    /// Leaving its loop.
+    Stopping = 4,
+}
+
+impl ServiceState {
+    /// The state for a wire value, or `None` for an unknown value.
+    pub const fn from_u8(v: u8) -> Option<Self> {
+        match v {
+            1 => Some(Self::Starting),
+            2 => Some(Self::Running),
+            3 => Some(Self::Degraded),
+            4 => Some(Self::Stopping),
+            _ => None,
+        }
+    }
+}
+
+message! {
+    /// Timing statistics of one periodic loop over the last health interval.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("yonder::v1::LoopStat")]
+    pub struct LoopStatV1 {
+        /// Loop name, NUL-padded UTF-8 ([`LoopStatV1::set_name`]).
+        pub name: [u8; 24],
+        /// Ticks since start.
+        pub ticks: u64,
+        /// Overruns (deadlines missed) since start.
+        pub overruns: u64,
+        /// Wake-up lateness p50 over the interval, ns.
+        pub lateness_p50_ns: u64,
+        /// Wake-up lateness p99, ns.
+        pub lateness_p99_ns: u64,
+        /// Wake-up lateness p99.9, ns.
+        pub lateness_p999_ns: u64,
+        /// Wake-up lateness maximum, ns.
+        pub lateness_max_ns: u64,
+        /// Compute time per tick p50, ns.
+        pub compute_p50_ns: u64,
+        /// Compute time p99, ns.
+        pub compute_p99_ns: u64,
+        /// Compute time maximum, ns.
+        pub compute_max_ns: u64,
+    }
+}
+
+impl LoopStatV1 {
+    /// Sets the name; returns `false` if it had to be cut to 24 bytes.
+    pub fn set_name(&mut self, name: &str) -> bool {
+        write_fixed_str(&mut self.name, name)
+    }
+
+    /// The name.
+    pub fn name(&self) -> &str {
+        read_fixed_str(&self.name)
+    }
+}
+
+/// [`TopicStatV1::role`]: empty slot.
+pub const ROLE_NONE: u8 = 0;
+/// [`TopicStatV1::role`]: the service subscribes to the topic.
+pub const ROLE_SUBSCRIBER: u8 = 1;
+/// [`TopicStatV1::role`]: the service publishes the topic.
+pub const ROLE_PUBLISHER: u8 = 2;
+
+message! {
+    /// Statistics of one topic port of a service over the last health interval. For a
+    /// publisher only `count`, `rate_mhz` and `errors` are meaningful.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("yonder::v1::TopicStat")]
+    pub struct TopicStatV1 {
+        /// Topic name without the bus prefix, NUL-padded UTF-8.
+        pub topic: [u8; 32],
+        /// Samples received (subscriber) or sent (publisher) since start.
+        pub count: u64,
+        /// Rate over the last interval, millihertz.
+        pub rate_mhz: u64,
+        /// Publish → receive latency p50 over the interval, ns.
+        pub latency_p50_ns: u64,
+        /// Latency p99, ns.
+        pub latency_p99_ns: u64,
+        /// Latency p99.9, ns.
+        pub latency_p999_ns: u64,
+        /// Latency maximum, ns.
+        pub latency_max_ns: u64,
+        /// Data age (receive − origin) p50, ns.
+        pub age_p50_ns: u64,
+        /// Data age p99, ns.
+        pub age_p99_ns: u64,
+        /// Data age maximum, ns.
+        pub age_max_ns: u64,
+        /// Samples lost (sum of sequence-number gaps) since start.
+        pub lost: u64,
+        /// Sequence gaps (events) since start.
+        pub gaps: u64,
+        /// Times the sender changed (publisher restart) since start.
+        pub publisher_changes: u64,
+        /// Port errors (failed receive or publish) since start.
+        pub errors: u64,
+        /// [`ROLE_NONE`], [`ROLE_SUBSCRIBER`] or [`ROLE_PUBLISHER`].
+        pub role: u8,
+        /// Always zero.
+        pub _pad: [u8; 7],
+    }
+}
+
+impl TopicStatV1 {
+    /// Sets the topic name; returns `false` if it had to be cut to 32 bytes.
+    pub fn set_topic(&mut self, topic: &str) -> bool {
+        write_fixed_str(&mut self.topic, topic)
+    }
+
+    /// The topic name.
+    pub fn topic(&self) -> &str {
+        read_fixed_str(&self.topic)
+    }
+}
+
+/// Loop slots in [`HealthV1`].
+pub const HEALTH_MAX_LOOPS: usize = 2;
+/// Topic slots in [`HealthV1`].
+pub const HEALTH_MAX_TOPICS: usize = 8;
+
+message! {
+    /// `health/<service>`: liveness and statistics of one service, published at 1 Hz.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("yonder::v1::Health")]
+    pub struct HealthV1 {
+        /// Common header; `origin_ns` = `publish_ns`.
+        pub header: Header,
+        /// Service name, NUL-padded UTF-8 ([`HealthV1::set_service`]).
+        pub service: [u8; 32],
+        /// Time since the service started, ns.
+        pub uptime_ns: u64,
+        /// Resident set size, KiB.
+        pub rss_kb: u64,
+        /// Errors counted by the service since start.
+        pub errors: u64,
+        /// Warnings counted by the service since start.
+        pub warnings: u64,
+        /// Service-specific counters (meaning documented by each service).
+        pub counters: [u64; 4],
+        /// Process id.
+        pub pid: u32,
+        /// Restarts of this service as counted by its launcher.
+        pub restarts: u32,
+        /// [`ServiceState`] as `u8`.
+        pub state: u8,
+        /// Valid entries in `loops`.
+        pub loop_count: u8,
+        /// Valid entries in `topics`.
+        pub topic_count: u8,
+        /// Always zero.
+        pub _pad: [u8; 5],
+        /// Periodic loops of the service.
+        pub loops: [LoopStatV1; HEALTH_MAX_LOOPS],
+        /// Topic ports of the service.
+        pub topics: [TopicStatV1; HEALTH_MAX_TOPICS],
+    }
+}
+has_header!(HealthV1, "yonder::v1::Health");
+
+impl HealthV1 {
+    /// Sets the service name; returns `false` if it had to be cut to 32 bytes.
+    pub fn set_service(&mut self, name: &str) -> bool {
+        write_fixed_str(&mut self.service, name)
+    }
+
+    /// The service name.
+    pub fn service(&self) -> &str {
+        read_fixed_str(&self.service)
+    }
+
+    /// The decoded state, or `None` for an unknown wire value.
+    pub const fn state(&self) -> Option<ServiceState> {
+        ServiceState::from_u8(self.state)
+    }
+
+    /// The valid loop entries.
+    pub fn loops(&self) -> &[LoopStatV1] {
+        &self.loops[..usize::from(self.loop_count).min(HEALTH_MAX_LOOPS)]
+    }
+
+    /// The valid topic entries.
+    pub fn topics(&self) -> &[TopicStatV1] {
+        &self.topics[..usize::from(self.topic_count).min(HEALTH_MAX_TOPICS)]
+    }
+}
+
+/// Reasons for dropping a datagram, as indices into [`LinkStateV1::dropped`].
+pub mod drop_reason {
+    /// Authentication failed.
+    pub const UNAUTHENTICATED: usize = 0;
+    /// Could not be parsed.
+    pub const MALFORMED: usize = 1;
+    /// Outside the replay window or seen before.
+    pub const REPLAYED: usize = 2;
+    /// Larger than the maximum datagram.
+    pub const OVERSIZED: usize = 3;
+    /// Older than the configured maximum age.
+    pub const TOO_OLD: usize = 4;
+    /// Unknown protocol version.
+    pub const WRONG_VERSION: usize = 5;
+    /// A bounded queue was full.
+    pub const QUEUE_FULL: usize = 6;
+    /// Anything else.
+    pub const OTHER: usize = 7;
+    /// Number of reasons.
+    pub const COUNT: usize = 8;
+}
+
+message! {
+    /// `link/state`: the gateway's view of the internet link. "local" is the operator PC,
+    /// "remote" is the robot PC.
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("yonder::v1::LinkState")]
+    pub struct LinkStateV1 {
+        /// Common header; `origin_ns` = when the estimate was last updated.
+        pub header: Header,
+        /// Round-trip time p50 over the recent window, ns.
+        pub rtt_p50_ns: u64,
+        /// Last round-trip time, ns.
+        pub rtt_last_ns: u64,
+        /// Operator clock − robot clock, ns.
+        pub clock_offset_ns: i64,
+        /// One-way delay estimate operator → robot, ns (can be negative if the offset is off).
+        pub one_way_local_to_remote_ns: i64,
+        /// One-way delay estimate robot → operator, ns.
+        pub one_way_remote_to_local_ns: i64,
+        /// Robot `CLOCK_MONOTONIC` ns of the last valid datagram; 0 if none.
+        pub last_rx_ns: u64,
+        /// Datagrams that arrived out of order since start.
+        pub reordered: u64,
+        /// Dropped datagrams per reason ([`drop_reason`]) since start.
+        pub dropped: [u64; drop_reason::COUNT],
+        /// Loss over the recent window, parts per million.
+        pub loss_ppm: u32,
+        /// 1 when the link is up, else 0.
+        pub up: u8,
+        /// Always zero.
+        pub _pad: [u8; 3],
+    }
+}
+has_header!(LinkStateV1, "yonder::v1::LinkState");
+
+#[cfg(test)]
+mod layout_tests {
+    use super::*;
+    use crate::HasHeader;
+    use core::mem::{align_of, offset_of, size_of};
+
+    /// Pins size, alignment and every field offset, and checks that the fields tile the
+    /// struct without gaps (so no implicit padding can hide between them).
+    macro_rules! assert_layout {
+        ($t:ty, size = $size:expr, align = $align:expr, { $($f:ident : $off:expr),* $(,)? }) => {{
+            assert_eq!(size_of::<$t>(), $size, "size of {}", stringify!($t));
+            assert_eq!(align_of::<$t>(), $align, "align of {}", stringify!($t));
+            let v = <$t>::default();
+            let mut end = 0usize;
+            $(
+                assert_eq!(offset_of!($t, $f), $off, "offset of {}.{}", stringify!($t), stringify!($f));
+                assert_eq!(offset_of!($t, $f), end, "gap before {}.{}", stringify!($t), stringify!($f));
+                end = offset_of!($t, $f) + core::mem::size_of_val(&v.$f);
+            )*
+            assert_eq!(end, $size, "gap at the end of {}", stringify!($t));
+        }};
+    }
+
+    #[test]
+    fn vision_pose_layout_is_pinned() {
+        assert_layout!(VisionPoseV1, size = 72, align = 8, {
+            header: 0, x_cm: 24, y_cm: 32, theta_rad: 40, frame: 48, capture_ns: 56,
+            quality: 64, _pad: 65,
+        });
+    }
+
+    #[test]
+    fn robot_ranges_layout_is_pinned() {
+        assert_layout!(RobotRangesV1, size = 72, align = 8, {
+            header: 0, ranges_cm: 24, status: 64, _pad: 68,
+        });
+    }
+
+    #[test]
+    fn wheel_cmd_layout_is_pinned() {
+        assert_layout!(WheelCmdV1, size = 80, align = 8, {
+            header: 0, v_cm_s: 24, omega_rad_s: 32, left_cm_s: 40, right_cm_s: 48,
+            pose_origin_ns: 56, tick: 64, flags: 72, _pad: 76,
+        });
+    }
+
+    #[test]
+    fn operator_command_layout_is_pinned() {
+        assert_layout!(OperatorCommandV1, size = 88, align = 8, {
+            header: 0, operator_send_ns: 24, arrival_ns: 32, issue_ns: 40, v_cm_s: 48,
+            omega_rad_s: 56, session: 64, epoch: 68, index: 72, flags: 76, kind: 80, _pad: 81,
+        });
+    }
+
+    #[test]
+    fn filter_command_layout_is_pinned() {
+        assert_layout!(FilterCommandV1, size = 64, align = 8, {
+            header: 0, emit_ns: 24, v_cm_s: 32, omega_rad_s: 40, index: 48, epoch: 52,
+            backlog: 56, catch_up: 60, _pad: 61,
+        });
+    }
+
+    #[test]
+    fn remote_feedback_layout_is_pinned() {
+        assert_layout!(RemoteFeedbackV1, size = 112, align = 8, {
+            header: 0, pose_ns: 24, x_cm: 32, y_cm: 40, theta_rad: 48, ranges_cm: 56,
+            index: 96, epoch: 100, flags: 104, _pad: 108,
+        });
+    }
+
+    #[test]
+    fn loop_stat_layout_is_pinned() {
+        assert_layout!(LoopStatV1, size = 96, align = 8, {
+            name: 0, ticks: 24, overruns: 32, lateness_p50_ns: 40, lateness_p99_ns: 48,
+            lateness_p999_ns: 56, lateness_max_ns: 64, compute_p50_ns: 72, compute_p99_ns: 80,
+            compute_max_ns: 88,
+        });
+    }
+
+    #[test]
+    fn topic_stat_layout_is_pinned() {
+        assert_layout!(TopicStatV1, size = 144, align = 8, {
+            topic: 0, count: 32, rate_mhz: 40, latency_p50_ns: 48, latency_p99_ns: 56,
+            latency_p999_ns: 64, latency_max_ns: 72, age_p50_ns: 80, age_p99_ns: 88,
+            age_max_ns: 96, lost: 104, gaps: 112, publisher_changes: 120, errors: 128,
+            role: 136, _pad: 137,
+        });
+    }
+
+    #[test]
+    fn health_layout_is_pinned() {
+        assert_layout!(HealthV1, size = 1480, align = 8, {
+            header: 0, service: 24, uptime_ns: 56, rss_kb: 64, errors: 72, warnings: 80,
+            counters: 88, pid: 120, restarts: 124, state: 128, loop_count: 129,
+            topic_count: 130, _pad: 131, loops: 136, topics: 328,
+        });
+    }
+
+    #[test]
+    fn link_state_layout_is_pinned() {
+        assert_layout!(LinkStateV1, size = 152, align = 8, {
+            header: 0, rtt_p50_ns: 24, rtt_last_ns: 32, clock_offset_ns: 40,
+            one_way_local_to_remote_ns: 48, one_way_remote_to_local_ns: 56, last_rx_ns: 64,
+            reordered: 72, dropped: 80, loss_ppm: 144, up: 148, _pad: 149,
+        });
+    }
+
+    fn iceoryx_name<T: ZeroCopySend>() -> &'static str {
+        // SAFETY: type_name only returns the string from the #[type_name] attribute; the
+        // layout promise it carries is what the layout tests above pin.
+        unsafe { <T as ZeroCopySend>::type_name() }
+    }
+
+    fn check_versioned<T: HasHeader>(rust_name_suffix: &str) -> &'static str {
+        let name = iceoryx_name::<T>();
+        assert_eq!(name, T::TYPE_NAME, "TYPE_NAME and #[type_name] differ");
+        assert!(
+            name.starts_with("yonder::v1::"),
+            "{name} carries no version"
+        );
+        let rust = core::any::type_name::<T>();
+        assert!(rust.ends_with(rust_name_suffix), "{rust}");
+        assert!(rust.ends_with("V1"), "{rust} carries no version");
+        name
+    }
+
+    #[test]
+    fn type_names_carry_the_version_and_are_distinct() {
+        let names = [
+            check_versioned::<VisionPoseV1>("VisionPoseV1"),
+            check_versioned::<RobotRangesV1>("RobotRangesV1"),
+            check_versioned::<WheelCmdV1>("WheelCmdV1"),
+            check_versioned::<OperatorCommandV1>("OperatorCommandV1"),
+            check_versioned::<FilterCommandV1>("FilterCommandV1"),
+            check_versioned::<RemoteFeedbackV1>("RemoteFeedbackV1"),
+            check_versioned::<HealthV1>("HealthV1"),
+            check_versioned::<LinkStateV1>("LinkStateV1"),
+        ];
+        for (i, a) in names.iter().enumerate() {
+            for b in &names[i + 1..] {
+                assert_ne!(a, b);
+            }
+        }
+        assert_eq!(iceoryx_name::<LoopStatV1>(), "yonder::v1::LoopStat");
+        assert_eq!(iceoryx_name::<TopicStatV1>(), "yonder::v1::TopicStat");
+        assert_eq!(iceoryx_name::<crate::Header>(), "yonder::v1::Header");
+    }
+
+    #[test]
+    fn enums_round_trip_and_reject_zero() {
+        for k in [CommandKind::Command, CommandKind::Stop, CommandKind::Resync] {
+            assert_eq!(CommandKind::from_u8(k as u8), Some(k));
+        }
+        assert_eq!(CommandKind::from_u8(0), None);
+        assert_eq!(OperatorCommandV1::default().kind(), None);
+        for s in [
+            ServiceState::Starting,
+            ServiceState::Running,
+            ServiceState::Degraded,
+            ServiceState::Stopping,
+        ] {
+            assert_eq!(ServiceState::from_u8(s as u8), Some(s));
+        }
+        assert_eq!(ServiceState::from_u8(0), None);
+    }
+
+    #[test]
+    fn health_names_and_counts_are_bounded() {
+        let mut h = HealthV1::default();
+        assert!(h.set_service("control"));
+        assert_eq!(h.service(), "control");
+        h.loop_count = 200;
+        h.topic_count = 200;
+        assert_eq!(h.loops().len(), HEALTH_MAX_LOOPS);
+        assert_eq!(h.topics().len(), HEALTH_MAX_TOPICS);
+        let mut t = TopicStatV1::default();
+        assert!(!t.set_topic("a-topic-name-that-is-much-longer-than-32"));
+        assert_eq!(t.topic().len(), 32);
+        let mut l = LoopStatV1::default();
+        assert!(l.set_name("control"));
+        assert_eq!(l.name(), "control");
+    }
+
+    #[test]
+    fn range_bits_are_distinct_from_stale() {
+        let all = (0..RANGE_SENSORS).fold(0, |acc, i| acc | RobotRangesV1::invalid_bit(i));
+        assert_eq!(all, 0b1_1111);
+        assert_eq!(all & RobotRangesV1::STALE, 0);
+    }
+}
