@@ -1,0 +1,21 @@
+//! The shell shared by Yonder's remote-site services: iceoryx2 wiring ([`bus`]), the
+//! monotonic clock and absolute-deadline sleeping ([`clock`]), health reporting and latency
+//! histograms ([`health`]) and signal-driven shutdown ([`shutdown`]).
+//!
+//! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
+//! record timing. Everything that can allocate or fail for configuration reasons happens at
+//! start-up (`Bus::open`, `publisher`, `subscriber`, `HealthReporter::new`); the per-tick
+//! calls (`Pub::publish`, `Sub::latest`, `HealthReporter::tick`) do not allocate.
+//!
+//! This library must never contain a service's algorithm (that is `teleop`), and never reads
+//! configuration files itself (that is `rt-config`).
+
+pub mod bus;
+pub mod clock;
+pub mod health;
+pub mod shutdown;
+
+pub use bus::{Bus, BusConfig, BusError, Pub, PublishError, Sub};
+pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};
+pub use health::{HealthConfig, HealthReporter, LoopStats, PortStats};
+pub use shutdown::Shutdown;

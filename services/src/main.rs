@@ -1,0 +1,48 @@
+//! `yonder`: every remote-site process as one multi-call binary (`yonder <service>`), so the
+//! iceoryx2 generics are compiled once. Each subcommand is a thin shell over the `services`
+//! library and the pure `teleop` crate.
+//!
+//! `main` must stay a table of contents: parse, dispatch, report errors with context.
+
+use clap::{Parser, Subcommand};
+
+/// Yonder: internet teleoperation of a mobile robot over zero-copy shared memory.
+#[derive(Debug, Parser)]
+#[command(name = "yonder", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Print the version and the message versions this build speaks.
+    Version,
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Version => {
+            println!("yonder {}", env!("CARGO_PKG_VERSION"));
+            for name in message_versions() {
+                println!("  {name}");
+            }
+        }
+    }
+    Ok(())
+}
+
+/// The iceoryx2 type names of every topic's message, i.e. the wire contract of this build.
+fn message_versions() -> [&'static str; 8] {
+    use ipc_types::*;
+    [
+        VisionPoseV1::TYPE_NAME,
+        RobotRangesV1::TYPE_NAME,
+        WheelCmdV1::TYPE_NAME,
+        OperatorCommandV1::TYPE_NAME,
+        FilterCommandV1::TYPE_NAME,
+        RemoteFeedbackV1::TYPE_NAME,
+        HealthV1::TYPE_NAME,
+        LinkStateV1::TYPE_NAME,
+    ]
+}

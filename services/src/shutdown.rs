@@ -1,0 +1,114 @@
+//! Cooperative shutdown: a [`Shutdown`] handle that loops poll once per iteration, triggered
+//! by SIGINT/SIGTERM or, in tests, by [`Shutdown::trigger`].
+//!
+//! Why not just iceoryx2's own handling: iceoryx2 installs a handler for SIGINT, SIGTERM and
+//! the other non-fatal signals the first time it zeroes a shared-memory segment (its internal
+//! `SignalHandler` singleton, initialised lazily). That handler only records the signal for
+//! `Node::wait`/`WaitSet`, and it replaces, without chaining, whatever handler was there. A loop
+//! that sleeps with `clock_nanosleep` or blocks on a listener therefore never learns of Ctrl-C,
+//! and a handler installed before the first port would be silently discarded.
+//! [`Shutdown::install_signal_handlers`] forces iceoryx2's singleton into existence first and
+//! then registers ours on top (signal-hook chains to the previous handler), so both see every
+//! signal: our flag for `clock_nanosleep` loops, iceoryx2's record for `Node::wait`/`WaitSet`.
+//!
+//! A second SIGINT/SIGTERM while shutdown is already requested exits the process at once with
+//! status 130 (SIGINT) or 143 (SIGTERM), for a loop that is stuck.
+//!
+//! This module must not be used to stop a loop from inside a signal handler in any other way:
+//! the handler only stores to an atomic flag.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Why signal handlers could not be installed.
+#[derive(Debug, thiserror::Error)]
+pub enum ShutdownError {
+    /// Registering a handler for the named signal failed.
+    #[error("installing the {signal} handler failed: {source}")]
+    Register {
+        /// Signal name.
+        signal: &'static str,
+        /// OS error.
+        source: std::io::Error,
+    },
+}
+
+/// A shutdown request shared by everything that must stop: cheap to clone, polled with
+/// [`Shutdown::is_requested`] (one relaxed atomic load), never global.
+#[derive(Debug, Clone, Default)]
+pub struct Shutdown {
+    flag: Arc<AtomicBool>,
+}
+
+impl Shutdown {
+    /// A handle that only [`Shutdown::trigger`] sets (tests, or a service's own logic).
+    pub fn new() -> Self {
+        Self::default()
+    }
+
+    /// A handle set by SIGINT and SIGTERM. Call once, in `main`, before opening the bus.
+    pub fn install_signal_handlers() -> Result<Self, ShutdownError> {
+        // Initialise iceoryx2's signal singleton now, so that it cannot later overwrite the
+        // handlers registered below (see the module documentation). The returned value (a
+        // signal seen so far) is irrelevant at start-up.
+        let _ = iceoryx2_bb_posix::signal::SignalHandler::termination_requested();
+
+        let s = Self::new();
+        for (signal, name, status) in [
+            (signal_hook::consts::SIGINT, "SIGINT", 130),
+            (signal_hook::consts::SIGTERM, "SIGTERM", 143),
+        ] {
+            let err = |source| ShutdownError::Register {
+                signal: name,
+                source,
+            };
+            // Registered first, so it sees the flag as it was before this signal set it.
+            signal_hook::flag::register_conditional_shutdown(signal, status, Arc::clone(&s.flag))
+                .map_err(err)?;
+            signal_hook::flag::register(signal, Arc::clone(&s.flag)).map_err(err)?;
+        }
+        Ok(s)
+    }
+
+    /// Requests shutdown.
+    pub fn trigger(&self) {
+        self.flag.store(true, Ordering::Relaxed);
+    }
+
+    /// Whether shutdown was requested.
+    #[inline]
+    pub fn is_requested(&self) -> bool {
+        self.flag.load(Ordering::Relaxed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shutdown_trigger_is_seen_by_every_clone() {
+        let s = Shutdown::new();
+        let c = s.clone();
+        assert!(!c.is_requested());
+        s.trigger();
+        assert!(c.is_requested());
+        assert!(!Shutdown::new().is_requested());
+    }
+
+    #[test]
+    fn shutdown_trigger_crosses_threads() {
+        let s = Shutdown::new();
+        let c = s.clone();
+        let h = std::thread::spawn(move || {
+            let mut spins = 0u64;
+            while !c.is_requested() {
+                std::thread::sleep(std::time::Duration::from_millis(1));
+                spins += 1;
+                assert!(spins < 10_000, "shutdown never seen");
+            }
+        });
+        s.trigger();
+        h.join().unwrap();
+    }
+}
