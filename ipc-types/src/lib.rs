@@ -4,7 +4,8 @@
 //! Rules every type here follows, because two processes built at different times must agree
 //! on every byte:
 //! - `#[repr(C)]`, explicitly sized fields only (`u8`..`u64`, `i64`, `f64`), explicit `_pad`
-//!   fields so that there is no implicit padding (checked at compile time by [`message!`]);
+//!   fields so that there is no implicit padding (checked at compile time by the crate's
+//!   `message!` macro);
 //! - a version in the Rust name (`VisionPoseV1`) and in the iceoryx2 type name
 //!   (`yonder::v1::VisionPose`): a layout change is a new type with a new version, and
 //!   iceoryx2 refuses to connect ports of different versions;

@@ -8,7 +8,8 @@
 //!
 //! Start-up calls ([`Bus::open`], [`Bus::publisher`], [`Bus::subscriber`]) allocate and may
 //! fail with a message naming the topic; per-tick calls ([`Pub::publish`], [`Sub::latest`],
-//! [`Sub::drain`]) neither allocate nor block.
+//! [`Sub::drain`]) never block, and only `publish` allocates: one 48-byte block inside
+//! iceoryx2 0.10's loan, freed again at send.
 //!
 //! This module must never spawn threads or sleep: the service owns its loop.
 
@@ -640,7 +641,8 @@ pub struct Pub<T: HasHeader> {
 impl<T: HasHeader> Pub<T> {
     /// Publishes `msg` (its header is overwritten) with data origin `origin_ns`: sets
     /// `seq`, `publish_ns` = now and `origin_ns`, writes it into a loaned shared-memory sample
-    /// and sends it. Returns the sequence number used. Does not allocate.
+    /// and sends it. Returns the sequence number used. Our code does not allocate; iceoryx2
+    /// 0.10's loan boxes one 48-byte `Rc` per sample, freed at send (`tests/no_alloc.rs`).
     ///
     /// A failed send still consumes its sequence number, so subscribers count it as lost.
     pub fn publish(&mut self, mut msg: T, origin_ns: i64) -> Result<u64, PublishError> {

@@ -1,8 +1,9 @@
 //! Health reporting: loop and port statistics in HdrHistograms, a `health/<service>` sample
 //! every second, and the full histograms in HdrHistogram's interval-log format on shutdown.
 //!
-//! Every histogram is allocated when its owner is created; recording, snapshots and the
-//! 1 Hz publish do not allocate (only [`HealthReporter::finish`] does, after the loop).
+//! Every histogram is allocated when its owner is created; recording and snapshots do not
+//! allocate, the 1 Hz publish only iceoryx2's per-loan block (see [`crate::bus::Pub::publish`]),
+//! and [`HealthReporter::finish`] allocates freely, after the loop.
 //!
 //! Each metric keeps two histograms: the current interval (reset at every health report, so
 //! the published percentiles describe the last second) and the total since start (what the
@@ -321,7 +322,8 @@ impl HealthReporter {
     }
 
     /// Call every loop iteration: publishes a report when one is due (returns `true` then),
-    /// and otherwise only connects new health subscribers. Does not allocate.
+    /// and otherwise only connects new health subscribers. Allocates nothing but the publish's
+    /// iceoryx2 loan block.
     pub fn tick(
         &mut self,
         now_ns: i64,

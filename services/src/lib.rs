@@ -5,7 +5,9 @@
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
 //! start-up (`Bus::open`, `publisher`, `subscriber`, `HealthReporter::new`); the per-tick
-//! calls (`Pub::publish`, `Sub::latest`, `HealthReporter::tick`) do not allocate.
+//! calls (`Sub::latest`, `Sub::drain`, `LoopStats::record`, `HealthReporter::tick`) do not
+//! allocate, and `Pub::publish` allocates only the one 48-byte block iceoryx2 0.10 boxes per
+//! loan (freed at send), as `tests/no_alloc.rs` pins.
 //!
 //! This library must never contain a service's algorithm (that is `teleop`), and never reads
 //! configuration files itself (that is `rt-config`).

@@ -1,21 +1,22 @@
 //! Cooperative shutdown: a [`Shutdown`] handle that loops poll once per iteration, triggered
 //! by SIGINT/SIGTERM or, in tests, by [`Shutdown::trigger`].
 //!
-//! Why not just iceoryx2's own handling: iceoryx2 installs a handler for SIGINT, SIGTERM and
-//! the other non-fatal signals the first time it zeroes a shared-memory segment (its internal
-//! `SignalHandler` singleton, initialised lazily). That handler only records the signal for
-//! `Node::wait`/`WaitSet`, and it replaces, without chaining, whatever handler was there. A loop
-//! that sleeps with `clock_nanosleep` or blocks on a listener therefore never learns of Ctrl-C,
-//! and a handler installed before the first port would be silently discarded.
-//! [`Shutdown::install_signal_handlers`] forces iceoryx2's singleton into existence first and
-//! then registers ours on top (signal-hook chains to the previous handler), so both see every
-//! signal: our flag for `clock_nanosleep` loops, iceoryx2's record for `Node::wait`/`WaitSet`.
+//! Why not just iceoryx2's own handling: iceoryx2 0.10 keeps a process-wide `SignalHandler`
+//! singleton, created lazily the first time a node or WaitSet waits (`Node::wait`,
+//! `WaitSet::wait_and_process*`) or a zero-filled shared-memory segment is created. On
+//! creation it installs its own handler for SIGINT, SIGTERM and the other non-fatal signals,
+//! *replacing without chaining* whatever was installed, and that handler only records the
+//! signal for `Node::wait`/`WaitSet`. So a handler installed before that moment silently stops
+//! working, and a loop that sleeps in `clock_nanosleep` never learns of Ctrl-C (the
+//! replacement is pinned by a test in `tests/ipc_processes.rs`). [`Shutdown::install_signal_handlers`] creates the singleton
+//! first and then registers ours on top; signal-hook chains to the previous handler, so both
+//! see every signal: our flag for `clock_nanosleep` loops, iceoryx2's record for
+//! `Node::wait`/`WaitSet` users.
 //!
 //! A second SIGINT/SIGTERM while shutdown is already requested exits the process at once with
 //! status 130 (SIGINT) or 143 (SIGTERM), for a loop that is stuck.
 //!
-//! This module must not be used to stop a loop from inside a signal handler in any other way:
-//! the handler only stores to an atomic flag.
+//! This module must never do more inside a signal handler than store to an atomic flag.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
