@@ -454,3 +454,24 @@ fn iceoryx2_replaces_early_signal_handlers_but_not_shutdowns() {
     assert_eq!(field(&out, "E2E installed-handler", "node_saw"), "true");
     d.assert_clean_then_remove();
 }
+
+#[test]
+fn killed_service_is_cleaned_up_by_its_restart() {
+    let d = Domain::new("kill");
+    let control = d.spawn("control");
+    let observer = Bus::open("observer", &d.cfg).unwrap();
+    wait_for_health(&observer, "control", Duration::from_secs(10), |_| true);
+    drop(observer);
+    control.signal(libc::SIGKILL);
+    let (status, _) = control.wait(Duration::from_secs(10));
+    assert!(!status.success());
+    // SIGKILL leaves the node's files and shared memory behind...
+    assert!(!files_under(&d.cfg.root_path).is_empty());
+    assert!(shm_entries(&d.cfg.file_prefix()).len() > 1);
+    // ...the dead instance does not block a restart, which removes its leftovers.
+    let restarted = Bus::open("control", &d.cfg).unwrap();
+    assert_eq!(restarted.open_report().dead_nodes_cleaned, 1);
+    assert_eq!(restarted.open_report().dead_nodes_failed, 0);
+    drop(restarted);
+    d.assert_clean_then_remove();
+}
