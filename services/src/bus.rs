@@ -1185,6 +1185,21 @@ mod tests {
     }
 
     #[test]
+    fn open_creates_a_nested_root_path() {
+        let mut t = TestBus::new();
+        let top = t.cfg.root_path.clone();
+        t.cfg.root_path = top.join("a/b");
+        {
+            let bus = Bus::open("nested", &t.cfg).unwrap();
+            let _p = bus.publisher_on(LINK_STATE_TOPIC).unwrap();
+            assert!(t.cfg.root_path.is_dir());
+        }
+        t.cfg.remove_domain().unwrap();
+        assert!(!t.cfg.root_path.exists());
+        std::fs::remove_dir_all(&top).unwrap();
+    }
+
+    #[test]
     fn remove_domain_refuses_while_a_node_lives() {
         let t = TestBus::new();
         let bus = Bus::open("alive", &t.cfg).unwrap();
