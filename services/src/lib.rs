@@ -17,7 +17,7 @@ pub mod clock;
 pub mod health;
 pub mod shutdown;
 
-pub use bus::{Bus, BusConfig, BusError, Pub, PublishError, Sub};
+pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
 pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};
 pub use health::{HealthConfig, HealthReporter, LoopStats, PortStats};
 pub use shutdown::Shutdown;
