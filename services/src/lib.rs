@@ -1,6 +1,29 @@
-//! Yonder's processes and tools, as one multi-call binary (`yonder <subcommand>`): thin shells
+//! Yonder's processes and tools as one multi-call binary (`yonder <subcommand>`): thin shells
 //! that bind the pure `teleop` core to files, shared memory, serial ports and sockets.
+//!
+//! The shell shared by the services: iceoryx2 wiring ([`bus`]), the monotonic clock and
+//! absolute-deadline sleeping ([`clock`]), health reporting and latency histograms ([`health`])
+//! and signal-driven shutdown ([`shutdown`]).
+//!
+//! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
+//! record timing. Everything that can allocate or fail for configuration reasons happens at
+//! start-up (`Bus::open`, `publisher`, `subscriber`, `HealthReporter::new`); the per-tick
+//! calls (`Sub::latest`, `Sub::drain`, `LoopStats::record`, `HealthReporter::tick`) do not
+//! allocate, and `Pub::publish` allocates only the one 48-byte block iceoryx2 0.10 boxes per
+//! loan (freed at send), as `tests/no_alloc.rs` pins.
+//!
+//! This library must never contain a service's algorithm (that is `teleop`), and never turns
+//! configuration into OS settings itself (that is `rt-config`).
 
+pub mod bus;
+pub mod clock;
 pub mod experiment;
+pub mod health;
 pub mod plot;
 pub mod scenario_io;
+pub mod shutdown;
+
+pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
+pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};
+pub use health::{HealthConfig, HealthReporter, LoopStats, PortStats};
+pub use shutdown::Shutdown;
