@@ -16,6 +16,7 @@ pub mod env;
 pub mod estimator;
 pub mod filter;
 pub mod kinematics;
+pub mod local;
 pub mod operator;
 pub mod path;
 pub mod planner;

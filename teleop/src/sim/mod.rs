@@ -19,14 +19,13 @@ pub use trace::{CommandRecord, LocalRecord, PacketRecord, TickRecord, Trace};
 
 use crate::control::{Available, Controller, ExecutionMode};
 use crate::delay::Link;
-use crate::env::{Map, Ranges, scan};
-use crate::estimator::{Feedback, PostureEstimator};
+use crate::env::{Ranges, scan};
 use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
 use crate::kinematics::{Pose, Twist};
+use crate::local::{FeedbackIn, LocalSite, Outgoing};
 use crate::operator::{Operator, OperatorAction, OperatorView, ScriptOperator, WaypointOperator};
 use crate::robot::RobotLoop;
 use crate::scenario::{OperatorSpec, Scenario, SineSpec};
-use crate::supervisor::EnvironmentSupervisor;
 use crate::time::s_to_ns;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
@@ -220,8 +219,8 @@ enum ScenarioOperator {
     Sine { spec: SineSpec, period_s: f64 },
 }
 
-impl ScenarioOperator {
-    fn next(&mut self, i: u32, pe: Pose, view: &dyn OperatorView) -> OperatorAction {
+impl Operator for ScenarioOperator {
+    fn next_command(&mut self, i: u32, pe: Pose, view: &dyn OperatorView) -> OperatorAction {
         match self {
             ScenarioOperator::Script(s) => s.next_command(i, pe, view),
             ScenarioOperator::Waypoint(w) => w.next_command(i, pe, view),
@@ -237,52 +236,15 @@ impl ScenarioOperator {
             }
         }
     }
+}
 
+impl ScenarioOperator {
     fn goals_reached(&self) -> u32 {
         match self {
             ScenarioOperator::Waypoint(w) => w.goals_reached(),
             _ => 0,
         }
     }
-}
-
-/// The operator's view of the world: the static virtual map plus the supervisor's cells.
-struct SimView<'a> {
-    map: &'a Map,
-    supervisor: Option<&'a EnvironmentSupervisor>,
-    now_ns: i64,
-    version: u64,
-}
-
-impl OperatorView for SimView<'_> {
-    fn blocked(&self, x_cm: f64, y_cm: f64) -> bool {
-        self.map.point_blocked(x_cm, y_cm)
-    }
-    fn for_each_reported_cell(&self, f: &mut dyn FnMut(f64, f64)) {
-        if let Some(s) = self.supervisor {
-            let c = s.params().cell_cm;
-            s.for_each_occupied(self.now_ns, |p, q| {
-                f((p as f64 + 0.5) * c, (q as f64 + 0.5) * c)
-            });
-        }
-    }
-    fn reported_cells_version(&self) -> u64 {
-        self.version
-    }
-    fn map_size_cm(&self) -> (f64, f64) {
-        (self.map.width_cm(), self.map.height_cm())
-    }
-}
-
-/// An order-independent signature of the occupied cell set.
-fn cells_signature(s: &EnvironmentSupervisor, now_ns: i64) -> u64 {
-    let mut sig = 0u64;
-    let mut n = 0u64;
-    s.for_each_occupied(now_ns, |p, q| {
-        sig ^= mix((p as u32 as u64) << 32 | q as u32 as u64, 7);
-        n += 1;
-    });
-    sig ^ mix(n, 11)
 }
 
 /// A command whose start at the robot is still to be detected.
@@ -312,15 +274,10 @@ struct Simulation<'a> {
     end_issue_ns: i64,
     hard_end_ns: i64,
     // Local site.
-    estimator: PostureEstimator,
+    local: LocalSite,
     operator: ScenarioOperator,
-    supervisor: Option<EnvironmentSupervisor>,
-    cells_version: u64,
-    cells_sig: u64,
     next_local_ns: i64,
-    local_i: u32,
     operator_done: bool,
-    inbox: Vec<Feedback>,
     // Link.
     uplink: Link,
     downlink: Link,
@@ -335,9 +292,6 @@ struct Simulation<'a> {
     last_true: Option<(i64, Pose)>,
     colliding: bool,
     noise: Pcg64Mcg,
-    /// The link epoch the local site issues commands in, and a pending re-synchronisation.
-    local_epoch: u32,
-    pending_resync: Option<Pose>,
     /// Every cell ever hit, to record each once.
     cells_seen: std::collections::BTreeSet<(i32, i32)>,
     next_goal_real: usize,
@@ -353,16 +307,17 @@ impl<'a> Simulation<'a> {
         let remote_period_ns = s_to_ns(f.remote.robot.period_s);
         let mut est_params = f.local.estimator;
         est_params.period_s = f.local.period_s;
-        let supervisor = (arch == Architecture::Final).then(|| {
-            EnvironmentSupervisor::new(sc.virtual_map.clone(), f.remote.sensors, f.local.supervisor)
-                .expect("scenario validated the supervisor parameters")
-        });
-        let view = SimView {
-            map: &sc.virtual_map,
-            supervisor: None,
-            now_ns: 0,
-            version: 0,
-        };
+        let supervisor =
+            (arch == Architecture::Final).then_some((f.local.supervisor, f.remote.sensors));
+        let local = LocalSite::new(
+            est_params,
+            arch.uses_estimator(),
+            supervisor,
+            sc.virtual_map.clone(),
+            start,
+        )
+        .expect("scenario validated the local parameters");
+        let view = local.view(0);
         let operator = match &f.operator {
             OperatorSpec::Script { segments } => {
                 ScenarioOperator::Script(ScriptOperator::new(segments.clone()))
@@ -416,15 +371,10 @@ impl<'a> Simulation<'a> {
             remote_period_ns,
             end_issue_ns,
             hard_end_ns: end_issue_ns + s_to_ns(f.drain_s),
-            estimator: PostureEstimator::new(est_params, start),
+            local,
             operator,
-            supervisor,
-            cells_version: 0,
-            cells_sig: 0,
             next_local_ns: 0,
-            local_i: 0,
             operator_done: false,
-            inbox: Vec::with_capacity(256),
             uplink: Link::new(&f.link.local_to_remote, mix(seed, 1)),
             downlink: Link::new(&f.link.remote_to_local, mix(seed, 2)),
             to_remote: InFlight::new(),
@@ -437,8 +387,6 @@ impl<'a> Simulation<'a> {
             last_true: None,
             colliding: false,
             noise: Pcg64Mcg::seed_from_u64(mix(seed, 3)),
-            local_epoch: 0,
-            pending_resync: None,
             cells_seen: Default::default(),
             next_goal_real: 0,
             goal_tolerance_cm: match &f.operator {
@@ -516,57 +464,33 @@ impl<'a> Simulation<'a> {
             self.operator_done = true;
             return;
         }
-        if let Some(pose) = self.pending_resync.take() {
-            self.estimator.resync(pose);
-            self.trace.resyncs += 1;
-        }
-        let applied_before = self.estimator.counters().applied;
-        let pe = if self.arch.uses_estimator() {
-            self.estimator.estimate(&mut self.inbox)
-        } else {
-            self.estimator.estimate(&mut [])
-        };
-        self.inbox.clear();
-        let feedback_applied = (self.estimator.counters().applied - applied_before) as u32;
-        let mut occupied = 0u32;
-        if let Some(s) = self.supervisor.as_mut() {
-            s.expire(now);
-            let sig = cells_signature(s, now);
-            if sig != self.cells_sig {
-                self.cells_sig = sig;
-                self.cells_version += 1;
-            }
-            s.for_each_occupied(now, |_, _| occupied += 1);
-        }
-        let view = SimView {
-            map: &self.sc.virtual_map,
-            supervisor: self.supervisor.as_ref(),
-            now_ns: now,
-            version: self.cells_version,
-        };
-        let i = self.local_i;
-        let action = self.operator.next(i, pe, &view);
+        let step = self.local.step(now, &mut self.operator);
+        self.trace.resyncs += u32::from(step.resynced);
         self.trace.local.push(LocalRecord {
-            i,
+            i: step.i,
             t_ns: now,
-            virtual_pose: pe,
-            feedback_applied,
-            occupied_cells: occupied,
+            virtual_pose: step.virtual_pose,
+            feedback_applied: step.feedback_applied,
+            occupied_cells: step.occupied_cells,
         });
-        match action {
-            OperatorAction::Drive(twist) => {
-                self.estimator.push_command(twist);
+        match step.outgoing {
+            Outgoing::Command {
+                index,
+                epoch,
+                twist,
+                issue_ns,
+            } => {
                 let arrival = self.uplink.send(now);
                 self.trace.local_to_remote.push(PacketRecord {
-                    index: i,
+                    index,
                     send_ns: now,
                     arrival_ns: arrival,
                 });
                 self.trace.commands.push(CommandRecord {
-                    k: i,
+                    k: index,
                     twist,
-                    issue_ns: now,
-                    virtual_pose: pe,
+                    issue_ns,
+                    virtual_pose: step.virtual_pose,
                     arrival_ns: arrival,
                     emit_ns: None,
                     start_ns: None,
@@ -576,45 +500,34 @@ impl<'a> Simulation<'a> {
                     self.to_remote.push(
                         a,
                         Uplink::Command {
-                            k: i,
-                            epoch: self.local_epoch,
+                            k: index,
+                            epoch,
                             twist,
-                            issue_ns: now,
+                            issue_ns,
                         },
                     );
                 }
             }
-            OperatorAction::Stop => {
-                self.estimator.push_command(Twist::ZERO);
+            Outgoing::Stop { .. } => {
                 if let Some(a) = self.uplink.send(now) {
                     self.to_remote.push(a, Uplink::Stop);
                 }
             }
-            OperatorAction::Done => {
-                self.estimator.push_command(Twist::ZERO);
-                self.operator_done = true;
-            }
+            Outgoing::Nothing => self.operator_done = true,
         }
-        self.local_i += 1;
     }
 
     fn local_receive(&mut self, fb: Downlink) {
-        if fb.epoch > self.local_epoch && fb.resync {
-            // The remote site dropped its path and restarted it at this posture.
-            self.local_epoch = fb.epoch;
-            self.pending_resync = Some(fb.pose);
-            self.inbox.clear();
-        } else if fb.epoch == self.local_epoch
-            && !fb.resync
-            && self.inbox.len() < self.inbox.capacity()
-        {
-            self.inbox.push(Feedback {
-                j: fb.j,
-                pose: fb.pose,
-            });
-        }
-        if let Some(s) = self.supervisor.as_mut()
-            && s.on_feedback_at(fb.pose, &fb.ranges, self.t_ns, fb.measured_ns) > 0
+        let input = FeedbackIn {
+            j: fb.j,
+            epoch: fb.epoch,
+            pose: fb.pose,
+            ranges: fb.ranges,
+            measured_ns: fb.measured_ns,
+            resync: fb.resync,
+        };
+        if self.local.on_feedback(&input, self.t_ns) > 0
+            && let Some(s) = self.local.supervisor()
         {
             let (now, measured) = (self.t_ns, fb.measured_ns);
             let seen = &mut self.cells_seen;
@@ -625,6 +538,12 @@ impl<'a> Simulation<'a> {
                 }
             });
         }
+    }
+
+    /// The record of command `k` (indices increase, but a stop uses one without a record).
+    fn command_mut(&mut self, k: u32) -> Option<&mut CommandRecord> {
+        let pos = self.trace.commands.binary_search_by_key(&k, |c| c.k).ok()?;
+        self.trace.commands.get_mut(pos)
     }
 
     // ----- remote site --------------------------------------------------------------------
@@ -638,8 +557,7 @@ impl<'a> Simulation<'a> {
                 twist,
                 issue_ns,
             } => {
-                if let Some(rec) = self.trace.commands.get_mut(k as usize) {
-                    debug_assert_eq!(rec.k, k);
+                if let Some(rec) = self.command_mut(k) {
                     rec.arrival_ns = Some(now);
                 }
                 if self.arch.uses_filter() {
@@ -673,7 +591,7 @@ impl<'a> Simulation<'a> {
     }
 
     fn remote_emit(&mut self, c: FilteredCommand) {
-        if let Some(rec) = self.trace.commands.get_mut(c.index as usize) {
+        if let Some(rec) = self.command_mut(c.index) {
             rec.emit_ns = Some(c.emit_ns);
         }
         let vertex = self.controller.path_end();
@@ -776,7 +694,7 @@ impl<'a> Simulation<'a> {
     }
 
     fn record_start(&mut self, k: u32, t_ns: i64, pose: Pose) {
-        if let Some(rec) = self.trace.commands.get_mut(k as usize)
+        if let Some(rec) = self.command_mut(k)
             && rec.start_ns.is_none()
         {
             rec.start_ns = Some(t_ns);
@@ -855,6 +773,7 @@ impl<'a> Simulation<'a> {
     fn detect_entries(&mut self, now: i64, truth: Pose, started_up_to: Option<u32>) {
         let prev = self.last_true;
         let mut n = 0;
+        let mut starts = Vec::new();
         for e in self.pending_entries.iter() {
             let start = match e.direction {
                 Some((dx, dy)) => {
@@ -889,24 +808,20 @@ impl<'a> Simulation<'a> {
                     (now, truth)
                 }
             };
-            let (t, pose) = start;
-            let k = e.k;
+            starts.push((e.k, start));
             n += 1;
-            if let Some(rec) = self.trace.commands.get_mut(k as usize)
-                && rec.start_ns.is_none()
-            {
-                rec.start_ns = Some(t);
-                rec.start_pose = Some(pose);
-            }
         }
         self.pending_entries.drain(..n);
+        for (k, (t, pose)) in starts {
+            self.record_start(k, t, pose);
+        }
     }
 
     fn finish(mut self) -> Trace {
         self.trace.goals_reached = self.next_goal_real as u32;
         self.trace.goals_reached_virtual = self.operator.goals_reached();
         self.trace.refused = self.filter.refused();
-        if let Some(s) = self.supervisor.as_ref() {
+        if let Some(s) = self.local.supervisor() {
             let mut fin = Vec::new();
             s.for_each_occupied(self.t_ns, |p, q| fin.push((p, q)));
             fin.sort_unstable();

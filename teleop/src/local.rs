@@ -1,0 +1,392 @@
+//! The local site (spec §5, §9.3–9.5, §10): the operator's simulator that places the virtual
+//! robot at P_e(i) every T, builds the obstacle cells from the delayed feedback, and turns the
+//! operator's decisions into the commands sent to the robot.
+//!
+//! The same [`LocalSite`] runs in the deterministic simulation, behind `yonder inject` and in
+//! the `operator` process. It reads no clock and does no I/O: feedback is handed in as it
+//! arrives, and each step returns what to send.
+
+use crate::env::{Map, RangeSensorParams, Ranges};
+use crate::estimator::{EstimatorParams, Feedback, PostureEstimator};
+use crate::kinematics::{Pose, Twist};
+use crate::operator::{Operator, OperatorAction, OperatorView};
+use crate::supervisor::{EnvironmentSupervisor, SupervisorParams};
+use crate::validate::Violations;
+
+/// Feedback as it arrives from the robot: (j, P_r(j), d_r(j)) with the link epoch.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackIn {
+    pub j: u32,
+    pub epoch: u32,
+    pub pose: Pose,
+    pub ranges: Ranges,
+    /// When the robot measured it, on this site's clock (for [`crate::supervisor::LifeClock::Remote`]).
+    pub measured_ns: i64,
+    /// The robot started a new epoch at this posture: re-synchronise the virtual robot.
+    pub resync: bool,
+}
+
+/// What one local step sends to the robot.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Outgoing {
+    /// u_r(i), to be driven for one period T.
+    Command {
+        index: u32,
+        epoch: u32,
+        twist: Twist,
+        issue_ns: i64,
+    },
+    /// An operator stop (bypasses the robot's command queue).
+    Stop { index: u32, epoch: u32 },
+    /// Nothing: the operator has finished.
+    Nothing,
+}
+
+/// One local step's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LocalStep {
+    pub i: u32,
+    /// P_e(i): where the virtual robot is placed.
+    pub virtual_pose: Pose,
+    pub action: OperatorAction,
+    pub outgoing: Outgoing,
+    /// Feedback packets the estimator applied at this step.
+    pub feedback_applied: u32,
+    /// Supervisor cells with C = 1 now.
+    pub occupied_cells: u32,
+    /// The virtual robot was re-synchronised to the real one before this step.
+    pub resynced: bool,
+}
+
+/// Counters of feedback the local site refused.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct LocalCounters {
+    pub feedback: u64,
+    pub stale_epoch: u64,
+    pub resyncs: u64,
+    pub inbox_full: u64,
+}
+
+/// The local site. See the module documentation.
+#[derive(Debug)]
+pub struct LocalSite {
+    estimator: PostureEstimator,
+    use_estimator: bool,
+    supervisor: Option<EnvironmentSupervisor>,
+    virtual_map: Map,
+    epoch: u32,
+    pending_resync: Option<Pose>,
+    inbox: Vec<Feedback>,
+    i: u32,
+    cells_version: u64,
+    cells_sig: u64,
+    done: bool,
+    counters: LocalCounters,
+}
+
+/// Bound on feedback packets held between two local steps.
+const INBOX_CAPACITY: usize = 1024;
+
+impl LocalSite {
+    /// `use_estimator: false` is the `direct` baseline (the virtual robot dead-reckons);
+    /// `supervisor: Some(..)` enables the Virtual Environment Supervisor (final architecture).
+    pub fn new(
+        estimator: EstimatorParams,
+        use_estimator: bool,
+        supervisor: Option<(SupervisorParams, RangeSensorParams)>,
+        virtual_map: Map,
+        start: Pose,
+    ) -> Result<Self, Violations> {
+        let mut v = Violations::new();
+        estimator.validate("estimator", &mut v);
+        v.into_result()?;
+        let supervisor = supervisor
+            .map(|(p, sensors)| EnvironmentSupervisor::new(virtual_map.clone(), sensors, p))
+            .transpose()?;
+        Ok(Self {
+            estimator: PostureEstimator::new(estimator, start),
+            use_estimator,
+            supervisor,
+            virtual_map,
+            epoch: 0,
+            pending_resync: None,
+            inbox: Vec::with_capacity(INBOX_CAPACITY),
+            i: 0,
+            cells_version: 0,
+            cells_sig: 0,
+            done: false,
+            counters: LocalCounters::default(),
+        })
+    }
+
+    pub fn estimator(&self) -> &PostureEstimator {
+        &self.estimator
+    }
+
+    pub fn supervisor(&self) -> Option<&EnvironmentSupervisor> {
+        self.supervisor.as_ref()
+    }
+
+    pub fn virtual_map(&self) -> &Map {
+        &self.virtual_map
+    }
+
+    /// The link epoch commands are issued in.
+    pub fn epoch(&self) -> u32 {
+        self.epoch
+    }
+
+    pub fn counters(&self) -> LocalCounters {
+        self.counters
+    }
+
+    /// The index the next step will issue.
+    pub fn next_index(&self) -> u32 {
+        self.i
+    }
+
+    pub fn is_done(&self) -> bool {
+        self.done
+    }
+
+    /// A feedback packet arrived at `now_ns`. Returns the number of new supervisor hits.
+    pub fn on_feedback(&mut self, fb: &FeedbackIn, now_ns: i64) -> usize {
+        self.counters.feedback += 1;
+        if fb.resync && fb.epoch > self.epoch {
+            // The robot dropped its path and restarted it here; what is in the inbox is void.
+            self.epoch = fb.epoch;
+            self.pending_resync = Some(fb.pose);
+            self.inbox.clear();
+        } else if fb.epoch != self.epoch || fb.resync {
+            self.counters.stale_epoch += 1;
+        } else if self.inbox.len() < INBOX_CAPACITY {
+            self.inbox.push(Feedback {
+                j: fb.j,
+                pose: fb.pose,
+            });
+        } else {
+            self.counters.inbox_full += 1;
+        }
+        // Range readings are real observations whatever their epoch.
+        match self.supervisor.as_mut() {
+            Some(s) => s.on_feedback_at(fb.pose, &fb.ranges, now_ns, fb.measured_ns),
+            None => 0,
+        }
+    }
+
+    /// The operator's view at `now_ns` (static virtual map plus supervisor cells).
+    pub fn view(&self, now_ns: i64) -> LocalView<'_> {
+        LocalView {
+            map: &self.virtual_map,
+            supervisor: self.supervisor.as_ref(),
+            now_ns,
+            version: self.cells_version,
+        }
+    }
+
+    /// One local step at `now_ns` (= iT): applies the feedback received since the last step,
+    /// places the virtual robot, asks the operator, and returns what to send.
+    pub fn step(&mut self, now_ns: i64, operator: &mut dyn Operator) -> LocalStep {
+        let resynced = match self.pending_resync.take() {
+            Some(pose) => {
+                self.estimator.resync(pose);
+                self.counters.resyncs += 1;
+                true
+            }
+            None => false,
+        };
+        let applied_before = self.estimator.counters().applied;
+        let pe = if self.use_estimator {
+            self.estimator.estimate(&mut self.inbox)
+        } else {
+            self.estimator.estimate(&mut [])
+        };
+        self.inbox.clear();
+        let feedback_applied = (self.estimator.counters().applied - applied_before) as u32;
+        let mut occupied = 0u32;
+        if let Some(s) = self.supervisor.as_mut() {
+            s.expire(now_ns);
+            let sig = cells_signature(s, now_ns);
+            if sig != self.cells_sig {
+                self.cells_sig = sig;
+                self.cells_version += 1;
+            }
+            s.for_each_occupied(now_ns, |_, _| occupied += 1);
+        }
+        let i = self.i;
+        let action = if self.done {
+            OperatorAction::Done
+        } else {
+            operator.next_command(i, pe, &self.view(now_ns))
+        };
+        let outgoing = match action {
+            OperatorAction::Drive(twist) => {
+                self.estimator.push_command(twist);
+                Outgoing::Command {
+                    index: i,
+                    epoch: self.epoch,
+                    twist,
+                    issue_ns: now_ns,
+                }
+            }
+            OperatorAction::Stop => {
+                self.estimator.push_command(Twist::ZERO);
+                Outgoing::Stop {
+                    index: i,
+                    epoch: self.epoch,
+                }
+            }
+            OperatorAction::Done => {
+                self.estimator.push_command(Twist::ZERO);
+                self.done = true;
+                Outgoing::Nothing
+            }
+        };
+        self.i += 1;
+        LocalStep {
+            i,
+            virtual_pose: pe,
+            action,
+            outgoing,
+            feedback_applied,
+            occupied_cells: occupied,
+            resynced,
+        }
+    }
+}
+
+/// What the operator sees: the static virtual map plus the supervisor's cells.
+#[derive(Debug, Clone, Copy)]
+pub struct LocalView<'a> {
+    map: &'a Map,
+    supervisor: Option<&'a EnvironmentSupervisor>,
+    now_ns: i64,
+    version: u64,
+}
+
+impl OperatorView for LocalView<'_> {
+    fn blocked(&self, x_cm: f64, y_cm: f64) -> bool {
+        self.map.point_blocked(x_cm, y_cm)
+    }
+    fn for_each_reported_cell(&self, f: &mut dyn FnMut(f64, f64)) {
+        if let Some(s) = self.supervisor {
+            let c = s.params().cell_cm;
+            s.for_each_occupied(self.now_ns, |p, q| {
+                f((p as f64 + 0.5) * c, (q as f64 + 0.5) * c)
+            });
+        }
+    }
+    fn reported_cells_version(&self) -> u64 {
+        self.version
+    }
+    fn map_size_cm(&self) -> (f64, f64) {
+        (self.map.width_cm(), self.map.height_cm())
+    }
+}
+
+fn mix(z: u64) -> u64 {
+    let mut z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}
+
+/// An order-independent signature of the occupied cell set.
+fn cells_signature(s: &EnvironmentSupervisor, now_ns: i64) -> u64 {
+    let (mut sig, mut n) = (0u64, 0u64);
+    s.for_each_occupied(now_ns, |p, q| {
+        sig ^= mix(((p as u32 as u64) << 32) | q as u32 as u64);
+        n += 1;
+    });
+    sig ^ mix(n.wrapping_mul(31))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::N_SENSORS;
+    use crate::operator::{ScriptOperator, ScriptSegment};
+
+    fn site() -> LocalSite {
+        LocalSite::new(
+            EstimatorParams::default(),
+            true,
+            None,
+            Map::empty(300.0, 150.0).unwrap(),
+            Pose::new(10.0, 10.0, 0.0),
+        )
+        .unwrap()
+    }
+
+    fn script() -> ScriptOperator {
+        ScriptOperator::new(vec![ScriptSegment {
+            v_cm_s: 10.0,
+            omega_rad_s: 0.0,
+            periods: 20,
+        }])
+    }
+
+    fn fb(j: u32, epoch: u32, pose: Pose, resync: bool) -> FeedbackIn {
+        FeedbackIn {
+            j,
+            epoch,
+            pose,
+            ranges: [40.0; N_SENSORS],
+            measured_ns: 0,
+            resync,
+        }
+    }
+
+    #[test]
+    fn steps_issue_consecutive_commands_in_the_current_epoch() {
+        let mut s = site();
+        let mut op = script();
+        for i in 0..3 {
+            let st = s.step(i as i64 * 400_000_000, &mut op);
+            assert_eq!(
+                st.outgoing,
+                Outgoing::Command {
+                    index: i,
+                    epoch: 0,
+                    twist: Twist::new(10.0, 0.0),
+                    issue_ns: i as i64 * 400_000_000
+                }
+            );
+        }
+    }
+
+    #[test]
+    fn resync_feedback_places_the_virtual_robot_and_adopts_the_epoch() {
+        let mut s = site();
+        let mut op = script();
+        for i in 0..5 {
+            s.step(i * 400_000_000, &mut op);
+        }
+        let real = Pose::new(50.0, 20.0, 0.5);
+        s.on_feedback(&fb(2, 1, real, true), 2_000_000_000);
+        // Old-epoch feedback arriving afterwards is void.
+        s.on_feedback(&fb(3, 0, Pose::new(0.0, 0.0, 0.0), false), 2_000_000_001);
+        let st = s.step(2_000_000_000, &mut op);
+        assert!(st.resynced);
+        assert_eq!(st.virtual_pose, real);
+        assert!(matches!(st.outgoing, Outgoing::Command { epoch: 1, .. }));
+        assert_eq!(s.counters().stale_epoch, 1);
+    }
+
+    #[test]
+    fn done_operator_sends_nothing_more() {
+        let mut s = site();
+        let mut op = ScriptOperator::new(vec![ScriptSegment {
+            v_cm_s: 10.0,
+            omega_rad_s: 0.0,
+            periods: 1,
+        }]);
+        assert!(matches!(
+            s.step(0, &mut op).outgoing,
+            Outgoing::Command { .. }
+        ));
+        assert_eq!(s.step(1, &mut op).outgoing, Outgoing::Nothing);
+        assert_eq!(s.step(2, &mut op).outgoing, Outgoing::Nothing);
+        assert!(s.is_done());
+    }
+}
