@@ -86,11 +86,28 @@ message! {
         pub pose_origin_ns: u64,
         /// Control tick number.
         pub tick: u64,
+        /// The measured posture the tick used, x (cm): P_r for the feedback of started commands.
+        pub pose_x_cm: f64,
+        /// The measured posture's y (cm).
+        pub pose_y_cm: f64,
+        /// The measured posture's heading (rad).
+        pub pose_theta_rad: f64,
+        /// Forward speed cap of the obstacle guard, cm/s (`f64::INFINITY` when inactive).
+        pub forward_cap_cm_s: f64,
         /// [`WheelCmdV1::STOP`] | [`WheelCmdV1::SAFETY_STOP`] | [`WheelCmdV1::SPEED_LIMITED`]
-        /// | [`WheelCmdV1::NO_POSE`].
+        /// | [`WheelCmdV1::NO_POSE`] | [`WheelCmdV1::RESYNC`] | [`WheelCmdV1::ACTIVE`].
         pub flags: u32,
-        /// Always zero.
-        pub _pad: u32,
+        /// The link epoch the controller executes.
+        pub epoch: u32,
+        /// The command being executed (valid with [`WheelCmdV1::ACTIVE`]).
+        pub active_index: u32,
+        /// First command that started at this tick (valid when `started_count > 0`).
+        pub started_first: u32,
+        /// Number of consecutive commands that started at this tick, from `started_first`.
+        pub started_count: u32,
+        /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): 1 operator stop, 2 blocked
+        /// path, 3 missing command, 4 stale command.
+        pub resync_reason: u32,
     }
 }
 has_header!(WheelCmdV1, "yonder::v1::WheelCmd");
@@ -104,6 +121,11 @@ impl WheelCmdV1 {
     pub const SPEED_LIMITED: u32 = 1 << 2;
     /// No usable pose (missing or too old): the command is a stop.
     pub const NO_POSE: u32 = 1 << 3;
+    /// This tick started a new epoch at the measured posture: send a re-synchronising
+    /// feedback.
+    pub const RESYNC: u32 = 1 << 4;
+    /// `active_index` is valid.
+    pub const ACTIVE: u32 = 1 << 5;
 }
 
 /// What an [`OperatorCommandV1`] asks for. Zero is deliberately not a kind, so that a zeroed
@@ -185,6 +207,8 @@ message! {
         pub header: Header,
         /// When the filter emitted the command (o_k), robot ns.
         pub emit_ns: u64,
+        /// Issue time of the command on the robot's clock (operator stamp − clock offset).
+        pub issue_ns: i64,
         /// Linear velocity, cm/s.
         pub v_cm_s: f64,
         /// Angular velocity, rad/s.
@@ -197,8 +221,10 @@ message! {
         pub backlog: u32,
         /// 1 when emitted at the catch-up period T_p instead of T, else 0.
         pub catch_up: u8,
+        /// [`CommandKind`] as u8: a command, or a stop forwarded at once.
+        pub kind: u8,
         /// Always zero.
-        pub _pad: [u8; 3],
+        pub _pad: [u8; 2],
     }
 }
 has_header!(FilterCommandV1, "yonder::v1::FilterCommand");
@@ -241,6 +267,9 @@ impl RemoteFeedbackV1 {
     pub const SAFETY_STOP: u32 = 1 << 1;
     /// The robot reached the end of the received path.
     pub const PATH_DONE: u32 = 1 << 2;
+    /// The robot started a new epoch at this posture: the operator re-synchronises its
+    /// virtual robot here and issues commands in `epoch`.
+    pub const RESYNC: u32 = 1 << 3;
 }
 
 /// Life-cycle state of a service in [`HealthV1::state`]. Zero is not a state.
@@ -541,9 +570,11 @@ mod layout_tests {
 
     #[test]
     fn wheel_cmd_layout_is_pinned() {
-        assert_layout!(WheelCmdV1, size = 80, align = 8, {
+        assert_layout!(WheelCmdV1, size = 128, align = 8, {
             header: 0, v_cm_s: 24, omega_rad_s: 32, left_cm_s: 40, right_cm_s: 48,
-            pose_origin_ns: 56, tick: 64, flags: 72, _pad: 76,
+            pose_origin_ns: 56, tick: 64, pose_x_cm: 72, pose_y_cm: 80, pose_theta_rad: 88,
+            forward_cap_cm_s: 96, flags: 104, epoch: 108, active_index: 112, started_first: 116,
+            started_count: 120, resync_reason: 124,
         });
     }
 
@@ -557,9 +588,9 @@ mod layout_tests {
 
     #[test]
     fn filter_command_layout_is_pinned() {
-        assert_layout!(FilterCommandV1, size = 64, align = 8, {
-            header: 0, emit_ns: 24, v_cm_s: 32, omega_rad_s: 40, index: 48, epoch: 52,
-            backlog: 56, catch_up: 60, _pad: 61,
+        assert_layout!(FilterCommandV1, size = 72, align = 8, {
+            header: 0, emit_ns: 24, issue_ns: 32, v_cm_s: 40, omega_rad_s: 48, index: 56,
+            epoch: 60, backlog: 64, catch_up: 68, kind: 69, _pad: 70,
         });
     }
 

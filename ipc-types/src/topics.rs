@@ -75,6 +75,8 @@ pub const FILTER_COMMAND: &str = "filter/command";
 pub const REMOTE_FEEDBACK: &str = "remote/feedback";
 /// Internet link state, on change and at 1 Hz.
 pub const LINK_STATE: &str = "link/state";
+/// The simulated plant's true posture (tests and reports only; a real robot has none).
+pub const SIM_TRUTH: &str = "sim/truth";
 /// Prefix of the per-service health topics.
 pub const HEALTH_PREFIX: &str = "health/";
 
@@ -160,6 +162,8 @@ pub const FILTER_COMMAND_TOPIC: TopicSpec<FilterCommandV1> =
 /// `remote/feedback` with its type and QoS.
 pub const REMOTE_FEEDBACK_TOPIC: TopicSpec<RemoteFeedbackV1> =
     TopicSpec::new(REMOTE_FEEDBACK, REMOTE_FEEDBACK_QOS);
+/// `sim/truth` with its type and QoS: the simulated plant's true posture, at the vision rate.
+pub const SIM_TRUTH_TOPIC: TopicSpec<VisionPoseV1> = TopicSpec::new(SIM_TRUTH, VISION_POSE_QOS);
 /// `link/state` with its type and QoS.
 pub const LINK_STATE_TOPIC: TopicSpec<LinkStateV1> = TopicSpec::new(LINK_STATE, LINK_STATE_QOS);
 

@@ -19,7 +19,9 @@ pub mod bus;
 pub mod clock;
 pub mod experiment;
 pub mod health;
+pub mod inject;
 pub mod plot;
+pub mod run;
 pub mod scenario_io;
 pub mod shutdown;
 

@@ -18,6 +18,10 @@ struct Cli {
 enum Command {
     /// Run a scenario in the deterministic simulation under each architecture.
     Experiment(services::experiment::ExperimentArgs),
+    /// Run one service of the robot PC stack.
+    Run(services::run::RunArgs),
+    /// Publish a scenario's operator commands on a running stack (no gateway needed).
+    Inject(services::inject::InjectArgs),
     /// Print the version and the message versions this build speaks.
     Version,
 }
@@ -25,6 +29,10 @@ enum Command {
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Experiment(a) => services::experiment::run(&a)?,
+        Command::Run(a) => services::run::run(&a)?,
+        Command::Inject(a) => {
+            services::inject::run(&a)?;
+        }
         Command::Version => {
             println!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {

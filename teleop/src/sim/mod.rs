@@ -212,8 +212,9 @@ impl<T: Copy> InFlight<T> {
     }
 }
 
-/// The operator of a scenario.
-enum ScenarioOperator {
+/// The operator a scenario names: its script, its waypoint operator, or its sine.
+#[derive(Debug)]
+pub enum ScenarioOperator {
     Script(ScriptOperator),
     Waypoint(Box<WaypointOperator>),
     Sine { spec: SineSpec, period_s: f64 },
@@ -239,7 +240,22 @@ impl Operator for ScenarioOperator {
 }
 
 impl ScenarioOperator {
-    fn goals_reached(&self) -> u32 {
+    /// The operator of `sc`, seeing `view` (the waypoint operator plans on it at start).
+    pub fn new(sc: &Scenario, view: &dyn OperatorView) -> Self {
+        let f = &sc.file;
+        match &f.operator {
+            OperatorSpec::Script { segments } => ScenarioOperator::Script(ScriptOperator::new(segments.clone())),
+            OperatorSpec::Waypoint { goals, params } => {
+                let mut p = *params;
+                p.period_s = f.local.period_s;
+                ScenarioOperator::Waypoint(Box::new(WaypointOperator::new(&p, goals, view)))
+            }
+            OperatorSpec::Sine(spec) => ScenarioOperator::Sine { spec: *spec, period_s: f.local.period_s },
+        }
+    }
+
+    /// Goals reached by the operator's virtual robot (waypoint operators).
+    pub fn goals_reached(&self) -> u32 {
         match self {
             ScenarioOperator::Waypoint(w) => w.goals_reached(),
             _ => 0,
@@ -318,20 +334,7 @@ impl<'a> Simulation<'a> {
         )
         .expect("scenario validated the local parameters");
         let view = local.view(0);
-        let operator = match &f.operator {
-            OperatorSpec::Script { segments } => {
-                ScenarioOperator::Script(ScriptOperator::new(segments.clone()))
-            }
-            OperatorSpec::Waypoint { goals, params } => {
-                let mut p = *params;
-                p.period_s = f.local.period_s;
-                ScenarioOperator::Waypoint(Box::new(WaypointOperator::new(&p, goals, &view)))
-            }
-            OperatorSpec::Sine(spec) => ScenarioOperator::Sine {
-                spec: *spec,
-                period_s: f.local.period_s,
-            },
-        };
+        let operator = ScenarioOperator::new(sc, &view);
         let generator_period_s = match arch {
             Architecture::III | Architecture::Final => f.remote.filter.processing_time_s,
             _ => f.local.period_s,

@@ -1,0 +1,75 @@
+//! Start-up and shutdown shared by every service: configuration, signals, the iceoryx2 node
+//! (which cleans up dead nodes and refuses a second instance), real-time settings and health.
+
+use crate::bus::{Bus, BusConfig};
+use crate::health::{HealthConfig, HealthReporter, LoopStats, PortStats};
+use crate::shutdown::Shutdown;
+use anyhow::Context;
+use rt_config::{RtReport, RtSettings, StackConfig};
+use std::path::Path;
+
+/// The bus a stack's configuration names.
+pub fn bus_config(cfg: &StackConfig) -> BusConfig {
+    BusConfig { root_path: cfg.stack.root_path.clone(), prefix: cfg.stack.prefix.clone() }
+}
+
+/// A started service: everything a loop needs besides its own ports.
+#[derive(Debug)]
+pub struct Service {
+    pub name: &'static str,
+    pub cfg: StackConfig,
+    pub bus: Bus,
+    pub shutdown: Shutdown,
+    /// Keeps the `/dev/cpu_dma_latency` request alive for the life of the process.
+    pub rt: RtReport,
+}
+
+impl Service {
+    /// Loads the configuration, installs the signal handlers, opens the node and applies the
+    /// service's real-time settings (a warning when not permitted, an error when required).
+    pub fn start(name: &'static str, config: &Path, rt: impl Fn(&StackConfig) -> &RtSettings) -> anyhow::Result<Self> {
+        let cfg = StackConfig::load(config)?;
+        let shutdown = Shutdown::install_signal_handlers().with_context(|| format!("{name}: installing signal handlers"))?;
+        let bus = Bus::open(name, &bus_config(&cfg)).with_context(|| format!("{name}: opening the bus"))?;
+        let report = bus.open_report();
+        if report.dead_nodes_cleaned > 0 {
+            eprintln!("{name}: cleaned up {} dead node(s) of an earlier run", report.dead_nodes_cleaned);
+        }
+        let rt = rt_config::apply(rt(&cfg)).with_context(|| format!("{name}: applying [{name}.rt]"))?;
+        eprintln!(
+            "{name}: stack {} architecture {} on {} (prefix {}); {rt}",
+            cfg.stack.name,
+            cfg.stack.architecture,
+            cfg.stack.root_path.display(),
+            cfg.stack.prefix
+        );
+        Ok(Self { name, cfg, bus, shutdown, rt })
+    }
+
+    /// The health reporter, with the stack's period and histogram log directory.
+    pub fn health(&self, now_ns: i64) -> anyhow::Result<HealthReporter> {
+        let config = HealthConfig {
+            period_ns: i64::from(self.cfg.stack.health_period_ms) * 1_000_000,
+            log_dir: Some(self.cfg.stack.log_dir.clone()),
+        };
+        if let Some(dir) = &config.log_dir {
+            std::fs::create_dir_all(dir).with_context(|| format!("{}: creating log dir {}", self.name, dir.display()))?;
+        }
+        HealthReporter::new(&self.bus, config, now_ns).with_context(|| format!("{}: health publisher", self.name))
+    }
+}
+
+/// Publishes the last health report and writes the histogram log.
+pub fn finish(
+    name: &str,
+    health: HealthReporter,
+    now_ns: i64,
+    loops: &mut [&mut LoopStats],
+    ports: &mut [&mut dyn PortStats],
+) {
+    match health.finish(now_ns, loops, ports) {
+        Ok(Some(path)) => eprintln!("{name}: histograms written to {}", path.display()),
+        Ok(None) => {}
+        Err(e) => eprintln!("{name}: {e}"),
+    }
+}
