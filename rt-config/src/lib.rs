@@ -2,12 +2,16 @@
 //!
 //! [`rt`] applies a service's real-time settings (scheduling policy and priority, CPU
 //! affinity, locked memory, `/dev/cpu_dma_latency`) and verifies each by reading it back.
-//! The stack-wide TOML configuration will live here too.
+//! [`config`] is the stack-wide TOML configuration: one file for every service, validated
+//! into a [`StackConfig`] that cannot be built otherwise.
 //!
-//! This crate must never run a service loop or talk to another process; it only configures
-//! the calling thread and process.
+//! This crate must never run a service loop or talk to another process; it only reads
+//! configuration files and configures the calling thread and process.
 
+pub mod config;
 pub mod rt;
+
+pub use config::{ConfigError, ServiceKind, StackConfig, StackFile};
 
 pub use rt::{
     CPU_DMA_LATENCY_PATH, CpuDmaLatencyGuard, PolicyReadBack, RtError, RtReport, RtSettings,

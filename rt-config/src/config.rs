@@ -1,0 +1,1497 @@
+//! The one TOML file that configures a whole Yonder stack: bus, shared thesis parameters, one
+//! section per service, and the launcher.
+//!
+//! [`StackFile`] is the file as written (serde, `kebab-case`, unknown keys refused, defaults
+//! from the thesis's Table 4.4). [`StackConfig::load`] reads it, resolves relative paths
+//! against the file's directory, loads the plant-sim map, range-checks every field and applies
+//! the cross-service rules of [`cross_checks`]; a [`StackConfig`] can be built no other way, so
+//! a service holding one knows every rule holds. Every violation is reported, each with its
+//! field path and what it must satisfy.
+//!
+//! This module must never touch the operating system beyond reading the config and map files:
+//! turning settings into OS state is [`crate::rt`], running loops is the services' job.
+
+use crate::rt::{RtSettings, SchedPolicy};
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::{Component, Path, PathBuf};
+use std::str::FromStr;
+use teleop::control::ControlParams;
+use teleop::env::{Map, RangeSensorParams};
+use teleop::path::PathParams;
+use teleop::robot::RobotParams;
+use teleop::scenario::{NoiseSpec, StartPose};
+use teleop::sim::Architecture;
+use teleop::supervisor::ObstacleGuardParams;
+use teleop::validate::{Violations, join};
+
+/// Longest bus prefix: it is part of every file name iceoryx2 creates (same rule as the
+/// services' `BusConfig`, which this crate cannot import).
+pub const MAX_PREFIX_LEN: usize = 32;
+
+const NS_PER_MS: i64 = 1_000_000;
+const NS_PER_US: i64 = 1_000;
+
+/// A service that the `yonder` binary can run (`yonder run <name>`) and the launcher start.
+///
+/// Only services with a section in [`StackFile`] are known; `gateway` and `acquisition` join
+/// when their sections do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum ServiceKind {
+    /// The simulated plant: robot, camera and range sensors on the bus.
+    PlantSim,
+    /// The DEVS Command Filter: `operator/command` → `filter/command`.
+    CommandFilter,
+    /// The control loop at T_r: path generator and follower → `robot/wheel_cmd`.
+    Control,
+    /// Range and posture feedback to the operator: `remote/feedback`.
+    SupervisorFeed,
+}
+
+impl ServiceKind {
+    /// Every known service, in the default start order.
+    pub const ALL: [ServiceKind; 4] = [
+        ServiceKind::PlantSim,
+        ServiceKind::CommandFilter,
+        ServiceKind::Control,
+        ServiceKind::SupervisorFeed,
+    ];
+
+    /// The name used in the config, on the command line and as the bus node name.
+    pub const fn name(self) -> &'static str {
+        match self {
+            ServiceKind::PlantSim => "plant-sim",
+            ServiceKind::CommandFilter => "command-filter",
+            ServiceKind::Control => "control",
+            ServiceKind::SupervisorFeed => "supervisor-feed",
+        }
+    }
+
+    /// `plant-sim, command-filter, …` for messages.
+    pub fn known_list() -> String {
+        Self::ALL.map(Self::name).join(", ")
+    }
+}
+
+impl fmt::Display for ServiceKind {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A name that is not one of [`ServiceKind::ALL`].
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown service `{0}`: expected one of {known}", known = ServiceKind::known_list())]
+pub struct UnknownService(pub String);
+
+impl FromStr for ServiceKind {
+    type Err = UnknownService;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|k| k.name() == s)
+            .ok_or_else(|| UnknownService(s.to_owned()))
+    }
+}
+
+// ------------------------------------------------------------------------------ the file
+
+/// A stack configuration file as written. Only `[stack]` with `name`, `root-path` and
+/// `prefix` is required; everything else has the thesis's defaults.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct StackFile {
+    /// Bus, architecture, what to launch.
+    pub stack: StackSection,
+    /// Parameters shared by several services.
+    #[serde(default)]
+    pub thesis: ThesisSection,
+    /// `[plant-sim]`.
+    #[serde(default)]
+    pub plant_sim: PlantSimSection,
+    /// `[command-filter]`.
+    #[serde(default)]
+    pub command_filter: CommandFilterSection,
+    /// `[control]`.
+    #[serde(default)]
+    pub control: ControlSection,
+    /// `[supervisor-feed]`.
+    #[serde(default)]
+    pub supervisor_feed: SupervisorFeedSection,
+    /// `[launch]`.
+    #[serde(default)]
+    pub launch: LaunchSection,
+}
+
+impl StackFile {
+    /// A file with the given `[stack]` section and every other section at its default.
+    pub fn new(stack: StackSection) -> Self {
+        Self {
+            stack,
+            thesis: ThesisSection::default(),
+            plant_sim: PlantSimSection::default(),
+            command_filter: CommandFilterSection::default(),
+            control: ControlSection::default(),
+            supervisor_feed: SupervisorFeedSection::default(),
+            launch: LaunchSection::default(),
+        }
+    }
+}
+
+/// `[stack]`: what makes one stack distinct from another on the same machine.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct StackSection {
+    /// A name for people (logs, `yonder stats`).
+    pub name: String,
+    /// iceoryx2 root path for node and service files; relative to the config file's
+    /// directory unless absolute.
+    pub root_path: PathBuf,
+    /// Prefix of every iceoryx2 service and file name of this stack: 1 to 32 ASCII letters,
+    /// digits, `_` or `-`.
+    pub prefix: String,
+    /// `direct`, `I`, `II`, `III` or `final` (spec §1.3). Default `final`.
+    #[serde(default = "default_architecture")]
+    pub architecture: String,
+    /// Where services write their histogram logs at shutdown; none = no logs. Relative to
+    /// the config file's directory unless absolute.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub log_dir: Option<PathBuf>,
+    /// Period of every service's `health/<service>` report (ms). Default 1000.
+    #[serde(default = "default_health_period_ms")]
+    pub health_period_ms: u64,
+    /// What `yonder launch` starts, in this order. Default: all four services.
+    #[serde(default = "default_services")]
+    pub services: Vec<String>,
+}
+
+impl StackSection {
+    /// A section with the given identity and the defaults for the rest.
+    pub fn new(name: &str, root_path: impl Into<PathBuf>, prefix: &str) -> Self {
+        Self {
+            name: name.to_owned(),
+            root_path: root_path.into(),
+            prefix: prefix.to_owned(),
+            architecture: default_architecture(),
+            log_dir: None,
+            health_period_ms: default_health_period_ms(),
+            services: default_services(),
+        }
+    }
+
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        if self.name.trim().is_empty() {
+            v.push(join(prefix, "name"), "\"\"", "must not be empty");
+        }
+        let p = &self.prefix;
+        if p.is_empty()
+            || p.len() > MAX_PREFIX_LEN
+            || !p
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+        {
+            v.push(
+                join(prefix, "prefix"),
+                format!("{p:?}"),
+                "must be 1 to 32 ASCII letters, digits, '_' or '-'",
+            );
+        }
+        if self.root_path.to_str().is_none_or(str::is_empty) {
+            v.push(
+                join(prefix, "root-path"),
+                format!("{:?}", self.root_path),
+                "must be a non-empty UTF-8 path",
+            );
+        }
+        v.range_int(
+            prefix,
+            "health-period-ms",
+            int(self.health_period_ms),
+            10,
+            60_000,
+        );
+    }
+}
+
+fn default_architecture() -> String {
+    Architecture::Final.name().to_owned()
+}
+
+fn default_health_period_ms() -> u64 {
+    1000
+}
+
+fn default_services() -> Vec<String> {
+    ServiceKind::ALL.map(|k| k.name().to_owned()).to_vec()
+}
+
+/// `[thesis]`: the architecture's parameters that more than one service needs.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct ThesisSection {
+    /// T, the operator's command period (s). Table 4.4: 0.4.
+    pub command_period_s: f64,
+    /// T_p, the Command Filter's time advance in architectures III and final (s) [R-9].
+    /// Default 0.05 = T_r.
+    pub processing_time_s: f64,
+    /// Bound of the Command Queue [A-3]. Default 4096.
+    pub queue_capacity: usize,
+    /// `[thesis.robot]`: limits and geometry, `period-s` = T_r (Table 4.4).
+    pub robot: RobotParams,
+    /// `[thesis.path]`: path generator and follower.
+    pub path: PathParams,
+    /// `[thesis.guard]`: the obstacle guard near obstacles.
+    pub guard: ObstacleGuardParams,
+    /// `[thesis.control]`: the remote controller.
+    pub control: ControlParams,
+    /// `[thesis.sensors]`: the IR range sensors (Table 4.4).
+    pub sensors: RangeSensorParams,
+}
+
+impl Default for ThesisSection {
+    fn default() -> Self {
+        Self {
+            command_period_s: 0.4,
+            processing_time_s: 0.05,
+            queue_capacity: 4096,
+            robot: RobotParams::table_4_4(),
+            path: PathParams::default(),
+            guard: ObstacleGuardParams::default(),
+            control: ControlParams::default(),
+            sensors: RangeSensorParams::default(),
+        }
+    }
+}
+
+impl ThesisSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range(
+            prefix,
+            "command-period-s",
+            self.command_period_s,
+            0.01,
+            10.0,
+        );
+        v.range(
+            prefix,
+            "processing-time-s",
+            self.processing_time_s,
+            0.001,
+            60.0,
+        );
+        v.range_int(
+            prefix,
+            "queue-capacity",
+            int(self.queue_capacity),
+            1,
+            1 << 20,
+        );
+        self.robot.validate(&join(prefix, "robot"), v);
+        self.path.validate(&join(prefix, "path"), v);
+        self.guard.validate(&join(prefix, "guard"), v);
+        self.control.validate(&join(prefix, "control"), v);
+        self.sensors.validate(&join(prefix, "sensors"), v);
+    }
+}
+
+/// `[plant-sim]`: the simulated robot, camera and range sensors.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct PlantSimSection {
+    /// Integration step of the plant (ms). Default 5.
+    pub step_ms: u64,
+    /// `vision/pose` rate (Hz). Default 30, the overhead camera.
+    pub vision_hz: f64,
+    /// `robot/ranges` rate (Hz). Default 20.
+    pub ranges_hz: f64,
+    /// The real environment's map; relative to the config file's directory unless
+    /// absolute. Required when plant-sim is in `stack.services`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub map: Option<PathBuf>,
+    /// Where the robot starts; must be free in the map.
+    pub start: StartPose,
+    /// Measurement noise (uniform ± half-width). Default: vision ±1 cm (spec §12), ±0.01
+    /// rad, ranges ±0.5 cm.
+    pub noise: NoiseSpec,
+    /// Seed of the noise.
+    pub seed: u64,
+    /// The wheels stop after this many control periods without a wheel command. Default 3.
+    pub watchdog_periods: u32,
+    /// `[plant-sim.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for PlantSimSection {
+    fn default() -> Self {
+        Self {
+            step_ms: 5,
+            vision_hz: 30.0,
+            ranges_hz: 20.0,
+            map: None,
+            start: StartPose::default(),
+            noise: NoiseSpec {
+                pose_cm: 1.0,
+                heading_rad: 0.01,
+                range_cm: 0.5,
+            },
+            seed: 1,
+            watchdog_periods: 3,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl PlantSimSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range_int(prefix, "step-ms", int(self.step_ms), 1, 100);
+        v.range(prefix, "vision-hz", self.vision_hz, 0.1, 1000.0);
+        v.range(prefix, "ranges-hz", self.ranges_hz, 0.1, 1000.0);
+        let start = join(prefix, "start");
+        v.range(&start, "x-cm", self.start.x_cm, 0.0, 100_000.0);
+        v.range(&start, "y-cm", self.start.y_cm, 0.0, 100_000.0);
+        v.range(&start, "theta-deg", self.start.theta_deg, -360.0, 360.0);
+        let noise = join(prefix, "noise");
+        v.range(&noise, "pose-cm", self.noise.pose_cm, 0.0, 50.0);
+        v.range(&noise, "heading-rad", self.noise.heading_rad, 0.0, 1.0);
+        v.range(&noise, "range-cm", self.noise.range_cm, 0.0, 50.0);
+        v.range_int(
+            prefix,
+            "watchdog-periods",
+            i64::from(self.watchdog_periods),
+            1,
+            1000,
+        );
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+}
+
+/// `[command-filter]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct CommandFilterSection {
+    /// How often the filter polls `operator/command` and its generator (µs). Default 500.
+    pub poll_us: u64,
+    /// `[command-filter.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for CommandFilterSection {
+    fn default() -> Self {
+        Self {
+            poll_us: 500,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl CommandFilterSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+}
+
+/// `[control]`: the loop at T_r.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct ControlSection {
+    /// Loop period (ms); must equal `thesis.robot.period-s` × 1000. Default 50.
+    pub period_ms: u64,
+    /// No fresh `vision/pose` for this long: hold the robot (ms). Default 200, an own choice:
+    /// six camera frames.
+    pub pose_timeout_ms: u64,
+    /// `[control.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for ControlSection {
+    fn default() -> Self {
+        Self {
+            period_ms: 50,
+            pose_timeout_ms: 200,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl ControlSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range_int(prefix, "period-ms", int(self.period_ms), 1, 1000);
+        v.range_int(
+            prefix,
+            "pose-timeout-ms",
+            int(self.pose_timeout_ms),
+            1,
+            60_000,
+        );
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+}
+
+/// `[supervisor-feed]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct SupervisorFeedSection {
+    /// How often it polls its inputs (µs). Default 1000.
+    pub poll_us: u64,
+    /// `[supervisor-feed.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for SupervisorFeedSection {
+    fn default() -> Self {
+        Self {
+            poll_us: 1000,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl SupervisorFeedSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+}
+
+/// `[launch]`: how `yonder launch` supervises the services.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct LaunchSection {
+    /// First restart delay after a service died (ms); doubles per consecutive failure.
+    /// Default 200.
+    pub restart_initial_ms: u64,
+    /// Cap of the restart delay (ms). A service that ran at least this long before dying
+    /// starts again from `restart-initial-ms`. Default 5000.
+    pub restart_max_ms: u64,
+    /// After SIGTERM, how long to wait before SIGKILL (ms). Default 3000.
+    pub stop_timeout_ms: u64,
+}
+
+impl Default for LaunchSection {
+    fn default() -> Self {
+        Self {
+            restart_initial_ms: 200,
+            restart_max_ms: 5000,
+            stop_timeout_ms: 3000,
+        }
+    }
+}
+
+impl LaunchSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range_int(
+            prefix,
+            "restart-initial-ms",
+            int(self.restart_initial_ms),
+            1,
+            60_000,
+        );
+        v.range_int(
+            prefix,
+            "restart-max-ms",
+            int(self.restart_max_ms),
+            1,
+            600_000,
+        );
+        v.range_int(
+            prefix,
+            "stop-timeout-ms",
+            int(self.stop_timeout_ms),
+            1,
+            600_000,
+        );
+    }
+}
+
+fn int<T: TryInto<i64>>(x: T) -> i64 {
+    x.try_into().unwrap_or(i64::MAX)
+}
+
+// --------------------------------------------------------------------------- the errors
+
+/// Why a stack configuration could not be loaded. Every message starts with the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The config file could not be read.
+    #[error("{}: cannot read the config file: {source}", file.display())]
+    Read {
+        /// The file as given.
+        file: PathBuf,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// Not TOML of the stack schema: a syntax error, an unknown key, a missing field or a
+    /// wrong type. The message keeps toml's line and column and names the key.
+    #[error("{}: {message}", file.display())]
+    Parse {
+        /// The file as given.
+        file: PathBuf,
+        /// toml's message.
+        message: String,
+    },
+    /// Well-formed, but values out of range or inconsistent: every violation, one per line.
+    #[error("{}", render_violations(file, violations))]
+    Invalid {
+        /// The file as given.
+        file: PathBuf,
+        /// Every violation, with its field path and rule.
+        violations: Violations,
+    },
+}
+
+impl ConfigError {
+    /// The violations of an [`ConfigError::Invalid`] error; empty otherwise.
+    pub fn violations(&self) -> &[teleop::validate::Violation] {
+        match self {
+            ConfigError::Invalid { violations, .. } => &violations.list,
+            _ => &[],
+        }
+    }
+}
+
+/// `file: [section] key = value: rule`, one line per violation.
+fn render_violations(file: &Path, v: &Violations) -> String {
+    let mut out = String::new();
+    for (n, x) in v.list.iter().enumerate() {
+        if n > 0 {
+            out.push('\n');
+        }
+        let located = match x.field.rsplit_once('.') {
+            Some((section, key)) => format!("[{section}] {key}"),
+            None => x.field.clone(),
+        };
+        out.push_str(&format!(
+            "{}: {located} = {}: {}",
+            file.display(),
+            x.value,
+            x.rule
+        ));
+    }
+    out
+}
+
+// ------------------------------------------------------------------- the validated config
+
+/// A stack configuration whose every rule holds, with paths resolved and the plant-sim map
+/// loaded. Built only by [`StackConfig::load`] / [`StackConfig::parse`]; read-only.
+#[derive(Debug, Clone)]
+pub struct StackConfig {
+    source: PathBuf,
+    file: StackFile,
+    architecture: Architecture,
+    services: Vec<ServiceKind>,
+    map: Option<Map>,
+}
+
+impl StackConfig {
+    /// Reads, parses, resolves and validates the config file at `path`.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(path, &text)
+    }
+
+    /// Parses `text` as the contents of `path` (used for messages and as the base of
+    /// relative paths), then resolves and validates it; reads the map file it names.
+    pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        let mut file: StackFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
+            file: path.to_path_buf(),
+            message: e.to_string().trim_end().to_owned(),
+        })?;
+        let base = base_dir(path);
+        file.stack.root_path = resolve(&base, &file.stack.root_path);
+        file.stack.log_dir = file.stack.log_dir.as_deref().map(|p| resolve(&base, p));
+        file.plant_sim.map = file.plant_sim.map.as_deref().map(|p| resolve(&base, p));
+
+        let mut v = Violations::new();
+        file.stack.validate("stack", &mut v);
+        file.thesis.validate("thesis", &mut v);
+        file.plant_sim.validate("plant-sim", &mut v);
+        file.command_filter.validate("command-filter", &mut v);
+        file.control.validate("control", &mut v);
+        file.supervisor_feed.validate("supervisor-feed", &mut v);
+        file.launch.validate("launch", &mut v);
+        let (architecture, services) = cross_checks(&file, &mut v);
+        let map = load_map(&file, &services, &mut v);
+        match architecture {
+            // cross_checks pushes a violation whenever it returns no architecture.
+            Some(architecture) if v.is_empty() => Ok(Self {
+                source: path.to_path_buf(),
+                file,
+                architecture,
+                services,
+                map,
+            }),
+            _ => Err(ConfigError::Invalid {
+                file: path.to_path_buf(),
+                violations: v,
+            }),
+        }
+    }
+
+    /// The config file as given to [`StackConfig::load`].
+    pub fn source(&self) -> &Path {
+        &self.source
+    }
+
+    /// Every value, paths resolved (what `yonder config check` prints).
+    pub fn file(&self) -> &StackFile {
+        &self.file
+    }
+
+    /// The resolved configuration as TOML, for the start-up log.
+    pub fn to_toml(&self) -> Result<String, toml::ser::Error> {
+        toml::to_string_pretty(&self.file)
+    }
+
+    /// `stack.name`.
+    pub fn name(&self) -> &str {
+        &self.file.stack.name
+    }
+
+    /// The iceoryx2 root path (absolute): `BusConfig::root_path`.
+    pub fn bus_root_path(&self) -> &Path {
+        &self.file.stack.root_path
+    }
+
+    /// The bus prefix (valid): `BusConfig::prefix`.
+    pub fn bus_prefix(&self) -> &str {
+        &self.file.stack.prefix
+    }
+
+    /// The architecture.
+    pub fn architecture(&self) -> Architecture {
+        self.architecture
+    }
+
+    /// Where histogram logs go at shutdown (absolute), if anywhere.
+    pub fn log_dir(&self) -> Option<&Path> {
+        self.file.stack.log_dir.as_deref()
+    }
+
+    /// The health report period, ns.
+    pub fn health_period_ns(&self) -> i64 {
+        int(self.file.stack.health_period_ms).saturating_mul(NS_PER_MS)
+    }
+
+    /// What `yonder launch` starts, in order; known and distinct.
+    pub fn services(&self) -> &[ServiceKind] {
+        &self.services
+    }
+
+    /// `[thesis]`.
+    pub fn thesis(&self) -> &ThesisSection {
+        &self.file.thesis
+    }
+
+    /// T, ns.
+    pub fn command_period_ns(&self) -> i64 {
+        teleop::time::s_to_ns(self.file.thesis.command_period_s)
+    }
+
+    /// T_p, ns.
+    pub fn processing_time_ns(&self) -> i64 {
+        teleop::time::s_to_ns(self.file.thesis.processing_time_s)
+    }
+
+    /// `[plant-sim]`.
+    pub fn plant_sim(&self) -> &PlantSimSection {
+        &self.file.plant_sim
+    }
+
+    /// The map `plant-sim.map` names, loaded and validated (present whenever plant-sim is in
+    /// [`StackConfig::services`]).
+    pub fn plant_sim_map(&self) -> Option<&Map> {
+        self.map.as_ref()
+    }
+
+    /// The plant's wheel watchdog: `watchdog-periods` × the control period, ns.
+    pub fn plant_watchdog_ns(&self) -> i64 {
+        i64::from(self.file.plant_sim.watchdog_periods).saturating_mul(self.control_period_ns())
+    }
+
+    /// `[command-filter]`.
+    pub fn command_filter(&self) -> &CommandFilterSection {
+        &self.file.command_filter
+    }
+
+    /// `[control]`.
+    pub fn control(&self) -> &ControlSection {
+        &self.file.control
+    }
+
+    /// The control period (= T_r), ns.
+    pub fn control_period_ns(&self) -> i64 {
+        int(self.file.control.period_ms).saturating_mul(NS_PER_MS)
+    }
+
+    /// `[supervisor-feed]`.
+    pub fn supervisor_feed(&self) -> &SupervisorFeedSection {
+        &self.file.supervisor_feed
+    }
+
+    /// `[launch]`.
+    pub fn launch(&self) -> &LaunchSection {
+        &self.file.launch
+    }
+
+    /// The `[<service>.rt]` settings of `service`.
+    pub fn rt(&self, service: ServiceKind) -> &RtSettings {
+        service_rt(&self.file, service)
+    }
+
+    /// The period of `service`'s main loop, ns.
+    pub fn loop_period_ns(&self, service: ServiceKind) -> i64 {
+        service_loops(&self.file, service)
+            .first()
+            .map_or(0, |(_, ns)| *ns)
+    }
+}
+
+fn service_rt(f: &StackFile, service: ServiceKind) -> &RtSettings {
+    match service {
+        ServiceKind::PlantSim => &f.plant_sim.rt,
+        ServiceKind::CommandFilter => &f.command_filter.rt,
+        ServiceKind::Control => &f.control.rt,
+        ServiceKind::SupervisorFeed => &f.supervisor_feed.rt,
+    }
+}
+
+/// Every periodic activity of `service` as (field path, period ns), main loop first.
+fn service_loops(f: &StackFile, service: ServiceKind) -> Vec<(&'static str, i64)> {
+    let hz_ns = |hz: f64| {
+        if hz.is_finite() && hz > 0.0 {
+            (1e9 / hz).round() as i64
+        } else {
+            0
+        }
+    };
+    match service {
+        ServiceKind::PlantSim => vec![
+            (
+                "plant-sim.step-ms",
+                int(f.plant_sim.step_ms).saturating_mul(NS_PER_MS),
+            ),
+            ("plant-sim.vision-hz", hz_ns(f.plant_sim.vision_hz)),
+            ("plant-sim.ranges-hz", hz_ns(f.plant_sim.ranges_hz)),
+        ],
+        ServiceKind::CommandFilter => vec![(
+            "command-filter.poll-us",
+            int(f.command_filter.poll_us).saturating_mul(NS_PER_US),
+        )],
+        ServiceKind::Control => vec![(
+            "control.period-ms",
+            int(f.control.period_ms).saturating_mul(NS_PER_MS),
+        )],
+        ServiceKind::SupervisorFeed => vec![(
+            "supervisor-feed.poll-us",
+            int(f.supervisor_feed.poll_us).saturating_mul(NS_PER_US),
+        )],
+    }
+}
+
+/// Every rule that involves more than one field or section, in one place. Returns the parsed
+/// architecture (`None` after pushing a violation) and the known, distinct services listed.
+pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>, Vec<ServiceKind>) {
+    let architecture = match f.stack.architecture.parse::<Architecture>() {
+        Ok(a) => Some(a),
+        Err(_) => {
+            v.push(
+                "stack.architecture",
+                format!("{:?}", f.stack.architecture),
+                "must be one of direct, I, II, III, final",
+            );
+            None
+        }
+    };
+
+    // The services list: known names, each once, at least one.
+    let mut services = Vec::with_capacity(f.stack.services.len());
+    if f.stack.services.is_empty() {
+        v.push("stack.services", "[]", "must list at least one service");
+    }
+    for name in &f.stack.services {
+        match name.parse::<ServiceKind>() {
+            Ok(k) if services.contains(&k) => v.push(
+                "stack.services",
+                format!("{name:?}"),
+                "listed twice: list each service once",
+            ),
+            Ok(k) => services.push(k),
+            Err(_) => v.push(
+                "stack.services",
+                format!("{name:?}"),
+                format!(
+                    "unknown service: expected one of {}",
+                    ServiceKind::known_list()
+                ),
+            ),
+        }
+    }
+
+    // Periods: the control loop runs at T_r; T is a whole number of T_r; T_r <= T_p < T.
+    let t = f.thesis.command_period_s;
+    let tr = f.thesis.robot.period_s;
+    let tp = f.thesis.processing_time_s;
+    let tr_ms = tr * 1000.0;
+    if tr.is_finite() && (f.control.period_ms as f64 - tr_ms).abs() > 1e-6 {
+        v.push(
+            "control.period-ms",
+            f.control.period_ms,
+            format!("must equal thesis.robot.period-s × 1000 = {tr_ms} (the loop runs at T_r)"),
+        );
+    }
+    if t.is_finite() && tr.is_finite() && tr > 0.0 {
+        let ratio = t / tr;
+        if ratio.round() < 1.0 || (ratio - ratio.round()).abs() > 1e-6 {
+            v.push(
+                "thesis.command-period-s",
+                t,
+                format!("must be a whole multiple of thesis.robot.period-s = {tr}"),
+            );
+        }
+        if tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
+            v.push(
+                "thesis.processing-time-s",
+                tp,
+                format!(
+                    "must satisfy T_r <= T_p < T: at least thesis.robot.period-s = {tr} and \
+                     less than thesis.command-period-s = {t}"
+                ),
+            );
+        }
+    }
+
+    // The plant's wheel watchdog must outlast one control period, or every jitter stops it.
+    let n = f.plant_sim.watchdog_periods;
+    if n < 2 {
+        v.push(
+            "plant-sim.watchdog-periods",
+            n,
+            format!(
+                "the wheel watchdog ({n} × control.period-ms {} = {} ms) must be longer than \
+                 one control period: at least 2",
+                f.control.period_ms,
+                u64::from(n) * f.control.period_ms
+            ),
+        );
+    }
+
+    // Real-time services pinned to a common CPU at the same priority starve each other.
+    for (i, &a) in services.iter().enumerate() {
+        for &b in &services[i + 1..] {
+            let (ra, rb) = (service_rt(f, a), service_rt(f, b));
+            let realtime = |p| matches!(p, SchedPolicy::Fifo | SchedPolicy::Rr);
+            if !(realtime(ra.policy) && realtime(rb.policy) && ra.priority == rb.priority) {
+                continue;
+            }
+            let shared: Vec<usize> = ra
+                .cpu_affinity
+                .iter()
+                .copied()
+                .filter(|c| rb.cpu_affinity.contains(c))
+                .collect();
+            if !shared.is_empty() {
+                v.push(
+                    format!("{b}.rt.priority"),
+                    rb.priority,
+                    format!(
+                        "same real-time priority as {a}.rt on CPU {shared:?}: one runs only \
+                         when the other blocks; give each a distinct priority or CPU"
+                    ),
+                );
+            }
+        }
+    }
+
+    // Health must summarise at least one period of every loop it reports on.
+    let health_ns = int(f.stack.health_period_ms).saturating_mul(NS_PER_MS);
+    for &s in &services {
+        for (field, period_ns) in service_loops(f, s) {
+            if period_ns >= health_ns {
+                v.push(
+                    "stack.health-period-ms",
+                    f.stack.health_period_ms,
+                    format!(
+                        "must be longer than every loop period, but {field} gives {} ms",
+                        period_ns as f64 / 1e6
+                    ),
+                );
+            }
+        }
+    }
+
+    if services.contains(&ServiceKind::PlantSim) {
+        let p = &f.plant_sim;
+        if p.map.is_none() {
+            v.push(
+                "plant-sim.map",
+                "(none)",
+                "must name the map file when plant-sim is in stack.services",
+            );
+        }
+        // The plant publishes from its integration loop: at most once per step.
+        let max_hz = 1000.0 / p.step_ms.max(1) as f64;
+        for (key, hz) in [("vision-hz", p.vision_hz), ("ranges-hz", p.ranges_hz)] {
+            if hz > max_hz {
+                v.push(
+                    format!("plant-sim.{key}"),
+                    hz,
+                    format!("must be at most 1000 / plant-sim.step-ms = {max_hz} Hz"),
+                );
+            }
+        }
+        // A normal gap between two camera frames must not hold the robot.
+        if p.vision_hz.is_finite() && p.vision_hz > 0.0 {
+            let frame_ms = 1000.0 / p.vision_hz;
+            if (f.control.pose_timeout_ms as f64) <= frame_ms {
+                v.push(
+                    "control.pose-timeout-ms",
+                    f.control.pose_timeout_ms,
+                    format!(
+                        "must be longer than one camera frame (1000 / plant-sim.vision-hz = \
+                         {frame_ms:.1} ms)"
+                    ),
+                );
+            }
+        }
+    }
+
+    let l = &f.launch;
+    if l.restart_max_ms < l.restart_initial_ms {
+        v.push(
+            "launch.restart-max-ms",
+            l.restart_max_ms,
+            format!(
+                "must be at least launch.restart-initial-ms = {}",
+                l.restart_initial_ms
+            ),
+        );
+    }
+
+    (architecture, services)
+}
+
+/// Loads `plant-sim.map` if set, and checks the start pose is free in it.
+fn load_map(f: &StackFile, services: &[ServiceKind], v: &mut Violations) -> Option<Map> {
+    let path = f.plant_sim.map.as_ref()?;
+    let shown = format!("{:?}", path.display().to_string());
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) => {
+            // Only an error where the map will be used; elsewhere a stale path is harmless.
+            if services.contains(&ServiceKind::PlantSim) {
+                v.push(
+                    "plant-sim.map",
+                    shown,
+                    format!("cannot read: {e}: give the map's path relative to this file"),
+                );
+            }
+            return None;
+        }
+    };
+    let map = match Map::from_toml_str(&text) {
+        Ok(m) => m,
+        Err(e) => {
+            v.push(
+                "plant-sim.map",
+                shown,
+                format!(
+                    "not a valid map (docs/map-format.md):\n    {}",
+                    e.to_string().trim_end().replace('\n', "\n    ")
+                ),
+            );
+            return None;
+        }
+    };
+    let start = f.plant_sim.start;
+    if start.x_cm.is_finite()
+        && start.y_cm.is_finite()
+        && map.collides(start.pose(), f.thesis.robot.body_cm)
+    {
+        v.push(
+            "plant-sim.start",
+            format!(
+                "{{ x-cm = {}, y-cm = {}, theta-deg = {} }}",
+                start.x_cm, start.y_cm, start.theta_deg
+            ),
+            format!(
+                "must be a free posture in the map (robot body {} cm)",
+                f.thesis.robot.body_cm
+            ),
+        );
+    }
+    Some(map)
+}
+
+/// The absolute directory of the config file.
+fn base_dir(path: &Path) -> PathBuf {
+    let abs = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    abs.parent().map(Path::to_path_buf).unwrap_or_default()
+}
+
+/// `p` against `base` unless absolute, with `.` and `..` removed lexically.
+fn resolve(base: &Path, p: &Path) -> PathBuf {
+    if p.as_os_str().is_empty() {
+        return PathBuf::new();
+    }
+    let joined = if p.is_absolute() {
+        p.to_path_buf()
+    } else {
+        base.join(p)
+    };
+    let mut out = PathBuf::new();
+    for c in joined.components() {
+        match c {
+            Component::CurDir => {}
+            Component::ParentDir => {
+                if !out.pop() {
+                    out.push(c);
+                }
+            }
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn repo_file(rel: &str) -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR")).join("..").join(rel)
+    }
+
+    const MINIMAL: &str = "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\n\
+                           prefix = \"cfgtest\"\nservices = [\"command-filter\", \"control\"]\n";
+
+    fn parse(text: &str) -> Result<StackConfig, ConfigError> {
+        StackConfig::parse(Path::new("/etc/yonder/test.toml"), text)
+    }
+
+    /// Parses MINIMAL plus `extra` and returns the error text (panics if it is valid).
+    fn error_of(extra: &str) -> String {
+        match parse(&format!("{MINIMAL}{extra}")) {
+            Ok(_) => panic!("accepted:\n{extra}"),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    #[test]
+    fn shipped_sim_config_loads_and_validates() {
+        let c = StackConfig::load(repo_file("config/sim.toml")).unwrap();
+        assert_eq!(c.name(), "sim");
+        assert_eq!(c.bus_root_path(), Path::new("/tmp/yonder/sim"));
+        assert_eq!(c.bus_prefix(), "yonder-sim");
+        assert_eq!(c.architecture(), Architecture::Final);
+        assert_eq!(c.services(), &ServiceKind::ALL);
+        assert_eq!(c.health_period_ns(), 1_000_000_000);
+        assert_eq!(c.control_period_ns(), 50_000_000);
+        assert_eq!(c.command_period_ns(), 400_000_000);
+        assert_eq!(c.plant_watchdog_ns(), 150_000_000);
+        // The map path is resolved against config/ and the map is loaded.
+        let map = c.plant_sim().map.as_ref().unwrap();
+        assert!(
+            map.is_absolute() && map.ends_with("maps/thesis-sim.toml"),
+            "{map:?}"
+        );
+        assert!(!map.to_string_lossy().contains(".."), "{map:?}");
+        assert!(c.plant_sim_map().is_some());
+        for s in ServiceKind::ALL {
+            assert_eq!(c.rt(s).policy, SchedPolicy::Other, "{s}");
+        }
+    }
+
+    #[test]
+    fn shipped_robot_config_loads_with_real_time_control() {
+        let c = StackConfig::load(repo_file("config/robot.toml")).unwrap();
+        assert!(!c.services().contains(&ServiceKind::PlantSim));
+        assert!(c.services().contains(&ServiceKind::Control));
+        let rt = c.rt(ServiceKind::Control);
+        assert_eq!(rt.policy, SchedPolicy::Fifo);
+        assert_eq!(rt.priority, 80);
+        assert_eq!(rt.cpu_affinity, vec![1]);
+        assert!(rt.lock_memory && rt.require);
+        assert_eq!(rt.cpu_dma_latency_us, Some(0));
+        assert!(c.plant_sim_map().is_none());
+    }
+
+    #[test]
+    fn defaults_round_trip_through_toml() {
+        let f = StackFile::new(StackSection::new("t", "/tmp/x", "px"));
+        let text = toml::to_string_pretty(&f).unwrap();
+        let back: StackFile = toml::from_str(&text).unwrap();
+        assert_eq!(back, f);
+        // And a file with only the required keys gets exactly those defaults.
+        let minimal: StackFile =
+            toml::from_str("[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"px\"\n")
+                .unwrap();
+        assert_eq!(minimal, f);
+        assert_eq!(f.thesis.robot, RobotParams::table_4_4());
+        assert_eq!(f.thesis.command_period_s, 0.4);
+        assert_eq!(f.control.period_ms, 50);
+    }
+
+    #[test]
+    fn resolved_config_round_trips_through_to_toml() {
+        let c = StackConfig::load(repo_file("config/sim.toml")).unwrap();
+        let text = c.to_toml().unwrap();
+        let again = StackConfig::parse(Path::new("/elsewhere/x.toml"), &text).unwrap();
+        // Paths were absolute after resolution, so they survive a move of the file.
+        assert_eq!(again.file(), c.file());
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_line_and_column() {
+        let e = error_of("[control]\nperiod-ms = 50\nperoid-ms = 50\n");
+        assert!(e.starts_with("/etc/yonder/test.toml: "), "{e}");
+        assert!(e.contains("line 8, column 1"), "{e}");
+        assert!(e.contains("unknown field `peroid-ms`"), "{e}");
+    }
+
+    #[test]
+    fn unknown_section_is_refused() {
+        let e = error_of("[gateway]\nport = 1\n");
+        assert!(e.contains("unknown field `gateway`"), "{e}");
+    }
+
+    #[test]
+    fn missing_required_field_is_named() {
+        let e = match parse("[stack]\nname = \"t\"\nprefix = \"p\"\n") {
+            Err(e @ ConfigError::Parse { .. }) => e.to_string(),
+            other => panic!("{other:?}"),
+        };
+        assert!(e.contains("missing field `root-path`"), "{e}");
+        let e = parse("[control]\nperiod-ms = 50\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("missing field `stack`"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_keeps_line_and_column() {
+        let e = error_of("[control]\nperiod-ms = \"fifty\"\n");
+        assert!(e.contains("line 7"), "{e}");
+        assert!(e.contains("period-ms") || e.contains("integer"), "{e}");
+    }
+
+    #[test]
+    fn out_of_range_reports_section_key_value_and_range() {
+        let e = error_of("[control]\nperiod-ms = 0\n");
+        assert!(
+            e.lines().any(|l| l
+                == "/etc/yonder/test.toml: [control] period-ms = 0: must be between 1 and 1000"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn every_violation_is_reported_one_per_line() {
+        let err = parse(&format!(
+            "{MINIMAL}[control]\npose-timeout-ms = 0\n[control.rt]\npriority = 0\n\
+             [thesis.robot]\nv-max-cm-s = -1.0\n[launch]\nstop-timeout-ms = 0\n"
+        ))
+        .unwrap_err();
+        let fields: Vec<&str> = err.violations().iter().map(|v| v.field.as_str()).collect();
+        for f in [
+            "control.pose-timeout-ms",
+            "control.rt.priority",
+            "thesis.robot.v-max-cm-s",
+            "launch.stop-timeout-ms",
+        ] {
+            assert!(fields.contains(&f), "{f} missing in {fields:?}");
+        }
+        let text = err.to_string();
+        assert_eq!(text.lines().count(), err.violations().len());
+        assert!(text.contains("[control.rt] priority = 0: must be between 1 and 99"));
+        assert!(text.contains("[thesis.robot] v-max-cm-s = -1: must be between 0.1 and 500"));
+    }
+
+    #[test]
+    fn bad_prefix_and_health_period_are_reported() {
+        let e = parse(
+            "[stack]\nname = \"\"\nroot-path = \"/tmp/x\"\nprefix = \"has/slash\"\n\
+             health-period-ms = 1\nservices = [\"control\"]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("[stack] name = \"\": must not be empty"), "{e}");
+        assert!(
+            e.contains("[stack] prefix = \"has/slash\": must be 1 to 32"),
+            "{e}"
+        );
+        assert!(
+            e.contains("[stack] health-period-ms = 1: must be between 10 and 60000"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn relative_paths_resolve_against_the_file_directory() {
+        let c = StackConfig::parse(
+            Path::new("/etc/yonder/sub/stack.toml"),
+            "[stack]\nname = \"t\"\nroot-path = \"../run/ipc\"\nprefix = \"p\"\n\
+             log-dir = \"./logs\"\nservices = [\"control\"]\n",
+        )
+        .unwrap();
+        assert_eq!(c.bus_root_path(), Path::new("/etc/yonder/run/ipc"));
+        assert_eq!(c.log_dir(), Some(Path::new("/etc/yonder/sub/logs")));
+    }
+
+    #[test]
+    fn cross_control_period_must_equal_robot_period() {
+        let e = error_of("[control]\nperiod-ms = 40\n");
+        assert!(
+            e.contains("[control] period-ms = 40: must equal thesis.robot.period-s × 1000 = 50"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn cross_command_period_must_be_whole_multiple_of_robot_period() {
+        let e = error_of("[thesis]\ncommand-period-s = 0.425\n");
+        assert!(
+            e.contains(
+                "[thesis] command-period-s = 0.425: must be a whole multiple of \
+                 thesis.robot.period-s = 0.05"
+            ),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn cross_processing_time_must_be_between_robot_and_command_period() {
+        for tp in ["0.01", "0.4", "0.5"] {
+            let e = error_of(&format!("[thesis]\nprocessing-time-s = {tp}\n"));
+            assert!(
+                e.contains(&format!(
+                    "[thesis] processing-time-s = {tp}: must satisfy T_r <= T_p < T"
+                )),
+                "{tp}: {e}"
+            );
+        }
+        // The bounds themselves: T_p = T_r is allowed.
+        parse(&format!("{MINIMAL}[thesis]\nprocessing-time-s = 0.05\n")).unwrap();
+    }
+
+    #[test]
+    fn cross_watchdog_must_outlast_one_control_period() {
+        let e = error_of("[plant-sim]\nwatchdog-periods = 1\n");
+        assert!(
+            e.contains(
+                "[plant-sim] watchdog-periods = 1: the wheel watchdog (1 × control.period-ms \
+                 50 = 50 ms) must be longer than one control period: at least 2"
+            ),
+            "{e}"
+        );
+        parse(&format!("{MINIMAL}[plant-sim]\nwatchdog-periods = 2\n")).unwrap();
+    }
+
+    #[test]
+    fn cross_fifo_services_on_same_cpu_and_priority_are_flagged() {
+        let rt = "policy = \"fifo\"\npriority = 80\ncpu-affinity = [1]\n";
+        let e = error_of(&format!("[control.rt]\n{rt}[command-filter.rt]\n{rt}"));
+        assert!(
+            e.contains(
+                "[control.rt] priority = 80: same real-time priority as command-filter.rt on \
+                 CPU [1]"
+            ),
+            "{e}"
+        );
+        // A different priority or a different CPU is fine.
+        parse(&format!(
+            "{MINIMAL}[control.rt]\n{rt}[command-filter.rt]\npolicy = \"fifo\"\npriority = 70\n\
+             cpu-affinity = [1]\n"
+        ))
+        .unwrap();
+        parse(&format!(
+            "{MINIMAL}[control.rt]\n{rt}[command-filter.rt]\npolicy = \"fifo\"\npriority = 80\n\
+             cpu-affinity = [0]\n"
+        ))
+        .unwrap();
+    }
+
+    #[test]
+    fn cross_fifo_clash_of_a_service_not_launched_is_ignored() {
+        let rt = "policy = \"fifo\"\npriority = 80\ncpu-affinity = [1]\n";
+        // supervisor-feed is not in MINIMAL's services list.
+        parse(&format!(
+            "{MINIMAL}[control.rt]\n{rt}[supervisor-feed.rt]\n{rt}"
+        ))
+        .unwrap();
+    }
+
+    #[test]
+    fn cross_health_period_must_exceed_every_loop_period() {
+        let e = parse(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             health-period-ms = 40\nservices = [\"control\"]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(
+                "[stack] health-period-ms = 40: must be longer than every loop period, but \
+                 control.period-ms gives 50 ms"
+            ),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn cross_services_must_be_known_and_distinct() {
+        let e = parse(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             services = [\"control\", \"gatewy\", \"control\"]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(
+                "[stack] services = \"gatewy\": unknown service: expected one of plant-sim, \
+                 command-filter, control, supervisor-feed"
+            ),
+            "{e}"
+        );
+        assert!(
+            e.contains("[stack] services = \"control\": listed twice"),
+            "{e}"
+        );
+        let e =
+            parse("[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\nservices = []\n")
+                .unwrap_err()
+                .to_string();
+        assert!(e.contains("must list at least one service"), "{e}");
+    }
+
+    #[test]
+    fn cross_architecture_must_parse() {
+        let e = parse(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             architecture = \"IV-b\"\nservices = [\"control\"]\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains("[stack] architecture = \"IV-b\": must be one of direct, I, II, III, final"),
+            "{e}"
+        );
+        for (name, a) in [("direct", Architecture::Direct), ("II", Architecture::II)] {
+            let c = parse(&format!(
+                "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+                 architecture = \"{name}\"\nservices = [\"control\"]\n"
+            ))
+            .unwrap();
+            assert_eq!(c.architecture(), a);
+        }
+    }
+
+    #[test]
+    fn cross_plant_sim_needs_a_readable_map_and_a_free_start() {
+        let head = "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+                    services = [\"plant-sim\", \"control\"]\n";
+        let e = parse(head).unwrap_err().to_string();
+        assert!(
+            e.contains("[plant-sim] map = (none): must name the map file"),
+            "{e}"
+        );
+        let e = parse(&format!("{head}[plant-sim]\nmap = \"nowhere.toml\"\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("[plant-sim] map = \"/etc/yonder/nowhere.toml\": cannot read: "),
+            "{e}"
+        );
+        let map = repo_file("maps/thesis-sim.toml");
+        let map = map.display();
+        // Inside the cabinet at (60..105, 110..153).
+        let e = parse(&format!(
+            "{head}[plant-sim]\nmap = \"{map}\"\nstart = {{ x-cm = 80.0, y-cm = 130.0 }}\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(
+                "[plant-sim] start = { x-cm = 80, y-cm = 130, theta-deg = 0 }: must be a free \
+                 posture in the map"
+            ),
+            "{e}"
+        );
+        let ok = parse(&format!("{head}[plant-sim]\nmap = \"{map}\"\n")).unwrap();
+        assert!(ok.plant_sim_map().is_some());
+    }
+
+    #[test]
+    fn cross_plant_rates_and_pose_timeout_fit_the_step_and_frame() {
+        let map = repo_file("maps/thesis-sim.toml");
+        let head = format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             services = [\"plant-sim\", \"control\"]\n[plant-sim]\nmap = \"{}\"\n",
+            map.display()
+        );
+        let e = parse(&format!(
+            "{head}step-ms = 50\n[control]\npose-timeout-ms = 30\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(
+                "[plant-sim] vision-hz = 30: must be at most 1000 / plant-sim.step-ms = 20 Hz"
+            ),
+            "{e}"
+        );
+        assert!(
+            e.contains("[control] pose-timeout-ms = 30: must be longer than one camera frame"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn cross_restart_cap_must_not_be_below_initial_delay() {
+        let e = error_of("[launch]\nrestart-initial-ms = 500\nrestart-max-ms = 100\n");
+        assert!(
+            e.contains(
+                "[launch] restart-max-ms = 100: must be at least launch.restart-initial-ms = 500"
+            ),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn unreadable_file_names_the_file() {
+        let e = StackConfig::load("/nonexistent/stack.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.starts_with("/nonexistent/stack.toml: cannot read the config file: "),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn service_names_parse_and_print() {
+        for k in ServiceKind::ALL {
+            assert_eq!(k.name().parse::<ServiceKind>().unwrap(), k);
+            assert_eq!(k.to_string(), k.name());
+        }
+        let e = "gateway".parse::<ServiceKind>().unwrap_err();
+        assert!(
+            e.to_string()
+                .starts_with("unknown service `gateway`: expected one of")
+        );
+    }
+
+    #[test]
+    fn loop_period_of_each_service() {
+        let c = parse(MINIMAL).unwrap();
+        assert_eq!(c.loop_period_ns(ServiceKind::Control), 50_000_000);
+        assert_eq!(c.loop_period_ns(ServiceKind::CommandFilter), 500_000);
+        assert_eq!(c.loop_period_ns(ServiceKind::SupervisorFeed), 1_000_000);
+        assert_eq!(c.loop_period_ns(ServiceKind::PlantSim), 5_000_000);
+    }
+}
