@@ -12,8 +12,7 @@ use crate::shutdown::Shutdown;
 use anyhow::Context;
 use ipc_types::*;
 use rt_config::StackConfig;
-use std::cmp::Reverse;
-use std::collections::BinaryHeap;
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 use teleop::Pose;
 use teleop::delay::Link;
@@ -56,22 +55,36 @@ pub struct InjectSummary {
 pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
     let scenario = load_scenario(&args.scenario)?;
     let cfg = StackConfig::load(&args.config)?;
-    let arch: Architecture = cfg.stack.architecture;
-    let shutdown = Shutdown::install_signal_handlers().context("inject: installing signal handlers")?;
-    let bus = Bus::open(&format!("inject-{}", std::process::id()), &bus_config(&cfg)).context("inject: opening the bus")?;
-    let mut commands = bus.publisher_on(OPERATOR_COMMAND_TOPIC).context("inject: operator/command (is a gateway running?)")?;
+    let arch: Architecture = cfg.architecture();
+    let shutdown =
+        Shutdown::install_signal_handlers().context("inject: installing signal handlers")?;
+    let bus = Bus::open(&format!("inject-{}", std::process::id()), &bus_config(&cfg))
+        .context("inject: opening the bus")?;
+    let mut commands = bus
+        .publisher_on(OPERATOR_COMMAND_TOPIC)
+        .context("inject: operator/command (is a gateway running?)")?;
     let mut feedback = bus.subscriber_on(REMOTE_FEEDBACK_TOPIC)?;
     let f = &scenario.file;
     let mut est = f.local.estimator;
     est.period_s = f.local.period_s;
-    let supervisor = (arch == Architecture::Final).then_some((f.local.supervisor, f.remote.sensors));
-    let mut local = LocalSite::new(est, arch != Architecture::Direct, supervisor, scenario.virtual_map.clone(), scenario.start())
-        .map_err(|v| anyhow::anyhow!("{}: {v}", args.scenario.display()))?;
+    let supervisor =
+        (arch == Architecture::Final).then_some((f.local.supervisor, f.remote.sensors));
+    let mut local = LocalSite::new(
+        est,
+        arch != Architecture::Direct,
+        supervisor,
+        scenario.virtual_map.clone(),
+        scenario.start(),
+    )
+    .map_err(|v| anyhow::anyhow!("{}: {v}", args.scenario.display()))?;
     let mut operator = ScenarioOperator::new(&scenario, &local.view(0));
     let seed = args.seed.unwrap_or(f.seed);
-    let mut links = args
-        .with_delay
-        .then(|| (Link::new(&f.link.local_to_remote, seed ^ 1), Link::new(&f.link.remote_to_local, seed ^ 2)));
+    let mut links = args.with_delay.then(|| {
+        (
+            Link::new(&f.link.local_to_remote, seed ^ 1),
+            Link::new(&f.link.remote_to_local, seed ^ 2),
+        )
+    });
     let period_ns = s_to_ns(f.local.period_s);
     let start = monotonic_ns() + period_ns;
     if let Some((up, down)) = links.as_mut() {
@@ -79,9 +92,14 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
         *down = down.clone().with_epoch_ns(start);
     }
     let end_issue = start + s_to_ns(args.duration_s.unwrap_or(f.duration_s));
-    let session = (std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0) & 0xffff_ffff) as u32;
-    let mut up_queue: BinaryHeap<Reverse<(i64, u64, OperatorCommandV1)>> = BinaryHeap::new();
-    let mut down_queue: BinaryHeap<Reverse<(i64, u64, RemoteFeedbackV1)>> = BinaryHeap::new();
+    let session = (std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map(|d| d.as_secs())
+        .unwrap_or(0)
+        & 0xffff_ffff) as u32;
+    // Messages held by the local link models, keyed by (release time, order of sending).
+    let mut up_queue: BTreeMap<(i64, u64), OperatorCommandV1> = BTreeMap::new();
+    let mut down_queue: BTreeMap<(i64, u64), RemoteFeedbackV1> = BTreeMap::new();
     let mut seq = 0u64;
     let mut summary = InjectSummary::default();
     let mut next_step = start;
@@ -99,14 +117,14 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
             };
             if let Some(a) = arrival {
                 seq += 1;
-                down_queue.push(Reverse((a, seq, *fb)));
+                down_queue.insert((a, seq), *fb);
             }
         });
-        while let Some(Reverse((at, _, fb))) = down_queue.peek().copied() {
-            if at > now {
+        while let Some(entry) = down_queue.first_entry() {
+            if entry.key().0 > now {
                 break;
             }
-            down_queue.pop();
+            let fb = entry.remove();
             summary.feedback += 1;
             let pose = Pose::new(fb.x_cm, fb.y_cm, fb.theta_rad);
             summary.last_real = Some(pose);
@@ -122,13 +140,18 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 now,
             );
         }
-        while let Some(Reverse((at, _, c))) = up_queue.peek().copied() {
-            if at > now {
+        while let Some(entry) = up_queue.first_entry() {
+            if entry.key().0 > now {
                 break;
             }
-            up_queue.pop();
-            let msg = OperatorCommandV1 { arrival_ns: stamp_u64(now), ..c };
-            commands.publish(msg, now).context("inject: publishing operator/command")?;
+            let c = entry.remove();
+            let msg = OperatorCommandV1 {
+                arrival_ns: stamp_u64(now),
+                ..c
+            };
+            commands
+                .publish(msg, now)
+                .context("inject: publishing operator/command")?;
         }
         let issuing = now < end_issue && !local.is_done();
         if issuing && now >= next_step {
@@ -137,7 +160,12 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
             summary.last_virtual = step.virtual_pose;
             summary.resyncs += u64::from(step.resynced);
             let msg = match step.outgoing {
-                Outgoing::Command { index, epoch, twist, issue_ns } => {
+                Outgoing::Command {
+                    index,
+                    epoch,
+                    twist,
+                    issue_ns,
+                } => {
                     summary.commands += 1;
                     Some(OperatorCommandV1 {
                         kind: CommandKind::Command as u8,
@@ -153,7 +181,14 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 }
                 Outgoing::Stop { index, epoch } => {
                     summary.stops += 1;
-                    Some(OperatorCommandV1 { kind: CommandKind::Stop as u8, index, epoch, session, issue_ns: next_step, ..OperatorCommandV1::default() })
+                    Some(OperatorCommandV1 {
+                        kind: CommandKind::Stop as u8,
+                        index,
+                        epoch,
+                        session,
+                        issue_ns: next_step,
+                        ..OperatorCommandV1::default()
+                    })
                 }
                 Outgoing::Nothing => None,
             };
@@ -164,22 +199,26 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 };
                 if let Some(a) = arrival {
                     seq += 1;
-                    up_queue.push(Reverse((a, seq, m)));
+                    up_queue.insert((a, seq), m);
                 }
                 last_command_ns = next_step;
             }
             next_step += period_ns;
             continue;
         }
-        if i_started && !issuing && up_queue.is_empty() && now > last_command_ns + s_to_ns(args.drain_s) {
+        if i_started
+            && !issuing
+            && up_queue.is_empty()
+            && now > last_command_ns + s_to_ns(args.drain_s)
+        {
             break;
         }
         let mut wake = now + 1_000_000;
         if issuing {
             wake = wake.min(next_step);
         }
-        if let Some(Reverse((at, _, _))) = up_queue.peek() {
-            wake = wake.min(*at);
+        if let Some((&(at, _), _)) = up_queue.first_key_value() {
+            wake = wake.min(at);
         }
         sleep_until_ns(wake.max(now));
     }
@@ -191,7 +230,9 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
         summary.resyncs,
         summary.last_virtual.x,
         summary.last_virtual.y,
-        summary.last_real.map_or("none".to_string(), |p| format!("{:.1}, {:.1}", p.x, p.y)),
+        summary
+            .last_real
+            .map_or("none".to_string(), |p| format!("{:.1}, {:.1}", p.x, p.y)),
     );
     Ok(summary)
 }

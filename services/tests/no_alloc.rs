@@ -4,7 +4,10 @@
 //! sample's shared state, freed at send; `send_copy` does the same). Our code adds nothing.
 //! If iceoryx2 stops doing that, this test fails and the count below should become 0.
 //!
-//! Its own test binary, because it replaces the global allocator with a counting one.
+//! It also proves that a control tick (`ControlCore::tick` with its inputs) allocates nothing.
+//!
+//! Its own test binary, because it replaces the global allocator with a counting one. The
+//! counters are per thread, so the tests can run in parallel.
 
 // Test code: clippy only treats #[test] functions as tests, not their helpers.
 #![allow(clippy::unwrap_used)]
@@ -14,21 +17,31 @@ use services::bus::{Bus, BusConfig};
 use services::clock::monotonic_ns;
 use services::health::{HealthConfig, HealthReporter, LoopStats};
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::cell::Cell;
 
 struct Counting;
 
-static COUNTING: AtomicBool = AtomicBool::new(false);
-static ALLOCATIONS: AtomicU64 = AtomicU64::new(0);
-static MAX_SIZE: AtomicU64 = AtomicU64::new(0);
+thread_local! {
+    static COUNTING: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
+    static MAX_SIZE: Cell<u64> = const { Cell::new(0) };
+}
 
-// SAFETY: forwards every call to the system allocator; counting touches only atomics.
+fn note(size: usize) {
+    // `try_with`: allocations during thread teardown must not panic.
+    let _ = COUNTING.try_with(|c| {
+        if c.get() {
+            let _ = ALLOCATIONS.try_with(|a| a.set(a.get() + 1));
+            let _ = MAX_SIZE.try_with(|m| m.set(m.get().max(size as u64)));
+        }
+    });
+}
+
+// SAFETY: forwards every call to the system allocator; counting touches only const-initialised
+// thread-locals, which never allocate.
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-            MAX_SIZE.fetch_max(layout.size() as u64, Ordering::Relaxed);
-        }
+        note(layout.size());
         // SAFETY: same contract as the caller's.
         unsafe { System.alloc(layout) }
     }
@@ -39,10 +52,7 @@ unsafe impl GlobalAlloc for Counting {
     }
 
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        if COUNTING.load(Ordering::Relaxed) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-            MAX_SIZE.fetch_max(new_size as u64, Ordering::Relaxed);
-        }
+        note(new_size);
         // SAFETY: same contract as the caller's.
         unsafe { System.realloc(ptr, layout, new_size) }
     }
@@ -52,12 +62,12 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    ALLOCATIONS.store(0, Ordering::SeqCst);
-    MAX_SIZE.store(0, Ordering::SeqCst);
-    COUNTING.store(true, Ordering::SeqCst);
+    ALLOCATIONS.with(|a| a.set(0));
+    MAX_SIZE.with(|m| m.set(0));
+    COUNTING.with(|c| c.set(true));
     let r = f();
-    COUNTING.store(false, Ordering::SeqCst);
-    (r, ALLOCATIONS.load(Ordering::SeqCst))
+    COUNTING.with(|c| c.set(false));
+    (r, ALLOCATIONS.with(Cell::get))
 }
 
 /// Removes the test's bus domain even when an assertion fails.
@@ -139,10 +149,84 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
             "expected exactly one iceoryx2 loan block per publish"
         );
         assert!(
-            MAX_SIZE.load(Ordering::SeqCst) <= 64,
+            MAX_SIZE.with(Cell::get) <= 64,
             "an allocation larger than 64 bytes"
         );
     }
     cfg.remove_domain().unwrap();
     assert!(services::bus::shm_entries(&cfg.file_prefix()).is_empty());
+}
+
+/// A control tick, with the filter output, the pose and the ranges it consumes, allocates
+/// nothing in any architecture: the loop's only per-tick allocation is iceoryx2's loan block.
+#[test]
+fn control_tick_allocates_nothing() {
+    use services::run::control::ControlCore;
+    use teleop::Pose;
+    use teleop::control::ControlParams;
+    use teleop::path::PathParams;
+    use teleop::sim::Architecture;
+    use teleop::supervisor::ObstacleGuardParams;
+
+    for arch in Architecture::ALL {
+        let mut core = ControlCore::new(
+            arch,
+            ControlParams::default(),
+            teleop::RobotParams::table_4_4(),
+            &PathParams::default(),
+            ObstacleGuardParams::default(),
+            0.4,
+            Pose::new(50.0, 50.0, 0.0),
+            200_000_000,
+        )
+        .unwrap();
+        let period = 50_000_000i64;
+        let run = |from: u64, to: u64, core: &mut ControlCore| {
+            let mut moving = 0;
+            for s in from..to {
+                let now = s as i64 * period;
+                if s.is_multiple_of(8) {
+                    let k = (s / 8) as u32;
+                    let c = FilterCommandV1 {
+                        index: k,
+                        v_cm_s: 15.0,
+                        omega_rad_s: if k.is_multiple_of(3) { 0.5 } else { 0.0 },
+                        emit_ns: stamp_u64(now),
+                        issue_ns: now,
+                        kind: CommandKind::Command as u8,
+                        ..FilterCommandV1::default()
+                    };
+                    core.on_filter_command(&c);
+                }
+                let p = VisionPoseV1 {
+                    x_cm: 50.0 + s as f64 * 0.5,
+                    y_cm: 50.0,
+                    quality: 100,
+                    capture_ns: stamp_u64(now),
+                    ..VisionPoseV1::default()
+                };
+                core.on_pose(&p);
+                core.on_ranges(&RobotRangesV1 {
+                    ranges_cm: [40.0; 5],
+                    header: Header {
+                        origin_ns: stamp_u64(now),
+                        ..Header::default()
+                    },
+                    ..RobotRangesV1::default()
+                });
+                moving += usize::from(core.tick(now).v_cm_s > 0.0);
+            }
+            moving
+        };
+        run(0, 40, &mut core);
+        let (moving, allocs) = counted(|| run(40, 2040, &mut core));
+        assert_eq!(
+            allocs, 0,
+            "{arch}: {allocs} allocations in 2000 control ticks"
+        );
+        assert!(
+            moving > 1000,
+            "{arch}: the robot should be driving, moved on {moving} ticks"
+        );
+    }
 }

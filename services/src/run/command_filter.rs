@@ -7,6 +7,7 @@ use super::common::{Service, finish};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
 use ipc_types::*;
+use rt_config::ServiceKind;
 use std::path::Path;
 use teleop::Twist;
 use teleop::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
@@ -24,14 +25,32 @@ pub struct FilterCore {
 
 impl FilterCore {
     /// `generator_period_s`: T for architecture II, T_p for III and final.
-    pub fn new(arch: Architecture, command_period_s: f64, processing_time_s: f64, queue_capacity: usize, now_ns: i64) -> Self {
+    pub fn new(
+        arch: Architecture,
+        command_period_s: f64,
+        processing_time_s: f64,
+        queue_capacity: usize,
+        now_ns: i64,
+    ) -> Self {
         let period = match arch {
             Architecture::Direct | Architecture::I => None,
             Architecture::II => Some(command_period_s),
             Architecture::III | Architecture::Final => Some(processing_time_s),
         };
-        let filter = period.map(|p| CommandFilter::new(FilterParams { generator_period_s: p, queue_capacity }, now_ns));
-        Self { filter, epoch: 0, stale: 0 }
+        let filter = period.map(|p| {
+            CommandFilter::new(
+                FilterParams {
+                    generator_period_s: p,
+                    queue_capacity,
+                },
+                now_ns,
+            )
+        });
+        Self {
+            filter,
+            epoch: 0,
+            stale: 0,
+        }
     }
 
     pub fn backlog(&self) -> usize {
@@ -44,13 +63,24 @@ impl FilterCore {
     }
 
     /// An operator command arrived at `now_ns`; emissions go to `out`.
-    pub fn on_command(&mut self, c: &OperatorCommandV1, now_ns: i64, out: &mut impl FnMut(FilterCommandV1)) {
+    pub fn on_command(
+        &mut self,
+        c: &OperatorCommandV1,
+        now_ns: i64,
+        out: &mut impl FnMut(FilterCommandV1),
+    ) {
         match c.kind() {
             Some(CommandKind::Stop) => {
                 if let Some(f) = self.filter.as_mut() {
                     f.flush(now_ns);
                 }
-                out(FilterCommandV1 { kind: CommandKind::Stop as u8, epoch: c.epoch, index: c.index, emit_ns: stamp_u64(now_ns), ..FilterCommandV1::default() });
+                out(FilterCommandV1 {
+                    kind: CommandKind::Stop as u8,
+                    epoch: c.epoch,
+                    index: c.index,
+                    emit_ns: stamp_u64(now_ns),
+                    ..FilterCommandV1::default()
+                });
             }
             Some(CommandKind::Command) => {
                 if c.epoch < self.epoch {
@@ -114,15 +144,21 @@ fn to_message(e: &FilteredCommand) -> FilterCommandV1 {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start("command-filter", config, |c| &c.command_filter.rt)?;
+    let svc = Service::start(ServiceKind::CommandFilter, config)?;
     let cfg = &svc.cfg;
-    let t = &cfg.thesis;
-    let mut core = FilterCore::new(cfg.stack.architecture, t.command_period_s, t.processing_time_s, t.queue_capacity, monotonic_ns());
+    let t = cfg.thesis();
+    let mut core = FilterCore::new(
+        cfg.architecture(),
+        t.command_period_s,
+        t.processing_time_s,
+        t.queue_capacity,
+        monotonic_ns(),
+    );
     let mut input = svc.bus.subscriber_on(OPERATOR_COMMAND_TOPIC)?;
     let mut output = svc.bus.publisher_on(FILTER_COMMAND_TOPIC)?;
     let mut stats = LoopStats::new("command-filter");
     let mut health = svc.health(monotonic_ns())?;
-    let poll_ns = i64::from(cfg.command_filter.poll_us) * 1_000;
+    let poll_ns = i64::try_from(cfg.command_filter().poll_us)? * 1_000;
     let mut errors = 0u64;
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
@@ -137,11 +173,23 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         health.counters_mut()[1] = core.stale;
         health.counters_mut()[2] = errors;
         stats.record_values(0, monotonic_ns() - now, 0);
-        let _ = health.tick(monotonic_ns(), &mut [&mut stats], &mut [&mut input, &mut output]);
-        let wake = core.next_event_ns().map_or(now + poll_ns, |t| t.min(now + poll_ns));
+        let _ = health.tick(
+            monotonic_ns(),
+            &mut [&mut stats],
+            &mut [&mut input, &mut output],
+        );
+        let wake = core
+            .next_event_ns()
+            .map_or(now + poll_ns, |t| t.min(now + poll_ns));
         sleep_until_ns(wake.max(now));
     }
-    finish("command-filter", health, monotonic_ns(), &mut [&mut stats], &mut [&mut input, &mut output]);
+    finish(
+        "command-filter",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut input, &mut output],
+    );
     Ok(())
 }
 
@@ -150,7 +198,13 @@ mod tests {
     use super::*;
 
     fn cmd(index: u32, epoch: u32) -> OperatorCommandV1 {
-        OperatorCommandV1 { index, epoch, v_cm_s: 10.0, kind: CommandKind::Command as u8, ..OperatorCommandV1::default() }
+        OperatorCommandV1 {
+            index,
+            epoch,
+            v_cm_s: 10.0,
+            kind: CommandKind::Command as u8,
+            ..OperatorCommandV1::default()
+        }
     }
 
     #[test]
@@ -181,7 +235,10 @@ mod tests {
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
         }
-        let stop = OperatorCommandV1 { kind: CommandKind::Stop as u8, ..OperatorCommandV1::default() };
+        let stop = OperatorCommandV1 {
+            kind: CommandKind::Stop as u8,
+            ..OperatorCommandV1::default()
+        };
         f.on_command(&stop, 10, &mut |m| out.push(m));
         f.advance(5_000_000_000, &mut |m| out.push(m));
         assert_eq!(out.len(), 1);
@@ -198,7 +255,10 @@ mod tests {
         f.on_command(&cmd(10, 1), 100, &mut |m| out.push(m));
         f.on_command(&cmd(4, 0), 200, &mut |m| out.push(m));
         f.advance(5_000_000_000, &mut |m| out.push(m));
-        assert_eq!(out.iter().map(|m| (m.index, m.epoch)).collect::<Vec<_>>(), vec![(10, 1)]);
+        assert_eq!(
+            out.iter().map(|m| (m.index, m.epoch)).collect::<Vec<_>>(),
+            vec![(10, 1)]
+        );
         assert_eq!(f.stale, 1);
     }
 }

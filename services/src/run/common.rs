@@ -5,12 +5,15 @@ use crate::bus::{Bus, BusConfig};
 use crate::health::{HealthConfig, HealthReporter, LoopStats, PortStats};
 use crate::shutdown::Shutdown;
 use anyhow::Context;
-use rt_config::{RtReport, RtSettings, StackConfig};
+use rt_config::{RtReport, ServiceKind, StackConfig};
 use std::path::Path;
 
 /// The bus a stack's configuration names.
 pub fn bus_config(cfg: &StackConfig) -> BusConfig {
-    BusConfig { root_path: cfg.stack.root_path.clone(), prefix: cfg.stack.prefix.clone() }
+    BusConfig {
+        root_path: cfg.bus_root_path().to_path_buf(),
+        prefix: cfg.bus_prefix().to_string(),
+    }
 }
 
 /// A started service: everything a loop needs besides its own ports.
@@ -27,35 +30,50 @@ pub struct Service {
 impl Service {
     /// Loads the configuration, installs the signal handlers, opens the node and applies the
     /// service's real-time settings (a warning when not permitted, an error when required).
-    pub fn start(name: &'static str, config: &Path, rt: impl Fn(&StackConfig) -> &RtSettings) -> anyhow::Result<Self> {
+    pub fn start(kind: ServiceKind, config: &Path) -> anyhow::Result<Self> {
+        let name = kind.name();
         let cfg = StackConfig::load(config)?;
-        let shutdown = Shutdown::install_signal_handlers().with_context(|| format!("{name}: installing signal handlers"))?;
-        let bus = Bus::open(name, &bus_config(&cfg)).with_context(|| format!("{name}: opening the bus"))?;
+        let shutdown = Shutdown::install_signal_handlers()
+            .with_context(|| format!("{name}: installing signal handlers"))?;
+        let bus = Bus::open(name, &bus_config(&cfg))
+            .with_context(|| format!("{name}: opening the bus"))?;
         let report = bus.open_report();
         if report.dead_nodes_cleaned > 0 {
-            eprintln!("{name}: cleaned up {} dead node(s) of an earlier run", report.dead_nodes_cleaned);
+            eprintln!(
+                "{name}: cleaned up {} dead node(s) of an earlier run",
+                report.dead_nodes_cleaned
+            );
         }
-        let rt = rt_config::apply(rt(&cfg)).with_context(|| format!("{name}: applying [{name}.rt]"))?;
+        let rt = rt_config::apply(cfg.rt(kind))
+            .with_context(|| format!("{name}: applying [{name}.rt]"))?;
         eprintln!(
             "{name}: stack {} architecture {} on {} (prefix {}); {rt}",
-            cfg.stack.name,
-            cfg.stack.architecture,
-            cfg.stack.root_path.display(),
-            cfg.stack.prefix
+            cfg.name(),
+            cfg.architecture(),
+            cfg.bus_root_path().display(),
+            cfg.bus_prefix()
         );
-        Ok(Self { name, cfg, bus, shutdown, rt })
+        Ok(Self {
+            name,
+            cfg,
+            bus,
+            shutdown,
+            rt,
+        })
     }
 
     /// The health reporter, with the stack's period and histogram log directory.
     pub fn health(&self, now_ns: i64) -> anyhow::Result<HealthReporter> {
         let config = HealthConfig {
-            period_ns: i64::from(self.cfg.stack.health_period_ms) * 1_000_000,
-            log_dir: Some(self.cfg.stack.log_dir.clone()),
+            period_ns: self.cfg.health_period_ns(),
+            log_dir: self.cfg.log_dir().map(Path::to_path_buf),
         };
         if let Some(dir) = &config.log_dir {
-            std::fs::create_dir_all(dir).with_context(|| format!("{}: creating log dir {}", self.name, dir.display()))?;
+            std::fs::create_dir_all(dir)
+                .with_context(|| format!("{}: creating log dir {}", self.name, dir.display()))?;
         }
-        HealthReporter::new(&self.bus, config, now_ns).with_context(|| format!("{}: health publisher", self.name))
+        HealthReporter::new(&self.bus, config, now_ns)
+            .with_context(|| format!("{}: health publisher", self.name))
     }
 }
 

@@ -10,6 +10,7 @@ use super::common::{Service, finish};
 use crate::clock::{PeriodicTimer, monotonic_ns};
 use crate::health::LoopStats;
 use ipc_types::*;
+use rt_config::ServiceKind;
 use std::path::Path;
 use teleop::control::{Available, ControlParams, Controller, ExecutionMode, ResyncReason};
 use teleop::env::{N_SENSORS, Ranges};
@@ -58,8 +59,16 @@ impl ControlCore {
         pose_timeout_ns: i64,
     ) -> anyhow::Result<Self> {
         let guard = guard_for(arch, guard);
-        let controller = Controller::new(execution_mode(arch), control, &robot, path, guard, command_period_s, start)
-            .map_err(|v| anyhow::anyhow!("control parameters:\n{v}"))?;
+        let controller = Controller::new(
+            execution_mode(arch),
+            control,
+            &robot,
+            path,
+            guard,
+            command_period_s,
+            start,
+        )
+        .map_err(|v| anyhow::anyhow!("control parameters:\n{v}"))?;
         Ok(Self {
             controller,
             limiter: RobotLoop::new(robot, start),
@@ -116,7 +125,12 @@ impl ControlCore {
     pub fn tick(&mut self, now_ns: i64) -> WheelCmdV1 {
         self.tick += 1;
         let fresh = |stamp: u64| now_ns - stamp_i64(stamp) <= self.pose_timeout_ns;
-        let mut cmd = WheelCmdV1 { tick: self.tick, epoch: self.controller.epoch(), forward_cap_cm_s: f64::INFINITY, ..WheelCmdV1::default() };
+        let mut cmd = WheelCmdV1 {
+            tick: self.tick,
+            epoch: self.controller.epoch(),
+            forward_cap_cm_s: f64::INFINITY,
+            ..WheelCmdV1::default()
+        };
         let Some((pose, pose_stamp)) = self.pose.filter(|(_, s)| fresh(*s)) else {
             // No usable pose: hold the robot, leave the path untouched.
             self.limiter.halt();
@@ -128,7 +142,9 @@ impl ControlCore {
             // Without fresh ranges the guard must assume the worst; without a guard they are unused.
             None => [if self.guard { 0.0 } else { 40.0 }; N_SENSORS],
         };
-        let out = self.controller.tick(now_ns, pose, &ranges, self.robot.v_max_cm_s);
+        let out = self
+            .controller
+            .tick(now_ns, pose, &ranges, self.robot.v_max_cm_s);
         let twist = if out.resync.is_some() {
             self.limiter.halt();
             Twist::ZERO
@@ -179,18 +195,18 @@ impl ControlCore {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start("control", config, |c| &c.control.rt)?;
+    let svc = Service::start(ServiceKind::Control, config)?;
     let cfg = &svc.cfg;
-    let t = &cfg.thesis;
+    let t = cfg.thesis();
     let mut core = ControlCore::new(
-        cfg.stack.architecture,
+        cfg.architecture(),
         t.control,
         t.robot,
         &t.path,
         t.guard,
         t.command_period_s,
-        cfg.plant_sim.start.pose(),
-        i64::from(cfg.control.pose_timeout_ms) * 1_000_000,
+        cfg.plant_sim().start.pose(),
+        i64::try_from(cfg.control().pose_timeout_ms)? * 1_000_000,
     )?;
     let mut commands = svc.bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
     let mut poses = svc.bus.subscriber_on(VISION_POSE_TOPIC)?;
@@ -198,7 +214,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut wheel = svc.bus.publisher_on(ROBOT_WHEEL_CMD_TOPIC)?;
     let mut stats = LoopStats::new("control");
     let mut health = svc.health(monotonic_ns())?;
-    let period_ns = i64::from(cfg.control.period_ms) * 1_000_000;
+    let period_ns = cfg.control_period_ns();
     let mut timer = PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
     while !svc.shutdown.is_requested() {
         let tick = timer.wait();
@@ -216,12 +232,26 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             eprintln!("control: publishing robot/wheel_cmd: {e}");
         }
         stats.record(&tick, monotonic_ns() - now);
-        let _ = health.tick(monotonic_ns(), &mut [&mut stats], &mut [&mut commands, &mut poses, &mut ranges, &mut wheel]);
+        let _ = health.tick(
+            monotonic_ns(),
+            &mut [&mut stats],
+            &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+        );
     }
     // Leave the plant a stop, so it does not wait for its watchdog.
-    let stop = WheelCmdV1 { flags: WheelCmdV1::STOP, tick: u64::MAX, ..WheelCmdV1::default() };
+    let stop = WheelCmdV1 {
+        flags: WheelCmdV1::STOP,
+        tick: u64::MAX,
+        ..WheelCmdV1::default()
+    };
     let _ = wheel.publish(stop, monotonic_ns());
-    finish("control", health, monotonic_ns(), &mut [&mut stats], &mut [&mut commands, &mut poses, &mut ranges, &mut wheel]);
+    finish(
+        "control",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+    );
     Ok(())
 }
 
@@ -244,11 +274,22 @@ mod tests {
     }
 
     fn pose(x: f64, t: i64) -> VisionPoseV1 {
-        VisionPoseV1 { x_cm: x, quality: 100, capture_ns: stamp_u64(t), ..VisionPoseV1::default() }
+        VisionPoseV1 {
+            x_cm: x,
+            quality: 100,
+            capture_ns: stamp_u64(t),
+            ..VisionPoseV1::default()
+        }
     }
 
     fn command(index: u32, v: f64, emit: i64) -> FilterCommandV1 {
-        FilterCommandV1 { index, v_cm_s: v, emit_ns: stamp_u64(emit), kind: CommandKind::Command as u8, ..FilterCommandV1::default() }
+        FilterCommandV1 {
+            index,
+            v_cm_s: v,
+            emit_ns: stamp_u64(emit),
+            kind: CommandKind::Command as u8,
+            ..FilterCommandV1::default()
+        }
     }
 
     #[test]
@@ -260,7 +301,10 @@ mod tests {
         assert_eq!(cmd.v_cm_s, 0.0);
         // A stale pose is no pose.
         c.on_pose(&pose(0.0, 0));
-        assert_eq!(c.tick(500_000_000).flags & WheelCmdV1::NO_POSE, WheelCmdV1::NO_POSE);
+        assert_eq!(
+            c.tick(500_000_000).flags & WheelCmdV1::NO_POSE,
+            WheelCmdV1::NO_POSE
+        );
     }
 
     #[test]
@@ -290,7 +334,10 @@ mod tests {
     fn stop_starts_a_new_epoch_and_flags_resync() {
         let mut c = core(Architecture::III);
         c.on_pose(&pose(0.0, 0));
-        c.on_filter_command(&FilterCommandV1 { kind: CommandKind::Stop as u8, ..FilterCommandV1::default() });
+        c.on_filter_command(&FilterCommandV1 {
+            kind: CommandKind::Stop as u8,
+            ..FilterCommandV1::default()
+        });
         let cmd = c.tick(10_000_000);
         assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 1));

@@ -8,26 +8,13 @@ pub mod control;
 pub mod plant_sim;
 pub mod supervisor_feed;
 
+use rt_config::ServiceKind;
 use std::path::PathBuf;
-
-/// The services `yonder run` starts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum ServiceName {
-    /// The simulated robot and overhead camera.
-    PlantSim,
-    /// The DEVS Command Filter.
-    CommandFilter,
-    /// The 50 ms control loop: path generator, path follower, obstacle guard.
-    Control,
-    /// Publishes (j, P_r(j), d_r(j)) for the operator's estimator and supervisor.
-    SupervisorFeed,
-}
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// The service to run.
-    #[arg(value_enum)]
-    pub service: ServiceName,
+    /// The service to run: plant-sim, command-filter, control or supervisor-feed.
+    pub service: ServiceKind,
     /// The stack's configuration file (the same one `yonder launch` was given).
     #[arg(long)]
     pub config: PathBuf,
@@ -35,9 +22,9 @@ pub struct RunArgs {
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     match args.service {
-        ServiceName::PlantSim => plant_sim::run(&args.config),
-        ServiceName::CommandFilter => command_filter::run(&args.config),
-        ServiceName::Control => control::run(&args.config),
-        ServiceName::SupervisorFeed => supervisor_feed::run(&args.config),
+        ServiceKind::PlantSim => plant_sim::run(&args.config),
+        ServiceKind::CommandFilter => command_filter::run(&args.config),
+        ServiceKind::Control => control::run(&args.config),
+        ServiceKind::SupervisorFeed => supervisor_feed::run(&args.config),
     }
 }

@@ -11,6 +11,7 @@ use anyhow::Context;
 use ipc_types::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
+use rt_config::ServiceKind;
 use std::path::Path;
 use teleop::env::{Map, RangeSensorParams, scan};
 use teleop::scenario::NoiseSpec;
@@ -78,7 +79,10 @@ impl PlantCore {
 
     /// A wheel command arrived: the motors follow the wheel speeds from now on.
     pub fn on_wheel_cmd(&mut self, c: &WheelCmdV1, now_ns: i64) {
-        let wheels = WheelSpeeds { left_cm_s: c.left_cm_s, right_cm_s: c.right_cm_s };
+        let wheels = WheelSpeeds {
+            left_cm_s: c.left_cm_s,
+            right_cm_s: c.right_cm_s,
+        };
         let t = wheels.to_twist(self.wheel_separation_cm);
         self.twist = if t.is_finite() { t } else { Twist::ZERO };
         self.last_cmd_ns = Some(now_ns);
@@ -86,8 +90,14 @@ impl PlantCore {
 
     /// Moves the robot to `now_ns`.
     pub fn step(&mut self, now_ns: i64) {
-        let Some(last) = self.last_step_ns.replace(now_ns) else { return };
-        if self.twist != Twist::ZERO && self.last_cmd_ns.is_none_or(|t| now_ns - t > self.watchdog_ns) {
+        let Some(last) = self.last_step_ns.replace(now_ns) else {
+            return;
+        };
+        if self.twist != Twist::ZERO
+            && self
+                .last_cmd_ns
+                .is_none_or(|t| now_ns - t > self.watchdog_ns)
+        {
             // Motor firmware: no fresh setpoint, wheels off.
             self.twist = Twist::ZERO;
             self.watchdog_stops += 1;
@@ -106,13 +116,21 @@ impl PlantCore {
     }
 
     fn uniform(&mut self, half_width: f64) -> f64 {
-        if half_width > 0.0 { self.rng.random_range(-half_width..=half_width) } else { 0.0 }
+        if half_width > 0.0 {
+            self.rng.random_range(-half_width..=half_width)
+        } else {
+            0.0
+        }
     }
 
     /// The camera's measurement now.
     pub fn vision(&mut self, now_ns: i64) -> VisionPoseV1 {
         self.frame += 1;
-        let (dx, dy, dth) = (self.uniform(self.noise.pose_cm), self.uniform(self.noise.pose_cm), self.uniform(self.noise.heading_rad));
+        let (dx, dy, dth) = (
+            self.uniform(self.noise.pose_cm),
+            self.uniform(self.noise.pose_cm),
+            self.uniform(self.noise.heading_rad),
+        );
         VisionPoseV1 {
             x_cm: self.pose.x + dx,
             y_cm: self.pose.y + dy,
@@ -146,29 +164,38 @@ impl PlantCore {
                 *x = (*x + n).clamp(self.sensors.min_range_cm, self.sensors.max_range_cm);
             }
         }
-        RobotRangesV1 { ranges_cm: r, ..RobotRangesV1::default() }
+        RobotRangesV1 {
+            ranges_cm: r,
+            ..RobotRangesV1::default()
+        }
     }
 }
 
 /// Loads a map file, naming it in every error.
 pub fn load_map(path: &Path) -> anyhow::Result<Map> {
-    let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read the map", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the map", path.display()))?;
     Map::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start("plant-sim", config, |c| &c.plant_sim.rt)?;
+    let svc = Service::start(ServiceKind::PlantSim, config)?;
     let cfg = &svc.cfg;
-    let p = &cfg.plant_sim;
-    let robot = cfg.thesis.robot;
-    let watchdog_ns = i64::from(p.watchdog_periods) * i64::from(cfg.control.period_ms) * 1_000_000;
+    let p = cfg.plant_sim();
+    let robot = cfg.thesis().robot;
+    let map = cfg.plant_sim_map().cloned().ok_or_else(|| {
+        anyhow::anyhow!(
+            "{}: [plant-sim] map = \"<map file>\" is required to simulate the plant",
+            config.display()
+        )
+    })?;
     let mut core = PlantCore::new(
-        load_map(&p.map)?,
-        cfg.thesis.sensors,
+        map,
+        cfg.thesis().sensors,
         p.noise,
         robot.body_cm,
         robot.wheel_separation_cm,
-        watchdog_ns,
+        cfg.plant_watchdog_ns(),
         p.start.pose(),
         p.seed,
     );
@@ -178,7 +205,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut truth = svc.bus.publisher_on(SIM_TRUTH_TOPIC)?;
     let mut stats = LoopStats::new("plant-sim");
     let mut health = svc.health(monotonic_ns())?;
-    let step_ns = i64::from(p.step_ms) * 1_000_000;
+    let step_ns = i64::try_from(p.step_ms)? * 1_000_000;
     let vision_ns = (1e9 / p.vision_hz).round() as i64;
     let ranges_ns = (1e9 / p.ranges_hz).round() as i64;
     let start = monotonic_ns();
@@ -195,7 +222,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             next_vision += vision_ns * ((now - next_vision) / vision_ns + 1);
             let v = core.vision(now);
             let _ = vision.publish(v, now).inspect_err(|_| health.count_error());
-            let _ = truth.publish(core.truth(now), now).inspect_err(|_| health.count_error());
+            let _ = truth
+                .publish(core.truth(now), now)
+                .inspect_err(|_| health.count_error());
         }
         if now >= next_ranges {
             next_ranges += ranges_ns * ((now - next_ranges) / ranges_ns + 1);
@@ -205,9 +234,19 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         health.counters_mut()[0] = core.watchdog_stops;
         health.counters_mut()[1] = core.collisions;
         stats.record(&tick, monotonic_ns() - now);
-        let _ = health.tick(monotonic_ns(), &mut [&mut stats], &mut [&mut wheel, &mut vision, &mut ranges]);
+        let _ = health.tick(
+            monotonic_ns(),
+            &mut [&mut stats],
+            &mut [&mut wheel, &mut vision, &mut ranges],
+        );
     }
-    finish("plant-sim", health, monotonic_ns(), &mut [&mut stats], &mut [&mut wheel, &mut vision, &mut ranges, &mut truth]);
+    finish(
+        "plant-sim",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut wheel, &mut vision, &mut ranges, &mut truth],
+    );
     Ok(())
 }
 
@@ -229,7 +268,12 @@ mod tests {
     }
 
     fn forward(v: f64) -> WheelCmdV1 {
-        WheelCmdV1 { left_cm_s: v, right_cm_s: v, v_cm_s: v, ..WheelCmdV1::default() }
+        WheelCmdV1 {
+            left_cm_s: v,
+            right_cm_s: v,
+            v_cm_s: v,
+            ..WheelCmdV1::default()
+        }
     }
 
     #[test]

@@ -6,6 +6,7 @@ use super::common::{Service, finish};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
 use ipc_types::*;
+use rt_config::ServiceKind;
 use std::path::Path;
 
 /// The feedback assembler without its ports.
@@ -30,7 +31,11 @@ impl FeedCore {
             y_cm: w.pose_y_cm,
             theta_rad: w.pose_theta_rad,
             // Without a reading, report "nothing seen" so no cell is invented.
-            ranges_cm: if self.ranges_valid { self.ranges } else { [40.0; RANGE_SENSORS] },
+            ranges_cm: if self.ranges_valid {
+                self.ranges
+            } else {
+                [40.0; RANGE_SENSORS]
+            },
             epoch: w.epoch,
             ..RemoteFeedbackV1::default()
         };
@@ -41,20 +46,28 @@ impl FeedCore {
         for k in 0..w.started_count {
             let j = w.started_first.wrapping_add(k);
             self.last_started = j;
-            out(RemoteFeedbackV1 { index: j, flags, ..base });
+            out(RemoteFeedbackV1 {
+                index: j,
+                flags,
+                ..base
+            });
         }
         if w.flags & WheelCmdV1::RESYNC != 0 {
             let mut f = flags | RemoteFeedbackV1::RESYNC;
             if w.resync_reason == 2 {
                 f |= RemoteFeedbackV1::BLOCKED;
             }
-            out(RemoteFeedbackV1 { index: self.last_started, flags: f, ..base });
+            out(RemoteFeedbackV1 {
+                index: self.last_started,
+                flags: f,
+                ..base
+            });
         }
     }
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start("supervisor-feed", config, |c| &c.supervisor_feed.rt)?;
+    let svc = Service::start(ServiceKind::SupervisorFeed, config)?;
     let cfg = &svc.cfg;
     let mut core = FeedCore::default();
     let mut wheel = svc.bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?;
@@ -62,7 +75,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut feedback = svc.bus.publisher_on(REMOTE_FEEDBACK_TOPIC)?;
     let mut stats = LoopStats::new("supervisor-feed");
     let mut health = svc.health(monotonic_ns())?;
-    let poll_ns = i64::from(cfg.supervisor_feed.poll_us) * 1_000;
+    let poll_ns = i64::try_from(cfg.supervisor_feed().poll_us)? * 1_000;
     let mut errors = 0u64;
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
@@ -78,10 +91,20 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         });
         health.counters_mut()[0] = errors;
         stats.record_values(0, monotonic_ns() - now, 0);
-        let _ = health.tick(monotonic_ns(), &mut [&mut stats], &mut [&mut wheel, &mut ranges, &mut feedback]);
+        let _ = health.tick(
+            monotonic_ns(),
+            &mut [&mut stats],
+            &mut [&mut wheel, &mut ranges, &mut feedback],
+        );
         sleep_until_ns(now + poll_ns);
     }
-    finish("supervisor-feed", health, monotonic_ns(), &mut [&mut stats], &mut [&mut wheel, &mut ranges, &mut feedback]);
+    finish(
+        "supervisor-feed",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut wheel, &mut ranges, &mut feedback],
+    );
     Ok(())
 }
 
@@ -93,14 +116,28 @@ mod tests {
     fn one_feedback_per_started_command_and_one_for_a_resync() {
         let mut f = FeedCore::default();
         let mut out = vec![];
-        let w = WheelCmdV1 { started_first: 4, started_count: 2, pose_x_cm: 3.0, epoch: 0, ..WheelCmdV1::default() };
+        let w = WheelCmdV1 {
+            started_first: 4,
+            started_count: 2,
+            pose_x_cm: 3.0,
+            epoch: 0,
+            ..WheelCmdV1::default()
+        };
         f.on_wheel_cmd(&w, &mut |m| out.push(m));
         assert_eq!(out.iter().map(|m| m.index).collect::<Vec<_>>(), vec![4, 5]);
         assert!(out.iter().all(|m| m.x_cm == 3.0 && m.flags == 0));
-        let r = WheelCmdV1 { flags: WheelCmdV1::RESYNC, resync_reason: 2, epoch: 1, ..WheelCmdV1::default() };
+        let r = WheelCmdV1 {
+            flags: WheelCmdV1::RESYNC,
+            resync_reason: 2,
+            epoch: 1,
+            ..WheelCmdV1::default()
+        };
         f.on_wheel_cmd(&r, &mut |m| out.push(m));
         let last = out.last().unwrap();
         assert_eq!((last.index, last.epoch), (5, 1));
-        assert_eq!(last.flags & (RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED), RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED);
+        assert_eq!(
+            last.flags & (RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED),
+            RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED
+        );
     }
 }

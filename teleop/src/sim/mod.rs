@@ -244,13 +244,18 @@ impl ScenarioOperator {
     pub fn new(sc: &Scenario, view: &dyn OperatorView) -> Self {
         let f = &sc.file;
         match &f.operator {
-            OperatorSpec::Script { segments } => ScenarioOperator::Script(ScriptOperator::new(segments.clone())),
+            OperatorSpec::Script { segments } => {
+                ScenarioOperator::Script(ScriptOperator::new(segments.clone()))
+            }
             OperatorSpec::Waypoint { goals, params } => {
                 let mut p = *params;
                 p.period_s = f.local.period_s;
                 ScenarioOperator::Waypoint(Box::new(WaypointOperator::new(&p, goals, view)))
             }
-            OperatorSpec::Sine(spec) => ScenarioOperator::Sine { spec: *spec, period_s: f.local.period_s },
+            OperatorSpec::Sine(spec) => ScenarioOperator::Sine {
+                spec: *spec,
+                period_s: f.local.period_s,
+            },
         }
     }
 
