@@ -106,7 +106,7 @@ message! {
         /// Number of consecutive commands that started at this tick, from `started_first`.
         pub started_count: u32,
         /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): 1 operator stop, 2 blocked
-        /// path, 3 missing command, 4 stale command.
+        /// path, 3 missing command, 4 stale command, 5 controller start.
         pub resync_reason: u32,
     }
 }

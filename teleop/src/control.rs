@@ -46,6 +46,8 @@ pub enum ResyncReason {
     MissingCommand,
     /// A command was older than `max-command-age-s` when it became available.
     StaleCommand,
+    /// The controller (re)started: whatever the operator believes about the path is void.
+    Startup,
 }
 
 /// Controller parameters.
@@ -304,6 +306,14 @@ impl Controller {
         }
     }
 
+    /// Starts counting epochs at `epoch` and announces a new epoch at the first tick, at the
+    /// measured posture. A restarted control process uses this with an epoch taken from the
+    /// monotonic clock, so that its epochs are newer than any its predecessor issued.
+    pub fn start_unsynchronised(&mut self, epoch: u32) {
+        self.epoch = epoch;
+        self.request_resync(ResyncReason::Startup);
+    }
+
     /// An operator stop: halt at once and start a new epoch at the next tick.
     pub fn stop(&mut self) {
         self.counters.stops += 1;
@@ -554,6 +564,17 @@ mod tests {
         assert_eq!(resync_at, Some(20));
         assert_eq!(c.epoch(), 1);
         assert!(c.idle());
+    }
+
+    #[test]
+    fn unsynchronised_start_announces_an_epoch_at_the_measured_posture() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.start_unsynchronised(1000);
+        assert!(!c.command(cmd(0, 10.0, 0)), "nothing runs before the announcement");
+        let here = Pose::new(12.0, 34.0, 1.0);
+        let out = c.tick(TR, here, &CLEAR, 30.0);
+        assert_eq!((out.resync, out.epoch), (Some(ResyncReason::Startup), 1001));
+        assert_eq!(c.path_end(), here);
     }
 
     #[test]

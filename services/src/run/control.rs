@@ -85,6 +85,11 @@ impl ControlCore {
         &self.controller
     }
 
+    /// See [`Controller::start_unsynchronised`].
+    pub fn start_unsynchronised(&mut self, epoch: u32) {
+        self.controller.start_unsynchronised(epoch);
+    }
+
     /// A Command Filter output (or a stop it forwarded).
     pub fn on_filter_command(&mut self, c: &FilterCommandV1) {
         match CommandKind::from_u8(c.kind) {
@@ -188,6 +193,7 @@ impl ControlCore {
                 ResyncReason::Blocked => 2,
                 ResyncReason::MissingCommand => 3,
                 ResyncReason::StaleCommand => 4,
+                ResyncReason::Startup => 5,
             };
         }
         cmd
@@ -208,6 +214,10 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         cfg.plant_sim().start.pose(),
         i64::try_from(cfg.control().pose_timeout_ms)? * 1_000_000,
     )?;
+    // A (re)started controller knows nothing of the path the operator drove: it announces a new
+    // epoch at the robot's posture. Milliseconds of the monotonic clock keep epochs increasing
+    // across restarts.
+    core.start_unsynchronised((monotonic_ns() / 1_000_000) as u32);
     let mut commands = svc.bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
     let mut poses = svc.bus.subscriber_on(VISION_POSE_TOPIC)?;
     let mut ranges = svc.bus.subscriber_on(ROBOT_RANGES_TOPIC)?;

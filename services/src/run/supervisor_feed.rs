@@ -89,6 +89,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 }
             })
         });
+        // A late subscriber (a restarted gateway) gets the last feedback from the history.
+        let _ = feedback.update_connections();
         health.counters_mut()[0] = errors;
         stats.record_values(0, monotonic_ns() - now, 0);
         let _ = health.tick(
