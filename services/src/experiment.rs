@@ -142,12 +142,13 @@ pub fn table(scenario: &Scenario, report: &Report) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>6} {:>9} {:>6} {:>7}",
+        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
         "arch",
         "err rms",
         "err max",
         "Δt final",
         "Δt max",
+        "dur err",
         "executed",
         "coll",
         "clear",
@@ -156,18 +157,19 @@ pub fn table(scenario: &Scenario, report: &Report) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>6} {:>9} {:>6} {:>7}",
-        "", "cm", "cm", "s", "s", "", "", "cm", "", ""
+        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
+        "", "cm", "cm", "s", "s", "s", "", "", "cm", "", ""
     );
     for m in &report.results {
         let _ = writeln!(
             s,
-            "{:<7} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>9} {:>6} {:>9.1} {:>6} {:>7}",
+            "{:<7} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>9.3} {:>9} {:>6} {:>9.1} {:>6} {:>7}",
             m.arch,
             m.path_error_rms_cm,
             m.path_error_max_cm,
             m.time_diff_final_s,
             m.time_diff_max_s,
+            m.duration_error_rms_s,
             format!("{}/{}", m.commands_executed, m.commands_issued),
             m.collisions,
             m.min_clearance_cm,

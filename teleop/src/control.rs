@@ -570,7 +570,10 @@ mod tests {
     fn unsynchronised_start_announces_an_epoch_at_the_measured_posture() {
         let mut c = controller(ExecutionMode::PathFollowing, false);
         c.start_unsynchronised(1000);
-        assert!(!c.command(cmd(0, 10.0, 0)), "nothing runs before the announcement");
+        assert!(
+            !c.command(cmd(0, 10.0, 0)),
+            "nothing runs before the announcement"
+        );
         let here = Pose::new(12.0, 34.0, 1.0);
         let out = c.tick(TR, here, &CLEAR, 30.0);
         assert_eq!((out.resync, out.epoch), (Some(ResyncReason::Startup), 1001));
