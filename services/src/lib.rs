@@ -3,7 +3,11 @@
 //!
 //! The shell shared by the services: iceoryx2 wiring ([`bus`]), the monotonic clock and
 //! absolute-deadline sleeping ([`clock`]), health reporting and latency histograms ([`health`])
-//! and signal-driven shutdown ([`shutdown`]).
+//! and signal-driven shutdown ([`shutdown`]); the stack configuration's bridge to them
+//! ([`stack`]).
+//!
+//! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
+//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
@@ -17,11 +21,15 @@
 
 pub mod bus;
 pub mod clock;
+pub mod config_cmd;
 pub mod experiment;
 pub mod health;
+pub mod launch;
 pub mod plot;
 pub mod scenario_io;
 pub mod shutdown;
+pub mod stack;
+pub mod stats;
 
 pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
 pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};

@@ -5,6 +5,7 @@
 //! `main` must stay a table of contents: parse, dispatch, report errors with context.
 
 use clap::{Parser, Subcommand};
+use std::process::ExitCode;
 
 /// Yonder: internet teleoperation of a mobile robot over zero-copy shared memory.
 #[derive(Debug, Parser)]
@@ -18,13 +19,23 @@ struct Cli {
 enum Command {
     /// Run a scenario in the deterministic simulation under each architecture.
     Experiment(services::experiment::ExperimentArgs),
+    /// Work with a stack configuration file.
+    #[command(subcommand)]
+    Config(services::config_cmd::ConfigCommand),
+    /// Start the configured services, restart those that die, stop all on Ctrl-C.
+    Launch(services::launch::LaunchArgs),
+    /// Live rates, latencies, loop timing and liveness of a running stack.
+    Stats(services::stats::StatsArgs),
     /// Print the version and the message versions this build speaks.
     Version,
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<ExitCode> {
     match Cli::parse().command {
         Command::Experiment(a) => services::experiment::run(&a)?,
+        Command::Config(c) => return services::config_cmd::run(&c),
+        Command::Launch(a) => return services::launch::run(&a),
+        Command::Stats(a) => return services::stats::run(&a),
         Command::Version => {
             println!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {
@@ -32,7 +43,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
     }
-    Ok(())
+    Ok(ExitCode::SUCCESS)
 }
 
 /// The iceoryx2 type names of every topic's message, i.e. the wire contract of this build.

@@ -1,0 +1,49 @@
+//! The validated stack configuration ([`rt_config::StackConfig`]) turned into the services'
+//! own settings: the bus every process of the stack shares and the health reporter's period
+//! and log directory. `rt-config` cannot name these types (services depend on it, not the
+//! other way round), so the bridge lives here, once.
+//!
+//! This module must never read files or validate: that is `StackConfig::load`'s job.
+
+use crate::bus::BusConfig;
+use crate::health::HealthConfig;
+use rt_config::StackConfig;
+
+/// The stack's bus: `[stack] root-path` and `prefix`.
+pub fn bus_config(cfg: &StackConfig) -> BusConfig {
+    BusConfig {
+        root_path: cfg.bus_root_path().to_path_buf(),
+        prefix: cfg.bus_prefix().to_owned(),
+    }
+}
+
+/// The health reporter's settings: `[stack] health-period-ms` and `log-dir`.
+pub fn health_config(cfg: &StackConfig) -> HealthConfig {
+    HealthConfig {
+        period_ns: cfg.health_period_ns(),
+        log_dir: cfg.log_dir().map(|p| p.to_path_buf()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::path::Path;
+
+    #[test]
+    fn stack_config_maps_to_a_valid_bus_and_health_config() {
+        let cfg =
+            StackConfig::load(Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/sim.toml"))
+                .unwrap();
+        let bus = bus_config(&cfg);
+        assert_eq!(bus.root_path, Path::new("/tmp/yonder/sim"));
+        assert_eq!(bus.prefix, "yonder-sim");
+        bus.validate().unwrap();
+        let h = health_config(&cfg);
+        assert_eq!(h.period_ns, 1_000_000_000);
+        assert_eq!(
+            h.log_dir.as_deref(),
+            Some(Path::new("/tmp/yonder/sim/logs"))
+        );
+    }
+}
