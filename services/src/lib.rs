@@ -4,3 +4,4 @@
 pub mod experiment;
 pub mod plot;
 pub mod scenario_io;
+pub mod serial;
