@@ -6,7 +6,9 @@
 //! `sim_devices` are the imperative shell around them.
 
 pub mod frame;
+pub mod port;
 pub mod robot_link;
+pub mod sim_devices;
 pub mod vision;
 
 /// Line rate of the robot's RF modules (§12).
