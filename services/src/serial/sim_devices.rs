@@ -397,7 +397,7 @@ impl NoiseInjector {
     /// With probability 1 − exp(−rate · `interval_s`), writes a burst of random bytes into
     /// `out` and returns its length; otherwise 0.
     pub fn burst(&mut self, interval_s: f64, out: &mut [u8; CHUNK_MAX]) -> usize {
-        if self.burst_rate_hz <= 0.0 || !(interval_s > 0.0) {
+        if self.burst_rate_hz <= 0.0 || !interval_s.is_finite() || interval_s <= 0.0 {
             return 0;
         }
         let p = prob(1.0 - (-self.burst_rate_hz * interval_s).exp());

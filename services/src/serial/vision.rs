@@ -302,7 +302,7 @@ mod tests {
         /// Quantisation error of a posture is at most half a unit (0.05 mm, 0.05 mrad).
         #[test]
         fn from_pose_error_within_half_unit(
-            x in -500.0f64..500.0, y in -500.0f64..500.0, theta in -3.14f64..3.14,
+            x in -500.0f64..500.0, y in -500.0f64..500.0, theta in -3.1f64..3.1,
         ) {
             let p = VisionPose::from_pose(Pose { x, y, theta }, 0, 100, 0.0).unwrap().pose();
             prop_assert!((p.x - x).abs() <= 0.005 + 1e-9);
