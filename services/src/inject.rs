@@ -6,9 +6,9 @@
 
 use crate::bus::Bus;
 use crate::clock::{monotonic_ns, sleep_until_ns};
-use crate::run::common::bus_config;
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
+use crate::stack::bus_config;
 use anyhow::Context;
 use ipc_types::*;
 use rt_config::StackConfig;

@@ -29,6 +29,7 @@ pub mod launch;
 pub mod plot;
 pub mod run;
 pub mod scenario_io;
+pub mod serial;
 pub mod shutdown;
 pub mod stack;
 pub mod stats;

@@ -1,20 +1,13 @@
 //! Start-up and shutdown shared by every service: configuration, signals, the iceoryx2 node
 //! (which cleans up dead nodes and refuses a second instance), real-time settings and health.
 
-use crate::bus::{Bus, BusConfig};
-use crate::health::{HealthConfig, HealthReporter, LoopStats, PortStats};
+use crate::bus::Bus;
+use crate::health::{HealthReporter, LoopStats, PortStats};
 use crate::shutdown::Shutdown;
+use crate::stack::{bus_config, health_config};
 use anyhow::Context;
 use rt_config::{RtReport, ServiceKind, StackConfig};
 use std::path::Path;
-
-/// The bus a stack's configuration names.
-pub fn bus_config(cfg: &StackConfig) -> BusConfig {
-    BusConfig {
-        root_path: cfg.bus_root_path().to_path_buf(),
-        prefix: cfg.bus_prefix().to_string(),
-    }
-}
 
 /// A started service: everything a loop needs besides its own ports.
 #[derive(Debug)]
@@ -64,10 +57,7 @@ impl Service {
 
     /// The health reporter, with the stack's period and histogram log directory.
     pub fn health(&self, now_ns: i64) -> anyhow::Result<HealthReporter> {
-        let config = HealthConfig {
-            period_ns: self.cfg.health_period_ns(),
-            log_dir: self.cfg.log_dir().map(Path::to_path_buf),
-        };
+        let config = health_config(&self.cfg);
         if let Some(dir) = &config.log_dir {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("{}: creating log dir {}", self.name, dir.display()))?;
