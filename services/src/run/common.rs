@@ -6,6 +6,7 @@ use crate::health::{HealthReporter, LoopStats, PortStats};
 use crate::shutdown::Shutdown;
 use crate::stack::{bus_config, health_config};
 use anyhow::Context;
+use ipc_types::ServiceState;
 use rt_config::{RtReport, ServiceKind, StackConfig};
 use std::path::Path;
 
@@ -62,8 +63,11 @@ impl Service {
             std::fs::create_dir_all(dir)
                 .with_context(|| format!("{}: creating log dir {}", self.name, dir.display()))?;
         }
-        HealthReporter::new(&self.bus, config, now_ns)
-            .with_context(|| format!("{}: health publisher", self.name))
+        let mut health = HealthReporter::new(&self.bus, config, now_ns)
+            .with_context(|| format!("{}: health publisher", self.name))?;
+        // Created right before the loop: from here on the service is running.
+        health.set_state(ServiceState::Running);
+        Ok(health)
     }
 }
 
