@@ -238,7 +238,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
         let cmd = core.tick(now);
         // Without a pose the robot is held: the service is alive but not doing its job.
-        health.set_state(if cmd.flags & WheelCmdV1::NO_POSE != 0 { ServiceState::Degraded } else { ServiceState::Running });
+        health.set_state(if cmd.flags & WheelCmdV1::NO_POSE != 0 {
+            ServiceState::Degraded
+        } else {
+            ServiceState::Running
+        });
         if let Err(e) = wheel.publish(cmd, now) {
             health.count_error();
             eprintln!("control: publishing robot/wheel_cmd: {e}");
