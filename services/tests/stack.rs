@@ -18,9 +18,9 @@ use teleop::Pose;
 use teleop::delay::LinkSpec;
 use teleop::sim::{self, Architecture};
 
-/// One running stack: its directory, bus, config and launcher.
+/// One running stack: its directory (removed on drop), bus, config and launcher.
 struct Stack {
-    dir: TempDir,
+    _dir: TempDir,
     bus: BusConfig,
     config: PathBuf,
     launcher: Option<Watched>,
