@@ -51,7 +51,7 @@ impl Stack {
             .spawn()
             .unwrap();
         let stack = Stack {
-            dir,
+            _dir: dir,
             bus,
             config,
             launcher: Some(Watched::new(child)),
