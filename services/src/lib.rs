@@ -2,5 +2,7 @@
 //! that bind the pure `teleop` core to files, shared memory, serial ports and sockets.
 
 pub mod experiment;
+pub mod link;
+pub mod netem;
 pub mod plot;
 pub mod scenario_io;
