@@ -30,6 +30,10 @@ enum Command {
     Launch(services::launch::LaunchArgs),
     /// Live rates, latencies, loop timing and liveness of a running stack.
     Stats(services::stats::StatsArgs),
+    /// Create the link's pre-shared key (a file only the operator PC and the robot PC hold).
+    Keygen(services::keygen::KeygenArgs),
+    /// The link emulator: a UDP proxy that applies the delay models in each direction.
+    Netem(services::netem::NetemArgs),
     /// Print the version and the message versions this build speaks.
     Version,
 }
@@ -44,6 +48,8 @@ fn main() -> anyhow::Result<ExitCode> {
         Command::Config(c) => return services::config_cmd::run(&c),
         Command::Launch(a) => return services::launch::run(&a),
         Command::Stats(a) => return services::stats::run(&a),
+        Command::Keygen(a) => services::keygen::run(&a)?,
+        Command::Netem(a) => services::netem::run(&a)?,
         Command::Version => {
             println!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {
