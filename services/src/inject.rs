@@ -15,7 +15,7 @@ use rt_config::StackConfig;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use teleop::Pose;
-use teleop::delay::Link;
+use teleop::delay::{LOCAL_TO_REMOTE_STREAM, Link, REMOTE_TO_LOCAL_STREAM, stream_seed};
 use teleop::local::{FeedbackIn, LocalSite, Outgoing};
 use teleop::sim::{Architecture, ScenarioOperator};
 use teleop::time::s_to_ns;
@@ -81,8 +81,14 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
     let seed = args.seed.unwrap_or(f.seed);
     let mut links = args.with_delay.then(|| {
         (
-            Link::new(&f.link.local_to_remote, seed ^ 1),
-            Link::new(&f.link.remote_to_local, seed ^ 2),
+            Link::new(
+                &f.link.local_to_remote,
+                stream_seed(seed, LOCAL_TO_REMOTE_STREAM),
+            ),
+            Link::new(
+                &f.link.remote_to_local,
+                stream_seed(seed, REMOTE_TO_LOCAL_STREAM),
+            ),
         )
     });
     let period_ns = s_to_ns(f.local.period_s);

@@ -17,7 +17,7 @@
 //! it. In-order links never overtake (the model's arrival times never decrease, and ties
 //! leave in arrival order); reorder links deliver by due time alone.
 //!
-//! Seeds: the directions draw from `mix(seed, 1)` and `mix(seed, 2)`, the streams the
+//! Seeds: the directions draw from `stream_seed(seed, LOCAL_TO_REMOTE_STREAM)` and `mix(seed, 2)`, the streams the
 //! deterministic simulation uses for its uplink and downlink, so the same scenario and seed
 //! give the same per-datagram delays in both.
 //!
@@ -38,7 +38,9 @@ use std::sync::{Arc, Condvar, Mutex, MutexGuard, OnceLock};
 use std::thread;
 use std::time::{Duration, Instant};
 use teleop::Link;
-use teleop::delay::{DelayModelSpec, Delivery, LinkSpec};
+use teleop::delay::{
+    DelayModelSpec, Delivery, LOCAL_TO_REMOTE_STREAM, LinkSpec, REMOTE_TO_LOCAL_STREAM, stream_seed,
+};
 use teleop::validate::Violations;
 use thiserror::Error;
 
@@ -303,8 +305,14 @@ impl Netem {
         let peer: OnceLock<SocketAddr> = OnceLock::new();
         let lr = Pipe::new(c.queue_capacity, c.max_datagram_len);
         let rl = Pipe::new(c.queue_capacity, c.max_datagram_len);
-        let lr_link = Link::new(&c.local_to_remote, mix(c.seed, 1));
-        let rl_link = Link::new(&c.remote_to_local, mix(c.seed, 2));
+        let lr_link = Link::new(
+            &c.local_to_remote,
+            stream_seed(c.seed, LOCAL_TO_REMOTE_STREAM),
+        );
+        let rl_link = Link::new(
+            &c.remote_to_local,
+            stream_seed(c.seed, REMOTE_TO_LOCAL_STREAM),
+        );
 
         // A failing thread stops the others.
         let fail = |r: Result<DirectionStats, NetemError>| {
@@ -392,15 +400,6 @@ impl Netem {
             remote_to_local: merge(&parts[2], &parts[3], &rl),
         })
     }
-}
-
-/// The seed of stream `stream`: the same mixing as the deterministic simulation
-/// (`teleop::sim`), so the emulator and the simulation draw the same delays.
-fn mix(seed: u64, stream: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -912,7 +911,7 @@ mod tests {
         sends: &[i64],
         got: &[(u64, i64)],
     ) -> Accuracy {
-        let mut twin = Link::new(spec, mix(seed, 1));
+        let mut twin = Link::new(spec, stream_seed(seed, LOCAL_TO_REMOTE_STREAM));
         let model: Vec<Option<i64>> = sends.iter().map(|s| twin.send(*s)).collect();
         let mut a = Accuracy {
             diff_ms: Vec::new(),
@@ -1052,7 +1051,7 @@ mod tests {
         let missing = n - got.len();
         eprintln!("netem loss 0.2: {missing} of {n} missing ({stats})");
         assert!((320..=480).contains(&missing), "{missing} missing");
-        let mut twin = Link::new(&spec, mix(seed, 1));
+        let mut twin = Link::new(&spec, stream_seed(seed, LOCAL_TO_REMOTE_STREAM));
         let mut expected: Vec<u64> = (0..n as u64)
             .filter(|k| twin.send(sends[*k as usize]).is_some())
             .collect();

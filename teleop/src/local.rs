@@ -6,6 +6,7 @@
 //! the `operator` process. It reads no clock and does no I/O: feedback is handed in as it
 //! arrives, and each step returns what to send.
 
+use crate::delay::stream_seed;
 use crate::env::{Map, RangeSensorParams, Ranges};
 use crate::estimator::{EstimatorParams, Feedback, PostureEstimator};
 use crate::kinematics::{Pose, Twist};
@@ -284,21 +285,14 @@ impl OperatorView for LocalView<'_> {
     }
 }
 
-fn mix(z: u64) -> u64 {
-    let mut z = z.wrapping_add(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
-}
-
 /// An order-independent signature of the occupied cell set.
 fn cells_signature(s: &EnvironmentSupervisor, now_ns: i64) -> u64 {
     let (mut sig, mut n) = (0u64, 0u64);
     s.for_each_occupied(now_ns, |p, q| {
-        sig ^= mix(((p as u32 as u64) << 32) | q as u32 as u64);
+        sig ^= stream_seed(((p as u32 as u64) << 32) | q as u32 as u64, 0);
         n += 1;
     });
-    sig ^ mix(n.wrapping_mul(31))
+    sig ^ stream_seed(n, 1)
 }
 
 #[cfg(test)]

@@ -27,3 +27,18 @@ pub use spec::{
     MAX_TIME_S, Profile, TraceIndex, fit_shifted_lognormal,
 };
 pub use trace::{TraceError, TraceSample, parse_trace_csv};
+
+/// Stream of the local→remote direction in [`stream_seed`].
+pub const LOCAL_TO_REMOTE_STREAM: u64 = 1;
+/// Stream of the remote→local direction in [`stream_seed`].
+pub const REMOTE_TO_LOCAL_STREAM: u64 = 2;
+
+/// SplitMix64: the seed of random stream `stream` derived from a scenario's seed. The
+/// simulation, the link emulator and the injector all seed their links with it, so that one
+/// scenario and seed draw the same delays everywhere.
+pub fn stream_seed(seed: u64, stream: u64) -> u64 {
+    let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15);
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^ (z >> 31)
+}

@@ -18,7 +18,7 @@ pub use metrics::Metrics;
 pub use trace::{CommandRecord, LocalRecord, PacketRecord, TickRecord, Trace};
 
 use crate::control::{Available, Controller, ExecutionMode};
-use crate::delay::Link;
+use crate::delay::{LOCAL_TO_REMOTE_STREAM, Link, REMOTE_TO_LOCAL_STREAM, stream_seed};
 use crate::env::{Ranges, scan};
 use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
 use crate::kinematics::{Pose, Twist};
@@ -142,14 +142,6 @@ pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> 
             }),
         ),
     ]
-}
-
-/// SplitMix64: derives independent seeds for each random stream from the scenario's seed.
-fn mix(seed: u64, stream: u64) -> u64 {
-    let mut z = seed ^ stream.wrapping_mul(0x9e37_79b9_7f4a_7c15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-    z ^ (z >> 31)
 }
 
 /// What travels from the local site to the remote site.
@@ -383,8 +375,14 @@ impl<'a> Simulation<'a> {
             operator,
             next_local_ns: 0,
             operator_done: false,
-            uplink: Link::new(&f.link.local_to_remote, mix(seed, 1)),
-            downlink: Link::new(&f.link.remote_to_local, mix(seed, 2)),
+            uplink: Link::new(
+                &f.link.local_to_remote,
+                stream_seed(seed, LOCAL_TO_REMOTE_STREAM),
+            ),
+            downlink: Link::new(
+                &f.link.remote_to_local,
+                stream_seed(seed, REMOTE_TO_LOCAL_STREAM),
+            ),
             to_remote: InFlight::new(),
             to_local: InFlight::new(),
             robot: RobotLoop::new(f.remote.robot, start),
@@ -394,7 +392,7 @@ impl<'a> Simulation<'a> {
             pending_entries: Vec::with_capacity(64),
             last_true: None,
             colliding: false,
-            noise: Pcg64Mcg::seed_from_u64(mix(seed, 3)),
+            noise: Pcg64Mcg::seed_from_u64(stream_seed(seed, 3)),
             cells_seen: Default::default(),
             next_goal_real: 0,
             goal_tolerance_cm: match &f.operator {
