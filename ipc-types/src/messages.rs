@@ -252,10 +252,11 @@ message! {
         /// Epoch of command j.
         pub epoch: u32,
         /// [`RemoteFeedbackV1::BLOCKED`] | [`RemoteFeedbackV1::SAFETY_STOP`] |
-        /// [`RemoteFeedbackV1::PATH_DONE`].
+        /// [`RemoteFeedbackV1::PATH_DONE`] | [`RemoteFeedbackV1::RESYNC`].
         pub flags: u32,
-        /// Always zero.
-        pub _pad: u32,
+        /// With [`RemoteFeedbackV1::RESYNC`]: why the robot started a new epoch, as in
+        /// [`WheelCmdV1::resync_reason`]; 0 otherwise.
+        pub resync_reason: u32,
     }
 }
 has_header!(RemoteFeedbackV1, "yonder::v1::RemoteFeedback");
@@ -598,7 +599,7 @@ mod layout_tests {
     fn remote_feedback_layout_is_pinned() {
         assert_layout!(RemoteFeedbackV1, size = 112, align = 8, {
             header: 0, pose_ns: 24, x_cm: 32, y_cm: 40, theta_rad: 48, ranges_cm: 56,
-            index: 96, epoch: 100, flags: 104, _pad: 108,
+            index: 96, epoch: 100, flags: 104, resync_reason: 108,
         });
     }
 

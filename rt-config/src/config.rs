@@ -46,15 +46,18 @@ pub enum ServiceKind {
     Control,
     /// Range and posture feedback to the operator: `remote/feedback`.
     SupervisorFeed,
+    /// The only process with a network socket: the authenticated UDP link to the operator.
+    Gateway,
 }
 
 impl ServiceKind {
     /// Every known service, in the default start order.
-    pub const ALL: [ServiceKind; 4] = [
+    pub const ALL: [ServiceKind; 5] = [
         ServiceKind::PlantSim,
         ServiceKind::CommandFilter,
         ServiceKind::Control,
         ServiceKind::SupervisorFeed,
+        ServiceKind::Gateway,
     ];
 
     /// The name used in the config, on the command line and as the bus node name.
@@ -64,6 +67,7 @@ impl ServiceKind {
             ServiceKind::CommandFilter => "command-filter",
             ServiceKind::Control => "control",
             ServiceKind::SupervisorFeed => "supervisor-feed",
+            ServiceKind::Gateway => "gateway",
         }
     }
 
@@ -118,6 +122,9 @@ pub struct StackFile {
     /// `[supervisor-feed]`.
     #[serde(default)]
     pub supervisor_feed: SupervisorFeedSection,
+    /// `[gateway]`.
+    #[serde(default)]
+    pub gateway: GatewaySection,
     /// `[launch]`.
     #[serde(default)]
     pub launch: LaunchSection,
@@ -133,6 +140,7 @@ impl StackFile {
             command_filter: CommandFilterSection::default(),
             control: ControlSection::default(),
             supervisor_feed: SupervisorFeedSection::default(),
+            gateway: GatewaySection::default(),
             launch: LaunchSection::default(),
         }
     }
@@ -454,6 +462,95 @@ impl SupervisorFeedSection {
     }
 }
 
+/// `[gateway]`: the robot PC's end of the internet link (`docs/wire-protocol.md`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct GatewaySection {
+    /// UDP address to listen on. Default `0.0.0.0:7700`.
+    pub listen: String,
+    /// The link's pre-shared key (`yonder keygen`), relative to this file. Default `link.key`.
+    pub key_file: PathBuf,
+    /// No authenticated datagram from the operator for this long: the link is down (ms).
+    /// Default 1000. The robot then finishes the path it has and stops.
+    pub link_timeout_ms: u64,
+    /// How often the gateway pings the operator for RTT and clock offset (ms). Default 500.
+    pub ping_period_ms: u64,
+    /// How often it sends the health summary (ms). Default 1000.
+    pub summary_period_ms: u64,
+    /// How often it polls its socket and topics (µs). Default 500.
+    pub poll_us: u64,
+    /// Where the lowest operator session still accepted is kept across restarts, so that a
+    /// restarted gateway refuses captures of older sessions. Optional, relative to this file.
+    pub session_floor_file: Option<PathBuf>,
+    /// `[gateway.link]`: session policy and rate limits.
+    pub link: crate::link::ReceiverParams,
+    /// `[gateway.clock]`: the four-stamp clock filter.
+    pub clock: crate::link::ClockSyncParams,
+    /// `[gateway.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for GatewaySection {
+    fn default() -> Self {
+        Self {
+            listen: "0.0.0.0:7700".to_owned(),
+            key_file: PathBuf::from("link.key"),
+            link_timeout_ms: 1000,
+            ping_period_ms: 500,
+            summary_period_ms: 1000,
+            poll_us: 500,
+            session_floor_file: None,
+            link: crate::link::ReceiverParams::default(),
+            clock: crate::link::ClockSyncParams::default(),
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl GatewaySection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        if self.listen.parse::<std::net::SocketAddr>().is_err() {
+            v.push(
+                join(prefix, "listen"),
+                format!("{:?}", self.listen),
+                "must be an address:port such as 0.0.0.0:7700",
+            );
+        }
+        v.range_int(
+            prefix,
+            "link-timeout-ms",
+            int(self.link_timeout_ms),
+            50,
+            600_000,
+        );
+        v.range_int(
+            prefix,
+            "ping-period-ms",
+            int(self.ping_period_ms),
+            10,
+            60_000,
+        );
+        v.range_int(
+            prefix,
+            "summary-period-ms",
+            int(self.summary_period_ms),
+            100,
+            60_000,
+        );
+        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        self.link.validate(&join(prefix, "link"), v);
+        self.clock.validate(&join(prefix, "clock"), v);
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+
+    /// The listen address (validated).
+    pub fn listen_addr(&self) -> std::net::SocketAddr {
+        self.listen
+            .parse()
+            .unwrap_or_else(|_| std::net::SocketAddr::from(([0, 0, 0, 0], 7700)))
+    }
+}
+
 /// `[launch]`: how `yonder launch` supervises the services.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
@@ -606,6 +703,12 @@ impl StackConfig {
         file.stack.root_path = resolve(&base, &file.stack.root_path);
         file.stack.log_dir = file.stack.log_dir.as_deref().map(|p| resolve(&base, p));
         file.plant_sim.map = file.plant_sim.map.as_deref().map(|p| resolve(&base, p));
+        file.gateway.key_file = resolve(&base, &file.gateway.key_file);
+        file.gateway.session_floor_file = file
+            .gateway
+            .session_floor_file
+            .as_deref()
+            .map(|p| resolve(&base, p));
 
         let mut v = Violations::new();
         file.stack.validate("stack", &mut v);
@@ -614,6 +717,7 @@ impl StackConfig {
         file.command_filter.validate("command-filter", &mut v);
         file.control.validate("control", &mut v);
         file.supervisor_feed.validate("supervisor-feed", &mut v);
+        file.gateway.validate("gateway", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
         let map = load_map(&file, &services, &mut v);
@@ -729,6 +833,11 @@ impl StackConfig {
         int(self.file.control.period_ms).saturating_mul(NS_PER_MS)
     }
 
+    /// `[gateway]`.
+    pub fn gateway(&self) -> &GatewaySection {
+        &self.file.gateway
+    }
+
     /// `[supervisor-feed]`.
     pub fn supervisor_feed(&self) -> &SupervisorFeedSection {
         &self.file.supervisor_feed
@@ -758,6 +867,7 @@ fn service_rt(f: &StackFile, service: ServiceKind) -> &RtSettings {
         ServiceKind::CommandFilter => &f.command_filter.rt,
         ServiceKind::Control => &f.control.rt,
         ServiceKind::SupervisorFeed => &f.supervisor_feed.rt,
+        ServiceKind::Gateway => &f.gateway.rt,
     }
 }
 
@@ -790,6 +900,10 @@ fn service_loops(f: &StackFile, service: ServiceKind) -> Vec<(&'static str, i64)
         ServiceKind::SupervisorFeed => vec![(
             "supervisor-feed.poll-us",
             int(f.supervisor_feed.poll_us).saturating_mul(NS_PER_US),
+        )],
+        ServiceKind::Gateway => vec![(
+            "gateway.poll-us",
+            int(f.gateway.poll_us).saturating_mul(NS_PER_US),
         )],
     }
 }
@@ -973,6 +1087,17 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
         );
     }
 
+    // The gateway needs its key before it starts.
+    if services.contains(&ServiceKind::Gateway) && !f.gateway.key_file.is_file() {
+        v.push(
+            "gateway.key-file",
+            format!("{:?}", f.gateway.key_file.display().to_string()),
+            format!(
+                "does not exist: create it with `yonder keygen --out {}`",
+                f.gateway.key_file.display()
+            ),
+        );
+    }
     (architecture, services)
 }
 

@@ -9,9 +9,10 @@
 //! configuration files and configures the calling thread and process.
 
 pub mod config;
+pub mod link;
 pub mod rt;
 
-pub use config::{ConfigError, ServiceKind, StackConfig, StackFile};
+pub use config::{ConfigError, GatewaySection, ServiceKind, StackConfig, StackFile};
 
 pub use rt::{
     CPU_DMA_LATENCY_PATH, CpuDmaLatencyGuard, PolicyReadBack, RtError, RtReport, RtSettings,

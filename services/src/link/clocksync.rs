@@ -21,73 +21,7 @@
 //!
 //! Pure: stamps come from the caller, nothing reads a clock, nothing allocates after `new`.
 
-use serde::{Deserialize, Serialize};
-use teleop::validate::Violations;
-
-/// Largest clock-filter window a configuration may ask for.
-pub const MAX_WINDOW: usize = 64;
-/// Largest `step-confirm`.
-pub const MAX_STEP_CONFIRM: usize = 16;
-
-/// Clock-sync parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct ClockSyncParams {
-    /// Samples in the clock filter: the estimate follows the minimum-rtt sample among the last
-    /// `window` (NTP uses 8). [A-link-4]
-    pub window: usize,
-    /// Smoothing gain in (0, 1]: each sample moves the offset estimate this fraction of the way
-    /// to the filter's best sample. 1 = no smoothing. [A-link-4]
-    pub gain: f64,
-    /// A sample whose [offset ± rtt/2] misses the estimate by more than this is inconsistent
-    /// with it (ms). [A-link-4]
-    pub step_threshold_ms: f64,
-    /// Consecutive, mutually consistent, inconsistent-with-the-estimate samples that make a
-    /// clock step; fewer are spikes and are ignored. [A-link-4]
-    pub step_confirm: usize,
-    /// Exchanges with a larger rtt are discarded (their offset bound is useless) (ms).
-    pub max_rtt_ms: f64,
-}
-
-impl Default for ClockSyncParams {
-    fn default() -> Self {
-        Self {
-            window: 8,
-            gain: 0.25,
-            step_threshold_ms: 20.0,
-            step_confirm: 3,
-            max_rtt_ms: 10_000.0,
-        }
-    }
-}
-
-impl ClockSyncParams {
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(
-            prefix,
-            "window",
-            i64::try_from(self.window).unwrap_or(i64::MAX),
-            1,
-            MAX_WINDOW as i64,
-        );
-        v.range_open_low(prefix, "gain", self.gain, 0.0, 1.0);
-        v.range(
-            prefix,
-            "step-threshold-ms",
-            self.step_threshold_ms,
-            0.0,
-            3.6e6,
-        );
-        v.range_int(
-            prefix,
-            "step-confirm",
-            i64::try_from(self.step_confirm).unwrap_or(i64::MAX),
-            1,
-            MAX_STEP_CONFIRM as i64,
-        );
-        v.range_open_low(prefix, "max-rtt-ms", self.max_rtt_ms, 0.0, 6e5);
-    }
-}
+pub use rt_config::link::{ClockSyncParams, MAX_STEP_CONFIRM, MAX_WINDOW};
 
 /// One exchange, reduced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -361,6 +295,7 @@ mod tests {
     use rand_pcg::Pcg64Mcg;
     use teleop::Link;
     use teleop::delay::{Delivery, LinkSpec, Profile};
+    use teleop::validate::Violations;
 
     const MS: i64 = 1_000_000;
 

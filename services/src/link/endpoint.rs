@@ -8,13 +8,13 @@
 //! or allocates after `new`: the socket owner passes the times in.
 
 use super::keys::Keys;
-use super::ratelimit::{RateLimitCounters, RateLimitParams, RateLimiter};
-use super::replay::{Accepted, SessionGuard, SessionParams};
+use super::ratelimit::{RateLimitCounters, RateLimiter};
+use super::replay::{Accepted, SessionGuard};
 use super::stats::{DropReason, RxCounters};
 use super::wire::{self, Decoded, Direction, EncodeError, Header, Message};
-use serde::{Deserialize, Serialize};
+pub use rt_config::link::ReceiverParams;
+
 use std::net::SocketAddr;
-use teleop::validate::{Violations, join};
 
 /// The sending end of one direction: one session, sequence numbers 0, 1, 2, … Each
 /// (session, seq) is sealed at most once, which is the nonce rule.
@@ -72,21 +72,6 @@ impl LinkSender {
         )?;
         self.next_seq += 1;
         Ok(n)
-    }
-}
-
-/// Receiver parameters (a `[gateway.link]` or `[operator.link]` table).
-#[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct ReceiverParams {
-    pub session: SessionParams,
-    pub rate_limit: RateLimitParams,
-}
-
-impl ReceiverParams {
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        self.session.validate(&join(prefix, "session"), v);
-        self.rate_limit.validate(&join(prefix, "rate-limit"), v);
     }
 }
 
@@ -193,7 +178,10 @@ mod tests {
     use super::super::replay::session_id;
     use super::super::wire::*;
     use super::*;
+    use crate::link::ratelimit::RateLimitParams;
+    use crate::link::replay::SessionParams;
     use std::net::{IpAddr, Ipv4Addr};
+    use teleop::validate::Violations;
 
     const NOW_MS: u64 = 1_780_000_000_000;
     const KEY: [u8; 32] = [0x42; 32];

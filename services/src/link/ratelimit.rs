@@ -7,63 +7,8 @@
 //! 0.4 s, pings and feedback a few per second) to make that need a flood, which the global
 //! bucket then bounds. Pure: the caller passes `now_ns`; nothing allocates after `new`.
 
-use serde::{Deserialize, Serialize};
+pub use rt_config::link::{MAX_PEERS_LIMIT, RateLimitParams};
 use std::net::SocketAddr;
-use teleop::validate::Violations;
-
-/// Largest peer table a configuration may ask for: the lookup is a linear scan.
-pub const MAX_PEERS_LIMIT: usize = 1024;
-
-/// Rate-limit parameters.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct RateLimitParams {
-    /// Sustained datagrams per second from one address. [A-link-3: our choice, 40× the
-    /// link's busiest legitimate stream.]
-    pub rate_per_s: f64,
-    /// Datagrams one address may send at once (bucket depth); a new address starts full.
-    pub burst: f64,
-    /// Sustained datagrams per second from all addresses together.
-    pub global_rate_per_s: f64,
-    /// Bucket depth of the global limit.
-    pub global_burst: f64,
-    /// Addresses tracked at once; when full, the least recently seen is forgotten.
-    pub max_peers: usize,
-}
-
-impl Default for RateLimitParams {
-    fn default() -> Self {
-        Self {
-            rate_per_s: 100.0,
-            burst: 100.0,
-            global_rate_per_s: 1000.0,
-            global_burst: 500.0,
-            max_peers: 64,
-        }
-    }
-}
-
-impl RateLimitParams {
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_open_low(prefix, "rate-per-s", self.rate_per_s, 0.0, 1e9);
-        v.range(prefix, "burst", self.burst, 1.0, 1e9);
-        v.range_open_low(
-            prefix,
-            "global-rate-per-s",
-            self.global_rate_per_s,
-            0.0,
-            1e9,
-        );
-        v.range(prefix, "global-burst", self.global_burst, 1.0, 1e9);
-        v.range_int(
-            prefix,
-            "max-peers",
-            i64::try_from(self.max_peers).unwrap_or(i64::MAX),
-            1,
-            MAX_PEERS_LIMIT as i64,
-        );
-    }
-}
 
 /// Counters since `new`.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
@@ -196,6 +141,7 @@ impl RateLimiter {
 mod tests {
     use super::*;
     use std::net::{IpAddr, Ipv4Addr};
+    use teleop::validate::Violations;
 
     const MS: i64 = 1_000_000;
 

@@ -14,8 +14,7 @@
 //! authenticated headers may be fed in: a forged datagram must never move the window.
 
 use super::stats::DropReason;
-use serde::{Deserialize, Serialize};
-use teleop::validate::Violations;
+pub use rt_config::link::SessionParams;
 
 /// Width of the replay window (sequence numbers). Datagrams may arrive up to this many
 /// sequence numbers out of order; the link emulator's same-domain profile reorders a few
@@ -118,50 +117,6 @@ impl ReplayWindow {
     }
 }
 
-/// Session policy parameters of a receiver.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct SessionParams {
-    /// Refuse to adopt a session that started more than this long ago by the receiver's wall
-    /// clock (s); 0 disables. Bounds how long captured datagrams stay useful against a receiver
-    /// that restarted without a persisted floor. A peer whose session is older must restart
-    /// (pick a new session) to be heard again after the receiver restarts.
-    /// [A-link-1: our choice, one day.]
-    pub max_session_age_s: f64,
-    /// Refuse a session that claims to start more than this far in the receiver's future (s);
-    /// 0 disables. Without it a peer with a clock set years ahead would raise the floor above
-    /// every genuine session to come. [A-link-2: our choice, one hour of clock disagreement.]
-    pub max_session_lead_s: f64,
-}
-
-impl Default for SessionParams {
-    fn default() -> Self {
-        Self {
-            max_session_age_s: 86_400.0,
-            max_session_lead_s: 3_600.0,
-        }
-    }
-}
-
-impl SessionParams {
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range(
-            prefix,
-            "max-session-age-s",
-            self.max_session_age_s,
-            0.0,
-            3.2e7,
-        );
-        v.range(
-            prefix,
-            "max-session-lead-s",
-            self.max_session_lead_s,
-            0.0,
-            3.2e7,
-        );
-    }
-}
-
 /// What [`SessionGuard::accept`] did with an authentic datagram.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Accepted {
@@ -251,6 +206,7 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
     use std::collections::HashSet;
+    use teleop::validate::Violations;
 
     const NOW_MS: u64 = 1_780_000_000_000; // mid 2026
 

@@ -5,6 +5,7 @@
 pub mod command_filter;
 pub mod common;
 pub mod control;
+pub mod gateway;
 pub mod plant_sim;
 pub mod supervisor_feed;
 
@@ -13,7 +14,7 @@ use std::path::PathBuf;
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// The service to run: plant-sim, command-filter, control or supervisor-feed.
+    /// The service to run: plant-sim, command-filter, control, supervisor-feed or gateway.
     pub service: ServiceKind,
     /// The stack's configuration file (the same one `yonder launch` was given).
     #[arg(long)]
@@ -26,5 +27,6 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         ServiceKind::CommandFilter => command_filter::run(&args.config),
         ServiceKind::Control => control::run(&args.config),
         ServiceKind::SupervisorFeed => supervisor_feed::run(&args.config),
+        ServiceKind::Gateway => gateway::run(&args.config),
     }
 }

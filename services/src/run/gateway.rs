@@ -1,0 +1,501 @@
+//! `gateway`: the robot PC's only network socket. It authenticates every datagram from the
+//! operator (`docs/wire-protocol.md`), publishes commands and stops on `operator/command`,
+//! sends `remote/feedback` and a health summary back, answers and sends clock-sync pings, and
+//! publishes `link/state`. Forged, malformed, replayed or rate-limited datagrams are counted by
+//! reason and dropped: nothing of them reaches a topic.
+
+use super::common::{Service, finish};
+use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::health::LoopStats;
+use crate::link::wire::{self, Direction, Message, NoticeReason};
+use crate::link::{
+    ClockSync, DropReason, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id,
+    unix_ms_now,
+};
+use anyhow::Context;
+use ipc_types::*;
+use rt_config::{GatewaySection, ServiceKind};
+use std::net::{SocketAddr, UdpSocket};
+use std::path::Path;
+
+/// Largest datagram the gateway reads; anything longer is dropped as too long.
+const RECV_BUF: usize = 2048;
+/// Datagrams handled per poll, so a flood cannot starve the topics.
+const MAX_DATAGRAMS_PER_POLL: usize = 256;
+
+/// What to do with one received datagram.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Inbound {
+    /// Publish on `operator/command`.
+    Publish(OperatorCommandV1),
+    /// Send the first `n` bytes of the output buffer back to the operator.
+    Reply(usize),
+    /// Accepted, nothing to do (e.g. a pong).
+    Accepted,
+    /// Dropped for this reason.
+    Dropped(DropReason),
+}
+
+/// The gateway without its socket and ports: every decision is testable.
+#[derive(Debug)]
+pub struct GatewayCore {
+    receiver: LinkReceiver,
+    sender: LinkSender,
+    clock: ClockSync,
+    peer: Option<SocketAddr>,
+    last_rx_ns: Option<i64>,
+    link_timeout_ns: i64,
+    ping_period_ns: i64,
+    next_ping_ns: i64,
+    /// Datagrams this side could not send (no peer yet, or encoding refused).
+    pub send_failures: u64,
+    /// Authentic datagrams of a type the operator never sends (a peer bug).
+    pub unexpected: u64,
+}
+
+impl GatewayCore {
+    pub fn new(keys: Keys, cfg: &GatewaySection, session_floor: u64, session: u64) -> Self {
+        Self {
+            receiver: LinkReceiver::new(
+                keys.clone(),
+                Direction::LocalToRemote,
+                cfg.link,
+                session_floor,
+            ),
+            sender: LinkSender::new(keys, Direction::RemoteToLocal, session),
+            clock: ClockSync::new(cfg.clock),
+            peer: None,
+            last_rx_ns: None,
+            link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
+            ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
+            next_ping_ns: 0,
+            send_failures: 0,
+            unexpected: 0,
+        }
+    }
+
+    pub fn peer(&self) -> Option<SocketAddr> {
+        self.peer
+    }
+
+    pub fn receiver(&self) -> &LinkReceiver {
+        &self.receiver
+    }
+
+    pub fn clock(&self) -> &ClockSync {
+        &self.clock
+    }
+
+    /// Up: an authenticated datagram arrived within the link timeout.
+    pub fn link_up(&self, now_ns: i64) -> bool {
+        self.last_rx_ns
+            .is_some_and(|t| now_ns - t <= self.link_timeout_ns)
+    }
+
+    fn seal(&mut self, msg: &Message, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        match self.sender.seal(msg, now_ns, out) {
+            Ok(n) => Some(n),
+            Err(_) => {
+                self.send_failures += 1;
+                None
+            }
+        }
+    }
+
+    /// Runs every check on one datagram from `from`.
+    pub fn on_datagram(
+        &mut self,
+        bytes: &[u8],
+        from: SocketAddr,
+        now_ns: i64,
+        now_unix_ms: u64,
+        out: &mut [u8],
+    ) -> Inbound {
+        let rx = match self.receiver.receive(bytes, from, now_ns, now_unix_ms) {
+            Ok(rx) => rx,
+            Err(reason) => return Inbound::Dropped(reason),
+        };
+        if rx.new_session {
+            // A restarted operator: its clock relation is new.
+            self.clock.reset();
+        }
+        // Replies go where authentic traffic comes from (the operator may change address).
+        self.peer = Some(from);
+        self.last_rx_ns = Some(now_ns);
+        let session = (rx.header.session & 0xffff_ffff) as u32;
+        match rx.msg {
+            Message::Command(c) => {
+                // The operator's issue time on this clock: remote = local − offset, offset being
+                // operator − robot. Unsynchronised clocks leave the arrival time.
+                let (issue_ns, flags) = match self.clock.offset_ns() {
+                    Some(offset) => (c.issue_ns - offset, 0),
+                    None => (now_ns, OperatorCommandV1::CLOCK_UNSYNCED),
+                };
+                Inbound::Publish(OperatorCommandV1 {
+                    kind: CommandKind::Command as u8,
+                    index: c.index,
+                    epoch: c.epoch,
+                    session,
+                    v_cm_s: c.v_cm_s,
+                    omega_rad_s: c.omega_rad_s,
+                    operator_send_ns: rx.header.stamp_ns as u64,
+                    arrival_ns: stamp_u64(now_ns),
+                    issue_ns,
+                    flags,
+                    ..OperatorCommandV1::default()
+                })
+            }
+            Message::Stop(s) => Inbound::Publish(OperatorCommandV1 {
+                kind: CommandKind::Stop as u8,
+                epoch: s.epoch,
+                session,
+                operator_send_ns: rx.header.stamp_ns as u64,
+                arrival_ns: stamp_u64(now_ns),
+                issue_ns: now_ns,
+                ..OperatorCommandV1::default()
+            }),
+            Message::Ping(p) => {
+                let pong = Message::Pong(wire::Pong {
+                    t1_ns: p.t1_ns,
+                    t2_ns: now_ns,
+                    t3_ns: monotonic_ns(),
+                });
+                match self.seal(&pong, now_ns, out) {
+                    Some(n) => Inbound::Reply(n),
+                    None => Inbound::Accepted,
+                }
+            }
+            Message::Pong(p) => {
+                self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                Inbound::Accepted
+            }
+            _ => {
+                self.unexpected += 1;
+                Inbound::Accepted
+            }
+        }
+    }
+
+    /// A feedback for the operator, and a notice when it started a new epoch.
+    pub fn feedback(
+        &mut self,
+        f: &RemoteFeedbackV1,
+        now_ns: i64,
+        out: &mut [u8],
+        notice: &mut [u8],
+    ) -> (Option<usize>, Option<usize>) {
+        if self.peer.is_none() {
+            return (None, None);
+        }
+        let mut flags = 0;
+        for (ours, theirs) in [
+            (RemoteFeedbackV1::RESYNC, wire::FLAG_RESYNC),
+            (RemoteFeedbackV1::BLOCKED, wire::FLAG_BLOCKED),
+            (RemoteFeedbackV1::SAFETY_STOP, wire::FLAG_SAFETY_STOP),
+            (RemoteFeedbackV1::PATH_DONE, wire::FLAG_PATH_DONE),
+        ] {
+            if f.flags & ours != 0 {
+                flags |= theirs;
+            }
+        }
+        if !self.link_up(now_ns) {
+            flags |= wire::FLAG_LINK_DOWN;
+        }
+        let msg = Message::Feedback(wire::Feedback {
+            j: f.index,
+            epoch: f.epoch,
+            x_cm: f.x_cm,
+            y_cm: f.y_cm,
+            theta_rad: f.theta_rad,
+            ranges_cm: f.ranges_cm,
+            pose_ns: stamp_i64(f.pose_ns),
+            flags,
+        });
+        let fb = self.seal(&msg, now_ns, out);
+        let reason = match (f.flags & RemoteFeedbackV1::RESYNC != 0, f.resync_reason) {
+            (true, 1) => Some(NoticeReason::StopExecuted),
+            (true, 2) => Some(NoticeReason::Blocked),
+            (true, 3) => Some(NoticeReason::MissingCommand),
+            (true, 4) => Some(NoticeReason::StaleCommand),
+            _ => None,
+        };
+        let n = reason.and_then(|reason| {
+            let msg = Message::Notice(wire::Notice {
+                reason,
+                index: f.index,
+                epoch: f.epoch,
+                detail: 0,
+            });
+            self.seal(&msg, now_ns, notice)
+        });
+        (fb, n)
+    }
+
+    /// A clock-sync ping, when one is due and there is a peer.
+    pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        if self.peer.is_none() || now_ns < self.next_ping_ns {
+            return None;
+        }
+        self.next_ping_ns = now_ns + self.ping_period_ns;
+        self.seal(&Message::Ping(wire::Ping { t1_ns: now_ns }), now_ns, out)
+    }
+
+    /// The health summary datagram.
+    pub fn summary(
+        &mut self,
+        health: &[Option<HealthV1>],
+        now_ns: i64,
+        out: &mut [u8],
+    ) -> Option<usize> {
+        self.peer?;
+        let msg = Message::Health(self.health_summary(health));
+        self.seal(&msg, now_ns, out)
+    }
+
+    fn health_summary(&self, health: &[Option<HealthV1>]) -> wire::Health {
+        let us = |ns: u64| u32::try_from(ns / 1_000).unwrap_or(wire::NO_DATA_US - 1);
+        let mut h = wire::Health {
+            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
+            loop_overruns: 0,
+            loop_lateness_p99_us: wire::NO_DATA_US,
+            service_restarts: 0,
+            services_alive: 0,
+            link_rx_ok: u32::try_from(self.receiver.counters().accepted).unwrap_or(u32::MAX),
+            link_rx_dropped: u32::try_from(self.receiver.counters().dropped_total())
+                .unwrap_or(u32::MAX),
+            link_rtt_us: self
+                .clock
+                .rtt_ns()
+                .map_or(wire::NO_DATA_US, |r| us(r.max(0) as u64)),
+            link_offset_ns: self.clock.offset_ns().unwrap_or(0),
+        };
+        for report in health.iter().flatten() {
+            if let Some(bit) = wire::HEALTH_SERVICE_NAMES
+                .iter()
+                .position(|n| *n == report.service())
+            {
+                h.services_alive |= 1 << bit;
+            }
+            h.service_restarts = h.service_restarts.saturating_add(report.restarts);
+            for l in report.loops() {
+                if read_fixed_str(&l.name) == "control" {
+                    h.loop_overruns = u32::try_from(l.overruns).unwrap_or(u32::MAX);
+                    h.loop_lateness_p99_us = us(l.lateness_p99_ns);
+                }
+            }
+            for t in report.topics() {
+                // The subscriber's view is the hop's latency.
+                if t.role != ROLE_SUBSCRIBER {
+                    continue;
+                }
+                if let Some(i) = wire::HEALTH_TOPIC_NAMES
+                    .iter()
+                    .position(|n| *n == t.topic())
+                {
+                    let slot = &mut h.topics[i];
+                    if slot.samples == 0 || t.count > u64::from(slot.samples) {
+                        *slot = wire::TopicLatency {
+                            samples: u32::try_from(t.count).unwrap_or(u32::MAX),
+                            p50_us: us(t.latency_p50_ns),
+                            p99_us: us(t.latency_p99_ns),
+                            max_us: us(t.latency_max_ns),
+                        };
+                    }
+                }
+            }
+        }
+        h
+    }
+
+    /// `link/state` now.
+    pub fn link_state(&self, now_ns: i64) -> LinkStateV1 {
+        let c = self.receiver.counters();
+        let mut dropped = [0u64; drop_reason::COUNT];
+        for (reason, n) in c.iter() {
+            let slot = match reason {
+                DropReason::AuthFailed => drop_reason::UNAUTHENTICATED,
+                DropReason::TooShort
+                | DropReason::BadMagic
+                | DropReason::BadHeader
+                | DropReason::UnknownType
+                | DropReason::BadLength
+                | DropReason::BadValue
+                | DropReason::WrongDirection => drop_reason::MALFORMED,
+                DropReason::Replayed | DropReason::OldSession | DropReason::FutureSession => {
+                    drop_reason::REPLAYED
+                }
+                DropReason::TooLong => drop_reason::OVERSIZED,
+                DropReason::TooOld => drop_reason::TOO_OLD,
+                DropReason::BadVersion => drop_reason::WRONG_VERSION,
+                DropReason::RateLimited => drop_reason::OTHER,
+            };
+            dropped[slot] += n;
+        }
+        LinkStateV1 {
+            up: u8::from(self.link_up(now_ns)),
+            rtt_last_ns: self.clock.rtt_ns().map_or(0, |r| r.max(0) as u64),
+            clock_offset_ns: self.clock.offset_ns().unwrap_or(0),
+            one_way_local_to_remote_ns: self.clock.rtt_ns().map_or(0, |r| r / 2),
+            one_way_remote_to_local_ns: self.clock.rtt_ns().map_or(0, |r| r / 2),
+            last_rx_ns: self.last_rx_ns.map_or(0, stamp_u64),
+            dropped,
+            ..LinkStateV1::default()
+        }
+    }
+}
+
+fn read_floor(path: Option<&Path>) -> u64 {
+    path.and_then(|p| std::fs::read_to_string(p).ok())
+        .and_then(|t| t.trim().parse().ok())
+        .unwrap_or(0)
+}
+
+fn write_floor(path: Option<&Path>, floor: u64) {
+    if let Some(p) = path {
+        let tmp = p.with_extension("tmp");
+        if std::fs::write(&tmp, format!("{floor}\n")).is_ok() {
+            let _ = std::fs::rename(&tmp, p);
+        }
+    }
+}
+
+pub fn run(config: &Path) -> anyhow::Result<()> {
+    let svc = Service::start(ServiceKind::Gateway, config)?;
+    let cfg = &svc.cfg;
+    let g = cfg.gateway().clone();
+    let keys = load_key_file(&g.key_file)
+        .with_context(|| format!("gateway: [gateway] key-file = {}", g.key_file.display()))?;
+    let floor_path = g.session_floor_file.as_deref();
+    let session =
+        new_session_id().map_err(|e| anyhow::anyhow!("gateway: drawing a session id: {e}"))?;
+    let fingerprint = keys.fingerprint_hex();
+    let mut core = GatewayCore::new(keys, &g, read_floor(floor_path), session);
+    let socket = UdpSocket::bind(g.listen_addr())
+        .with_context(|| format!("gateway: binding [gateway] listen = {}", g.listen))?;
+    socket
+        .set_nonblocking(true)
+        .context("gateway: non-blocking socket")?;
+    eprintln!(
+        "gateway: listening on {} (key fingerprint {fingerprint})",
+        socket.local_addr()?
+    );
+    let mut commands = svc.bus.publisher_on(OPERATOR_COMMAND_TOPIC)?;
+    let mut link = svc.bus.publisher_on(LINK_STATE_TOPIC)?;
+    let mut feedback = svc.bus.subscriber_on(REMOTE_FEEDBACK_TOPIC)?;
+    let names: Vec<&str> = cfg
+        .services()
+        .iter()
+        .filter(|s| **s != ServiceKind::Gateway)
+        .map(|s| s.name())
+        .collect();
+    let mut healths = Vec::with_capacity(names.len());
+    for n in &names {
+        healths.push(
+            svc.bus
+                .subscriber::<HealthV1>(&health_topic(n), HEALTH_QOS)?,
+        );
+    }
+    let mut latest: Vec<Option<HealthV1>> = vec![None; names.len()];
+    let mut stats = LoopStats::new("gateway");
+    let mut health = svc.health(monotonic_ns())?;
+    let poll_ns = i64::try_from(g.poll_us)? * 1_000;
+    let summary_ns = i64::try_from(g.summary_period_ms)? * 1_000_000;
+    let mut next_summary = monotonic_ns();
+    let mut next_link_state = monotonic_ns();
+    let mut was_up = false;
+    let mut floor = core.receiver().session_floor();
+    let mut buf = [0u8; RECV_BUF];
+    let mut out = [0u8; RECV_BUF];
+    let mut notice = [0u8; RECV_BUF];
+    let send = |core: &mut GatewayCore, bytes: &[u8]| {
+        if let Some(peer) = core.peer()
+            && socket.send_to(bytes, peer).is_err()
+        {
+            core.send_failures += 1;
+        }
+    };
+    while !svc.shutdown.is_requested() {
+        let now = monotonic_ns();
+        let unix_ms = unix_ms_now();
+        for _ in 0..MAX_DATAGRAMS_PER_POLL {
+            let (n, from) = match socket.recv_from(&mut buf) {
+                Ok(x) => x,
+                Err(_) => break,
+            };
+            match core.on_datagram(&buf[..n], from, now, unix_ms, &mut out) {
+                Inbound::Publish(c) => {
+                    if commands.publish(c, now).is_err() {
+                        health.count_error();
+                    }
+                }
+                Inbound::Reply(len) => send(&mut core, &out[..len]),
+                Inbound::Accepted | Inbound::Dropped(_) => {}
+            }
+        }
+        feedback.drain(now, |f| {
+            let (fb, n) = core.feedback(f, now, &mut out, &mut notice);
+            if let Some(len) = fb {
+                send(&mut core, &out[..len]);
+            }
+            if let Some(len) = n {
+                send(&mut core, &notice[..len]);
+            }
+        });
+        if let Some(len) = core.ping(now, &mut out) {
+            send(&mut core, &out[..len]);
+        }
+        for (slot, sub) in latest.iter_mut().zip(healths.iter_mut()) {
+            if let Some(h) = sub.latest(now) {
+                *slot = Some(h);
+            }
+        }
+        if now >= next_summary {
+            next_summary = now + summary_ns;
+            if let Some(len) = core.summary(&latest, now, &mut out) {
+                send(&mut core, &out[..len]);
+            }
+        }
+        let up = core.link_up(now);
+        if up != was_up || now >= next_link_state {
+            if up != was_up {
+                eprintln!(
+                    "gateway: link {}",
+                    if up {
+                        "up"
+                    } else {
+                        "down: the robot finishes the path it has and stops"
+                    }
+                );
+            }
+            was_up = up;
+            next_link_state = now + 1_000_000_000;
+            let _ = link
+                .publish(core.link_state(now), now)
+                .inspect_err(|_| health.count_error());
+        }
+        if core.receiver().session_floor() != floor {
+            floor = core.receiver().session_floor();
+            write_floor(floor_path, floor);
+        }
+        let c = core.receiver().counters();
+        health.counters_mut()[0] = c.accepted;
+        health.counters_mut()[1] = c.dropped_total();
+        health.counters_mut()[2] = core.send_failures;
+        health.counters_mut()[3] = core.unexpected;
+        stats.record_values(0, monotonic_ns() - now, 0);
+        let _ = health.tick(
+            monotonic_ns(),
+            &mut [&mut stats],
+            &mut [&mut commands, &mut link, &mut feedback],
+        );
+        sleep_until_ns(now + poll_ns);
+    }
+    finish(
+        "gateway",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut commands, &mut link, &mut feedback],
+    );
+    Ok(())
+}
