@@ -22,6 +22,7 @@
 pub mod bus;
 pub mod clock;
 pub mod config_cmd;
+pub mod demo;
 pub mod experiment;
 pub mod health;
 pub mod inject;
@@ -29,6 +30,7 @@ pub mod keygen;
 pub mod launch;
 pub mod link;
 pub mod netem;
+pub mod operator;
 pub mod plot;
 pub mod run;
 pub mod scenario_io;

@@ -17,6 +17,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// The whole system on one machine: stack, gateway, link emulator and operator.
+    Demo(services::demo::DemoArgs),
     /// Run a scenario in the deterministic simulation under each architecture.
     Experiment(services::experiment::ExperimentArgs),
     /// Run one service of the robot PC stack.
@@ -40,6 +42,7 @@ enum Command {
 
 fn main() -> anyhow::Result<ExitCode> {
     match Cli::parse().command {
+        Command::Demo(a) => services::demo::run(&a)?,
         Command::Experiment(a) => services::experiment::run(&a)?,
         Command::Run(a) => services::run::run(&a)?,
         Command::Inject(a) => {

@@ -176,10 +176,29 @@ mod tests {
     #[test]
     fn arrow_escape_sequences_and_keys_parse() {
         let mut p = KeyParser::default();
-        let keys: Vec<Key> = b"\x1b[A\x1b[B\x1b[C\x1b[D q".iter().filter_map(|&b| p.feed(b)).collect();
-        assert_eq!(keys, vec![Key::Up, Key::Down, Key::Right, Key::Left, Key::Space, Key::Quit]);
+        let keys: Vec<Key> = b"\x1b[A\x1b[B\x1b[C\x1b[D q"
+            .iter()
+            .filter_map(|&b| p.feed(b))
+            .collect();
+        assert_eq!(
+            keys,
+            vec![
+                Key::Up,
+                Key::Down,
+                Key::Right,
+                Key::Left,
+                Key::Space,
+                Key::Quit
+            ]
+        );
         // A stray escape does not swallow the next key.
-        assert_eq!(b"\x1bx ".iter().filter_map(|&b| p.feed(b)).collect::<Vec<_>>(), vec![Key::Space]);
+        assert_eq!(
+            b"\x1bx "
+                .iter()
+                .filter_map(|&b| p.feed(b))
+                .collect::<Vec<_>>(),
+            vec![Key::Space]
+        );
     }
 
     #[test]

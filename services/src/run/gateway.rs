@@ -44,6 +44,14 @@ pub struct GatewayCore {
     clock: ClockSync,
     peer: Option<SocketAddr>,
     last_rx_ns: Option<i64>,
+    /// The controller's latest epoch announcement (a re-synchronising feedback). A new operator
+    /// session, or a command of an older epoch, gets it again: an operator that missed it (it
+    /// started later, or the datagram was lost) would otherwise send commands the robot must
+    /// refuse.
+    announcement: Option<RemoteFeedbackV1>,
+    /// When the announcement is due again (`i64::MAX`: not requested).
+    next_announcement_ns: i64,
+    last_announced_ns: i64,
     link_timeout_ns: i64,
     ping_period_ns: i64,
     next_ping_ns: i64,
@@ -66,6 +74,9 @@ impl GatewayCore {
             clock: ClockSync::new(cfg.clock),
             peer: None,
             last_rx_ns: None,
+            announcement: None,
+            next_announcement_ns: i64::MAX,
+            last_announced_ns: i64::MIN / 2,
             link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
             ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
             next_ping_ns: 0,
@@ -116,14 +127,20 @@ impl GatewayCore {
             Err(reason) => return Inbound::Dropped(reason),
         };
         if rx.new_session {
-            // A restarted operator: its clock relation is new.
+            // A restarted operator: its clock relation is new, and it must learn the epoch.
             self.clock.reset();
+            self.request_announcement(now_ns);
         }
         // Replies go where authentic traffic comes from (the operator may change address).
         self.peer = Some(from);
         self.last_rx_ns = Some(now_ns);
         let session = (rx.header.session & 0xffff_ffff) as u32;
         match rx.msg {
+            Message::Command(c) if self.announcement.is_some_and(|a| c.epoch < a.epoch) => {
+                // The robot refuses commands of an older epoch; tell the operator the current one.
+                self.request_announcement(now_ns);
+                Inbound::Accepted
+            }
             Message::Command(c) => {
                 // The operator's issue time on this clock: remote = local − offset, offset being
                 // operator − robot. Unsynchronised clocks leave the arrival time.
@@ -184,6 +201,41 @@ impl GatewayCore {
         out: &mut [u8],
         notice: &mut [u8],
     ) -> (Option<usize>, Option<usize>) {
+        if f.flags & RemoteFeedbackV1::RESYNC != 0
+            && self.announcement.is_none_or(|a| f.epoch >= a.epoch)
+        {
+            self.announcement = Some(*f);
+        }
+        self.send_feedback(f, now_ns, out, notice, true)
+    }
+
+    fn request_announcement(&mut self, now_ns: i64) {
+        if self.next_announcement_ns == i64::MAX {
+            // At most every 250 ms, however many stale commands arrive.
+            self.next_announcement_ns = now_ns.max(self.last_announced_ns + 250_000_000);
+        }
+    }
+
+    /// The epoch announcement again, when an operator needs it.
+    pub fn announce(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let a = self.announcement?;
+        if self.peer.is_none() || now_ns < self.next_announcement_ns {
+            return None;
+        }
+        self.next_announcement_ns = i64::MAX;
+        self.last_announced_ns = now_ns;
+        let mut no_notice = [0u8; 0];
+        self.send_feedback(&a, now_ns, out, &mut no_notice, false).0
+    }
+
+    fn send_feedback(
+        &mut self,
+        f: &RemoteFeedbackV1,
+        now_ns: i64,
+        out: &mut [u8],
+        notice: &mut [u8],
+        with_notice: bool,
+    ) -> (Option<usize>, Option<usize>) {
         if self.peer.is_none() {
             return (None, None);
         }
@@ -212,7 +264,10 @@ impl GatewayCore {
             flags,
         });
         let fb = self.seal(&msg, now_ns, out);
-        let reason = match (f.flags & RemoteFeedbackV1::RESYNC != 0, f.resync_reason) {
+        let reason = match (
+            with_notice && f.flags & RemoteFeedbackV1::RESYNC != 0,
+            f.resync_reason,
+        ) {
             (true, 1) => Some(NoticeReason::StopExecuted),
             (true, 2) => Some(NoticeReason::Blocked),
             (true, 3) => Some(NoticeReason::MissingCommand),
@@ -441,6 +496,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 send(&mut core, &notice[..len]);
             }
         });
+        if let Some(len) = core.announce(now, &mut out) {
+            send(&mut core, &out[..len]);
+        }
         if let Some(len) = core.ping(now, &mut out) {
             send(&mut core, &out[..len]);
         }

@@ -12,21 +12,46 @@ pub mod supervisor_feed;
 use rt_config::ServiceKind;
 use std::path::PathBuf;
 
+/// What `yonder run` starts: a service of the robot PC's stack, or the operator's local site.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunTarget {
+    Stack(ServiceKind),
+    Operator,
+}
+
+impl std::str::FromStr for RunTarget {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        if s == "operator" {
+            return Ok(RunTarget::Operator);
+        }
+        s.parse::<ServiceKind>()
+            .map(RunTarget::Stack)
+            .map_err(|e| format!("{e}, or operator"))
+    }
+}
+
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// The service to run: plant-sim, command-filter, control, supervisor-feed or gateway.
-    pub service: ServiceKind,
-    /// The stack's configuration file (the same one `yonder launch` was given).
+    /// What to run: a robot PC service (plant-sim, command-filter, control, supervisor-feed,
+    /// gateway) or the operator PC's `operator`.
+    pub service: RunTarget,
+    /// The configuration file: the stack's (the same one `yonder launch` was given), or for
+    /// `operator` the operator PC's (config/operator.toml).
     #[arg(long)]
     pub config: PathBuf,
+    #[command(flatten)]
+    pub operator: crate::operator::OperatorArgs,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
+    let config = &args.config;
     match args.service {
-        ServiceKind::PlantSim => plant_sim::run(&args.config),
-        ServiceKind::CommandFilter => command_filter::run(&args.config),
-        ServiceKind::Control => control::run(&args.config),
-        ServiceKind::SupervisorFeed => supervisor_feed::run(&args.config),
-        ServiceKind::Gateway => gateway::run(&args.config),
+        RunTarget::Operator => crate::operator::run(config, &args.operator),
+        RunTarget::Stack(ServiceKind::PlantSim) => plant_sim::run(config),
+        RunTarget::Stack(ServiceKind::CommandFilter) => command_filter::run(config),
+        RunTarget::Stack(ServiceKind::Control) => control::run(config),
+        RunTarget::Stack(ServiceKind::SupervisorFeed) => supervisor_feed::run(config),
+        RunTarget::Stack(ServiceKind::Gateway) => gateway::run(config),
     }
 }

@@ -1,0 +1,419 @@
+//! `yonder demo`: the whole system on one machine. For each requested architecture it starts
+//! the robot PC's stack with the simulated plant and the gateway (`yonder launch`), the link
+//! emulator with the scenario's delays in both directions, and the operator driving the
+//! scenario through them over real UDP; then it prints the run report beside the deterministic
+//! simulation of the same scenario, with the per-topic latency percentiles of the stack.
+
+use crate::experiment::ArchSelection;
+use crate::link::keys::{generate_key, write_key_file};
+use crate::netem::{Netem, NetemConfig};
+use crate::operator::config::{Input, OperatorConfig, OperatorSection};
+use crate::operator::{OperatorRun, print_report, write_report};
+use crate::scenario_io::load_scenario;
+use crate::shutdown::Shutdown;
+use anyhow::Context;
+use rt_config::StackFile;
+use rt_config::config::{PlantSimSection, StackSection};
+use serde::Serialize;
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+use teleop::scenario::Scenario;
+use teleop::sim::{self, Architecture, Metrics};
+
+#[derive(Debug, clap::Args)]
+pub struct DemoArgs {
+    /// The scenario: its maps, operator, delays and parameters.
+    #[arg(default_value = "scenarios/thesis-sim.toml")]
+    pub scenario: PathBuf,
+    /// Architecture: final (default), all, direct, I, II or III.
+    #[arg(long, default_value = "final")]
+    pub arch: ArchSelection,
+    /// Seed of the link emulator's delays (default: the scenario's).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Where the run reports, CSV and plots go.
+    #[arg(long, default_value = "out/demo")]
+    pub out: PathBuf,
+    /// Print one JSON object instead of the tables.
+    #[arg(long)]
+    pub json: bool,
+    /// Keep the stack's working directory (configs, logs) after the run.
+    #[arg(long)]
+    pub keep: bool,
+}
+
+/// Per-topic latency of the running stack, from `yonder stats --once --json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct TopicLatency {
+    pub name: String,
+    pub service: String,
+    pub rate_hz: f64,
+    pub latency_ns_p50: u64,
+    pub latency_ns_p99: u64,
+    pub latency_ns_max: u64,
+}
+
+/// One architecture's demo run.
+#[derive(Debug, Serialize)]
+pub struct DemoResult {
+    #[serde(flatten)]
+    pub metrics: Metrics,
+    /// The deterministic simulation of the same scenario and seed.
+    pub simulated: Metrics,
+    pub topics: Vec<TopicLatency>,
+    pub notices: usize,
+    pub dropped_datagrams: u64,
+}
+
+#[derive(Debug, Serialize)]
+pub struct DemoReport {
+    pub scenario: String,
+    pub seed: u64,
+    pub results: Vec<DemoResult>,
+}
+
+fn free_udp_port() -> anyhow::Result<u16> {
+    Ok(UdpSocket::bind("127.0.0.1:0")?.local_addr()?.port())
+}
+
+/// The stack configuration that runs `scenario`'s remote site with the simulated plant.
+fn stack_file(
+    dir: &Path,
+    scenario: &Scenario,
+    arch: Architecture,
+    gateway: SocketAddr,
+    tag: &str,
+) -> anyhow::Result<StackFile> {
+    let f = &scenario.file;
+    let mut stack = StackSection::new(
+        &format!("demo-{}", arch.name()),
+        dir.join("iox"),
+        &format!("yd{}{tag}", std::process::id()),
+    );
+    stack.architecture = arch.name().to_string();
+    stack.log_dir = Some(dir.join("logs"));
+    stack.services = [
+        "plant-sim",
+        "command-filter",
+        "control",
+        "supervisor-feed",
+        "gateway",
+    ]
+    .map(String::from)
+    .to_vec();
+    let mut file = StackFile::new(stack);
+    let t = &mut file.thesis;
+    t.command_period_s = f.local.period_s;
+    t.processing_time_s = f.remote.filter.processing_time_s;
+    t.queue_capacity = f.remote.filter.queue_capacity;
+    t.robot = f.remote.robot;
+    t.path = f.remote.path;
+    t.guard = f.remote.guard;
+    t.control = f.remote.control;
+    t.sensors = f.remote.sensors;
+    file.control.period_ms = (f.remote.robot.period_s * 1000.0).round() as u64;
+    let real_map = dir.join("real-map.toml");
+    std::fs::write(&real_map, map_toml(&scenario.real_map))
+        .context("demo: writing the real map")?;
+    file.plant_sim = PlantSimSection {
+        map: Some(real_map),
+        start: f.start,
+        noise: f.remote.noise,
+        seed: f.seed,
+        ..PlantSimSection::default()
+    };
+    file.gateway.listen = gateway.to_string();
+    file.gateway.key_file = dir.join("link.key");
+    Ok(file)
+}
+
+/// A map as TOML again (the stack reads its map from a file).
+fn map_toml(m: &teleop::env::Map) -> String {
+    use std::fmt::Write as _;
+    let mut s = format!(
+        "width-cm = {}\nheight-cm = {}\n",
+        m.width_cm(),
+        m.height_cm()
+    );
+    for r in m.rects() {
+        let _ = write!(
+            s,
+            "[[rect]]\nx-cm = {}\ny-cm = {}\nw-cm = {}\nh-cm = {}\n",
+            r.x_cm, r.y_cm, r.w_cm, r.h_cm
+        );
+    }
+    for c in m.circles() {
+        let _ = write!(
+            s,
+            "[[circle]]\nx-cm = {}\ny-cm = {}\nr-cm = {}\n",
+            c.x_cm, c.y_cm, c.r_cm
+        );
+    }
+    for g in m.segments() {
+        let _ = write!(
+            s,
+            "[[segment]]\nx1-cm = {}\ny1-cm = {}\nx2-cm = {}\ny2-cm = {}\n",
+            g.x1_cm, g.y1_cm, g.x2_cm, g.y2_cm
+        );
+    }
+    s
+}
+
+fn yonder(args: &[&str]) -> Command {
+    let exe = std::env::current_exe().unwrap_or_else(|_| PathBuf::from("yonder"));
+    let mut c = Command::new(exe);
+    c.args(args);
+    c
+}
+
+fn stats_json(config: &Path) -> anyhow::Result<serde_json::Value> {
+    let out = yonder(&[
+        "stats",
+        "--config",
+        &config.display().to_string(),
+        "--once",
+        "--json",
+    ])
+    .stderr(Stdio::null())
+    .output()?;
+    Ok(serde_json::from_slice(&out.stdout)?)
+}
+
+/// Stops the launcher with SIGINT when dropped, waiting for it (and killing it if it hangs).
+struct Launcher(Child);
+
+impl Drop for Launcher {
+    fn drop(&mut self) {
+        // SAFETY: signalling our own child.
+        unsafe { libc::kill(self.0.id() as libc::pid_t, libc::SIGINT) };
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(15) {
+            if let Ok(Some(_)) = self.0.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+/// Runs the demo of one architecture.
+fn run_one(
+    args: &DemoArgs,
+    scenario: &Scenario,
+    arch: Architecture,
+    seed: u64,
+    work: &Path,
+    shutdown: &Shutdown,
+) -> anyhow::Result<DemoResult> {
+    let dir = work.join(arch.name());
+    std::fs::create_dir_all(&dir)?;
+    let key = dir.join("link.key");
+    write_key_file(&key, &generate_key()?, true)?;
+    let gateway: SocketAddr = format!("127.0.0.1:{}", free_udp_port()?).parse()?;
+    let file = stack_file(&dir, scenario, arch, gateway, arch.name())?;
+    let config = dir.join("stack.toml");
+    std::fs::write(&config, toml::to_string_pretty(&file)?)?;
+    // Refuse early, with the stack's own message, if the generated config is not valid.
+    rt_config::StackConfig::load(&config)?;
+    let log = std::fs::File::create(dir.join("launch.log"))?;
+    let child = yonder(&["launch", "--config", &config.display().to_string()])
+        .stdin(Stdio::null())
+        .stdout(log.try_clone()?)
+        .stderr(log)
+        .spawn()
+        .context("demo: starting yonder launch")?;
+    let launcher = Launcher(child);
+    let t0 = Instant::now();
+    loop {
+        let s = stats_json(&config).unwrap_or_default();
+        let running = s["services"]
+            .as_array()
+            .map_or(0, |v| v.iter().filter(|x| x["state"] == "running").count());
+        if running == 5 {
+            break;
+        }
+        anyhow::ensure!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the stack did not start; see {}",
+            dir.join("launch.log").display()
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // The link emulator between the operator and the gateway.
+    let f = &scenario.file;
+    let netem = Netem::bind(NetemConfig::new(
+        "127.0.0.1:0".parse()?,
+        gateway,
+        f.link.local_to_remote.clone(),
+        f.link.remote_to_local.clone(),
+        seed,
+    ))?;
+    let front = netem.listen_addr()?;
+    let stop = Arc::new(AtomicBool::new(false));
+    let netem_stop = stop.clone();
+    let netem_thread = std::thread::spawn(move || netem.run(&netem_stop));
+    let op_file = dir.join("operator.toml");
+    let section = OperatorSection {
+        gateway: front.to_string(),
+        bind: "127.0.0.1:0".into(),
+        key_file: key.clone(),
+        scenario: args.scenario.canonicalize()?,
+        architecture: arch.name().into(),
+        input: Input::Scenario,
+        duration_s: None,
+        drain_s: 3.0,
+        ping_period_ms: 500,
+        link_timeout_ms: 1000,
+        status: !args.json,
+        out_dir: None,
+        link: Default::default(),
+        clock: Default::default(),
+    };
+    std::fs::write(
+        &op_file,
+        toml::to_string_pretty(&crate::operator::config::OperatorFile { operator: section })?,
+    )?;
+    let op_cfg = OperatorConfig::load(&op_file)?;
+    if !args.json {
+        eprintln!(
+            "demo: architecture {arch}: stack up, link emulator {front} → gateway {gateway}, operator driving {}",
+            f.name
+        );
+    }
+    let run: OperatorRun = crate::operator::run_with(&op_cfg, false, shutdown)?;
+    let stats = stats_json(&config).unwrap_or_default();
+    stop.store(true, Ordering::Relaxed);
+    let _ = netem_thread.join();
+    drop(launcher);
+    let topics = stats["topics"]
+        .as_array()
+        .map(|v| {
+            v.iter()
+                .filter(|t| t["role"] == "subscriber")
+                .map(|t| TopicLatency {
+                    name: t["name"].as_str().unwrap_or_default().into(),
+                    service: t["service"].as_str().unwrap_or_default().into(),
+                    rate_hz: t["rate_hz"].as_f64().unwrap_or(0.0),
+                    latency_ns_p50: t["latency_ns_p50"].as_u64().unwrap_or(0),
+                    latency_ns_p99: t["latency_ns_p99"].as_u64().unwrap_or(0),
+                    latency_ns_max: t["latency_ns_max"].as_u64().unwrap_or(0),
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let out = args.out.join(arch.name());
+    write_report(&out, &args.scenario, arch, &run)?;
+    let simulated = Metrics::from_trace(arch.name(), &sim::run(scenario, arch, seed));
+    Ok(DemoResult {
+        metrics: run.metrics,
+        simulated,
+        topics,
+        notices: run.notices.len(),
+        dropped_datagrams: run.dropped_datagrams,
+    })
+}
+
+pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
+    let scenario = load_scenario(&args.scenario)?;
+    let seed = args.seed.unwrap_or(scenario.file.seed);
+    let shutdown =
+        Shutdown::install_signal_handlers().context("demo: installing signal handlers")?;
+    let work = std::env::temp_dir().join(format!("yonder-demo-{}", std::process::id()));
+    std::fs::create_dir_all(&work)?;
+    let mut results = Vec::new();
+    for arch in args.arch.list() {
+        if shutdown.is_requested() {
+            break;
+        }
+        let r = run_one(args, &scenario, arch, seed, &work, &shutdown);
+        match r {
+            Ok(r) => {
+                if !args.json {
+                    print_result(&r);
+                }
+                results.push(r);
+            }
+            Err(e) => {
+                if !args.keep {
+                    let _ = std::fs::remove_dir_all(&work);
+                }
+                return Err(e.context(format!("demo: architecture {arch}")));
+            }
+        }
+    }
+    let report = DemoReport {
+        scenario: scenario.file.name.clone(),
+        seed,
+        results,
+    };
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&report)?);
+    } else {
+        print_summary(&report);
+        println!("reports, CSV and plots: {}", args.out.display());
+    }
+    if args.keep {
+        eprintln!("demo: working directory kept at {}", work.display());
+    } else {
+        let _ = std::fs::remove_dir_all(&work);
+    }
+    Ok(())
+}
+
+fn print_result(r: &DemoResult) {
+    print_report(&OperatorRun {
+        metrics: r.metrics.clone(),
+        trace: Default::default(),
+        notices: Vec::new(),
+        dropped_datagrams: r.dropped_datagrams,
+    });
+    println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
+    for t in &r.topics {
+        println!(
+            "    {:<18} at {:<16} {:>6.1} Hz  p50 {:>9.3} ms  p99 {:>9.3} ms  max {:>9.3} ms",
+            t.name,
+            t.service,
+            t.rate_hz,
+            t.latency_ns_p50 as f64 / 1e6,
+            t.latency_ns_p99 as f64 / 1e6,
+            t.latency_ns_max as f64 / 1e6
+        );
+    }
+}
+
+fn print_summary(report: &DemoReport) {
+    println!(
+        "\nscenario {} (seed {}): real processes and sockets beside the deterministic simulation",
+        report.scenario, report.seed
+    );
+    println!(
+        "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
+        "arch", "err rms cm", "err max cm", "Δt final s", "Δt max s", "executed"
+    );
+    println!(
+        "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
+        "", "demo / sim", "demo / sim", "demo / sim", "demo / sim", ""
+    );
+    for r in &report.results {
+        let (m, s) = (&r.metrics, &r.simulated);
+        println!(
+            "{:<7} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>10}",
+            m.arch,
+            m.path_error_rms_cm,
+            s.path_error_rms_cm,
+            m.path_error_max_cm,
+            s.path_error_max_cm,
+            m.time_diff_final_s,
+            s.time_diff_final_s,
+            m.time_diff_max_s,
+            s.time_diff_max_s,
+            format!("{}/{}", m.commands_executed, m.commands_issued)
+        );
+    }
+}

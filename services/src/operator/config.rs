@@ -1,0 +1,211 @@
+//! The operator PC's configuration file (`config/operator.toml`): where the gateway is, the
+//! link key, the scenario that names the maps, the operator and the local site's parameters,
+//! and how to drive (the scenario's operator, or the keyboard).
+
+use anyhow::Context;
+use rt_config::link::{ClockSyncParams, ReceiverParams};
+use serde::{Deserialize, Serialize};
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use teleop::sim::Architecture;
+use teleop::validate::{Violations, join};
+
+/// Who drives the virtual robot.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Input {
+    /// The scenario's operator (script, sine or waypoint).
+    Scenario,
+    /// A person at the keyboard: arrow keys and space.
+    Keyboard,
+}
+
+/// `[operator]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OperatorSection {
+    /// The robot PC's gateway (`[gateway] listen` there, or the link emulator in front of it).
+    pub gateway: String,
+    /// Local address to send from (default any address, any port).
+    #[serde(default = "default_bind")]
+    pub bind: String,
+    /// The link's pre-shared key, the same file as the robot PC's (`yonder keygen`).
+    pub key_file: PathBuf,
+    /// The scenario: maps, operator, local-site parameters, run length.
+    pub scenario: PathBuf,
+    /// The architecture the robot PC runs (it decides the estimator and the supervisor here).
+    #[serde(default = "default_architecture")]
+    pub architecture: String,
+    #[serde(default = "default_input")]
+    pub input: Input,
+    /// Stop issuing after this long (s; default: the scenario's duration).
+    #[serde(default)]
+    pub duration_s: Option<f64>,
+    /// After the last command, wait this long for the robot's feedback (s).
+    #[serde(default = "default_drain")]
+    pub drain_s: f64,
+    /// Clock-sync pings to the gateway (ms).
+    #[serde(default = "default_ping")]
+    pub ping_period_ms: u64,
+    /// No datagram from the gateway for this long: the link is shown down (ms).
+    #[serde(default = "default_timeout")]
+    pub link_timeout_ms: u64,
+    /// Print the live status line on stderr.
+    #[serde(default = "default_true")]
+    pub status: bool,
+    /// Write the run report, the time series and the plots here.
+    #[serde(default)]
+    pub out_dir: Option<PathBuf>,
+    #[serde(default)]
+    pub link: ReceiverParams,
+    #[serde(default)]
+    pub clock: ClockSyncParams,
+}
+
+fn default_bind() -> String {
+    "0.0.0.0:0".into()
+}
+fn default_architecture() -> String {
+    "final".into()
+}
+fn default_input() -> Input {
+    Input::Scenario
+}
+fn default_drain() -> f64 {
+    3.0
+}
+fn default_ping() -> u64 {
+    500
+}
+fn default_timeout() -> u64 {
+    1000
+}
+fn default_true() -> bool {
+    true
+}
+
+/// The file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OperatorFile {
+    pub operator: OperatorSection,
+}
+
+/// A validated operator configuration, paths resolved against the file.
+#[derive(Debug, Clone)]
+pub struct OperatorConfig {
+    pub section: OperatorSection,
+    pub gateway: SocketAddr,
+    pub bind: SocketAddr,
+    pub architecture: Architecture,
+}
+
+impl OperatorConfig {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("{}: cannot read the operator config", path.display()))?;
+        Self::parse(path, &text)
+    }
+
+    pub fn parse(path: &Path, text: &str) -> anyhow::Result<Self> {
+        let file: OperatorFile = toml::from_str(text)
+            .map_err(|e| anyhow::anyhow!("{}: {}", path.display(), e.to_string().trim_end()))?;
+        let mut s = file.operator;
+        let base = path.parent().unwrap_or(Path::new("."));
+        s.key_file = base.join(&s.key_file);
+        s.scenario = base.join(&s.scenario);
+        s.out_dir = s.out_dir.map(|d| base.join(d));
+        let mut v = Violations::new();
+        let p = "operator";
+        let gateway = s.gateway.parse::<SocketAddr>();
+        if gateway.is_err() {
+            v.push(
+                join(p, "gateway"),
+                format!("{:?}", s.gateway),
+                "must be an address:port such as 192.0.2.10:7700",
+            );
+        }
+        let bind = s.bind.parse::<SocketAddr>();
+        if bind.is_err() {
+            v.push(
+                join(p, "bind"),
+                format!("{:?}", s.bind),
+                "must be an address:port such as 0.0.0.0:0",
+            );
+        }
+        let architecture = s.architecture.parse::<Architecture>();
+        if let Err(e) = &architecture {
+            v.push(
+                join(p, "architecture"),
+                format!("{:?}", s.architecture),
+                e.to_string(),
+            );
+        }
+        if let Some(d) = s.duration_s {
+            v.range(p, "duration-s", d, 0.1, 86_400.0);
+        }
+        v.range(p, "drain-s", s.drain_s, 0.0, 600.0);
+        v.range_int(
+            p,
+            "ping-period-ms",
+            i64::try_from(s.ping_period_ms).unwrap_or(i64::MAX),
+            10,
+            60_000,
+        );
+        v.range_int(
+            p,
+            "link-timeout-ms",
+            i64::try_from(s.link_timeout_ms).unwrap_or(i64::MAX),
+            50,
+            600_000,
+        );
+        s.link.validate(&join(p, "link"), &mut v);
+        s.clock.validate(&join(p, "clock"), &mut v);
+        match (gateway, bind, architecture) {
+            (Ok(gateway), Ok(bind), Ok(architecture)) if v.is_empty() => Ok(Self {
+                section: s,
+                gateway,
+                bind,
+                architecture,
+            }),
+            _ => Err(anyhow::anyhow!("{}:\n{v}", path.display())),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_operator_config_loads() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../config/operator.toml");
+        let c = OperatorConfig::load(&path).unwrap();
+        assert_eq!(c.architecture, Architecture::Final);
+        assert!(c.section.scenario.ends_with("scenarios/thesis-sim.toml"));
+    }
+
+    #[test]
+    fn bad_values_name_the_field_and_the_rule() {
+        let e = OperatorConfig::parse(
+            Path::new("op.toml"),
+            "[operator]\ngateway = \"nowhere\"\nkey-file = \"k\"\nscenario = \"s.toml\"\narchitecture = \"IV+\"\ndrain-s = -1.0\n",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.starts_with("op.toml"), "{e}");
+        assert!(
+            e.contains("operator.gateway = \"nowhere\": must be an address:port"),
+            "{e}"
+        );
+        assert!(e.contains("operator.architecture"), "{e}");
+        assert!(
+            e.contains("operator.drain-s = -1: must be between 0 and 600"),
+            "{e}"
+        );
+        let e = OperatorConfig::parse(Path::new("op.toml"), "[operator]\ngatway = \"x\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("gatway"), "{e}");
+    }
+}

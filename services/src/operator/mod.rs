@@ -1,0 +1,594 @@
+//! `yonder run operator`: the local site on the operator's PC (spec §5, §9, §10). Every T it
+//! places the virtual robot at the posture estimator's P_e(i), asks the operator (the
+//! scenario's, or the keyboard) for u_r(i) and sends it to the robot's gateway; it applies the
+//! delayed feedback as it arrives, builds the supervisor's obstacle cells, keeps the clocks in
+//! sync with four-stamp pings, shows a live status line, and at the end writes a run report with
+//! the same metrics as `yonder experiment`.
+
+pub mod config;
+pub mod keyboard;
+
+use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::link::wire::{self, Direction, Message, NoticeReason};
+use crate::link::{
+    ClockSync, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id, unix_ms_now,
+};
+use crate::scenario_io::load_scenario;
+use crate::shutdown::Shutdown;
+use anyhow::Context;
+use config::{Input, OperatorConfig};
+use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
+use std::io::Write as _;
+use std::net::{SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
+use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing};
+use teleop::operator::{Operator, OperatorAction, OperatorView};
+use teleop::scenario::Scenario;
+use teleop::sim::{
+    Architecture, CommandRecord, LocalRecord, Metrics, PacketRecord, ScenarioOperator, TickRecord,
+    Trace,
+};
+use teleop::time::s_to_ns;
+use teleop::{Pose, Twist};
+
+#[derive(Debug, clap::Args)]
+pub struct OperatorArgs {
+    /// Drive with the arrow keys instead of the scenario's operator.
+    #[arg(long)]
+    pub keyboard: bool,
+}
+
+/// The operator's decision source.
+pub enum Driver {
+    Scenario(ScenarioOperator),
+    Keyboard(KeyboardOperator),
+}
+
+impl std::fmt::Debug for Driver {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Driver::Scenario(_) => "Driver::Scenario",
+            Driver::Keyboard(_) => "Driver::Keyboard",
+        })
+    }
+}
+
+impl Operator for Driver {
+    fn next_command(&mut self, i: u32, pe: Pose, view: &dyn OperatorView) -> OperatorAction {
+        match self {
+            Driver::Scenario(o) => o.next_command(i, pe, view),
+            Driver::Keyboard(k) => k.next_command(i, pe, view),
+        }
+    }
+}
+
+/// One received feedback, kept for the report.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackRecord {
+    pub j: u32,
+    pub pose: Pose,
+    /// When the robot measured the posture, on this PC's clock (None before clock sync).
+    pub measured_local_ns: Option<i64>,
+    pub received_ns: i64,
+    pub flags: u32,
+}
+
+/// The live state the status line shows.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Status {
+    pub link_up: bool,
+    pub rtt_ns: Option<i64>,
+    pub offset_ns: Option<i64>,
+    pub last_issued: Option<u32>,
+    pub last_feedback: Option<u32>,
+    pub path_error_cm: Option<f64>,
+    pub epoch: u32,
+    pub resyncs: u64,
+    pub notices: u64,
+    pub last_notice: Option<NoticeReason>,
+    pub robot_rtt_us: Option<u32>,
+    pub loop_overruns: u32,
+}
+
+/// The local site and its link, without the socket.
+#[derive(Debug)]
+pub struct OperatorCore {
+    pub local: LocalSite,
+    pub driver: Driver,
+    sender: LinkSender,
+    receiver: LinkReceiver,
+    clock: ClockSync,
+    gateway: SocketAddr,
+    last_rx_ns: Option<i64>,
+    link_timeout_ns: i64,
+    ping_period_ns: i64,
+    next_ping_ns: i64,
+    /// What the report needs.
+    pub commands: Vec<CommandRecord>,
+    pub feedback: Vec<FeedbackRecord>,
+    pub local_steps: Vec<LocalRecord>,
+    pub notices: Vec<(i64, wire::Notice)>,
+    pub health: Option<wire::Health>,
+    pub status: Status,
+    /// Virtual posture at issue, by command index, for the path error of the status line.
+    issued: std::collections::BTreeMap<u32, Pose>,
+}
+
+impl OperatorCore {
+    pub fn new(
+        cfg: &OperatorConfig,
+        scenario: &Scenario,
+        keys: Keys,
+        session: u64,
+        driver: Option<Driver>,
+    ) -> anyhow::Result<Self> {
+        let f = &scenario.file;
+        let mut est = f.local.estimator;
+        est.period_s = f.local.period_s;
+        let arch = cfg.architecture;
+        let supervisor =
+            (arch == Architecture::Final).then_some((f.local.supervisor, f.remote.sensors));
+        let local = LocalSite::new(
+            est,
+            arch != Architecture::Direct,
+            supervisor,
+            scenario.virtual_map.clone(),
+            scenario.start(),
+        )
+        .map_err(|v| anyhow::anyhow!("{}:\n{v}", cfg.section.scenario.display()))?;
+        let driver = match driver {
+            Some(d) => d,
+            None => Driver::Scenario(ScenarioOperator::new(scenario, &local.view(0))),
+        };
+        let s = &cfg.section;
+        Ok(Self {
+            local,
+            driver,
+            sender: LinkSender::new(keys.clone(), Direction::LocalToRemote, session),
+            receiver: LinkReceiver::new(keys, Direction::RemoteToLocal, s.link, 0),
+            clock: ClockSync::new(s.clock),
+            gateway: cfg.gateway,
+            last_rx_ns: None,
+            link_timeout_ns: i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000,
+            ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
+            next_ping_ns: 0,
+            commands: Vec::with_capacity(4096),
+            feedback: Vec::with_capacity(4096),
+            local_steps: Vec::with_capacity(4096),
+            notices: Vec::new(),
+            health: None,
+            status: Status::default(),
+            issued: Default::default(),
+        })
+    }
+
+    pub fn clock(&self) -> &ClockSync {
+        &self.clock
+    }
+
+    pub fn receiver(&self) -> &LinkReceiver {
+        &self.receiver
+    }
+
+    fn seal(&mut self, msg: &Message, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        self.sender.seal(msg, now_ns, out).ok()
+    }
+
+    /// One local step at `now_ns`: the datagram to send, if any.
+    pub fn step(&mut self, now_ns: i64, out: &mut [u8]) -> (LocalStep, Option<usize>) {
+        let step = self.local.step(now_ns, &mut self.driver);
+        self.local_steps.push(LocalRecord {
+            i: step.i,
+            t_ns: now_ns,
+            virtual_pose: step.virtual_pose,
+            feedback_applied: step.feedback_applied,
+            occupied_cells: step.occupied_cells,
+        });
+        if step.resynced {
+            self.status.resyncs += 1;
+        }
+        let msg = match step.outgoing {
+            Outgoing::Command {
+                index,
+                epoch,
+                twist,
+                issue_ns,
+            } => {
+                self.commands.push(CommandRecord {
+                    k: index,
+                    twist,
+                    issue_ns,
+                    virtual_pose: step.virtual_pose,
+                    arrival_ns: None,
+                    emit_ns: None,
+                    start_ns: None,
+                    start_pose: None,
+                });
+                self.issued.insert(index, step.virtual_pose);
+                self.status.last_issued = Some(index);
+                Some(Message::Command(wire::Command {
+                    index,
+                    epoch,
+                    v_cm_s: twist.v,
+                    omega_rad_s: twist.omega,
+                    issue_ns,
+                }))
+            }
+            Outgoing::Stop { epoch, .. } => Some(Message::Stop(wire::Stop { epoch })),
+            Outgoing::Nothing => None,
+        };
+        self.status.epoch = self.local.epoch();
+        let n = msg.and_then(|m| self.seal(&m, now_ns, out));
+        (step, n)
+    }
+
+    /// A ping, when due.
+    pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        if now_ns < self.next_ping_ns {
+            return None;
+        }
+        self.next_ping_ns = now_ns + self.ping_period_ns;
+        self.seal(&Message::Ping(wire::Ping { t1_ns: now_ns }), now_ns, out)
+    }
+
+    /// One datagram from the network. Returns the length of a reply to send, if any.
+    pub fn on_datagram(
+        &mut self,
+        bytes: &[u8],
+        from: SocketAddr,
+        now_ns: i64,
+        out: &mut [u8],
+    ) -> Option<usize> {
+        if from != self.gateway {
+            // Count it as the receiver would, but never trust another address.
+        }
+        let rx = self
+            .receiver
+            .receive(bytes, from, now_ns, unix_ms_now())
+            .ok()?;
+        if rx.new_session {
+            self.clock.reset();
+        }
+        self.last_rx_ns = Some(now_ns);
+        match rx.msg {
+            Message::Feedback(f) => {
+                let pose = Pose::new(f.x_cm, f.y_cm, f.theta_rad);
+                let measured_local = self.clock.remote_to_local_ns(f.pose_ns);
+                self.local.on_feedback(
+                    &FeedbackIn {
+                        j: f.j,
+                        epoch: f.epoch,
+                        pose,
+                        ranges: f.ranges_cm,
+                        measured_ns: measured_local.unwrap_or(now_ns),
+                        resync: f.flags & wire::FLAG_RESYNC != 0,
+                    },
+                    now_ns,
+                );
+                if f.flags & wire::FLAG_RESYNC == 0 {
+                    self.feedback.push(FeedbackRecord {
+                        j: f.j,
+                        pose,
+                        measured_local_ns: measured_local,
+                        received_ns: now_ns,
+                        flags: f.flags,
+                    });
+                    self.status.last_feedback = Some(f.j);
+                    self.status.path_error_cm = self.issued.get(&f.j).map(|pe| pe.distance(pose));
+                }
+                None
+            }
+            Message::Ping(p) => {
+                let pong = Message::Pong(wire::Pong {
+                    t1_ns: p.t1_ns,
+                    t2_ns: now_ns,
+                    t3_ns: monotonic_ns(),
+                });
+                self.seal(&pong, now_ns, out)
+            }
+            Message::Pong(p) => {
+                self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                None
+            }
+            Message::Health(h) => {
+                self.status.robot_rtt_us =
+                    (h.link_rtt_us != wire::NO_DATA_US).then_some(h.link_rtt_us);
+                self.status.loop_overruns = h.loop_overruns;
+                self.health = Some(h);
+                None
+            }
+            Message::Notice(n) => {
+                self.status.notices += 1;
+                self.status.last_notice = Some(n.reason);
+                self.notices.push((now_ns, n));
+                None
+            }
+            Message::Command(_) | Message::Stop(_) => None,
+        }
+    }
+
+    /// Refreshes the link part of the status.
+    pub fn update_status(&mut self, now_ns: i64) {
+        self.status.link_up = self
+            .last_rx_ns
+            .is_some_and(|t| now_ns - t <= self.link_timeout_ns);
+        self.status.rtt_ns = self.clock.rtt_ns();
+        self.status.offset_ns = self.clock.offset_ns();
+    }
+
+    /// The run as a simulation trace, so that the report has `yonder experiment`'s metrics.
+    pub fn trace(&self, scenario: &Scenario) -> Trace {
+        let mut commands = self.commands.clone();
+        let mut ticks = Vec::with_capacity(self.feedback.len());
+        let mut rl = Vec::with_capacity(self.feedback.len());
+        for f in &self.feedback {
+            if let Ok(pos) = commands.binary_search_by_key(&f.j, |c| c.k) {
+                let c = &mut commands[pos];
+                if c.start_ns.is_none() {
+                    c.start_ns = Some(f.measured_local_ns.unwrap_or(f.received_ns));
+                    c.start_pose = Some(f.pose);
+                }
+            }
+            ticks.push(TickRecord {
+                t_ns: f.measured_local_ns.unwrap_or(f.received_ns),
+                pose: f.pose,
+                target: Twist::ZERO,
+                executed: Twist::ZERO,
+                active: Some(f.j),
+                backlog: 0,
+                min_range_cm: 40.0,
+                forward_cap_cm_s: f64::INFINITY,
+                lateral_error_cm: 0.0,
+                colliding: false,
+            });
+            rl.push(PacketRecord {
+                index: f.j,
+                send_ns: f.measured_local_ns.unwrap_or(f.received_ns),
+                arrival_ns: Some(f.received_ns),
+            });
+        }
+        let lr = self
+            .commands
+            .iter()
+            .map(|c| PacketRecord {
+                index: c.k,
+                send_ns: c.issue_ns,
+                arrival_ns: None,
+            })
+            .collect();
+        let mut cells = Vec::new();
+        if let Some(s) = self.local.supervisor() {
+            s.for_each_cell(|p, q, _| cells.push((p, q)));
+            cells.sort_unstable();
+        }
+        let goals = match &scenario.file.operator {
+            teleop::scenario::OperatorSpec::Waypoint { goals, .. } => {
+                goals.iter().map(|g| (g.x_cm, g.y_cm)).collect()
+            }
+            _ => Vec::new(),
+        };
+        Trace {
+            commands,
+            ticks,
+            local: self.local_steps.clone(),
+            local_to_remote: lr,
+            remote_to_local: rl,
+            cells_hit: cells,
+            goals,
+            resyncs: self.status.resyncs as u32,
+            remote_period_ns: s_to_ns(scenario.file.remote.robot.period_s),
+            local_period_ns: s_to_ns(scenario.file.local.period_s),
+            ..Trace::default()
+        }
+    }
+}
+
+/// The status line.
+pub fn status_line(s: &Status) -> String {
+    let ms = |ns: Option<i64>| ns.map_or("-".to_string(), |n| format!("{:.1}", n as f64 / 1e6));
+    let backlog = match (s.last_issued, s.last_feedback) {
+        (Some(i), Some(j)) => i.saturating_sub(j).to_string(),
+        (Some(i), None) => (i + 1).to_string(),
+        _ => "0".into(),
+    };
+    format!(
+        "link {} rtt {} ms offset {} ms | cmd {} backlog {} | err {} cm | epoch {} resyncs {} | notices {}{}",
+        if s.link_up { "up  " } else { "DOWN" },
+        ms(s.rtt_ns),
+        ms(s.offset_ns),
+        s.last_issued.map_or("-".into(), |i| i.to_string()),
+        backlog,
+        s.path_error_cm.map_or("-".into(), |e| format!("{e:.1}")),
+        s.epoch,
+        s.resyncs,
+        s.notices,
+        s.last_notice
+            .map_or(String::new(), |r| format!(" (last: {r:?})")),
+    )
+}
+
+/// Everything one operator run produced.
+#[derive(Debug)]
+pub struct OperatorRun {
+    pub metrics: Metrics,
+    pub trace: Trace,
+    pub notices: Vec<wire::Notice>,
+    pub dropped_datagrams: u64,
+}
+
+/// Runs the operator until the scenario (or the keyboard) is done, `shutdown` is requested,
+/// or the issue window closes. `report` prints the table at the end.
+pub fn run_with(
+    cfg: &OperatorConfig,
+    keyboard: bool,
+    shutdown: &Shutdown,
+) -> anyhow::Result<OperatorRun> {
+    let s = &cfg.section;
+    let scenario = load_scenario(&s.scenario)?;
+    let keys = load_key_file(&s.key_file)
+        .with_context(|| format!("operator: key-file = {}", s.key_file.display()))?;
+    let session =
+        new_session_id().map_err(|e| anyhow::anyhow!("operator: drawing a session id: {e}"))?;
+    let keyboard = keyboard || s.input == Input::Keyboard;
+    let robot = scenario.file.remote.robot;
+    let driver = keyboard.then(|| {
+        Driver::Keyboard(KeyboardOperator::new(
+            robot.v_max_cm_s,
+            robot.omega_max_rad_s,
+        ))
+    });
+    let mut core = OperatorCore::new(cfg, &scenario, keys, session, driver)?;
+    let socket =
+        UdpSocket::bind(cfg.bind).with_context(|| format!("operator: binding {}", cfg.bind))?;
+    socket.set_nonblocking(true)?;
+    let mut terminal = if keyboard {
+        Some(RawTerminal::enter().context("operator: keyboard driving needs a terminal on stdin")?)
+    } else {
+        None
+    };
+    let mut parser = KeyParser::default();
+    if keyboard {
+        eprintln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
+    }
+    let period_ns = s_to_ns(scenario.file.local.period_s);
+    let start = monotonic_ns();
+    let end_issue = start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+    let mut next_step = start;
+    let mut done_at: Option<i64> = None;
+    let mut next_status = start;
+    let mut buf = [0u8; 2048];
+    let mut out = [0u8; 2048];
+    let mut last_issue = start;
+    // SAFETY: isatty only inspects the descriptor.
+    let tty = unsafe { libc::isatty(2) } == 1;
+    loop {
+        let now = monotonic_ns();
+        if shutdown.is_requested() {
+            break;
+        }
+        if let (Some(t), Driver::Keyboard(k)) = (terminal.as_mut(), &mut core.driver) {
+            t.poll(&mut parser, |key| k.press(key));
+        }
+        while let Ok((n, from)) = socket.recv_from(&mut buf) {
+            if let Some(len) = core.on_datagram(&buf[..n], from, monotonic_ns(), &mut out) {
+                let _ = socket.send_to(&out[..len], cfg.gateway);
+            }
+        }
+        if let Some(len) = core.ping(now, &mut out) {
+            let _ = socket.send_to(&out[..len], cfg.gateway);
+        }
+        let issuing = done_at.is_none() && now < end_issue;
+        if issuing && now >= next_step {
+            let (step, n) = core.step(next_step, &mut out);
+            if let Some(len) = n {
+                let _ = socket.send_to(&out[..len], cfg.gateway);
+                last_issue = next_step;
+            }
+            if step.outgoing == Outgoing::Nothing {
+                done_at = Some(now);
+            }
+            next_step += period_ns;
+        }
+        if !issuing && done_at.is_none() {
+            done_at = Some(now);
+        }
+        if done_at.is_some() && now > last_issue + s_to_ns(s.drain_s) {
+            break;
+        }
+        if s.status && now >= next_status {
+            core.update_status(now);
+            if tty {
+                next_status = now + 250_000_000;
+                eprint!("\r{}\x1b[K", status_line(&core.status));
+                let _ = std::io::stderr().flush();
+            } else {
+                next_status = now + 5_000_000_000;
+                eprintln!("operator: {}", status_line(&core.status));
+            }
+        }
+        let wake = if issuing {
+            next_step.min(now + 2_000_000)
+        } else {
+            now + 2_000_000
+        };
+        sleep_until_ns(wake);
+    }
+    drop(terminal.take());
+    core.update_status(monotonic_ns());
+    if s.status {
+        if tty {
+            eprintln!("\r{}\x1b[K", status_line(&core.status));
+        } else {
+            eprintln!("operator: {}", status_line(&core.status));
+        }
+    }
+    let trace = core.trace(&scenario);
+    let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
+    Ok(OperatorRun {
+        metrics,
+        trace,
+        notices: core.notices.iter().map(|(_, n)| *n).collect(),
+        dropped_datagrams: core.receiver().counters().dropped_total(),
+    })
+}
+
+/// `yonder run operator --config FILE [--keyboard]`.
+pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
+    let cfg = OperatorConfig::load(config)?;
+    let shutdown =
+        Shutdown::install_signal_handlers().context("operator: installing signal handlers")?;
+    eprintln!(
+        "operator: driving {} through {} ({} architecture)",
+        cfg.section.scenario.display(),
+        cfg.gateway,
+        cfg.architecture
+    );
+    let r = run_with(&cfg, args.keyboard, &shutdown)?;
+    print_report(&r);
+    if let Some(dir) = &cfg.section.out_dir {
+        write_report(dir, &cfg.section.scenario, cfg.architecture, &r)?;
+        println!("wrote the run report, CSV and plots to {}", dir.display());
+    }
+    Ok(())
+}
+
+/// The run report on stdout.
+pub fn print_report(r: &OperatorRun) {
+    let m = &r.metrics;
+    println!(
+        "run report ({}): path error rms {:.2} cm max {:.2} cm; time difference final {:.2} s max {:.2} s; \
+         {}/{} commands executed; {} resyncs; {} notices; {} datagrams dropped",
+        m.arch,
+        m.path_error_rms_cm,
+        m.path_error_max_cm,
+        m.time_diff_final_s,
+        m.time_diff_max_s,
+        m.commands_executed,
+        m.commands_issued,
+        m.resyncs,
+        r.notices.len(),
+        r.dropped_datagrams
+    );
+}
+
+/// The report's JSON, CSV and plots in `dir`.
+pub fn write_report(
+    dir: &Path,
+    scenario_path: &Path,
+    arch: Architecture,
+    r: &OperatorRun,
+) -> anyhow::Result<()> {
+    let scenario = load_scenario(scenario_path)?;
+    let report = crate::experiment::Report {
+        scenario: scenario.file.name.clone(),
+        seed: scenario.file.seed,
+        results: vec![r.metrics.clone()],
+        path_follower_options: Vec::new(),
+    };
+    crate::experiment::write_outputs(dir, &scenario, &[(arch, r.trace.clone())], &report)
+}
+
+/// The operator's default report directory name for a demo run.
+pub fn demo_dir(base: &Path, arch: Architecture) -> PathBuf {
+    base.join(format!("arch-{}", arch.name()))
+}
