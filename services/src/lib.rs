@@ -4,7 +4,7 @@
 //! The shell shared by the services: iceoryx2 wiring ([`bus`]), the monotonic clock and
 //! absolute-deadline sleeping ([`clock`]), health reporting and latency histograms ([`health`])
 //! and signal-driven shutdown ([`shutdown`]); the stack configuration's bridge to them
-//! ([`stack`]).
+//! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
 //! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]).
@@ -12,9 +12,9 @@
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
 //! start-up (`Bus::open`, `publisher`, `subscriber`, `HealthReporter::new`); the per-tick
-//! calls (`Sub::latest`, `Sub::drain`, `LoopStats::record`, `HealthReporter::tick`) do not
-//! allocate, and `Pub::publish` allocates only the one 48-byte block iceoryx2 0.10 boxes per
-//! loan (freed at send), as `tests/no_alloc.rs` pins.
+//! calls (`Sub::latest`, `Sub::drain`, `LoopStats::record`, `HealthReporter::tick`,
+//! `Watchdog::tick`) do not allocate, and `Pub::publish` allocates only the one 48-byte block
+//! iceoryx2 0.10 boxes per loan (freed at send), as `tests/no_alloc.rs` pins.
 //!
 //! This library must never contain a service's algorithm (that is `teleop`), and never turns
 //! configuration into OS settings itself (that is `rt-config`).
@@ -29,6 +29,7 @@ pub mod launch;
 pub mod plot;
 pub mod run;
 pub mod scenario_io;
+pub mod sd_notify;
 pub mod serial;
 pub mod shutdown;
 pub mod stack;
@@ -37,4 +38,5 @@ pub mod stats;
 pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
 pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};
 pub use health::{HealthConfig, HealthReporter, LoopStats, PortStats};
+pub use sd_notify::Watchdog;
 pub use shutdown::Shutdown;

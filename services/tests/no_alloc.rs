@@ -4,7 +4,8 @@
 //! sample's shared state, freed at send; `send_copy` does the same). Our code adds nothing.
 //! If iceoryx2 stops doing that, this test fails and the count below should become 0.
 //!
-//! It also proves that a control tick (`ControlCore::tick` with its inputs) allocates nothing.
+//! It also proves that a control tick (`ControlCore::tick` with its inputs) and the systemd
+//! keep-alive (`Watchdog::tick`) allocate nothing.
 //!
 //! Its own test binary, because it replaces the global allocator with a counting one. The
 //! counters are per thread, so the tests can run in parallel.
@@ -229,4 +230,47 @@ fn control_tick_allocates_nothing() {
             "{arch}: the robot should be driving, moved on {moving} ticks"
         );
     }
+}
+
+/// The systemd keep-alive, called once per loop iteration, allocates nothing: neither the
+/// calls that only compare times nor those that send `WATCHDOG=1`.
+#[test]
+fn watchdog_tick_allocates_nothing() {
+    use services::sd_notify::Watchdog;
+    use std::ffi::OsStr;
+    use std::os::unix::net::UnixDatagram;
+
+    let dir = std::env::temp_dir().join(format!(
+        "yonder-noalloc-watchdog-{}-{}",
+        std::process::id(),
+        monotonic_ns()
+    ));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("notify");
+    let server = UnixDatagram::bind(&path).unwrap();
+    // WatchdogSec=20ms: a keep-alive every 10 ms of the injected clock.
+    let mut w = Watchdog::from_vars(
+        Some(path.as_os_str()),
+        Some(OsStr::new("20000")),
+        None,
+        std::process::id(),
+    )
+    .unwrap();
+    let mut buf = [0u8; 32];
+    let (sent, allocs) = counted(|| {
+        let mut sent = 0;
+        // 1 s of a 1 ms loop.
+        for k in 0..1000i64 {
+            if w.tick(k * 1_000_000).unwrap() {
+                sent += 1;
+                // Drained as it goes: the socket's queue holds only a few datagrams.
+                assert_eq!(server.recv(&mut buf).unwrap(), b"WATCHDOG=1".len());
+            }
+        }
+        sent
+    });
+    assert_eq!(sent, 100);
+    assert_eq!(allocs, 0, "Watchdog::tick allocated {allocs} times");
+    drop(server);
+    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -144,7 +144,7 @@ fn to_message(e: &FilteredCommand) -> FilterCommandV1 {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::CommandFilter, config)?;
+    let mut svc = Service::start(ServiceKind::CommandFilter, config)?;
     let cfg = &svc.cfg;
     let t = cfg.thesis();
     let mut core = FilterCore::new(
@@ -160,8 +160,12 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut health = svc.health(monotonic_ns())?;
     let poll_ns = i64::try_from(cfg.command_filter().poll_us)? * 1_000;
     let mut errors = 0u64;
+    svc.ready()?;
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
+        if svc.watchdog.tick(now).is_err() {
+            health.count_error();
+        }
         let mut publish = |m: FilterCommandV1| {
             if output.publish(m, stamp_i64(m.emit_ns)).is_err() {
                 errors += 1;
@@ -183,6 +187,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             .map_or(now + poll_ns, |t| t.min(now + poll_ns));
         sleep_until_ns(wake.max(now));
     }
+    svc.stopping();
     finish(
         "command-filter",
         health,

@@ -1,8 +1,14 @@
 //! Start-up and shutdown shared by every service: configuration, signals, the iceoryx2 node
-//! (which cleans up dead nodes and refuses a second instance), real-time settings and health.
+//! (which cleans up dead nodes and refuses a second instance), real-time settings, health and
+//! systemd readiness and watchdog.
+//!
+//! Every service loop follows the same shape: `Service::start`, create its ports,
+//! `svc.ready()`, then per iteration one `svc.watchdog.tick(now)`, and `svc.stopping()` once
+//! the loop ends, before `finish`.
 
 use crate::bus::Bus;
 use crate::health::{HealthReporter, LoopStats, PortStats};
+use crate::sd_notify::Watchdog;
 use crate::shutdown::Shutdown;
 use crate::stack::{bus_config, health_config};
 use anyhow::Context;
@@ -19,6 +25,9 @@ pub struct Service {
     pub shutdown: Shutdown,
     /// Keeps the `/dev/cpu_dma_latency` request alive for the life of the process.
     pub rt: RtReport,
+    /// systemd readiness and keep-alives; a no-op when not started by systemd. The loop calls
+    /// `watchdog.tick(now)` once per iteration.
+    pub watchdog: Watchdog,
 }
 
 impl Service {
@@ -27,6 +36,8 @@ impl Service {
     pub fn start(kind: ServiceKind, config: &Path) -> anyhow::Result<Self> {
         let name = kind.name();
         let cfg = StackConfig::load(config)?;
+        let watchdog = Watchdog::from_env()
+            .with_context(|| format!("{name}: reading systemd's notification environment"))?;
         let shutdown = Shutdown::install_signal_handlers()
             .with_context(|| format!("{name}: installing signal handlers"))?;
         let bus = Bus::open(name, &bus_config(&cfg))
@@ -47,13 +58,46 @@ impl Service {
             cfg.bus_root_path().display(),
             cfg.bus_prefix()
         );
+        if let Some(interval_ns) = watchdog.interval_ns() {
+            eprintln!(
+                "{name}: systemd watchdog: keep-alive every {} ms",
+                interval_ns / 1_000_000
+            );
+        }
         Ok(Self {
             name,
             cfg,
             bus,
             shutdown,
             rt,
+            watchdog,
         })
+    }
+
+    /// Tells systemd the service is up (`READY=1`, with the real-time settings obtained as
+    /// `STATUS=`): call after the ports exist, right before the loop. Units ordered after this
+    /// one start only then. A failure is an error: systemd would kill a service it never
+    /// heard from.
+    pub fn ready(&mut self) -> anyhow::Result<()> {
+        let status = format!("{}: running; {}", self.name, self.rt);
+        self.watchdog
+            .ready(&status)
+            .with_context(|| format!("{}: reporting readiness", self.name))
+    }
+
+    /// Tells systemd the service is stopping on purpose (`STOPPING=1`) and reports failed
+    /// keep-alives, if any. Call once when the loop ends.
+    pub fn stopping(&mut self) {
+        if let Err(e) = self.watchdog.stopping() {
+            eprintln!("{}: {e}", self.name);
+        }
+        if let (n @ 1.., Some(errno)) = self.watchdog.failures() {
+            eprintln!(
+                "{}: {n} systemd watchdog keep-alive(s) failed, the last with: {}",
+                self.name,
+                std::io::Error::from_raw_os_error(errno)
+            );
+        }
     }
 
     /// The health reporter, with the stack's period and histogram log directory.

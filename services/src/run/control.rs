@@ -201,7 +201,7 @@ impl ControlCore {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::Control, config)?;
+    let mut svc = Service::start(ServiceKind::Control, config)?;
     let cfg = &svc.cfg;
     let t = cfg.thesis();
     let mut core = ControlCore::new(
@@ -226,9 +226,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut health = svc.health(monotonic_ns())?;
     let period_ns = cfg.control_period_ns();
     let mut timer = PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
+    svc.ready()?;
     while !svc.shutdown.is_requested() {
         let tick = timer.wait();
         let now = tick.woke_ns;
+        if svc.watchdog.tick(now).is_err() {
+            health.count_error();
+        }
         commands.drain(now, |c| core.on_filter_command(c));
         if let Some(p) = poses.latest(now) {
             core.on_pose(&p);
@@ -254,6 +258,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
         );
     }
+    svc.stopping();
     // Leave the plant a stop, so it does not wait for its watchdog.
     let stop = WheelCmdV1 {
         flags: WheelCmdV1::STOP,

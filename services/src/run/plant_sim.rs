@@ -179,7 +179,7 @@ pub fn load_map(path: &Path) -> anyhow::Result<Map> {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::PlantSim, config)?;
+    let mut svc = Service::start(ServiceKind::PlantSim, config)?;
     let cfg = &svc.cfg;
     let p = cfg.plant_sim();
     let robot = cfg.thesis().robot;
@@ -211,9 +211,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let start = monotonic_ns();
     let mut timer = PeriodicTimer::new(step_ns, start + step_ns);
     let (mut next_vision, mut next_ranges) = (start + step_ns, start + step_ns);
+    svc.ready()?;
     while !svc.shutdown.is_requested() {
         let tick = timer.wait();
         let now = tick.woke_ns;
+        if svc.watchdog.tick(now).is_err() {
+            health.count_error();
+        }
         if let Some(c) = wheel.latest(now) {
             core.on_wheel_cmd(&c, now);
         }
@@ -240,6 +244,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             &mut [&mut wheel, &mut vision, &mut ranges],
         );
     }
+    svc.stopping();
     finish(
         "plant-sim",
         health,

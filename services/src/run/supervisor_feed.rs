@@ -67,7 +67,7 @@ impl FeedCore {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::SupervisorFeed, config)?;
+    let mut svc = Service::start(ServiceKind::SupervisorFeed, config)?;
     let cfg = &svc.cfg;
     let mut core = FeedCore::default();
     let mut wheel = svc.bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?;
@@ -77,8 +77,12 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut health = svc.health(monotonic_ns())?;
     let poll_ns = i64::try_from(cfg.supervisor_feed().poll_us)? * 1_000;
     let mut errors = 0u64;
+    svc.ready()?;
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
+        if svc.watchdog.tick(now).is_err() {
+            health.count_error();
+        }
         if let Some(r) = ranges.latest(now) {
             core.on_ranges(&r);
         }
@@ -100,6 +104,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         );
         sleep_until_ns(now + poll_ns);
     }
+    svc.stopping();
     finish(
         "supervisor-feed",
         health,
