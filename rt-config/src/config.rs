@@ -229,8 +229,14 @@ fn default_health_period_ms() -> u64 {
     1000
 }
 
+/// The simulated stack without a network link: the gateway needs a key file, so it is listed
+/// explicitly where it runs.
 fn default_services() -> Vec<String> {
-    ServiceKind::ALL.map(|k| k.name().to_owned()).to_vec()
+    ServiceKind::ALL
+        .iter()
+        .filter(|k| **k != ServiceKind::Gateway)
+        .map(|k| k.name().to_owned())
+        .collect()
 }
 
 /// `[thesis]`: the architecture's parameters that more than one service needs.
@@ -1214,7 +1220,7 @@ mod tests {
         assert_eq!(c.bus_root_path(), Path::new("/tmp/yonder/sim"));
         assert_eq!(c.bus_prefix(), "yonder-sim");
         assert_eq!(c.architecture(), Architecture::Final);
-        assert_eq!(c.services(), &ServiceKind::ALL);
+        assert_eq!(c.services(), &ServiceKind::ALL[..4]);
         assert_eq!(c.health_period_ns(), 1_000_000_000);
         assert_eq!(c.control_period_ns(), 50_000_000);
         assert_eq!(c.command_period_ns(), 400_000_000);
@@ -1281,8 +1287,8 @@ mod tests {
 
     #[test]
     fn unknown_section_is_refused() {
-        let e = error_of("[gateway]\nport = 1\n");
-        assert!(e.contains("unknown field `gateway`"), "{e}");
+        let e = error_of("[gatway]\nport = 1\n");
+        assert!(e.contains("unknown field `gatway`"), "{e}");
     }
 
     #[test]
@@ -1604,10 +1610,10 @@ mod tests {
             assert_eq!(k.name().parse::<ServiceKind>().unwrap(), k);
             assert_eq!(k.to_string(), k.name());
         }
-        let e = "gateway".parse::<ServiceKind>().unwrap_err();
+        let e = "gatway".parse::<ServiceKind>().unwrap_err();
         assert!(
             e.to_string()
-                .starts_with("unknown service `gateway`: expected one of")
+                .starts_with("unknown service `gatway`: expected one of")
         );
     }
 

@@ -365,10 +365,10 @@ fn launch_refuses_an_unknown_only_service() {
             "--config",
             config.to_str().unwrap(),
             "--only",
-            "gateway",
+            "gatway",
         ],
         Duration::from_secs(20),
     );
     assert!(!status.success());
-    assert!(err.contains("unknown service `gateway`"), "{err}");
+    assert!(err.contains("unknown service `gatway`"), "{err}");
 }

@@ -415,7 +415,7 @@ fn write_floor(path: Option<&Path>, floor: u64) {
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::Gateway, config)?;
+    let mut svc = Service::start(ServiceKind::Gateway, config)?;
     let cfg = &svc.cfg;
     let g = cfg.gateway().clone();
     let keys = load_key_file(&g.key_file)
@@ -462,6 +462,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut buf = [0u8; RECV_BUF];
     let mut out = [0u8; RECV_BUF];
     let mut notice = [0u8; RECV_BUF];
+    svc.ready()?;
     let send = |core: &mut GatewayCore, bytes: &[u8]| {
         if let Some(peer) = core.peer()
             && socket.send_to(bytes, peer).is_err()
@@ -472,6 +473,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
         let unix_ms = unix_ms_now();
+        if svc.watchdog.tick(now).is_err() {
+            health.count_error();
+        }
         for _ in 0..MAX_DATAGRAMS_PER_POLL {
             let (n, from) = match socket.recv_from(&mut buf) {
                 Ok(x) => x,
@@ -548,6 +552,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         );
         sleep_until_ns(now + poll_ns);
     }
+    svc.stopping();
     finish(
         "gateway",
         health,
