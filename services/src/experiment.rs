@@ -13,29 +13,28 @@ use teleop::scenario::Scenario;
 use teleop::sim::{self, Architecture, Metrics, Trace};
 use teleop::time::ns_to_s;
 
-/// Which architectures to run: `all` or one name.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+/// Which architectures to run: `all`, one name, or a comma-separated list (`I,II,final`).
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub enum ArchSelection {
     All,
-    One(Architecture),
+    Some(Vec<Architecture>),
 }
 
 impl std::str::FromStr for ArchSelection {
     type Err = sim::UnknownArchitecture;
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         if s.eq_ignore_ascii_case("all") {
-            Ok(ArchSelection::All)
-        } else {
-            s.parse().map(ArchSelection::One)
+            return Ok(ArchSelection::All);
         }
+        s.split(',').map(|a| a.trim().parse()).collect::<Result<Vec<_>, _>>().map(ArchSelection::Some)
     }
 }
 
 impl ArchSelection {
-    pub fn list(self) -> Vec<Architecture> {
+    pub fn list(&self) -> Vec<Architecture> {
         match self {
             ArchSelection::All => Architecture::ALL.to_vec(),
-            ArchSelection::One(a) => vec![a],
+            ArchSelection::Some(a) => a.clone(),
         }
     }
 }

@@ -139,6 +139,22 @@ pub struct LinkRow {
     pub reordered: u64,
     /// Datagrams dropped since start (all reasons).
     pub dropped: u64,
+    /// The same by reason: forged or wrong key, malformed, replayed or an old session,
+    /// oversized, too old, wrong protocol version, queue full, other (rate limited).
+    pub dropped_by_reason: DroppedByReason,
+}
+
+/// [`LinkRow::dropped`] by reason (`ipc_types::drop_reason`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+pub struct DroppedByReason {
+    pub unauthenticated: u64,
+    pub malformed: u64,
+    pub replayed: u64,
+    pub oversized: u64,
+    pub too_old: u64,
+    pub wrong_version: u64,
+    pub queue_full: u64,
+    pub other: u64,
 }
 
 /// Everything `yonder stats` shows.
@@ -190,6 +206,19 @@ pub fn build_report(
             loss_ppm: l.loss_ppm,
             reordered: l.reordered,
             dropped: l.dropped.iter().sum(),
+            dropped_by_reason: {
+                use ipc_types::drop_reason as d;
+                DroppedByReason {
+                    unauthenticated: l.dropped[d::UNAUTHENTICATED],
+                    malformed: l.dropped[d::MALFORMED],
+                    replayed: l.dropped[d::REPLAYED],
+                    oversized: l.dropped[d::OVERSIZED],
+                    too_old: l.dropped[d::TOO_OLD],
+                    wrong_version: l.dropped[d::WRONG_VERSION],
+                    queue_full: l.dropped[d::QUEUE_FULL],
+                    other: l.dropped[d::OTHER],
+                }
+            },
         }),
     };
     for (name, h) in configured.iter().zip(latest) {
@@ -525,8 +554,13 @@ pub fn run(args: &StatsArgs) -> anyhow::Result<ExitCode> {
     if args.once {
         let deadline = monotonic_ns() + once_timeout_ns(cfg.health_period_ns());
         obs.discover_link();
-        while !obs.all_reported() && monotonic_ns() < deadline && !shutdown.is_requested() {
+        // Wait for every service's health and, when a gateway runs, its link state.
+        while !(obs.all_reported() && (obs.link_sub.is_none() || obs.link.is_some()))
+            && monotonic_ns() < deadline
+            && !shutdown.is_requested()
+        {
             std::thread::sleep(DRAIN_EVERY);
+            obs.discover_link();
             obs.drain();
         }
         obs.discover_link();

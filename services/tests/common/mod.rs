@@ -5,6 +5,8 @@
 // Each test binary uses a different subset of these helpers.
 #![allow(dead_code, clippy::unwrap_used)]
 
+pub mod stack;
+
 use services::bus::BusConfig;
 use std::io::Read;
 use std::path::{Path, PathBuf};
