@@ -166,7 +166,8 @@ fn map_toml(m: &teleop::env::Map) -> String {
 fn yonder(args: &[&str]) -> Command {
     // Resolved once: the binary's path at start-up, even if the file is replaced meanwhile.
     static EXE: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
-    let exe = EXE.get_or_init(|| std::env::current_exe().unwrap_or_else(|_| PathBuf::from("yonder")));
+    let exe =
+        EXE.get_or_init(|| std::env::current_exe().unwrap_or_else(|_| PathBuf::from("yonder")));
     let mut c = Command::new(exe);
     c.args(args);
     c

@@ -26,7 +26,10 @@ impl std::str::FromStr for ArchSelection {
         if s.eq_ignore_ascii_case("all") {
             return Ok(ArchSelection::All);
         }
-        s.split(',').map(|a| a.trim().parse()).collect::<Result<Vec<_>, _>>().map(ArchSelection::Some)
+        s.split(',')
+            .map(|a| a.trim().parse())
+            .collect::<Result<Vec<_>, _>>()
+            .map(ArchSelection::Some)
     }
 }
 

@@ -64,6 +64,75 @@ pub struct NetemConfig {
     /// Longer datagrams are dropped and counted (bytes). Each queue reserves
     /// `queue_capacity × max_datagram_len` bytes up front.
     pub max_datagram_len: usize,
+    /// Windows of emulator time in which a direction drops everything (a cut cable, a dead
+    /// access point).
+    pub outages: Vec<Outage>,
+}
+
+/// Which way an [`Outage`] cuts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutageDirection {
+    Both,
+    LocalToRemote,
+    RemoteToLocal,
+}
+
+/// A window `[start, start + duration)` of emulator time (s since it started) in which
+/// datagrams of `direction` are dropped.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Outage {
+    pub start_s: f64,
+    pub duration_s: f64,
+    pub direction: OutageDirection,
+}
+
+impl std::str::FromStr for Outage {
+    type Err = String;
+    /// `START:DURATION[:both|lr|rl]`, seconds.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let parts: Vec<&str> = s.split(':').collect();
+        let num = |t: &str, what: &str| -> Result<f64, String> {
+            t.parse::<f64>()
+                .ok()
+                .filter(|x| x.is_finite() && *x >= 0.0)
+                .ok_or_else(|| {
+                    format!("outage {s:?}: {what} {t:?} must be a number of seconds ≥ 0")
+                })
+        };
+        if !(2..=3).contains(&parts.len()) {
+            return Err(format!(
+                "outage {s:?}: expected START:DURATION[:both|lr|rl] in seconds"
+            ));
+        }
+        let direction = match parts.get(2).copied().unwrap_or("both") {
+            "both" => OutageDirection::Both,
+            "lr" => OutageDirection::LocalToRemote,
+            "rl" => OutageDirection::RemoteToLocal,
+            d => {
+                return Err(format!(
+                    "outage {s:?}: direction {d:?} must be both, lr or rl"
+                ));
+            }
+        };
+        Ok(Outage {
+            start_s: num(parts[0], "start")?,
+            duration_s: num(parts[1], "duration")?,
+            direction,
+        })
+    }
+}
+
+impl Outage {
+    fn cuts(&self, side: Side, now_ns: i64) -> bool {
+        let applies = match self.direction {
+            OutageDirection::Both => true,
+            OutageDirection::LocalToRemote => side == Side::LocalToRemote,
+            OutageDirection::RemoteToLocal => side == Side::RemoteToLocal,
+        };
+        let t = now_ns as f64 / 1e9;
+        applies && t >= self.start_s && t < self.start_s + self.duration_s
+    }
 }
 
 impl NetemConfig {
@@ -83,6 +152,7 @@ impl NetemConfig {
             seed,
             queue_capacity: 4096,
             max_datagram_len: 2048,
+            outages: Vec::new(),
         }
     }
 }
@@ -126,6 +196,8 @@ pub struct DirectionStats {
     pub forwarded: u64,
     /// Dropped by the model's loss.
     pub lost: u64,
+    /// Dropped inside an outage window.
+    pub outage: u64,
     /// Dropped because the queue was full.
     pub queue_full: u64,
     /// Dropped because longer than `max-datagram-len`.
@@ -546,6 +618,10 @@ fn receive_loop(
             }
         }
         stats.received += 1;
+        if config.outages.iter().any(|o| o.cuts(side, now_ns)) {
+            stats.outage += 1;
+            continue;
+        }
         if n > config.max_datagram_len {
             stats.oversize += 1;
             continue;
@@ -666,6 +742,10 @@ pub struct NetemArgs {
     /// Write the final counters here as JSON.
     #[arg(long)]
     pub stats_json: Option<PathBuf>,
+    /// Drop everything in a window of emulator time: START:DURATION[:both|lr|rl] (s).
+    /// Repeat for several (a flapping link).
+    #[arg(long, value_name = "START:DURATION[:DIR]")]
+    pub outage: Vec<Outage>,
 }
 
 /// Parses an inline TOML link description given to `flag`: either a whole link table (it has a
@@ -727,6 +807,7 @@ pub fn config_from_args(args: &NetemArgs) -> anyhow::Result<NetemConfig> {
     let mut c = NetemConfig::new(args.listen, args.forward, lr, rl, args.seed.unwrap_or(seed));
     c.queue_capacity = args.queue;
     c.max_datagram_len = args.max_datagram;
+    c.outages = args.outage.clone();
     Ok(c)
 }
 

@@ -14,12 +14,22 @@ use std::net::UdpSocket;
 use std::time::Duration;
 
 fn gateway_stack(tag: &str) -> (Stack, Keys, std::net::SocketAddr) {
-    let port = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
     let key = generate_key().unwrap();
     let stack = Stack::start_with(
         tag,
-        Some(&["plant-sim", "command-filter", "control", "supervisor-feed", "gateway"]),
+        Some(&[
+            "plant-sim",
+            "command-filter",
+            "control",
+            "supervisor-feed",
+            "gateway",
+        ]),
         &format!("[gateway]\nlisten = \"{addr}\"\nkey-file = \"link.key\"\n"),
         |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
     );
@@ -36,7 +46,13 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     let mut buf = [0u8; 512];
     // A genuine motion command, full speed ahead, of an epoch the robot does not run: the
     // gateway must not publish it.
-    let cmd = Message::Command(wire::Command { index: 0, epoch: 0, v_cm_s: 30.0, omega_rad_s: 0.0, issue_ns: 0 });
+    let cmd = Message::Command(wire::Command {
+        index: 0,
+        epoch: 0,
+        v_cm_s: 30.0,
+        omega_rad_s: 0.0,
+        issue_ns: 0,
+    });
     let n = sender.seal(&cmd, 1, &mut buf).unwrap();
     let genuine = buf[..n].to_vec();
     let mut send = |b: &[u8]| {
@@ -57,32 +73,59 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     h[20] ^= 1;
     send(&h);
     // Sealed with another key.
-    let mut other = LinkSender::new(Keys::from_bytes(&[9u8; 32]), Direction::LocalToRemote, now_session + 1);
+    let mut other = LinkSender::new(
+        Keys::from_bytes(&[9u8; 32]),
+        Direction::LocalToRemote,
+        now_session + 1,
+    );
     let n = other.seal(&cmd, 2, &mut buf).unwrap();
     send(&buf[..n]);
     // Garbage.
     send(b"this is not a yonder datagram at all, just text");
     // An old session: a newer one is followed first, then the older one is refused.
     let mut newer = LinkSender::new(keys.clone(), Direction::LocalToRemote, now_session + 1000);
-    let n = newer.seal(&Message::Ping(wire::Ping { t1_ns: 5 }), 3, &mut buf).unwrap();
+    let n = newer
+        .seal(&Message::Ping(wire::Ping { t1_ns: 5 }), 3, &mut buf)
+        .unwrap();
     send(&buf[..n]);
-    let n = sender.seal(&Message::Ping(wire::Ping { t1_ns: 6 }), 4, &mut buf).unwrap();
+    let n = sender
+        .seal(&Message::Ping(wire::Ping { t1_ns: 6 }), 4, &mut buf)
+        .unwrap();
     send(&buf[..n]);
     std::thread::sleep(Duration::from_millis(1500));
     let stats = stack.stats();
     let link = &stats["link"];
     let d = &link["dropped_by_reason"];
     println!("{link}");
-    assert_eq!(d["replayed"].as_u64().unwrap(), 2, "replay and old session: {link}");
-    assert!(d["malformed"].as_u64().unwrap() >= 2, "truncated, garbage: {link}");
+    assert_eq!(
+        d["replayed"].as_u64().unwrap(),
+        2,
+        "replay and old session: {link}"
+    );
+    assert!(
+        d["malformed"].as_u64().unwrap() >= 2,
+        "truncated, garbage: {link}"
+    );
     assert_eq!(d["oversized"].as_u64().unwrap(), 1, "{link}");
-    assert_eq!(d["unauthenticated"].as_u64().unwrap(), 3, "tampered ×2 and wrong key: {link}");
+    assert_eq!(
+        d["unauthenticated"].as_u64().unwrap(),
+        3,
+        "tampered ×2 and wrong key: {link}"
+    );
     // Nothing reached the command topic.
-    let filter = stats["topics"].as_array().unwrap().iter().find(|t| t["name"] == "operator/command" && t["service"] == "command-filter").unwrap();
+    let filter = stats["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["name"] == "operator/command" && t["service"] == "command-filter")
+        .unwrap();
     assert_eq!(filter["rate_hz"].as_f64().unwrap(), 0.0, "{filter}");
     let samples = truth.finish();
     let first = samples.first().unwrap().1;
-    let moved = samples.iter().map(|(_, p)| p.distance(first)).fold(0.0, f64::max);
+    let moved = samples
+        .iter()
+        .map(|(_, p)| p.distance(first))
+        .fold(0.0, f64::max);
     assert!(moved < 1e-6, "the robot moved {moved} cm");
     stack.stop();
 }

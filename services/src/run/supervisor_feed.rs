@@ -60,6 +60,7 @@ impl FeedCore {
             out(RemoteFeedbackV1 {
                 index: self.last_started,
                 flags: f,
+                resync_reason: w.resync_reason,
                 ..base
             });
         }
@@ -141,7 +142,7 @@ mod tests {
         };
         f.on_wheel_cmd(&r, &mut |m| out.push(m));
         let last = out.last().unwrap();
-        assert_eq!((last.index, last.epoch), (5, 1));
+        assert_eq!((last.index, last.epoch, last.resync_reason), (5, 1, 2));
         assert_eq!(
             last.flags & (RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED),
             RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED

@@ -30,14 +30,25 @@ impl Stack {
     /// A stack running `services` (default: the four of the simulated stack), with `extra`
     /// appended to the config; `prepare` runs in the stack's directory before the launch
     /// (e.g. to write a key file).
-    pub fn start_with(tag: &str, services: Option<&[&str]>, extra: &str, prepare: impl FnOnce(&std::path::Path)) -> Stack {
+    pub fn start_with(
+        tag: &str,
+        services: Option<&[&str]>,
+        extra: &str,
+        prepare: impl FnOnce(&std::path::Path),
+    ) -> Stack {
         let dir = TempDir::new(tag);
         let bus = BusConfig {
             root_path: dir.0.join("iox"),
             prefix: format!("yt{}{tag}", std::process::id()),
         };
         let list = services.map_or(String::new(), |s| {
-            format!("services = [{}]\n", s.iter().map(|x| format!("{x:?}")).collect::<Vec<_>>().join(", "))
+            format!(
+                "services = [{}]\n",
+                s.iter()
+                    .map(|x| format!("{x:?}"))
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            )
         });
         let expected = services.map_or(4, <[&str]>::len);
         prepare(&dir.0);
@@ -257,4 +268,3 @@ pub fn predicted_path(seconds: f64) -> Vec<Pose> {
         .map(|t| t.pose)
         .collect()
 }
-
