@@ -1317,6 +1317,7 @@ mod tests {
             max_datagram: 512,
             duration_s: None,
             stats_json: None,
+            outage: Vec::new(),
         }
     }
 
