@@ -55,7 +55,7 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     });
     let n = sender.seal(&cmd, 1, &mut buf).unwrap();
     let genuine = buf[..n].to_vec();
-    let mut send = |b: &[u8]| {
+    let send = |b: &[u8]| {
         sock.send_to(b, gateway).unwrap();
         std::thread::sleep(Duration::from_millis(5));
     };
@@ -96,7 +96,6 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     let stats = stack.stats();
     let link = &stats["link"];
     let d = &link["dropped_by_reason"];
-    println!("{link}");
     assert_eq!(
         d["replayed"].as_u64().unwrap(),
         2,
