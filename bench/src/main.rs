@@ -1,16 +1,29 @@
 //! `yonder-bench`: Yonder's benchmarks. Every case prints one line with HdrHistogram
-//! percentiles and, where it has one, the ratio to a baseline measured in the same run.
+//! percentiles (p50/p90/p99/p99.9/max) and the ratio of its p99 to a baseline measured in the
+//! same run; `--json FILE` writes the report, `--out DIR` the report and its SVG plots.
+//! `run-all` runs every part and writes `report.md`.
+//!
+//! Benchmarks never assert timing: they report numbers and evaluate goals in the report.
 
+mod cyclictest;
+mod hog;
+mod ipc;
+mod lateness;
+mod plot;
 mod report;
+mod run_all;
 mod sim;
 
+use anyhow::Context;
 use clap::{Parser, Subcommand};
+use report::Report;
+use std::path::PathBuf;
 
 #[derive(Debug, Parser)]
 #[command(
     name = "yonder-bench",
     version,
-    about = "Yonder's latency and throughput benchmarks."
+    about = "Yonder's latency and throughput benchmarks, each against a baseline of the same run."
 )]
 struct Cli {
     #[command(subcommand)]
@@ -21,10 +34,63 @@ struct Cli {
 enum Command {
     /// Deterministic simulation: wall time to run a scenario under every architecture.
     Sim(sim::SimArgs),
+    /// IPC hop latency: Yonder's ports vs raw iceoryx2, sockets and crossbeam.
+    Ipc(ipc::IpcArgs),
+    /// Control-loop wake-up lateness and compute time vs cyclictest.
+    Loop(lateness::LoopArgs),
+    /// Every benchmark, with report.md, JSON and plots in --out.
+    RunAll(run_all::RunAllArgs),
+    /// The echo peer of one ipc case (started by `ipc`).
+    #[command(hide = true)]
+    IpcEcho(ipc::EchoArgs),
+    /// A busy-looping CPU hog (started by `loop`).
+    #[command(hide = true)]
+    Hog(hog::HogArgs),
+}
+
+/// Where a single benchmark writes its results.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct OutArgs {
+    /// Write the report as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+    /// Write `{benchmark}.json` and the plots (SVG) into this directory.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+}
+
+/// Prints one line per case (with its ratio), the goal verdicts and the notes, and writes
+/// the JSON and plots `out` asks for. (Progress lines go to stderr while cases run.)
+pub fn write_outputs(report: &Report, out: &OutArgs) -> anyhow::Result<()> {
+    for line in report.lines() {
+        println!("{line}");
+    }
+    let json = report.to_json()?;
+    if let Some(path) = &out.json {
+        std::fs::write(path, &json).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(dir) = &out.out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let path = dir.join(format!("{}.json", report.benchmark));
+        std::fs::write(&path, &json).with_context(|| format!("writing {}", path.display()))?;
+        for spec in &report.plots {
+            if let Some(svg) = plot::percentile_svg(spec, &report.cases)? {
+                let path = dir.join(&spec.file);
+                std::fs::write(&path, svg)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+        }
+    }
+    Ok(())
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
-        Command::Sim(a) => sim::run(&a),
+        Command::Sim(a) => write_outputs(&sim::run(&a)?, &a.out),
+        Command::Ipc(a) => write_outputs(&ipc::run(&a)?, &a.out),
+        Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),
+        Command::RunAll(a) => run_all::run(&a),
+        Command::IpcEcho(a) => ipc::run_echo(&a),
+        Command::Hog(a) => hog::run(&a),
     }
 }

@@ -1,7 +1,8 @@
-//! The deterministic simulation's speed: the wall time of running one scenario under all five
-//! architectures, repeated, as percentiles.
+//! The deterministic simulation's speed: the wall time of running one scenario under each of
+//! the five architectures, repeated, as percentiles; each architecture against `direct` (the
+//! one without estimator, filter or path follower), and all five together.
 
-use crate::report::Case;
+use crate::report::{Case, Report};
 use hdrhistogram::Histogram;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -12,44 +13,73 @@ pub struct SimArgs {
     /// The scenario.
     #[arg(default_value = "scenarios/thesis-sim.toml")]
     pub scenario: PathBuf,
-    /// Repetitions after one warm-up run.
-    #[arg(long, default_value_t = 50)]
-    pub iterations: u32,
-    /// Write the cases as JSON here.
+    /// Repetitions after one warm-up run (default 50, or 10 with --quick).
     #[arg(long)]
-    pub json: Option<PathBuf>,
+    pub iterations: Option<u32>,
+    #[arg(long)]
+    pub quick: bool,
+    #[command(flatten)]
+    pub out: crate::OutArgs,
 }
 
-pub fn run(args: &SimArgs) -> anyhow::Result<()> {
+pub fn run(args: &SimArgs) -> anyhow::Result<Report> {
+    let t_start = Instant::now();
+    let iterations = args.iterations.unwrap_or(if args.quick { 10 } else { 50 });
     let scenario = services::scenario_io::load_scenario(&args.scenario)?;
     let seed = scenario.file.seed;
-    let all = || {
-        let mut ticks = 0usize;
-        for arch in Architecture::ALL {
-            ticks += sim::run(&scenario, arch, seed).ticks.len();
+    let new_hist = || Histogram::<u64>::new_with_bounds(1, 600_000_000_000, 3);
+    let mut per_arch = Vec::new();
+    for arch in Architecture::ALL {
+        per_arch.push((arch, new_hist()?));
+    }
+    let mut all = new_hist()?;
+    // Warm-up run, which also counts the simulated ticks.
+    let ticks: usize = Architecture::ALL
+        .iter()
+        .map(|&a| sim::run(&scenario, a, seed).ticks.len())
+        .sum();
+    for _ in 0..iterations {
+        let mut total_ns = 0u64;
+        for (arch, h) in &mut per_arch {
+            let t0 = Instant::now();
+            std::hint::black_box(sim::run(&scenario, *arch, seed).ticks.len());
+            let ns = t0.elapsed().as_nanos() as u64;
+            total_ns += ns;
+            h.saturating_record(ns);
         }
-        ticks
-    };
-    let ticks = all();
-    let mut h = Histogram::<u64>::new_with_bounds(1, 600_000_000_000, 3)?;
-    for _ in 0..args.iterations {
-        let t0 = Instant::now();
-        std::hint::black_box(all());
-        h.saturating_record(t0.elapsed().as_nanos() as u64);
+        all.saturating_record(total_ns);
     }
-    let case = Case::from_histogram(
-        &format!("sim {} × 5 architectures", scenario.file.name),
+    let name = &scenario.file.name;
+    let mut report = Report::new(
+        "sim",
+        "Wall time of the deterministic simulation of one scenario, per architecture",
+    );
+    report.setting("scenario", args.scenario.display());
+    report.setting("iterations", iterations);
+    report.setting(
+        "simulated",
+        format!(
+            "{ticks} robot ticks of 50 ms ({:.0} s) per 5 architectures",
+            ticks as f64 * 0.05
+        ),
+    );
+    let direct = format!("{name} {}", Architecture::Direct.name());
+    for (arch, h) in &per_arch {
+        let case_name = format!("{name} {}", arch.name());
+        let mut c = Case::from_histogram(&case_name, arch.name(), "ms", h, 1e6);
+        if *arch != Architecture::Direct {
+            c = c.against(&direct);
+        }
+        report.cases.push(c);
+    }
+    report.cases.push(Case::from_histogram(
+        &format!("{name} × 5 architectures"),
+        "all five",
         "ms",
-        &h,
+        &all,
         1e6,
-    );
-    println!("{}", case.line());
-    println!(
-        "  ({ticks} robot ticks of 50 ms simulated per run, {:.0} s of robot time)",
-        ticks as f64 * 0.05
-    );
-    if let Some(path) = &args.json {
-        std::fs::write(path, serde_json::to_string_pretty(&[case])?)?;
-    }
-    Ok(())
+    ));
+    report.link_baselines();
+    report.elapsed_s = t_start.elapsed().as_secs_f64();
+    Ok(report)
 }

@@ -1,0 +1,205 @@
+//! Smoke tests of the `yonder-bench` binary: minimal runs of each benchmark (a few hundred
+//! round trips, a few dozen ticks) that check the JSON report's fields, not its numbers.
+//! Timing is never asserted. The binary re-executes itself as the echo peer, so these also
+//! exercise the two-process layout and its clean shutdown.
+
+// Test code: clippy only treats #[test] functions as tests, not their helpers.
+#![allow(clippy::unwrap_used)]
+
+use serde_json::Value;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+const BIN: &str = env!("CARGO_BIN_EXE_yonder-bench");
+
+/// A directory removed at the end of the test.
+struct TempDir(PathBuf);
+
+impl TempDir {
+    fn new(tag: &str) -> Self {
+        let p =
+            std::env::temp_dir().join(format!("yonder-bench-smoke-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).unwrap();
+        Self(p)
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn run(args: &[&str]) -> String {
+    let out = Command::new(BIN).args(args).output().unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "yonder-bench {args:?} failed: {}\nstdout:\n{stdout}\nstderr:\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+fn read_json(path: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap()
+}
+
+fn case<'a>(report: &'a Value, name: &str) -> &'a Value {
+    report["cases"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["name"] == name)
+        .unwrap_or_else(|| panic!("no case {name} in {report:#}"))
+}
+
+fn assert_percentiles(c: &Value) {
+    for k in ["p50", "p90", "p99", "p999", "max"] {
+        assert!(c[k].as_f64().unwrap() >= 0.0, "{k} in {c:#}");
+    }
+    let p = |k: &str| c[k].as_f64().unwrap();
+    assert!(p("p50") <= p("p90") && p("p90") <= p("p99") && p("p99") <= p("p999"));
+    assert!(p("p999") <= p("max") * 1.001 + 1e-9, "{c:#}");
+    assert!(!c["curve"].as_array().unwrap().is_empty());
+}
+
+#[test]
+fn ipc_minimal_run_reports_every_transport_with_baselines() {
+    let dir = TempDir::new("ipc");
+    let json = dir.0.join("ipc.json");
+    let stdout = run(&[
+        "ipc",
+        "--iterations",
+        "200",
+        "--warmup",
+        "20",
+        "--policy",
+        "other",
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        dir.0.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "ipc");
+    // 5 transports × 2 modes × 2 payloads, plus Yonder's header-measured hop per mode/payload.
+    assert_eq!(r["cases"].as_array().unwrap().len(), 24, "{r:#}");
+    for mode in ["poll", "wait"] {
+        for size in ["64B", "4KiB"] {
+            let y = case(&r, &format!("yonder {mode} {size}"));
+            assert_eq!(y["samples"], 200);
+            assert_eq!(y["unit"], "µs");
+            assert_eq!(y["baseline"], format!("iceoryx2 {mode} {size}"));
+            assert!(y["ratio_p99"].as_f64().unwrap() > 0.0);
+            assert_percentiles(y);
+            let raw = case(&r, &format!("iceoryx2 {mode} {size}"));
+            assert_eq!(raw["baseline"], format!("udp {mode} {size}"));
+            for t in ["unix", "udp", "crossbeam"] {
+                let c = case(&r, &format!("{t} {mode} {size}"));
+                assert_eq!(c["samples"], 200);
+                assert_eq!(c["baseline"], format!("iceoryx2 {mode} {size}"));
+                assert_percentiles(c);
+            }
+            let h = case(&r, &format!("yonder {mode} {size} (header one-way)"));
+            assert_eq!(h["samples"], 200);
+            assert!(
+                dir.0.join(format!("ipc-{mode}-{size}.svg")).exists(),
+                "plot for {mode} {size}"
+            );
+        }
+    }
+    let goals = r["goals"].as_array().unwrap();
+    assert_eq!(goals.len(), 4);
+    for g in goals {
+        assert!(g["met"].is_boolean(), "{g:#}");
+        assert_eq!(g["limit"], 1.25);
+    }
+    assert!(stdout.contains("yonder poll 64B") && stdout.contains("ratio_p99"));
+    assert!(dir.0.join("ipc.json").exists());
+}
+
+#[test]
+fn loop_without_cyclictest_skips_the_comparison_but_measures() {
+    let dir = TempDir::new("loop");
+    let json = dir.0.join("loop.json");
+    let stdout = run(&[
+        "loop",
+        "--period-ms",
+        "1",
+        "--seconds",
+        "0.05",
+        "--policies",
+        "other",
+        "--loads",
+        "idle",
+        "--dma",
+        "off",
+        "--cyclictest",
+        "/nonexistent/cyclictest",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "loop");
+    let y = case(&r, "1ms other idle dma-off yonder");
+    assert_eq!(y["samples"], 50);
+    assert!(y["baseline"].is_null());
+    assert_percentiles(y);
+    let c = case(&r, "1ms other idle dma-off compute");
+    assert_eq!(c["samples"], 50);
+    let goals = r["goals"].as_array().unwrap();
+    assert_eq!(goals.len(), 2);
+    assert!(goals[0]["met"].is_null(), "{:#}", goals[0]);
+    assert!(goals[1]["met"].is_boolean(), "{:#}", goals[1]);
+    let notes = r["notes"].to_string();
+    assert!(
+        notes.contains("not found") && notes.contains("rt-tests"),
+        "{notes}"
+    );
+    assert!(stdout.contains("not evaluated"), "{stdout}");
+}
+
+#[test]
+fn run_all_writes_report_md_json_and_names_the_machine() {
+    let dir = TempDir::new("all");
+    let scenario_dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = Command::new(BIN)
+        .current_dir(&scenario_dir)
+        .args(["run-all", "--quick", "--only", "sim", "--out"])
+        .arg(&dir.0)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let md = std::fs::read_to_string(dir.0.join("report.md")).unwrap();
+    assert!(md.starts_with("# Yonder benchmarks (quick)"), "{md}");
+    for needle in [
+        "| nproc |",
+        "| CPU |",
+        "| kernel (uname -r) |",
+        "| preempt model |",
+        "## Goals",
+        "## sim",
+    ] {
+        assert!(md.contains(needle), "{needle} missing in\n{md}");
+    }
+    let r = read_json(&dir.0.join("sim.json"));
+    assert_eq!(r["benchmark"], "sim");
+    // Five architectures, each but direct against direct, and all five together.
+    let cases = r["cases"].as_array().unwrap();
+    assert_eq!(cases.len(), 6);
+    assert!(cases[0]["baseline"].is_null());
+    for c in &cases[1..5] {
+        assert!(
+            c["baseline"].as_str().unwrap().ends_with(" direct"),
+            "{c:#}"
+        );
+        assert!(c["ratio_p99"].as_f64().unwrap() > 0.0);
+    }
+}
