@@ -20,7 +20,7 @@ use ipc_types::*;
 use rt_config::{RtSettings, SchedPolicy};
 use services::bus::{Bus, BusConfig, Pub};
 use services::clock::{PeriodicTimer, monotonic_ns};
-use services::health::{HealthConfig, HealthReporter, LoopStats};
+use services::health::{HealthConfig, HealthReporter, LoopStats, new_histogram};
 use services::run::control::ControlCore;
 use std::time::Instant;
 use teleop::control::ControlParams;
@@ -113,6 +113,10 @@ pub struct LoopArgs {
     pub seconds: Option<f64>,
     #[arg(long)]
     pub quick: bool,
+    /// Each configuration alternates cyclictest and the loop in this many rounds (merged), so
+    /// a drift in background load hits both alike.
+    #[arg(long, default_value_t = 4)]
+    pub rounds: u64,
     /// Real-time priority (fifo/rr), the control service's default.
     #[arg(long, default_value_t = 80)]
     pub priority: u8,
@@ -308,9 +312,16 @@ fn control_loop_on(
     })
 }
 
+/// Adds `from` into `into` (both have the project's bounds, so this never resizes).
+fn merge(into: &mut Histogram<u64>, from: &Histogram<u64>) {
+    let added = into.add(from);
+    debug_assert!(added.is_ok());
+}
+
 /// Measures the configurations in order and builds the report.
 pub fn run_configs(
     configs: &[LoopConfig],
+    rounds: u64,
     priority: u8,
     cpu: usize,
     cyclictest_program: &str,
@@ -321,9 +332,10 @@ pub fn run_configs(
         "Control-loop wake-up lateness (PeriodicTimer + ControlCore::tick + LoopStats) against cyclictest, same period/policy/priority/CPU",
     );
     report.setting("cpu", cpu);
+    report.setting("rounds (cyclictest, then Yonder, alternately)", rounds);
     report.setting("priority (fifo)", priority);
     report.setting("memory", "locked (both)");
-    report.setting("warm-up ticks (Yonder only)", WARMUP_TICKS);
+    report.setting("warm-up ticks per round (Yonder only)", WARMUP_TICKS);
     let ct_version = cyclictest::version(cyclictest_program);
     match &ct_version {
         Some(v) => report.setting("cyclictest", v),
@@ -336,6 +348,7 @@ pub fn run_configs(
     for cfg in configs {
         let name = cfg.name();
         let ticks = cfg.ticks();
+        let rounds = rounds.clamp(1, ticks);
         let _hogs = match cfg.load {
             Load::Hog => Some(Hogs::start(&hog_cpus)?),
             Load::Idle => None,
@@ -343,50 +356,13 @@ pub fn run_configs(
         let ct_name = format!("{name} cyclictest");
         let y_name = format!("{name} yonder");
         let c_name = format!("{name} compute");
-        let mut ct_case = None;
-        if ct_version.is_some() {
-            let opts = cyclictest::Options {
-                program: cyclictest_program.to_string(),
-                period_us: cfg.period_ms * 1000,
-                loops: ticks,
-                policy: cfg.policy,
-                priority,
-                cpu,
-                dma_latency_zero: cfg.dma == Dma::Held,
-                hist_max_us: (cfg.period_ms * 10_000).clamp(20_000, 100_000),
-            };
-            match cyclictest::run(&opts) {
-                Outcome::Ran(out) => {
-                    let c = Case::from_histogram(
-                        &ct_name,
-                        "cyclictest",
-                        "µs",
-                        &out.histogram_ns(),
-                        1000.0,
-                    );
-                    eprintln!("{}", c.line());
-                    if out.samples() != ticks {
-                        report.notes.push(format!(
-                            "{ct_name}: {} samples for {ticks} loops",
-                            out.samples()
-                        ));
-                    }
-                    if out.overflows > 0 {
-                        report.notes.push(format!(
-                            "{ct_name}: {} samples above {} µs counted at its max {} µs",
-                            out.overflows,
-                            opts.hist_max_us,
-                            out.max_us.unwrap_or(0)
-                        ));
-                    }
-                    ct_case = Some(c);
-                }
-                Outcome::Missing(m) | Outcome::Failed(m) => {
-                    eprintln!("loop {ct_name}: {m}");
-                    report.notes.push(format!("{ct_name}: {m}"));
-                }
-            }
-        }
+        // cyclictest's merged rounds; `None` once it failed (or is missing).
+        let mut ct_hist = ct_version.as_ref().map(|_| new_histogram());
+        let mut ct_overflows = 0u64;
+        let mut ct_max_us = 0u64;
+        let mut ct_samples = 0u64;
+        let mut loop_out: Option<LoopOutput> = None;
+        let mut loop_failed = false;
         let rt = RtSettings {
             policy: cfg.policy,
             priority,
@@ -395,15 +371,83 @@ pub fn run_configs(
             cpu_dma_latency_us: (cfg.dma == Dma::Held).then_some(0),
             require: false,
         };
-        let period_ns = cfg.period_ns();
-        let out = std::thread::spawn(move || control_loop(period_ns, ticks, &rt))
-            .join()
-            .map_err(|_| anyhow!("the loop thread panicked"))?;
-        let out = match out {
-            Ok(o) => o,
-            Err(e) => {
-                eprintln!("loop {y_name}: failed: {e:#}");
-                report.notes.push(format!("{y_name}: failed: {e:#}"));
+        let hist_max_us = (cfg.period_ms * 10_000).clamp(20_000, 100_000);
+        for round in 0..rounds {
+            let n = ticks / rounds
+                + if round + 1 == rounds {
+                    ticks % rounds
+                } else {
+                    0
+                };
+            if let Some(h) = &mut ct_hist {
+                let opts = cyclictest::Options {
+                    program: cyclictest_program.to_string(),
+                    period_us: cfg.period_ms * 1000,
+                    loops: n,
+                    policy: cfg.policy,
+                    priority,
+                    cpu,
+                    dma_latency_zero: cfg.dma == Dma::Held,
+                    hist_max_us,
+                };
+                match cyclictest::run(&opts) {
+                    Outcome::Ran(out) => {
+                        merge(h, &out.histogram_ns());
+                        ct_overflows += out.overflows;
+                        ct_max_us = ct_max_us.max(out.max_us.unwrap_or(0));
+                        ct_samples += out.samples();
+                    }
+                    Outcome::Missing(m) | Outcome::Failed(m) => {
+                        eprintln!("loop {ct_name}: {m}");
+                        report.notes.push(format!("{ct_name}: {m}"));
+                        ct_hist = None;
+                    }
+                }
+            }
+            if loop_failed {
+                continue;
+            }
+            let period_ns = cfg.period_ns();
+            let rt = rt.clone();
+            let out = std::thread::spawn(move || control_loop(period_ns, n, &rt))
+                .join()
+                .map_err(|_| anyhow!("the loop thread panicked"))?;
+            match (out, &mut loop_out) {
+                (Ok(o), None) => loop_out = Some(o),
+                (Ok(o), Some(acc)) => {
+                    merge(&mut acc.lateness, &o.lateness);
+                    merge(&mut acc.compute, &o.compute);
+                    acc.overruns += o.overruns;
+                    acc.publish_errors += o.publish_errors;
+                }
+                (Err(e), _) => {
+                    eprintln!("loop {y_name}: failed: {e:#}");
+                    report.notes.push(format!("{y_name}: failed: {e:#}"));
+                    loop_failed = true;
+                }
+            }
+        }
+        let ct_case = ct_hist.map(|h| {
+            let c = Case::from_histogram(&ct_name, "cyclictest", "µs", &h, 1000.0);
+            eprintln!("{}", c.line());
+            c
+        });
+        if ct_case.is_some() {
+            if ct_samples != ticks {
+                report
+                    .notes
+                    .push(format!("{ct_name}: {ct_samples} samples for {ticks} loops"));
+            }
+            if ct_overflows > 0 {
+                report.notes.push(format!(
+                    "{ct_name}: {ct_overflows} samples above {hist_max_us} µs counted at \
+                     its max {ct_max_us} µs"
+                ));
+            }
+        }
+        let out = match (loop_out, loop_failed) {
+            (Some(o), false) => o,
+            _ => {
                 if let Some(c) = ct_case {
                     report.cases.push(c);
                 }
@@ -479,10 +523,12 @@ pub fn run_configs(
             series.push(Series {
                 case: format!("{n} yonder"),
                 label: format!("Yonder {short}"),
+                dashed: false,
             });
             series.push(Series {
                 case: format!("{n} cyclictest"),
                 label: format!("cyclictest {short}"),
+                dashed: true,
             });
         }
         report.plots.push(PlotSpec {
@@ -495,9 +541,9 @@ pub fn run_configs(
     report.link_baselines();
     report.notes.extend(
         [
-            "each configuration runs cyclictest, then the Yonder loop, one after the other on \
-             the same CPU under the same load (the hogs run through both); lateness = wake-up \
-             time − deadline, absolute clock_nanosleep deadlines in both",
+            "each configuration alternates cyclictest and the Yonder loop in rounds, one after \
+             the other on the same CPU under the same load (the hogs run through both); \
+             lateness = wake-up time − deadline, absolute clock_nanosleep deadlines in both",
             "cyclictest reports whole microseconds (Yonder: ns); with fewer than 1000 samples \
              p99.9 is the maximum, so at 50 ms the p99.9 goal is a statement about single \
              spikes (host preemption on a VM)",
@@ -512,7 +558,13 @@ pub fn run_configs(
 }
 
 pub fn run(args: &LoopArgs) -> anyhow::Result<Report> {
-    run_configs(&args.configs(), args.priority, args.cpu, &args.cyclictest)
+    run_configs(
+        &args.configs(),
+        args.rounds,
+        args.priority,
+        args.cpu,
+        &args.cyclictest,
+    )
 }
 
 #[cfg(test)]

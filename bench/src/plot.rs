@@ -39,14 +39,14 @@ pub fn nines_label(x: f64) -> String {
 /// Renders `spec` from the curves of `cases`; series whose case is absent or empty are
 /// skipped (and left out of the legend). `None` when nothing is left to draw.
 pub fn percentile_svg(spec: &PlotSpec, cases: &[Case]) -> anyhow::Result<Option<String>> {
-    let curves: Vec<(&str, &Case)> = spec
+    let curves: Vec<(&str, bool, &Case)> = spec
         .series
         .iter()
         .filter_map(|s| {
             cases
                 .iter()
                 .find(|c| c.name == s.case && !c.curve.is_empty())
-                .map(|c| (s.label.as_str(), c))
+                .map(|c| (s.label.as_str(), s.dashed, c))
         })
         .collect();
     if curves.is_empty() {
@@ -55,7 +55,7 @@ pub fn percentile_svg(spec: &PlotSpec, cases: &[Case]) -> anyhow::Result<Option<
     let values = || {
         curves
             .iter()
-            .flat_map(|(_, c)| c.curve.iter().map(|p| p[1]))
+            .flat_map(|(_, _, c)| c.curve.iter().map(|p| p[1]))
     };
     // Log axis: zero cannot be drawn, so the floor is a small positive value.
     let lo = values().filter(|v| *v > 0.0).fold(f64::INFINITY, f64::min);
@@ -81,20 +81,32 @@ pub fn percentile_svg(spec: &PlotSpec, cases: &[Case]) -> anyhow::Result<Option<
             .y_label_formatter(&|y| crate::report::num(*y))
             .draw()
             .map_err(err)?;
-        for (i, (label, case)) in curves.iter().enumerate() {
-            let color = PALETTE[i % PALETTE.len()];
+        let mut colour_index = 0usize;
+        for (i, (label, dashed, case)) in curves.iter().enumerate() {
+            if i > 0 && !dashed {
+                colour_index += 1;
+            }
+            let color = PALETTE[colour_index % PALETTE.len()];
             let pts: Vec<(f64, f64)> = case.curve.iter().map(|p| (p[0], p[1].max(lo))).collect();
-            chart
-                .draw_series(LineSeries::new(pts, color.stroke_width(2)))
-                .map_err(err)?
-                .label(format!(
-                    "{label} (p99 {} {})",
-                    crate::report::num(case.p99),
-                    case.unit
-                ))
-                .legend(move |(x, y)| {
-                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
-                });
+            let legend = format!(
+                "{label} (p99 {} {})",
+                crate::report::num(case.p99),
+                case.unit
+            );
+            let style = color.stroke_width(2);
+            if *dashed {
+                chart
+                    .draw_series(DashedLineSeries::new(pts, 6, 4, style))
+                    .map_err(err)?
+                    .label(legend)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 6, y)], style));
+            } else {
+                chart
+                    .draw_series(LineSeries::new(pts, style))
+                    .map_err(err)?
+                    .label(legend)
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], style));
+            }
         }
         chart
             .configure_series_labels()
@@ -139,10 +151,12 @@ mod tests {
                 Series {
                     case: "a".into(),
                     label: "alpha".into(),
+                    dashed: false,
                 },
                 Series {
                     case: "missing".into(),
                     label: "beta".into(),
+                    dashed: true,
                 },
             ],
         };

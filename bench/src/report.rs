@@ -200,6 +200,9 @@ pub struct Series {
     pub case: String,
     /// Legend text.
     pub label: String,
+    /// Drawn dashed in the colour of the series before it (a baseline beside its case).
+    #[serde(default)]
+    pub dashed: bool,
 }
 
 /// A latency-by-percentile picture the report asks for.
@@ -282,8 +285,9 @@ impl Report {
         serde_json::to_string_pretty(self)
     }
 
-    /// The report's section of `report.md`: settings, the case table, goals, plots, notes.
-    pub fn markdown(&self) -> String {
+    /// The report's section of `report.md`: settings, the case table, the goals (unless the
+    /// caller shows them elsewhere), plots, notes.
+    pub fn markdown(&self, with_goals: bool) -> String {
         let mut s = String::new();
         let _ = writeln!(
             s,
@@ -319,7 +323,7 @@ impl Report {
                 c.ratio_p99.map_or("-".to_string(), |r| format!("{r:.2}"))
             );
         }
-        if !self.goals.is_empty() {
+        if with_goals && !self.goals.is_empty() {
             let _ = writeln!(s, "\n{}", goals_table(&self.goals));
         }
         for p in &self.plots {
@@ -508,7 +512,7 @@ mod tests {
             "×",
             "1.50 vs 1.25".into(),
         ));
-        let md = r.markdown();
+        let md = r.markdown(true);
         assert!(
             md.contains("| a | 1 | 1.00 | 1.00 | 1.00 | 1.00 | 1.00 | µs | - | - |"),
             "{md}"
@@ -518,6 +522,7 @@ mod tests {
             "{md}"
         );
         assert!(md.contains("**NOT met**"), "{md}");
+        assert!(!r.markdown(false).contains("NOT met"));
     }
 
     #[test]

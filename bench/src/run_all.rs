@@ -66,6 +66,7 @@ fn ipc_part(ctx: &Ctx) -> anyhow::Result<Report> {
         iterations: None,
         quick: ctx.quick,
         warmup: None,
+        rounds: 4,
         transports: Transport::ALL.to_vec(),
         modes: vec![Mode::Poll, Mode::Wait],
         payloads: vec![PayloadSize::B64, PayloadSize::K4],
@@ -112,7 +113,7 @@ fn loop_part(ctx: &Ctx) -> anyhow::Result<Report> {
         matrix(50, 10.0, &mut configs);
         matrix(1, 10.0, &mut configs);
     }
-    crate::lateness::run_configs(&configs, 80, 1, "cyclictest")
+    crate::lateness::run_configs(&configs, 4, 80, 1, "cyclictest")
 }
 
 /// The existing simulation-speed benchmark.
@@ -267,7 +268,8 @@ pub fn markdown(
         let _ = writeln!(s);
     }
     for r in reports {
-        let _ = writeln!(s, "{}", r.markdown());
+        // The goals are all in the table above.
+        let _ = writeln!(s, "{}", r.markdown(false));
     }
     s
 }

@@ -67,7 +67,7 @@ pub fn crossbeam<P: BenchPayload + Send>(spec: &CaseSpec) -> anyhow::Result<Case
     joined?;
     Ok(CaseOutput {
         round_trip_ns: h,
-        extra: Vec::new(),
+        header_ns: None,
         rt: [String::new(), rt_echo],
     })
 }

@@ -7,7 +7,6 @@ use super::{
     BenchPayload, CaseOutput, CaseSpec, EchoArgs, EchoChild, Mode, Patience, STOP_TAG,
     announce_ready, check_tag, measure,
 };
-use crate::report::Case;
 use anyhow::{Context, anyhow, bail};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -199,17 +198,9 @@ pub fn yonder_ping<P: BenchPayload>(spec: &CaseSpec) -> anyhow::Result<CaseOutpu
     notify(&events)?;
     let rt_echo = child.rt.clone();
     child.finish()?;
-    let header = Case::from_histogram(
-        &format!("{} (header one-way)", spec.name()),
-        "Yonder header one-way",
-        "µs",
-        rx.latency().window(),
-        1000.0,
-    )
-    .against(spec.name());
     Ok(CaseOutput {
         round_trip_ns: h,
-        extra: vec![header],
+        header_ns: Some(rx.latency().window().clone()),
         rt: [String::new(), rt_echo],
     })
 }
@@ -384,7 +375,7 @@ pub fn raw_ping<P: BenchPayload>(spec: &CaseSpec) -> anyhow::Result<CaseOutput> 
     child.finish()?;
     Ok(CaseOutput {
         round_trip_ns: h,
-        extra: Vec::new(),
+        header_ns: None,
         rt: [String::new(), rt_echo],
     })
 }

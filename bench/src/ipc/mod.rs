@@ -153,9 +153,15 @@ pub struct IpcArgs {
     /// 10000 round trips per case unless --iterations says otherwise.
     #[arg(long)]
     pub quick: bool,
-    /// Unrecorded round trips before measuring (default iterations / 10, at least 100).
+    /// Unrecorded round trips at the start of each round (default iterations / 10 / rounds,
+    /// at least 100).
     #[arg(long)]
     pub warmup: Option<u64>,
+    /// Each case runs in this many rounds (a fresh echo peer each), interleaved with the other
+    /// transports of its mode and payload, so that a drift in background load hits every
+    /// transport alike; the rounds' histograms are merged.
+    #[arg(long, default_value_t = 4)]
+    pub rounds: u64,
     /// Transports to measure.
     #[arg(long, value_delimiter = ',', default_values = ["yonder", "iceoryx2", "unix", "udp", "crossbeam"])]
     pub transports: Vec<Transport>,
@@ -190,8 +196,14 @@ impl IpcArgs {
             .unwrap_or(if self.quick { 10_000 } else { 100_000 })
     }
 
+    pub fn rounds(&self) -> u64 {
+        self.rounds.clamp(1, self.iterations().max(1))
+    }
+
+    /// Warm-up round trips per round.
     pub fn warmup(&self) -> u64 {
-        self.warmup.unwrap_or((self.iterations() / 10).max(100))
+        self.warmup
+            .unwrap_or((self.iterations() / 10 / self.rounds()).max(100))
     }
 }
 
@@ -225,8 +237,8 @@ pub fn case_name(t: Transport, m: Mode, p: PayloadSize) -> String {
 pub struct CaseOutput {
     /// Round-trip times, ns.
     pub round_trip_ns: Histogram<u64>,
-    /// Further cases (Yonder: the one-way latency its subscriber recorded from the header).
-    pub extra: Vec<Case>,
+    /// Yonder only: the one-way latency its subscriber recorded from the header, ns.
+    pub header_ns: Option<Histogram<u64>>,
     /// The two sides' real-time settings as read back.
     pub rt: [String; 2],
 }
@@ -473,10 +485,17 @@ fn run_case(spec: &CaseSpec) -> anyhow::Result<CaseOutput> {
     .map_err(|_| anyhow::anyhow!("the case thread panicked"))?
 }
 
+/// Adds `from` into `into` (both have the project's bounds, so this never resizes).
+fn merge(into: &mut Histogram<u64>, from: &Histogram<u64>) {
+    let added = into.add(from);
+    debug_assert!(added.is_ok());
+}
+
 /// Runs every selected case and builds the report.
 pub fn run(args: &IpcArgs) -> anyhow::Result<Report> {
     let t_start = Instant::now();
     let iterations = args.iterations();
+    let rounds = args.rounds();
     let warmup = args.warmup();
     if args.cpus.len() != 2 {
         bail!(
@@ -497,7 +516,8 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<Report> {
         "One IPC hop between two processes (crossbeam: two threads), one-way = round trip / 2",
     );
     report.setting("iterations", iterations);
-    report.setting("warm-up", warmup);
+    report.setting("rounds", rounds);
+    report.setting("warm-up per round", warmup);
     report.setting("cpus (ping, echo)", format!("{:?}", args.cpus));
     report.setting("policy", format!("{:?}/{}", args.policy, args.priority));
     report.setting(
@@ -508,51 +528,104 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<Report> {
     let mut rt_noted = false;
     for &payload in &args.payloads {
         for &mode in &args.modes {
-            let mut series = Vec::new();
-            for &transport in &args.transports {
-                let spec = CaseSpec {
+            /// One transport's merged rounds.
+            struct Acc {
+                transport: Transport,
+                round_trip_ns: Histogram<u64>,
+                header_ns: Option<Histogram<u64>>,
+                failed: bool,
+            }
+            let mut accs: Vec<Acc> = args
+                .transports
+                .iter()
+                .map(|&transport| Acc {
                     transport,
-                    mode,
-                    payload,
-                    warmup,
-                    iterations,
-                    ping_rt: rt(args.cpus[0], args.cpu_dma_latency_us),
-                    echo_rt: rt(args.cpus[1], None),
-                    timeout: Duration::from_millis(args.timeout_ms),
-                };
-                let name = spec.name();
-                match run_case(&spec) {
-                    Ok(out) => {
-                        let mut case = Case::from_histogram(
-                            &name,
-                            transport.label(),
+                    round_trip_ns: services::health::new_histogram(),
+                    header_ns: None,
+                    failed: false,
+                })
+                .collect();
+            for round in 0..rounds {
+                // The last round takes the remainder.
+                let n = iterations / rounds
+                    + if round + 1 == rounds {
+                        iterations % rounds
+                    } else {
+                        0
+                    };
+                for acc in accs.iter_mut().filter(|a| !a.failed) {
+                    let spec = CaseSpec {
+                        transport: acc.transport,
+                        mode,
+                        payload,
+                        warmup,
+                        iterations: n,
+                        ping_rt: rt(args.cpus[0], args.cpu_dma_latency_us),
+                        echo_rt: rt(args.cpus[1], None),
+                        timeout: Duration::from_millis(args.timeout_ms),
+                    };
+                    let name = spec.name();
+                    match run_case(&spec) {
+                        Ok(out) => {
+                            merge(&mut acc.round_trip_ns, &out.round_trip_ns);
+                            if let Some(h) = &out.header_ns {
+                                merge(
+                                    acc.header_ns
+                                        .get_or_insert_with(services::health::new_histogram),
+                                    h,
+                                );
+                            }
+                            if !rt_noted || out.rt.iter().any(|r| r.contains("warning")) {
+                                report.notes.push(format!(
+                                    "{name}: ping side {}; echo side {}",
+                                    out.rt[0], out.rt[1]
+                                ));
+                                rt_noted = true;
+                            }
+                        }
+                        Err(e) => {
+                            eprintln!("ipc {name}: round {round} failed: {e:#}");
+                            report
+                                .notes
+                                .push(format!("{name}: failed in round {round}: {e:#}"));
+                            acc.failed = true;
+                        }
+                    }
+                }
+            }
+            let mut series = Vec::new();
+            for acc in accs.iter().filter(|a| !a.failed) {
+                let transport = acc.transport;
+                let name = case_name(transport, mode, payload);
+                let mut case = Case::from_histogram(
+                    &name,
+                    transport.label(),
+                    "µs",
+                    &acc.round_trip_ns,
+                    2000.0,
+                );
+                let base = transport.baseline();
+                if args.transports.contains(&base) {
+                    case = case.against(case_name(base, mode, payload));
+                }
+                eprintln!("{}", case.line());
+                series.push(Series {
+                    case: name.clone(),
+                    label: transport.label().to_string(),
+                    dashed: false,
+                });
+                report.cases.push(case);
+                if let Some(h) = &acc.header_ns {
+                    report.cases.push(
+                        Case::from_histogram(
+                            &format!("{name} (header one-way)"),
+                            "Yonder header one-way",
                             "µs",
-                            &out.round_trip_ns,
-                            2000.0,
-                        );
-                        let base = transport.baseline();
-                        if args.transports.contains(&base) {
-                            case = case.against(case_name(base, mode, payload));
-                        }
-                        eprintln!("{}", case.line());
-                        series.push(Series {
-                            case: name.clone(),
-                            label: transport.label().to_string(),
-                        });
-                        report.cases.push(case);
-                        report.cases.extend(out.extra);
-                        if !rt_noted || out.rt.iter().any(|r| r.contains("warning")) {
-                            report.notes.push(format!(
-                                "{name}: ping side {}; echo side {}",
-                                out.rt[0], out.rt[1]
-                            ));
-                            rt_noted = true;
-                        }
-                    }
-                    Err(e) => {
-                        eprintln!("ipc {name}: failed: {e:#}");
-                        report.notes.push(format!("{name}: failed: {e:#}"));
-                    }
+                            h,
+                            1000.0,
+                        )
+                        .against(&name),
+                    );
                 }
             }
             report.plots.push(PlotSpec {

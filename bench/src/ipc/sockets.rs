@@ -98,7 +98,7 @@ fn ping(s: &impl Datagram, spec: &CaseSpec, child: EchoChild) -> anyhow::Result<
     child.finish()?;
     Ok(CaseOutput {
         round_trip_ns: h,
-        extra: Vec::new(),
+        header_ns: None,
         rt: [String::new(), rt_echo],
     })
 }
