@@ -289,8 +289,15 @@ fn run_one(
             f.name
         );
     }
+    // The stack's latency table is taken half-way, while every topic carries traffic.
+    let half = std::time::Duration::from_secs_f64(f.duration_s / 2.0);
+    let snapshot_config = config.clone();
+    let snapshot = std::thread::spawn(move || {
+        std::thread::sleep(half);
+        stats_json(&snapshot_config).unwrap_or_default()
+    });
     let run: OperatorRun = crate::operator::run_with(&op_cfg, false, shutdown)?;
-    let stats = stats_json(&config).unwrap_or_default();
+    let stats = snapshot.join().unwrap_or_default();
     stop.store(true, Ordering::Relaxed);
     let _ = netem_thread.join();
     drop(launcher);
