@@ -17,9 +17,9 @@
 //! it. In-order links never overtake (the model's arrival times never decrease, and ties
 //! leave in arrival order); reorder links deliver by due time alone.
 //!
-//! Seeds: the directions draw from `stream_seed(seed, LOCAL_TO_REMOTE_STREAM)` and `mix(seed, 2)`, the streams the
-//! deterministic simulation uses for its uplink and downlink, so the same scenario and seed
-//! give the same per-datagram delays in both.
+//! Seeds: the directions draw from `teleop::delay::stream_seed` with the local→remote and
+//! remote→local streams, as the deterministic simulation's uplink and downlink do, so the same
+//! scenario and seed give the same per-datagram delays in both.
 //!
 //! [`Netem`] is a library struct with an injectable stop flag, so tests run it in-process.
 //! It must never parse payloads, and never hold the queue lock across a socket call.

@@ -20,7 +20,7 @@ use config::{Input, OperatorConfig};
 use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
 use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing};
 use teleop::operator::{Operator, OperatorAction, OperatorView};
 use teleop::scenario::Scenario;
@@ -99,6 +99,8 @@ pub struct OperatorCore {
     receiver: LinkReceiver,
     clock: ClockSync,
     gateway: SocketAddr,
+    /// Datagrams from any other address, ignored.
+    pub foreign: u64,
     last_rx_ns: Option<i64>,
     link_timeout_ns: i64,
     ping_period_ns: i64,
@@ -148,6 +150,7 @@ impl OperatorCore {
             receiver: LinkReceiver::new(keys, Direction::RemoteToLocal, s.link, 0),
             clock: ClockSync::new(s.clock),
             gateway: cfg.gateway,
+            foreign: 0,
             last_rx_ns: None,
             link_timeout_ns: i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000,
             ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
@@ -240,7 +243,9 @@ impl OperatorCore {
         out: &mut [u8],
     ) -> Option<usize> {
         if from != self.gateway {
-            // Count it as the receiver would, but never trust another address.
+            // Only the configured gateway speaks for the robot.
+            self.foreign += 1;
+            return None;
         }
         let rx = self
             .receiver
@@ -586,9 +591,4 @@ pub fn write_report(
         path_follower_options: Vec::new(),
     };
     crate::experiment::write_outputs(dir, &scenario, &[(arch, r.trace.clone())], &report)
-}
-
-/// The operator's default report directory name for a demo run.
-pub fn demo_dir(base: &Path, arch: Architecture) -> PathBuf {
-    base.join(format!("arch-{}", arch.name()))
 }
