@@ -29,7 +29,9 @@ impl Stack {
 
     /// A stack running `services` (default: the four of the simulated stack), with `extra`
     /// appended to the config; `prepare` runs in the stack's directory before the launch
-    /// (e.g. to write a key file).
+    /// (e.g. to write a key file). As on a robot PC, control runs SCHED_FIFO 80 with locked
+    /// memory and the plant FIFO 70, so that a busy build machine cannot make the 50 ms loop
+    /// overrun; where real time is not permitted they warn and run as normal processes.
     pub fn start_with(
         tag: &str,
         services: Option<&[&str]>,
@@ -54,7 +56,9 @@ impl Stack {
         prepare(&dir.0);
         let text = format!(
             "[stack]\nname = \"{tag}\"\nroot-path = \"{}\"\nprefix = \"{}\"\narchitecture = \"final\"\nlog-dir = \"{}\"\n{list}\
-             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n{extra}",
+             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n\
+             [plant-sim.rt]\npolicy = \"fifo\"\npriority = 70\n\
+             [control.rt]\npolicy = \"fifo\"\npriority = 80\nlock-memory = true\n{extra}",
             bus.root_path.display(),
             bus.prefix,
             dir.0.join("logs").display(),
