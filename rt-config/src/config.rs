@@ -12,6 +12,7 @@
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
 use crate::rt::{RtSettings, SchedPolicy};
+use crate::serial::{Lm629Scale, NoiseParams, PortParams};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Component, Path, PathBuf};
@@ -34,12 +35,15 @@ const NS_PER_US: i64 = 1_000;
 
 /// A service that the `yonder` binary can run (`yonder run <name>`) and the launcher start.
 ///
-/// Only services with a section in [`StackFile`] are known; `gateway` and `acquisition` join
-/// when their sections do.
+/// Only services with a section in [`StackFile`] are known.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
 pub enum ServiceKind {
-    /// The simulated plant: robot, camera and range sensors on the bus.
+    /// The simulated plant: robot, camera and range sensors on the bus, or (serial mode) the
+    /// robot's RF modem and the vision PC emulated on pseudo-terminals.
     PlantSim,
+    /// The serial devices: vision PC and robot RF link ↔ `vision/pose`, `robot/ranges`,
+    /// `robot/wheel_cmd`.
+    Acquisition,
     /// The DEVS Command Filter: `operator/command` → `filter/command`.
     CommandFilter,
     /// The control loop at T_r: path generator and follower → `robot/wheel_cmd`.
@@ -52,8 +56,9 @@ pub enum ServiceKind {
 
 impl ServiceKind {
     /// Every known service, in the default start order.
-    pub const ALL: [ServiceKind; 5] = [
+    pub const ALL: [ServiceKind; 6] = [
         ServiceKind::PlantSim,
+        ServiceKind::Acquisition,
         ServiceKind::CommandFilter,
         ServiceKind::Control,
         ServiceKind::SupervisorFeed,
@@ -64,6 +69,7 @@ impl ServiceKind {
     pub const fn name(self) -> &'static str {
         match self {
             ServiceKind::PlantSim => "plant-sim",
+            ServiceKind::Acquisition => "acquisition",
             ServiceKind::CommandFilter => "command-filter",
             ServiceKind::Control => "control",
             ServiceKind::SupervisorFeed => "supervisor-feed",
@@ -113,6 +119,9 @@ pub struct StackFile {
     /// `[plant-sim]`.
     #[serde(default)]
     pub plant_sim: PlantSimSection,
+    /// `[acquisition]`.
+    #[serde(default)]
+    pub acquisition: AcquisitionSection,
     /// `[command-filter]`.
     #[serde(default)]
     pub command_filter: CommandFilterSection,
@@ -137,6 +146,7 @@ impl StackFile {
             stack,
             thesis: ThesisSection::default(),
             plant_sim: PlantSimSection::default(),
+            acquisition: AcquisitionSection::default(),
             command_filter: CommandFilterSection::default(),
             control: ControlSection::default(),
             supervisor_feed: SupervisorFeedSection::default(),
@@ -168,7 +178,9 @@ pub struct StackSection {
     /// Period of every service's `health/<service>` report (ms). Default 1000.
     #[serde(default = "default_health_period_ms")]
     pub health_period_ms: u64,
-    /// What `yonder launch` starts, in this order. Default: all four services.
+    /// What `yonder launch` starts, in this order. Default: the simulated stack, `plant-sim`,
+    /// `command-filter`, `control`, `supervisor-feed` (`gateway` needs a key file and
+    /// `acquisition` serial devices, so both are listed explicitly).
     #[serde(default = "default_services")]
     pub services: Vec<String>,
 }
@@ -229,8 +241,16 @@ fn default_health_period_ms() -> u64 {
     1000
 }
 
+/// The services of the simulated stack, in start order: [`StackSection::services`]'s default.
+pub const DEFAULT_SERVICES: [ServiceKind; 4] = [
+    ServiceKind::PlantSim,
+    ServiceKind::CommandFilter,
+    ServiceKind::Control,
+    ServiceKind::SupervisorFeed,
+];
+
 fn default_services() -> Vec<String> {
-    ServiceKind::ALL.map(|k| k.name().to_owned()).to_vec()
+    DEFAULT_SERVICES.map(|k| k.name().to_owned()).to_vec()
 }
 
 /// `[thesis]`: the architecture's parameters that more than one service needs.
@@ -324,7 +344,29 @@ pub struct PlantSimSection {
     /// Seed of the noise.
     pub seed: u64,
     /// The wheels stop after this many control periods without a wheel command. Default 3.
+    /// In serial mode the simulated robot firmware's watchdog, counted in setpoints or
+    /// keep-alives.
     pub watchdog_periods: u32,
+    /// Serial mode: instead of publishing `vision/pose` and `robot/ranges` and reading
+    /// `robot/wheel_cmd`, emulate the robot's RF modem and the vision PC on pseudo-terminals
+    /// (paced at `acquisition`'s baud rates) for `acquisition` to open. `sim/truth` is still
+    /// published. `yonder run plant-sim --serial` sets it from the command line. Default false.
+    pub serial: bool,
+    /// Serial mode: the symlink to the simulated robot's pty (it must equal
+    /// `acquisition.robot-port.path`); relative to the config file's directory unless absolute.
+    /// While a file `<robot-link>.unplug` exists the device is unplugged.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub robot_link: Option<PathBuf>,
+    /// Serial mode: the symlink to the simulated vision PC's pty (it must equal
+    /// `acquisition.vision-port.path`); relative to the config file's directory unless
+    /// absolute. While a file `<vision-link>.unplug` exists the device is unplugged.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub vision_link: Option<PathBuf>,
+    /// `[plant-sim.robot-link-noise]`: damage on the simulated RF link, both directions (the
+    /// robot → host direction uses `seed`, host → robot `seed + 1`). Default: none.
+    pub robot_link_noise: NoiseParams,
+    /// `[plant-sim.vision-link-noise]`: damage on the simulated vision link. Default: none.
+    pub vision_link_noise: NoiseParams,
     /// `[plant-sim.rt]`.
     pub rt: RtSettings,
 }
@@ -344,6 +386,17 @@ impl Default for PlantSimSection {
             },
             seed: 1,
             watchdog_periods: 3,
+            serial: false,
+            robot_link: None,
+            vision_link: None,
+            robot_link_noise: NoiseParams {
+                seed: 2,
+                ..NoiseParams::default()
+            },
+            vision_link_noise: NoiseParams {
+                seed: 3,
+                ..NoiseParams::default()
+            },
             rt: RtSettings::default(),
         }
     }
@@ -369,6 +422,87 @@ impl PlantSimSection {
             1,
             1000,
         );
+        if self.serial {
+            for (key, link) in [
+                ("robot-link", &self.robot_link),
+                ("vision-link", &self.vision_link),
+            ] {
+                if link.as_ref().is_none_or(|p| p.as_os_str().is_empty()) {
+                    v.push(
+                        join(prefix, key),
+                        "(none)",
+                        "must name the symlink the simulated device creates when \
+                         plant-sim.serial = true, e.g. \"dev/robot\" (relative to this file)",
+                    );
+                }
+            }
+        }
+        self.robot_link_noise
+            .validate(&join(prefix, "robot-link-noise"), v);
+        self.vision_link_noise
+            .validate(&join(prefix, "vision-link-noise"), v);
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+}
+
+/// `[acquisition]`: the robot PC's serial devices (`docs/serial-protocols.md`,
+/// `docs/real-robot.md`): pose frames from the vision PC → `vision/pose`, telemetry from the
+/// robot → `robot/ranges`, `robot/wheel_cmd` → LM629 setpoints to the robot.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct AcquisitionSection {
+    /// `[acquisition.robot-port]`: the RF modem. Default `/dev/ttyUSB0` at 19 200 bps (§12).
+    pub robot_port: PortParams,
+    /// `[acquisition.vision-port]`: the vision PC. Default `/dev/ttyS1` at 57 600 bps (§12);
+    /// keys left out keep these defaults.
+    #[serde(deserialize_with = "crate::serial::deserialize_vision_port")]
+    pub vision_port: PortParams,
+    /// `[acquisition.scale]`: encoder, gear, wheel and LM629 clock, for the velocity unit.
+    pub scale: Lm629Scale,
+    /// When no new wheel command arrived for this long since the last frame sent to the
+    /// robot, a KeepAlive holds the robot's watchdog off (ms). Default 100: two control
+    /// periods, an own choice.
+    pub keepalive_ms: u64,
+    /// A wheel command older than this is not kept alive: the robot gets a Stop (ms).
+    /// Default 150: the firmware watchdog's three control periods, so a silent controller
+    /// stops the robot as fast through acquisition as without it.
+    pub command_timeout_ms: u64,
+    /// Longest wait of the bus thread between two looks at `robot/wheel_cmd` and of the robot
+    /// thread between two looks for a frame to send (µs; the robot port waits whole
+    /// milliseconds, at least one). Default 1000.
+    pub poll_us: u64,
+    /// `[acquisition.rt]`: applied to the bus thread; the two port threads inherit it.
+    pub rt: RtSettings,
+}
+
+impl Default for AcquisitionSection {
+    fn default() -> Self {
+        Self {
+            robot_port: PortParams::rf_link("/dev/ttyUSB0"),
+            vision_port: PortParams::vision(crate::serial::DEFAULT_VISION_PATH),
+            scale: Lm629Scale::default(),
+            keepalive_ms: 100,
+            command_timeout_ms: 150,
+            poll_us: 1000,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+impl AcquisitionSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        self.robot_port.validate(&join(prefix, "robot-port"), v);
+        self.vision_port.validate(&join(prefix, "vision-port"), v);
+        self.scale.validate(&join(prefix, "scale"), v);
+        v.range_int(prefix, "keepalive-ms", int(self.keepalive_ms), 1, 10_000);
+        v.range_int(
+            prefix,
+            "command-timeout-ms",
+            int(self.command_timeout_ms),
+            1,
+            60_000,
+        );
+        v.range_int(prefix, "poll-us", int(self.poll_us), 100, 100_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -649,23 +783,22 @@ impl ConfigError {
 
 /// `file: [section] key = value: rule`, one line per violation.
 fn render_violations(file: &Path, v: &Violations) -> String {
-    let mut out = String::new();
-    for (n, x) in v.list.iter().enumerate() {
-        if n > 0 {
-            out.push('\n');
-        }
-        let located = match x.field.rsplit_once('.') {
-            Some((section, key)) => format!("[{section}] {key}"),
-            None => x.field.clone(),
-        };
-        out.push_str(&format!(
-            "{}: {located} = {}: {}",
-            file.display(),
-            x.value,
-            x.rule
-        ));
-    }
-    out
+    let lines: Vec<String> = v.list.iter().map(|x| render_one(file, x, "")).collect();
+    lines.join("\n")
+}
+
+/// `file: {tag}[section] key = value: rule`.
+fn render_one(file: &Path, x: &teleop::validate::Violation, tag: &str) -> String {
+    let located = match x.field.rsplit_once('.') {
+        Some((section, key)) => format!("[{section}] {key}"),
+        None => x.field.clone(),
+    };
+    format!(
+        "{}: {tag}{located} = {}: {}",
+        file.display(),
+        x.value,
+        x.rule
+    )
 }
 
 // ------------------------------------------------------------------- the validated config
@@ -679,30 +812,57 @@ pub struct StackConfig {
     architecture: Architecture,
     services: Vec<ServiceKind>,
     map: Option<Map>,
+    warnings: Violations,
 }
 
 impl StackConfig {
     /// Reads, parses, resolves and validates the config file at `path`.
     pub fn load(path: impl AsRef<Path>) -> Result<Self, ConfigError> {
+        Self::load_with(path, |_| {})
+    }
+
+    /// [`StackConfig::load`] with command-line overrides: `edit` changes the file as parsed,
+    /// before paths are resolved and anything is validated (e.g. `yonder run plant-sim
+    /// --serial` sets `plant-sim.serial`), so every rule holds for the values in effect.
+    pub fn load_with(
+        path: impl AsRef<Path>,
+        edit: impl FnOnce(&mut StackFile),
+    ) -> Result<Self, ConfigError> {
         let path = path.as_ref();
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             file: path.to_path_buf(),
             source,
         })?;
-        Self::parse(path, &text)
+        Self::parse_with(path, &text, edit)
     }
 
     /// Parses `text` as the contents of `path` (used for messages and as the base of
     /// relative paths), then resolves and validates it; reads the map file it names.
     pub fn parse(path: &Path, text: &str) -> Result<Self, ConfigError> {
+        Self::parse_with(path, text, |_| {})
+    }
+
+    /// [`StackConfig::parse`] with overrides (see [`StackConfig::load_with`]).
+    pub fn parse_with(
+        path: &Path,
+        text: &str,
+        edit: impl FnOnce(&mut StackFile),
+    ) -> Result<Self, ConfigError> {
         let mut file: StackFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
             file: path.to_path_buf(),
             message: e.to_string().trim_end().to_owned(),
         })?;
+        edit(&mut file);
         let base = base_dir(path);
         file.stack.root_path = resolve(&base, &file.stack.root_path);
         file.stack.log_dir = file.stack.log_dir.as_deref().map(|p| resolve(&base, p));
         file.plant_sim.map = file.plant_sim.map.as_deref().map(|p| resolve(&base, p));
+        let p = &mut file.plant_sim;
+        p.robot_link = p.robot_link.as_deref().map(|l| resolve(&base, l));
+        p.vision_link = p.vision_link.as_deref().map(|l| resolve(&base, l));
+        let a = &mut file.acquisition;
+        a.robot_port.path = resolve(&base, &a.robot_port.path);
+        a.vision_port.path = resolve(&base, &a.vision_port.path);
         file.gateway.key_file = resolve(&base, &file.gateway.key_file);
         file.gateway.session_floor_file = file
             .gateway
@@ -714,6 +874,7 @@ impl StackConfig {
         file.stack.validate("stack", &mut v);
         file.thesis.validate("thesis", &mut v);
         file.plant_sim.validate("plant-sim", &mut v);
+        file.acquisition.validate("acquisition", &mut v);
         file.command_filter.validate("command-filter", &mut v);
         file.control.validate("control", &mut v);
         file.supervisor_feed.validate("supervisor-feed", &mut v);
@@ -721,6 +882,7 @@ impl StackConfig {
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
         let map = load_map(&file, &services, &mut v);
+        let warnings = cross_warnings(&file, &services);
         match architecture {
             // cross_checks pushes a violation whenever it returns no architecture.
             Some(architecture) if v.is_empty() => Ok(Self {
@@ -729,6 +891,7 @@ impl StackConfig {
                 architecture,
                 services,
                 map,
+                warnings,
             }),
             _ => Err(ConfigError::Invalid {
                 file: path.to_path_buf(),
@@ -740,6 +903,33 @@ impl StackConfig {
     /// The config file as given to [`StackConfig::load`].
     pub fn source(&self) -> &Path {
         &self.source
+    }
+
+    /// Combinations that are allowed but probably not meant, each with its field path and
+    /// what to do (see [`cross_warnings`]).
+    pub fn warnings(&self) -> &[teleop::validate::Violation] {
+        &self.warnings.list
+    }
+
+    /// The warnings that concern `service` (field paths in its section), rendered like
+    /// violations: `file: warning: [section] key = value: what to do`.
+    pub fn warnings_for(&self, service: ServiceKind) -> Vec<String> {
+        let prefix = format!("{}.", service.name());
+        self.warnings
+            .list
+            .iter()
+            .filter(|w| w.field.starts_with(&prefix))
+            .map(|w| render_one(&self.source, w, "warning: "))
+            .collect()
+    }
+
+    /// Every warning, rendered as [`StackConfig::warnings_for`] does.
+    pub fn rendered_warnings(&self) -> Vec<String> {
+        self.warnings
+            .list
+            .iter()
+            .map(|w| render_one(&self.source, w, "warning: "))
+            .collect()
     }
 
     /// Every value, paths resolved (what `yonder config check` prints).
@@ -818,6 +1008,11 @@ impl StackConfig {
         i64::from(self.file.plant_sim.watchdog_periods).saturating_mul(self.control_period_ns())
     }
 
+    /// `[acquisition]`.
+    pub fn acquisition(&self) -> &AcquisitionSection {
+        &self.file.acquisition
+    }
+
     /// `[command-filter]`.
     pub fn command_filter(&self) -> &CommandFilterSection {
         &self.file.command_filter
@@ -864,6 +1059,7 @@ impl StackConfig {
 fn service_rt(f: &StackFile, service: ServiceKind) -> &RtSettings {
     match service {
         ServiceKind::PlantSim => &f.plant_sim.rt,
+        ServiceKind::Acquisition => &f.acquisition.rt,
         ServiceKind::CommandFilter => &f.command_filter.rt,
         ServiceKind::Control => &f.control.rt,
         ServiceKind::SupervisorFeed => &f.supervisor_feed.rt,
@@ -889,6 +1085,10 @@ fn service_loops(f: &StackFile, service: ServiceKind) -> Vec<(&'static str, i64)
             ("plant-sim.vision-hz", hz_ns(f.plant_sim.vision_hz)),
             ("plant-sim.ranges-hz", hz_ns(f.plant_sim.ranges_hz)),
         ],
+        ServiceKind::Acquisition => vec![(
+            "acquisition.poll-us",
+            int(f.acquisition.poll_us).saturating_mul(NS_PER_US),
+        )],
         ServiceKind::CommandFilter => vec![(
             "command-filter.poll-us",
             int(f.command_filter.poll_us).saturating_mul(NS_PER_US),
@@ -1075,6 +1275,8 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
         }
     }
 
+    serial_checks(f, &services, v);
+
     let l = &f.launch;
     if l.restart_max_ms < l.restart_initial_ms {
         v.push(
@@ -1099,6 +1301,139 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
         );
     }
     (architecture, services)
+}
+
+/// The serial devices: `acquisition` and a plant-sim on the bus would both publish
+/// `vision/pose` and `robot/ranges` (every topic has one publisher); a serial plant-sim's links
+/// must be the ports `acquisition` opens; the links must carry their traffic; the keep-alive
+/// must fit the command timeout and the command timeout the control period.
+fn serial_checks(f: &StackFile, services: &[ServiceKind], v: &mut Violations) {
+    let plant = services.contains(&ServiceKind::PlantSim);
+    let acquisition = services.contains(&ServiceKind::Acquisition);
+    let (p, a) = (&f.plant_sim, &f.acquisition);
+    if plant && acquisition {
+        if !p.serial {
+            v.push(
+                "plant-sim.serial",
+                "false",
+                "acquisition and a plant-sim on the bus would both publish vision/pose and \
+                 robot/ranges: set plant-sim.serial = true (the plant emulates the serial \
+                 devices acquisition reads) or remove one of them from stack.services",
+            );
+        } else {
+            for (key, port_key, link, port) in link_pairs(f) {
+                if let Some(link) = link
+                    && *link != port.path
+                {
+                    v.push(
+                        format!("plant-sim.{key}"),
+                        quoted(link),
+                        format!(
+                            "must equal acquisition.{port_key}.path = {}: acquisition opens the \
+                             simulated device there",
+                            quoted(&port.path)
+                        ),
+                    );
+                }
+            }
+        }
+    }
+    if !acquisition {
+        return;
+    }
+    if a.keepalive_ms >= a.command_timeout_ms {
+        v.push(
+            "acquisition.keepalive-ms",
+            a.keepalive_ms,
+            format!(
+                "must be shorter than acquisition.command-timeout-ms = {}: only a command that \
+                 is still valid is kept alive",
+                a.command_timeout_ms
+            ),
+        );
+    }
+    if a.command_timeout_ms <= f.control.period_ms {
+        v.push(
+            "acquisition.command-timeout-ms",
+            a.command_timeout_ms,
+            format!(
+                "must be longer than one control period (control.period-ms = {}), or every \
+                 wheel command goes stale before the next one",
+                f.control.period_ms
+            ),
+        );
+    }
+    // 8N1: ten bits per byte. The RF link carries a setpoint down and a telemetry frame up
+    // every control period (one channel in the worst case), the vision link a pose per frame.
+    let capacity = |baud: u32, period_s: f64| f64::from(baud) / 10.0 * period_s;
+    let period_s = f.control.period_ms as f64 / 1000.0;
+    let cycle = (crate::serial::SETPOINT_FRAME_LEN + crate::serial::TELEMETRY_FRAME_LEN) as f64;
+    if capacity(a.robot_port.baud, period_s) < cycle {
+        v.push(
+            "acquisition.robot-port.baud",
+            a.robot_port.baud,
+            format!(
+                "cannot carry a setpoint and a telemetry frame ({cycle} bytes, 8N1) per control \
+                 period of {} ms",
+                f.control.period_ms
+            ),
+        );
+    }
+    let frame_hz = if plant { p.vision_hz } else { 30.0 };
+    let pose = crate::serial::POSE_FRAME_LEN as f64;
+    if frame_hz > 0.0 && capacity(a.vision_port.baud, 1.0 / frame_hz) < pose {
+        v.push(
+            "acquisition.vision-port.baud",
+            a.vision_port.baud,
+            format!(
+                "cannot carry one pose frame ({pose} bytes, 8N1) per camera frame at {frame_hz} Hz"
+            ),
+        );
+    }
+}
+
+/// (plant-sim key, acquisition key, link, port) for the robot and the vision link.
+fn link_pairs(f: &StackFile) -> [(&'static str, &'static str, &Option<PathBuf>, &PortParams); 2] {
+    let (p, a) = (&f.plant_sim, &f.acquisition);
+    [
+        ("robot-link", "robot-port", &p.robot_link, &a.robot_port),
+        ("vision-link", "vision-port", &p.vision_link, &a.vision_port),
+    ]
+}
+
+fn quoted(p: &Path) -> String {
+    format!("{:?}", p.display().to_string())
+}
+
+/// Allowed, but probably not meant: a serial plant-sim whose devices nobody in the stack
+/// reads, or whose links are not where the stack's acquisition would look.
+pub fn cross_warnings(f: &StackFile, services: &[ServiceKind]) -> Violations {
+    let mut w = Violations::new();
+    if !f.plant_sim.serial || services.contains(&ServiceKind::Acquisition) {
+        return w;
+    }
+    w.push(
+        "plant-sim.serial",
+        "true",
+        "acquisition is not in stack.services: nothing reads the simulated devices unless \
+         `yonder run acquisition` runs with this config",
+    );
+    for (key, port_key, link, port) in link_pairs(f) {
+        if let Some(link) = link
+            && *link != port.path
+        {
+            w.push(
+                format!("plant-sim.{key}"),
+                quoted(link),
+                format!(
+                    "differs from acquisition.{port_key}.path = {}: an acquisition run with this \
+                     config will not find the simulated device",
+                    quoted(&port.path)
+                ),
+            );
+        }
+    }
+    w
 }
 
 /// Loads `plant-sim.map` if set, and checks the start pose is free in it.
@@ -1214,7 +1549,8 @@ mod tests {
         assert_eq!(c.bus_root_path(), Path::new("/tmp/yonder/sim"));
         assert_eq!(c.bus_prefix(), "yonder-sim");
         assert_eq!(c.architecture(), Architecture::Final);
-        assert_eq!(c.services(), &ServiceKind::ALL);
+        assert_eq!(c.services(), &DEFAULT_SERVICES);
+        assert!(c.warnings().is_empty(), "{:?}", c.warnings());
         assert_eq!(c.health_period_ns(), 1_000_000_000);
         assert_eq!(c.control_period_ns(), 50_000_000);
         assert_eq!(c.command_period_ns(), 400_000_000);
@@ -1237,6 +1573,7 @@ mod tests {
         let c = StackConfig::load(repo_file("config/robot.toml")).unwrap();
         assert!(!c.services().contains(&ServiceKind::PlantSim));
         assert!(c.services().contains(&ServiceKind::Control));
+        assert!(c.services().contains(&ServiceKind::Acquisition));
         let rt = c.rt(ServiceKind::Control);
         assert_eq!(rt.policy, SchedPolicy::Fifo);
         assert_eq!(rt.priority, 80);
@@ -1281,8 +1618,8 @@ mod tests {
 
     #[test]
     fn unknown_section_is_refused() {
-        let e = error_of("[gateway]\nport = 1\n");
-        assert!(e.contains("unknown field `gateway`"), "{e}");
+        let e = error_of("[gatway]\nport = 1\n");
+        assert!(e.contains("unknown field `gatway`"), "{e}");
     }
 
     #[test]
@@ -1479,7 +1816,7 @@ mod tests {
         assert!(
             e.contains(
                 "[stack] services = \"gatewy\": unknown service: expected one of plant-sim, \
-                 command-filter, control, supervisor-feed"
+                 acquisition, command-filter, control, supervisor-feed, gateway"
             ),
             "{e}"
         );
@@ -1604,10 +1941,10 @@ mod tests {
             assert_eq!(k.name().parse::<ServiceKind>().unwrap(), k);
             assert_eq!(k.to_string(), k.name());
         }
-        let e = "gateway".parse::<ServiceKind>().unwrap_err();
+        let e = "gatway".parse::<ServiceKind>().unwrap_err();
         assert!(
             e.to_string()
-                .starts_with("unknown service `gateway`: expected one of")
+                .starts_with("unknown service `gatway`: expected one of")
         );
     }
 
@@ -1618,5 +1955,180 @@ mod tests {
         assert_eq!(c.loop_period_ns(ServiceKind::CommandFilter), 500_000);
         assert_eq!(c.loop_period_ns(ServiceKind::SupervisorFeed), 1_000_000);
         assert_eq!(c.loop_period_ns(ServiceKind::PlantSim), 5_000_000);
+        assert_eq!(c.loop_period_ns(ServiceKind::Acquisition), 1_000_000);
+    }
+
+    /// The services list, a map and `extra`, on the thesis-sim map.
+    fn serial_stack(services: &str, extra: &str) -> String {
+        format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             services = [{services}]\n[plant-sim]\nmap = \"{}\"\n{extra}",
+            repo_file("maps/thesis-sim.toml").display()
+        )
+    }
+
+    const LINKS: &str = "robot-link = \"dev/robot\"\nvision-link = \"dev/vision\"\n";
+    const PORTS: &str = "[acquisition.robot-port]\npath = \"dev/robot\"\n\
+                         [acquisition.vision-port]\npath = \"dev/vision\"\n";
+
+    #[test]
+    fn acquisition_defaults_are_the_thesis_links() {
+        let c = parse(MINIMAL).unwrap();
+        let a = c.acquisition();
+        assert_eq!(a.robot_port.path, Path::new("/dev/ttyUSB0"));
+        assert_eq!(a.robot_port.baud, 19_200);
+        assert_eq!(a.vision_port.path, Path::new("/dev/ttyS1"));
+        assert_eq!(a.vision_port.baud, 57_600);
+        assert_eq!((a.keepalive_ms, a.command_timeout_ms), (100, 150));
+        assert_eq!(a.scale, Lm629Scale::default());
+        assert!(!c.plant_sim().serial);
+        // A vision-port table naming only its path keeps the vision link's rate; relative
+        // device paths resolve against the file's directory, absolute ones stay.
+        let c = parse(&format!(
+            "{MINIMAL}[acquisition.vision-port]\npath = \"dev/vision\"\n\
+             [acquisition.robot-port]\npath = \"/dev/serial/by-id/usb-FTDI-if00\"\n"
+        ))
+        .unwrap();
+        let a = c.acquisition();
+        assert_eq!(a.vision_port.path, Path::new("/etc/yonder/dev/vision"));
+        assert_eq!(a.vision_port.baud, 57_600);
+        assert_eq!(
+            a.robot_port.path,
+            Path::new("/dev/serial/by-id/usb-FTDI-if00")
+        );
+        let e = error_of("[acquisition.vision-port]\nbuad = 9600\n");
+        assert!(e.contains("unknown field `buad`"), "{e}");
+        let e = error_of("[acquisition.robot-port]\nbaud = 0\n");
+        assert!(
+            e.contains("[acquisition.robot-port] baud = 0: must be between 300 and 4000000"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn cross_acquisition_and_a_bus_plant_sim_are_an_error() {
+        let e = parse(&serial_stack(
+            "\"plant-sim\", \"acquisition\", \"control\"",
+            "",
+        ))
+        .unwrap_err()
+        .to_string();
+        assert!(
+            e.contains(
+                "[plant-sim] serial = false: acquisition and a plant-sim on the bus would both \
+                 publish vision/pose and robot/ranges"
+            ),
+            "{e}"
+        );
+        // Either one alone is fine.
+        parse(&serial_stack("\"plant-sim\", \"control\"", "")).unwrap();
+        parse(&serial_stack("\"acquisition\", \"control\"", "")).unwrap();
+    }
+
+    #[test]
+    fn cross_serial_plant_needs_links_equal_to_the_acquisition_ports() {
+        let both = "\"plant-sim\", \"acquisition\", \"control\"";
+        let e = parse(&serial_stack(both, "serial = true\n"))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("[plant-sim] robot-link = (none): must name the symlink"),
+            "{e}"
+        );
+        assert!(e.contains("[plant-sim] vision-link = (none)"), "{e}");
+        let e = parse(&serial_stack(both, &format!("serial = true\n{LINKS}")))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains(
+                "[plant-sim] robot-link = \"/etc/yonder/dev/robot\": must equal \
+                 acquisition.robot-port.path = \"/dev/ttyUSB0\""
+            ),
+            "{e}"
+        );
+        let c = parse(&serial_stack(
+            both,
+            &format!("serial = true\n{LINKS}{PORTS}"),
+        ))
+        .unwrap();
+        assert_eq!(
+            c.plant_sim().vision_link.as_deref(),
+            Some(Path::new("/etc/yonder/dev/vision"))
+        );
+        assert!(c.warnings().is_empty(), "{:?}", c.warnings());
+    }
+
+    #[test]
+    fn serial_override_applies_before_the_rules() {
+        let both = "\"plant-sim\", \"acquisition\", \"control\"";
+        let text = serial_stack(both, &format!("{LINKS}{PORTS}"));
+        assert!(parse(&text).is_err(), "serial = false with acquisition");
+        let c = StackConfig::parse_with(Path::new("/etc/yonder/test.toml"), &text, |f| {
+            f.plant_sim.serial = true
+        })
+        .unwrap();
+        assert!(c.plant_sim().serial);
+    }
+
+    #[test]
+    fn serial_plant_without_acquisition_is_a_warning_naming_the_fix() {
+        let c = parse(&serial_stack(
+            "\"plant-sim\", \"control\"",
+            &format!("serial = true\n{LINKS}"),
+        ))
+        .unwrap();
+        let w = c.warnings_for(ServiceKind::PlantSim);
+        assert_eq!(w.len(), 3, "{w:?}");
+        assert!(
+            w[0].starts_with(
+                "/etc/yonder/test.toml: warning: [plant-sim] serial = true: acquisition is not \
+                 in stack.services"
+            ),
+            "{w:?}"
+        );
+        assert!(
+            w[1].contains("robot-link") && w[1].contains("/dev/ttyUSB0"),
+            "{w:?}"
+        );
+        assert!(c.warnings_for(ServiceKind::Control).is_empty());
+        assert_eq!(c.rendered_warnings(), w);
+    }
+
+    #[test]
+    fn cross_keepalive_timeout_and_baud_fit_the_control_period() {
+        let acq = "\"acquisition\", \"control\"";
+        let e = parse(&serial_stack(
+            acq,
+            "[acquisition]\nkeepalive-ms = 150\ncommand-timeout-ms = 50\n\
+             [acquisition.robot-port]\nbaud = 4800\n[acquisition.vision-port]\nbaud = 4800\n",
+        ))
+        .unwrap_err()
+        .to_string();
+        for want in [
+            "[acquisition] keepalive-ms = 150: must be shorter than acquisition.command-timeout-ms = 50",
+            "[acquisition] command-timeout-ms = 50: must be longer than one control period",
+            "[acquisition.robot-port] baud = 4800: cannot carry a setpoint and a telemetry frame (45 bytes",
+            "[acquisition.vision-port] baud = 4800: cannot carry one pose frame (25 bytes",
+        ] {
+            assert!(e.contains(want), "{want}\nin\n{e}");
+        }
+        // 9600 bps carries both.
+        parse(&serial_stack(
+            acq,
+            "[acquisition.robot-port]\nbaud = 9600\n[acquisition.vision-port]\nbaud = 9600\n",
+        ))
+        .unwrap();
+    }
+
+    #[test]
+    fn shipped_serial_sim_config_loads_with_matching_links() {
+        let c = StackConfig::load(repo_file("config/sim-serial.toml")).unwrap();
+        assert!(c.plant_sim().serial);
+        assert!(c.services().contains(&ServiceKind::Acquisition));
+        assert_eq!(
+            c.plant_sim().vision_link.as_ref(),
+            Some(&c.acquisition().vision_port.path)
+        );
+        assert!(c.warnings().is_empty(), "{:?}", c.warnings());
     }
 }

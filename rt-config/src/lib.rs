@@ -3,7 +3,8 @@
 //! [`rt`] applies a service's real-time settings (scheduling policy and priority, CPU
 //! affinity, locked memory, `/dev/cpu_dma_latency`) and verifies each by reading it back.
 //! [`config`] is the stack-wide TOML configuration: one file for every service, validated
-//! into a [`StackConfig`] that cannot be built otherwise.
+//! into a [`StackConfig`] that cannot be built otherwise; [`link`] and [`serial`] hold the
+//! parameter types of the internet link and of the robot PC's serial links.
 //!
 //! This crate must never run a service loop or talk to another process; it only reads
 //! configuration files and configures the calling thread and process.
@@ -11,8 +12,11 @@
 pub mod config;
 pub mod link;
 pub mod rt;
+pub mod serial;
 
-pub use config::{ConfigError, GatewaySection, ServiceKind, StackConfig, StackFile};
+pub use config::{
+    AcquisitionSection, ConfigError, GatewaySection, ServiceKind, StackConfig, StackFile,
+};
 
 pub use rt::{
     CPU_DMA_LATENCY_PATH, CpuDmaLatencyGuard, PolicyReadBack, RtError, RtReport, RtSettings,

@@ -1,6 +1,6 @@
 //! `yonder config check FILE`: loads and validates a stack configuration and prints either
-//! the resolved configuration (every default filled in, every path absolute) or every
-//! violation, one per line, exiting with status 1.
+//! the resolved configuration (every default filled in, every path absolute; warnings on
+//! stderr) or every violation, one per line, exiting with status 1.
 //!
 //! This module must never start a service or touch the bus.
 
@@ -29,6 +29,9 @@ pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
 fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
     match StackConfig::load(file) {
         Ok(cfg) => {
+            for w in cfg.rendered_warnings() {
+                eprintln!("{w}");
+            }
             let text = cfg.to_toml().map_err(|e| {
                 anyhow::anyhow!("{}: valid, but printing it failed: {e}", file.display())
             })?;

@@ -1,7 +1,9 @@
 //! `yonder stats`: the live view of a running stack, from the `health/<service>` reports
 //! every service publishes (and `link/state` when a gateway runs): per topic and port the
 //! rate, latency and data-age percentiles and losses; per loop the wake-up lateness, compute
-//! time and overruns; per service pid, state, uptime, restarts and resident memory. Like
+//! time and overruns; per service pid, state, uptime, restarts, resident memory, errors,
+//! warnings and the service's own named counters (acquisition's bad frames, timeouts,
+//! reconnects and bytes, for example). Like
 //! `ros2 topic hz` or `iox2 service hz`, for every topic at once.
 //!
 //! `--once --json` prints one JSON object (the field names are a contract for scripts and
@@ -22,8 +24,9 @@ use ipc_types::{
     HEALTH_QOS, HealthV1, LINK_STATE_TOPIC, LinkStateV1, ROLE_PUBLISHER, ROLE_SUBSCRIBER,
     ServiceState, health_topic, stamp_i64,
 };
-use rt_config::StackConfig;
+use rt_config::{ServiceKind, StackConfig};
 use serde::Serialize;
+use std::collections::BTreeMap;
 use std::io::{IsTerminal, Write};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -120,6 +123,13 @@ pub struct ServiceRow {
     pub restarts: u32,
     /// Resident set size, KiB.
     pub rss_kb: u64,
+    /// Errors the service counted since start.
+    pub errors: u64,
+    /// Warnings the service counted since start.
+    pub warnings: u64,
+    /// The service's own counters by name (`crate::run::counter_names`), e.g. acquisition's
+    /// `bad_frames`, `timeouts`, `reconnects`, `bytes_read`.
+    pub counters: BTreeMap<&'static str, u64>,
 }
 
 /// The gateway's view of the internet link.
@@ -209,6 +219,9 @@ pub fn build_report(
             uptime_s: h.uptime_ns as f64 / 1e9,
             restarts: h.restarts,
             rss_kb: h.rss_kb,
+            errors: h.errors,
+            warnings: h.warnings,
+            counters: named_counters(name, &h.counters),
         });
         for t in h.topics() {
             let role = match t.role {
@@ -246,6 +259,21 @@ pub fn build_report(
         }
     }
     r
+}
+
+/// `counters` under the names `service` gives them; unnamed slots are left out, and a service
+/// this build does not know shows `counter0` … `counter3`.
+fn named_counters(service: &str, counters: &[u64; 4]) -> BTreeMap<&'static str, u64> {
+    const ANON: [&str; 4] = ["counter0", "counter1", "counter2", "counter3"];
+    let names = service
+        .parse::<ServiceKind>()
+        .map_or(ANON, crate::run::counter_names);
+    names
+        .iter()
+        .zip(counters)
+        .filter(|(n, _)| !n.is_empty())
+        .map(|(n, v)| (*n, *v))
+        .collect()
 }
 
 /// The report as one line of JSON.
@@ -323,6 +351,14 @@ pub fn render_table(r: &StatsReport) -> String {
         &rows,
         3,
     );
+    for s in &r.services {
+        let mut line = format!("  {}: errors {}, warnings {}", s.name, s.errors, s.warnings);
+        for (k, v) in &s.counters {
+            line.push_str(&format!(", {k} {v}"));
+        }
+        out.push_str(&line);
+        out.push('\n');
+    }
     if !r.missing.is_empty() {
         out.push_str(&format!("missing: {}\n", r.missing.join(", ")));
     }
@@ -568,6 +604,8 @@ mod tests {
             state: ServiceState::Running as u8,
             loop_count: 1,
             topic_count: 2,
+            errors: 1,
+            counters: [7, 8, 9, 10],
             ..HealthV1::default()
         };
         h.header.publish_ns = publish_ns;
@@ -644,7 +682,8 @@ mod tests {
                 ],
                 "services": [
                     {"name": "control", "pid": 4242, "state": "running", "uptime_s": 12.5,
-                     "restarts": 2, "rss_kb": 4096}
+                     "restarts": 2, "rss_kb": 4096, "errors": 1, "warnings": 0,
+                     "counters": {}}
                 ],
                 "missing": ["supervisor-feed"],
                 "link": null
@@ -710,6 +749,39 @@ mod tests {
         assert_eq!(sub.chars().count(), publ.chars().count(), "{t}");
         assert!(t.contains("main"), "{t}");
         assert!(!t.contains("ghost"), "{t}");
+    }
+
+    #[test]
+    fn counters_are_named_per_service() {
+        let now = 10_000_000_000;
+        let latest = [
+            Some(health("acquisition", now as u64)),
+            Some(health("plant-sim", now as u64)),
+            Some(health("someday", now as u64)),
+        ];
+        let r = build_report(
+            &["acquisition", "plant-sim", "someday"],
+            &latest,
+            None,
+            now,
+            3_000_000_000,
+        );
+        let v: serde_json::Value = serde_json::from_str(&render_json(&r)).unwrap();
+        assert_eq!(
+            v["services"][0]["counters"],
+            serde_json::json!({"bad_frames": 7, "timeouts": 8, "reconnects": 9,
+                               "bytes_read": 10})
+        );
+        assert_eq!(v["services"][1]["counters"]["collisions"], 8);
+        assert_eq!(v["services"][2]["counters"]["counter3"], 10);
+        let t = render_table(&r);
+        assert!(
+            t.contains(
+                "  acquisition: errors 1, warnings 0, bad_frames 7, bytes_read 10, reconnects 9, \
+                 timeouts 8"
+            ),
+            "{t}"
+        );
     }
 
     #[test]

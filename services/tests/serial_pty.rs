@@ -251,7 +251,7 @@ fn vision_pty_unplug_replug_reader_reconnects_once() {
         Some(script_pose(k))
     })
     .unwrap();
-    let first_pty = sim.device().slave_path().to_path_buf();
+    let first_pty = sim.device().unwrap().slave_path().to_path_buf();
     let mut reader = vision_reader(&link);
     assert!(reader.connect());
     let (flag, plug) = (stop.clone(), replug.clone());
@@ -283,7 +283,8 @@ fn vision_pty_unplug_replug_reader_reconnects_once() {
 
     assert!(got.len() >= 45, "frames resumed: {} received", got.len());
     assert_contents_intact(&got);
-    assert_ne!(sim.device().slave_path(), first_pty, "a new pty");
+    assert_ne!(sim.device().unwrap().slave_path(), first_pty, "a new pty");
+    assert_eq!(sim.stats().unplugs, 1);
     assert_eq!(sim.stats().replugs, 1);
     let p = reader.stats();
     assert_eq!((p.reconnects, p.disconnects, p.opens), (1, 1, 2), "{p:?}");

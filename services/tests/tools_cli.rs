@@ -238,7 +238,9 @@ fn stats_once_json_reports_every_published_health() {
     assert_eq!(
         services[0],
         serde_json::json!({"name": "command-filter", "pid": 10002, "state": "running",
-                           "uptime_s": 7.000000002, "restarts": 2, "rss_kb": 1002})
+                           "uptime_s": 7.000000002, "restarts": 2, "rss_kb": 1002,
+                           "errors": 0, "warnings": 0,
+                           "counters": {"backlog": 0, "stale_epoch": 0, "publish_errors": 0}})
     );
     assert_eq!(services[1]["name"], "control");
     assert_eq!(services[1]["pid"], 10001);
@@ -365,10 +367,10 @@ fn launch_refuses_an_unknown_only_service() {
             "--config",
             config.to_str().unwrap(),
             "--only",
-            "gateway",
+            "teleporter",
         ],
         Duration::from_secs(20),
     );
     assert!(!status.success());
-    assert!(err.contains("unknown service `gateway`"), "{err}");
+    assert!(err.contains("unknown service `teleporter`"), "{err}");
 }

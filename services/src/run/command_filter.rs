@@ -13,6 +13,9 @@ use teleop::Twist;
 use teleop::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
 use teleop::sim::Architecture;
 
+/// What `health/command-filter`'s counters mean.
+pub const COUNTERS: [&str; 4] = ["backlog", "stale_epoch", "publish_errors", ""];
+
 /// The filter without its ports.
 #[derive(Debug)]
 pub struct FilterCore {

@@ -7,7 +7,7 @@ use crate::shutdown::Shutdown;
 use crate::stack::{bus_config, health_config};
 use anyhow::Context;
 use ipc_types::ServiceState;
-use rt_config::{RtReport, ServiceKind, StackConfig};
+use rt_config::{RtReport, ServiceKind, StackConfig, StackFile};
 use std::path::Path;
 
 /// A started service: everything a loop needs besides its own ports.
@@ -25,8 +25,22 @@ impl Service {
     /// Loads the configuration, installs the signal handlers, opens the node and applies the
     /// service's real-time settings (a warning when not permitted, an error when required).
     pub fn start(kind: ServiceKind, config: &Path) -> anyhow::Result<Self> {
+        Self::start_with(kind, config, |_| {})
+    }
+
+    /// [`Service::start`] with command-line overrides applied to the file before it is
+    /// validated (see [`StackConfig::load_with`]). Prints the configuration's warnings that
+    /// concern this service.
+    pub fn start_with(
+        kind: ServiceKind,
+        config: &Path,
+        edit: impl FnOnce(&mut StackFile),
+    ) -> anyhow::Result<Self> {
         let name = kind.name();
-        let cfg = StackConfig::load(config)?;
+        let cfg = StackConfig::load_with(config, edit)?;
+        for w in cfg.warnings_for(kind) {
+            eprintln!("{name}: {w}");
+        }
         let shutdown = Shutdown::install_signal_handlers()
             .with_context(|| format!("{name}: installing signal handlers"))?;
         let bus = Bus::open(name, &bus_config(&cfg))

@@ -18,6 +18,9 @@ use rt_config::{GatewaySection, ServiceKind};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 
+/// What `health/gateway`'s counters mean.
+pub const COUNTERS: [&str; 4] = ["rx_accepted", "rx_dropped", "send_failures", "unexpected"];
+
 /// Largest datagram the gateway reads; anything longer is dropped as too long.
 const RECV_BUF: usize = 2048;
 /// Datagrams handled per poll, so a flood cannot starve the topics.

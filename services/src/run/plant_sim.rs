@@ -3,20 +3,40 @@
 //! command arrives for `watchdog-periods` control periods, and never passes through an
 //! obstacle. The camera publishes `vision/pose` at 30 Hz with ±1 cm noise and frame numbers,
 //! the IR sensors `robot/ranges` at 20 Hz; `sim/truth` carries the exact posture for tests.
+//!
+//! Serial mode (`[plant-sim] serial = true`, or `yonder run plant-sim --serial`): the same
+//! physics, but the plant is reached like the real one, over serial devices that `acquisition`
+//! opens. A [`SimRobot`] (the robot's RF modem and firmware, watchdog included) and a
+//! [`SimVision`] (the vision PC) run on pseudo-terminals behind `robot-link` and `vision-link`,
+//! paced at `acquisition`'s baud rates, with the configured line noise. Only `sim/truth` is on
+//! the bus. While a file `<link>.unplug` exists, that device is unplugged (its pty closed, the
+//! symlink gone); removing the file plugs it back in.
 
 use super::common::{Service, finish};
-use crate::clock::{PeriodicTimer, monotonic_ns};
+use crate::clock::{PeriodicTimer, monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
+use crate::serial::robot_link::{RANGE_COUNT, RobotTelemetry, WheelSetpoint};
+use crate::serial::sim_devices::{
+    PoseSample, RobotBody, RobotSense, SimDeviceError, SimRobot, SimRobotParams, SimVision,
+    SimVisionParams,
+};
 use anyhow::Context;
 use ipc_types::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use rt_config::ServiceKind;
-use std::path::Path;
+use rt_config::serial::Lm629Scale;
+use std::cell::RefCell;
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::time::Instant;
 use teleop::env::{Map, RangeSensorParams, scan};
 use teleop::scenario::NoiseSpec;
 use teleop::time::ns_to_s;
 use teleop::{Pose, Twist, WheelSpeeds};
+
+/// What `health/plant-sim`'s counters mean (the last two in serial mode only).
+pub const COUNTERS: [&str; 4] = ["watchdog_stops", "collisions", "unplugs", "rx_bad_frames"];
 
 /// The simulated plant without its ports.
 #[derive(Debug)]
@@ -32,6 +52,8 @@ pub struct PlantCore {
     last_cmd_ns: Option<i64>,
     last_step_ns: Option<i64>,
     frame: u64,
+    /// Cumulative travel of the left and right wheel, cm (the simulated encoders).
+    wheel_travel_cm: (f64, f64),
     rng: Pcg64Mcg,
     /// Wheel-command timeouts that stopped the wheels.
     pub watchdog_stops: u64,
@@ -63,6 +85,7 @@ impl PlantCore {
             last_cmd_ns: None,
             last_step_ns: None,
             frame: 0,
+            wheel_travel_cm: (0.0, 0.0),
             rng: Pcg64Mcg::seed_from_u64(seed),
             watchdog_stops: 0,
             collisions: 0,
@@ -79,20 +102,37 @@ impl PlantCore {
 
     /// A wheel command arrived: the motors follow the wheel speeds from now on.
     pub fn on_wheel_cmd(&mut self, c: &WheelCmdV1, now_ns: i64) {
-        let wheels = WheelSpeeds {
-            left_cm_s: c.left_cm_s,
-            right_cm_s: c.right_cm_s,
-        };
+        self.set_wheels(
+            WheelSpeeds {
+                left_cm_s: c.left_cm_s,
+                right_cm_s: c.right_cm_s,
+            },
+            now_ns,
+        );
+    }
+
+    /// The motors follow `wheels` from `now_ns` on (a setpoint reached the motion controllers).
+    pub fn set_wheels(&mut self, wheels: WheelSpeeds, now_ns: i64) {
         let t = wheels.to_twist(self.wheel_separation_cm);
         self.twist = if t.is_finite() { t } else { Twist::ZERO };
         self.last_cmd_ns = Some(now_ns);
     }
 
-    /// Moves the robot to `now_ns`.
+    /// Cumulative wheel travel (left, right), cm.
+    pub fn wheel_travel_cm(&self) -> (f64, f64) {
+        self.wheel_travel_cm
+    }
+
+    /// Moves the robot to `now_ns`; a time not after the last step changes nothing.
     pub fn step(&mut self, now_ns: i64) {
-        let Some(last) = self.last_step_ns.replace(now_ns) else {
+        let Some(last) = self.last_step_ns else {
+            self.last_step_ns = Some(now_ns);
             return;
         };
+        if now_ns <= last {
+            return;
+        }
+        self.last_step_ns = Some(now_ns);
         if self.twist != Twist::ZERO
             && self
                 .last_cmd_ns
@@ -112,6 +152,9 @@ impl PlantCore {
             self.twist = Twist::ZERO;
         } else {
             self.pose = next;
+            let w = WheelSpeeds::from_twist(self.twist, self.wheel_separation_cm);
+            self.wheel_travel_cm.0 += w.left_cm_s * dt;
+            self.wheel_travel_cm.1 += w.right_cm_s * dt;
         }
     }
 
@@ -178,8 +221,13 @@ pub fn load_map(path: &Path) -> anyhow::Result<Map> {
     Map::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
-pub fn run(config: &Path) -> anyhow::Result<()> {
-    let svc = Service::start(ServiceKind::PlantSim, config)?;
+/// `yonder run plant-sim`; `serial` is the `--serial` flag.
+pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
+    let svc = Service::start_with(ServiceKind::PlantSim, config, |f| {
+        if serial {
+            f.plant_sim.serial = true;
+        }
+    })?;
     let cfg = &svc.cfg;
     let p = cfg.plant_sim();
     let robot = cfg.thesis().robot;
@@ -189,16 +237,32 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             config.display()
         )
     })?;
-    let mut core = PlantCore::new(
+    let core = PlantCore::new(
         map,
         cfg.thesis().sensors,
         p.noise,
         robot.body_cm,
         robot.wheel_separation_cm,
-        cfg.plant_watchdog_ns(),
+        // In serial mode the simulated firmware's watchdog stops the wheels (and keep-alives
+        // hold it off, which the plant never sees).
+        if p.serial {
+            i64::MAX
+        } else {
+            cfg.plant_watchdog_ns()
+        },
         p.start.pose(),
         p.seed,
     );
+    if p.serial {
+        run_serial(&svc, core)
+    } else {
+        run_bus(&svc, core)
+    }
+}
+
+/// The plant on the bus: `robot/wheel_cmd` in, `vision/pose`, `robot/ranges`, `sim/truth` out.
+fn run_bus(svc: &Service, mut core: PlantCore) -> anyhow::Result<()> {
+    let p = svc.cfg.plant_sim();
     let mut wheel = svc.bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?;
     let mut vision = svc.bus.publisher_on(VISION_POSE_TOPIC)?;
     let mut ranges = svc.bus.publisher_on(ROBOT_RANGES_TOPIC)?;
@@ -246,6 +310,293 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         monotonic_ns(),
         &mut [&mut stats],
         &mut [&mut wheel, &mut vision, &mut ranges, &mut truth],
+    );
+    Ok(())
+}
+
+/// Maps the serial devices' `Instant`s onto the bus's monotonic nanoseconds (both are
+/// `CLOCK_MONOTONIC` on Linux; the offset is fixed once).
+#[derive(Debug, Clone, Copy)]
+struct InstantClock {
+    base: Instant,
+    base_ns: i64,
+}
+
+impl InstantClock {
+    fn now() -> Self {
+        Self {
+            base: Instant::now(),
+            base_ns: monotonic_ns(),
+        }
+    }
+
+    fn ns(&self, t: Instant) -> i64 {
+        let d = |a: Instant, b: Instant| i64::try_from(a.duration_since(b).as_nanos()).unwrap_or(0);
+        if t >= self.base {
+            self.base_ns + d(t, self.base)
+        } else {
+            self.base_ns - d(self.base, t)
+        }
+    }
+}
+
+/// The simulated robot's body: LM629 setpoints drive the plant, the plant's IR readings and
+/// wheel travel go back in the telemetry. Shares the plant with the simulated camera (one
+/// thread; the two never borrow it at the same time).
+#[derive(Debug)]
+struct PlantBody {
+    core: Rc<RefCell<PlantCore>>,
+    scale: Lm629Scale,
+    clock: InstantClock,
+}
+
+impl RobotBody for PlantBody {
+    fn apply(&mut self, setpoint: WheelSetpoint, now: Instant) {
+        let ns = self.clock.ns(now);
+        let mut core = self.core.borrow_mut();
+        core.step(ns);
+        core.set_wheels(setpoint.to_wheel_speeds(&self.scale), ns);
+    }
+
+    fn sense(&mut self, now: Instant) -> RobotSense {
+        let mut core = self.core.borrow_mut();
+        core.step(self.clock.ns(now));
+        let r = core.ranges();
+        let mut ranges_0p1mm = [0u16; RANGE_COUNT];
+        for (out, cm) in ranges_0p1mm.iter_mut().zip(r.ranges_cm) {
+            *out = RobotTelemetry::range_0p1mm_from_cm(cm);
+        }
+        let (left, right) = core.wheel_travel_cm();
+        // The LM629 position register is 32 bits and wraps; truncation is that wrap.
+        RobotSense {
+            encoder_left_counts: self.scale.counts_from_cm(left) as i32,
+            encoder_right_counts: self.scale.counts_from_cm(right) as i32,
+            ranges_0p1mm,
+            low_battery: false,
+            motion_error: false,
+        }
+    }
+}
+
+/// `<link>.unplug`: while it exists, the device behind `link` is unplugged.
+pub fn unplug_marker(link: &Path) -> PathBuf {
+    let mut s = link.as_os_str().to_owned();
+    s.push(".unplug");
+    PathBuf::from(s)
+}
+
+/// How often the unplug markers are looked at (ns).
+const UNPLUG_CHECK_NS: i64 = 50_000_000;
+
+/// One serial device's cable: follows its unplug marker, and replugs the device after a pty
+/// I/O error (counted), so the plant never stops for one.
+trait Cable {
+    fn plugged(&self) -> bool;
+    fn unplug(&mut self);
+    fn plug(&mut self) -> Result<(), SimDeviceError>;
+}
+
+impl<B: RobotBody> Cable for SimRobot<B> {
+    fn plugged(&self) -> bool {
+        self.is_plugged()
+    }
+    fn unplug(&mut self) {
+        SimRobot::unplug(self);
+    }
+    fn plug(&mut self) -> Result<(), SimDeviceError> {
+        SimRobot::plug(self)
+    }
+}
+
+impl<F: FnMut(u32, Instant) -> Option<PoseSample>> Cable for SimVision<F> {
+    fn plugged(&self) -> bool {
+        self.is_plugged()
+    }
+    fn unplug(&mut self) {
+        SimVision::unplug(self);
+    }
+    fn plug(&mut self) -> Result<(), SimDeviceError> {
+        SimVision::plug(self)
+    }
+}
+
+fn follow_marker(name: &str, dev: &mut dyn Cable, marker: &Path) -> anyhow::Result<()> {
+    let want_unplugged = marker.exists();
+    if want_unplugged && dev.plugged() {
+        dev.unplug();
+        eprintln!(
+            "plant-sim: {name} device unplugged ({} exists)",
+            marker.display()
+        );
+    } else if !want_unplugged && !dev.plugged() {
+        dev.plug()
+            .with_context(|| format!("plant-sim: plugging the {name} device back in"))?;
+        eprintln!("plant-sim: {name} device plugged back in");
+    }
+    Ok(())
+}
+
+/// What a device's poll did: its next wake-up, or (after an I/O error on its pty, counted)
+/// a replug now.
+fn polled(
+    name: &str,
+    result: Result<Instant, SimDeviceError>,
+    dev: &mut dyn Cable,
+    health: &mut crate::health::HealthReporter,
+    now: Instant,
+) -> anyhow::Result<Instant> {
+    match result {
+        Ok(next) => Ok(next),
+        Err(e) => {
+            health.count_error();
+            eprintln!("plant-sim: {name} device: {e}; replugging it");
+            dev.unplug();
+            dev.plug()
+                .with_context(|| format!("plant-sim: replugging the {name} device"))?;
+            Ok(now)
+        }
+    }
+}
+
+/// The plant behind serial devices on ptys; only `sim/truth` on the bus.
+fn run_serial(svc: &Service, core: PlantCore) -> anyhow::Result<()> {
+    let cfg = &svc.cfg;
+    let p = cfg.plant_sim();
+    let a = cfg.acquisition();
+    let (Some(robot_link), Some(vision_link)) = (p.robot_link.clone(), p.vision_link.clone())
+    else {
+        // The configuration guarantees both in serial mode.
+        anyhow::bail!("plant-sim: serial mode needs [plant-sim] robot-link and vision-link");
+    };
+    let clock = InstantClock::now();
+    let core = Rc::new(RefCell::new(core));
+    let robot_params = SimRobotParams {
+        baud: a.robot_port.baud,
+        control_period_ms: cfg.control().period_ms,
+        watchdog_periods: p.watchdog_periods,
+        tx_noise: p.robot_link_noise,
+        rx_noise: rt_config::serial::NoiseParams {
+            seed: p.robot_link_noise.seed.wrapping_add(1),
+            ..p.robot_link_noise
+        },
+    };
+    let body = PlantBody {
+        core: core.clone(),
+        scale: a.scale,
+        clock,
+    };
+    let mut robot = SimRobot::new(&robot_link, robot_params, body)
+        .with_context(|| format!("plant-sim: robot device at {}", robot_link.display()))?;
+    let camera = core.clone();
+    let vision_params = SimVisionParams {
+        baud: a.vision_port.baud,
+        frame_rate_hz: p.vision_hz,
+        latency_ms: 0.0,
+        noise: p.vision_link_noise,
+    };
+    let mut vision = SimVision::new(&vision_link, vision_params, move |_frame, now| {
+        let ns = clock.ns(now);
+        let mut c = camera.borrow_mut();
+        c.step(ns);
+        let v = c.vision(ns);
+        Some(PoseSample {
+            pose: Pose::new(v.x_cm, v.y_cm, v.theta_rad),
+            quality: v.quality,
+        })
+    })
+    .with_context(|| format!("plant-sim: vision device at {}", vision_link.display()))?;
+    let pty = |d: Option<&crate::serial::sim_devices::PtyDevice>| {
+        d.map_or("-".to_owned(), |d| d.slave_path().display().to_string())
+    };
+    eprintln!(
+        "plant-sim: serial mode: robot at {} ({}, {} bps), vision at {} ({}, {} bps); \
+         `touch {}` unplugs the camera",
+        robot_link.display(),
+        pty(robot.device()),
+        robot_params.baud,
+        vision_link.display(),
+        pty(vision.device()),
+        vision_params.baud,
+        unplug_marker(&vision_link).display()
+    );
+    let markers = (unplug_marker(&robot_link), unplug_marker(&vision_link));
+    let mut truth = svc.bus.publisher_on(SIM_TRUTH_TOPIC)?;
+    let mut stats = LoopStats::new("plant-sim");
+    let mut health = svc.health(monotonic_ns())?;
+    let step_ns = i64::try_from(p.step_ms)? * 1_000_000;
+    let truth_ns = (1e9 / p.vision_hz).round() as i64;
+    let start = clock.ns(Instant::now());
+    let (mut next_step, mut next_truth, mut next_check) = (start + step_ns, start, start);
+    while !svc.shutdown.is_requested() {
+        let now_i = Instant::now();
+        let now = clock.ns(now_i);
+        let stepped = (now >= next_step).then(|| {
+            let lateness = now - next_step;
+            next_step += step_ns * (lateness / step_ns + 1);
+            core.borrow_mut().step(now);
+            lateness
+        });
+        let r = robot.poll(now_i);
+        let robot_next = polled("robot", r, &mut robot, &mut health, now_i)?;
+        let r = vision.poll(now_i);
+        let vision_next = polled("vision", r, &mut vision, &mut health, now_i)?;
+        if now >= next_truth {
+            next_truth += truth_ns * ((now - next_truth) / truth_ns + 1);
+            let t = core.borrow().truth(now);
+            let _ = truth.publish(t, now).inspect_err(|_| health.count_error());
+        }
+        if now >= next_check {
+            next_check = now + UNPLUG_CHECK_NS;
+            follow_marker("robot", &mut robot, &markers.0)?;
+            follow_marker("vision", &mut vision, &markers.1)?;
+        }
+        {
+            let c = core.borrow();
+            let counters = health.counters_mut();
+            counters[0] = robot.stats().watchdog_trips;
+            counters[1] = c.collisions;
+            counters[2] = robot.stats().unplugs + vision.stats().unplugs;
+            counters[3] = robot.frame_stats().errors();
+        }
+        if let Some(lateness) = stepped {
+            let missed = u64::try_from(lateness / step_ns).unwrap_or(0);
+            stats.record_values(lateness, clock.ns(Instant::now()) - now, missed);
+        }
+        let _ = health.tick(monotonic_ns(), &mut [&mut stats], &mut [&mut truth]);
+        let wake = clock
+            .ns(robot_next.min(vision_next))
+            .min(next_step)
+            .min(next_truth)
+            .min(next_check);
+        // `clock` is CLOCK_MONOTONIC in ns, as the sleep is.
+        sleep_until_ns(wake.min(now + step_ns));
+    }
+    let (rs, vs, vn) = (robot.stats(), vision.stats(), vision.noise_stats());
+    eprintln!(
+        "plant-sim: robot: {} setpoints, {} stops, {} keep-alives, {} watchdog stops, {} \
+         telemetry frames, host frames rejected {} (of {}); vision: {} frames sent, {} while \
+         unplugged, {} vision frames touched by the noise ({} bits flipped, {} bytes dropped), \
+         {} garbage bursts",
+        rs.setpoints,
+        rs.stops,
+        rs.keepalives,
+        rs.watchdog_trips,
+        rs.telemetry_sent,
+        robot.frame_stats().errors(),
+        robot.frame_stats().frames_ok + robot.frame_stats().errors(),
+        vs.frames_sent,
+        vs.frames_unplugged,
+        vn.frames_touched,
+        vn.bits_flipped,
+        vn.bytes_dropped,
+        vn.bursts
+    );
+    finish(
+        "plant-sim",
+        health,
+        monotonic_ns(),
+        &mut [&mut stats],
+        &mut [&mut truth],
     );
     Ok(())
 }

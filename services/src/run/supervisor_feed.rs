@@ -9,6 +9,9 @@ use ipc_types::*;
 use rt_config::ServiceKind;
 use std::path::Path;
 
+/// What `health/supervisor-feed`'s counters mean.
+pub const COUNTERS: [&str; 4] = ["publish_errors", "", "", ""];
+
 /// The feedback assembler without its ports.
 #[derive(Debug, Default)]
 pub struct FeedCore {

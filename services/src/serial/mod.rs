@@ -11,10 +11,9 @@ pub mod robot_link;
 pub mod sim_devices;
 pub mod vision;
 
-/// Line rate of the robot's RF modules (§12).
-pub const RF_LINK_BAUD: u32 = 19_200;
-/// Line rate of the vision PC's serial port (§12).
-pub const VISION_BAUD: u32 = 57_600;
+/// Line rates of the robot's RF modules and the vision PC (§12), and the serial parameter
+/// types, live with the configuration in `rt_config::serial`.
+pub use rt_config::serial::{Lm629Scale, NoiseParams, PortParams, RF_LINK_BAUD, VISION_BAUD};
 /// 8N1: start bit, 8 data bits, stop bit.
 pub const BITS_PER_BYTE_8N1: u32 = 10;
 /// Robot control rate, 1 / T_r (Table 5.2, T_r = 50 ms).
@@ -74,6 +73,21 @@ mod tests {
             "vision uses {:.1} % of the link",
             load * 100.0
         );
+    }
+
+    /// The frame lengths the configuration checks link budgets with are this codec's.
+    #[test]
+    fn config_frame_lengths_match_the_encoder() {
+        use rt_config::serial::{POSE_FRAME_LEN, SETPOINT_FRAME_LEN, TELEMETRY_FRAME_LEN};
+        assert_eq!(
+            HostToRobot::Setpoint(WheelSetpoint::ZERO).encoded_len(),
+            SETPOINT_FRAME_LEN
+        );
+        assert_eq!(
+            RobotToHost::Telemetry(RobotTelemetry::default()).encoded_len(),
+            TELEMETRY_FRAME_LEN
+        );
+        assert_eq!(VisionPose::default().encoded_len(), POSE_FRAME_LEN);
     }
 
     #[test]

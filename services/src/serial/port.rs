@@ -9,110 +9,14 @@
 //! `vision`).
 
 use super::frame::{Decoded, FrameDecoder, FrameError, WireMessage};
-use serde::{Deserialize, Serialize};
+pub use rt_config::serial::PortParams;
+use serde::Serialize;
 use serialport::{ClearBuffer, DataBits, FlowControl, Parity, SerialPort, StopBits, TTYPort};
 use std::io::{self, Read, Write};
-use std::path::PathBuf;
 use std::time::{Duration, Instant};
-use teleop::validate::Violations;
 
 /// Bytes read per `read_frames` call at most: 64 ms of traffic at 57 600 bps.
 pub const READ_CHUNK: usize = 368;
-
-/// One serial port's configuration (a `[...port]` table in the stack's TOML).
-#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct PortParams {
-    /// Device path, e.g. `/dev/ttyUSB0` or a simulated device's symlink.
-    pub path: PathBuf,
-    /// Line rate (bps); 8N1 framing.
-    pub baud: u32,
-    /// A read returns after this long without data; also bounds how long `read` sleeps while
-    /// the device is down.
-    pub read_timeout_ms: u64,
-    /// A write that cannot proceed for this long fails (and is counted).
-    pub write_timeout_ms: u64,
-    /// First delay before reopening a vanished device; doubled after each failed attempt.
-    pub reconnect_min_ms: u64,
-    /// Largest delay between reopen attempts.
-    pub reconnect_max_ms: u64,
-}
-
-impl Default for PortParams {
-    /// The robot's RF link (§12: 19 200 bps) on a USB serial adapter.
-    fn default() -> Self {
-        Self {
-            path: PathBuf::from("/dev/ttyUSB0"),
-            baud: super::RF_LINK_BAUD,
-            read_timeout_ms: 100,
-            write_timeout_ms: 100,
-            reconnect_min_ms: 50,
-            reconnect_max_ms: 2_000,
-        }
-    }
-}
-
-impl PortParams {
-    /// The RF link to the robot at `path` (19 200 bps).
-    pub fn rf_link(path: impl Into<PathBuf>) -> Self {
-        Self {
-            path: path.into(),
-            ..Self::default()
-        }
-    }
-
-    /// The vision PC's link at `path` (57 600 bps).
-    pub fn vision(path: impl Into<PathBuf>) -> Self {
-        Self {
-            path: path.into(),
-            baud: super::VISION_BAUD,
-            ..Self::default()
-        }
-    }
-
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        if self.path.as_os_str().is_empty() {
-            v.push(
-                format!("{prefix}.path"),
-                "\"\"",
-                "must name a device, e.g. /dev/ttyUSB0",
-            );
-        }
-        v.range_int(prefix, "baud", i64::from(self.baud), 300, 4_000_000);
-        v.range_int(
-            prefix,
-            "read-timeout-ms",
-            to_i64(self.read_timeout_ms),
-            1,
-            10_000,
-        );
-        v.range_int(
-            prefix,
-            "write-timeout-ms",
-            to_i64(self.write_timeout_ms),
-            1,
-            10_000,
-        );
-        v.range_int(
-            prefix,
-            "reconnect-min-ms",
-            to_i64(self.reconnect_min_ms),
-            1,
-            60_000,
-        );
-        v.range_int(
-            prefix,
-            "reconnect-max-ms",
-            to_i64(self.reconnect_max_ms),
-            to_i64(self.reconnect_min_ms).max(1),
-            600_000,
-        );
-    }
-}
-
-fn to_i64(v: u64) -> i64 {
-    i64::try_from(v).unwrap_or(i64::MAX)
-}
 
 /// Why the port is down or an operation failed. `Copy`, so a service loop can keep the last
 /// one and publish it.
@@ -386,47 +290,6 @@ impl ReconnectingPort {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn params_defaults_validate_clean() {
-        let mut v = Violations::new();
-        PortParams::default().validate("acquisition.robot-port", &mut v);
-        PortParams::vision("/dev/ttyS1").validate("acquisition.vision-port", &mut v);
-        assert!(v.is_empty(), "{v:?}");
-        assert_eq!(PortParams::vision("x").baud, 57_600);
-    }
-
-    #[test]
-    fn params_validate_reports_each_field() {
-        let p = PortParams {
-            path: PathBuf::new(),
-            baud: 0,
-            read_timeout_ms: 0,
-            write_timeout_ms: 5,
-            reconnect_min_ms: 100,
-            reconnect_max_ms: 10,
-        };
-        let mut v = Violations::new();
-        p.validate("acquisition.robot-port", &mut v);
-        let fields: Vec<_> = v.list.iter().map(|x| x.field.as_str()).collect();
-        assert_eq!(
-            fields,
-            [
-                "acquisition.robot-port.path",
-                "acquisition.robot-port.baud",
-                "acquisition.robot-port.read-timeout-ms",
-                "acquisition.robot-port.reconnect-max-ms",
-            ]
-        );
-    }
-
-    #[test]
-    fn params_toml_kebab_case_roundtrip() {
-        let p: PortParams = toml::from_str("path = \"/dev/ttyS3\"\nbaud = 57600\n").unwrap();
-        assert_eq!(p.path, PathBuf::from("/dev/ttyS3"));
-        assert_eq!(p.read_timeout_ms, 100);
-        assert!(toml::from_str::<PortParams>("bad-key = 1").is_err());
-    }
 
     #[test]
     fn missing_device_counts_open_failures_with_backoff_and_never_panics() {

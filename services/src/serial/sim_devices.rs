@@ -265,49 +265,11 @@ impl PacedLine {
     }
 }
 
-/// Seeded noise on a simulated serial line. All probabilities are per event; zero turns that
-/// kind of noise off. The same seed and the same traffic give the same damage.
-#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct NoiseParams {
-    pub seed: u64,
-    /// Probability that any one bit is inverted (bit error rate).
-    pub bit_flip_prob: f64,
-    /// Probability that any one byte is lost.
-    pub byte_drop_prob: f64,
-    /// Mean rate of garbage bursts (random bytes, zeros included) between frames, per second.
-    pub burst_rate_hz: f64,
-    /// Longest garbage burst in bytes (lengths are uniform in 1..=this).
-    pub burst_len_max: u32,
-}
+/// Noise parameters are configuration (`[plant-sim.vision-link-noise]`, ...).
+pub use rt_config::serial::NoiseParams;
 
-impl Default for NoiseParams {
-    /// No noise.
-    fn default() -> Self {
-        Self {
-            seed: 1,
-            bit_flip_prob: 0.0,
-            byte_drop_prob: 0.0,
-            burst_rate_hz: 0.0,
-            burst_len_max: 16,
-        }
-    }
-}
-
-impl NoiseParams {
-    pub fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range(prefix, "bit-flip-prob", self.bit_flip_prob, 0.0, 1.0);
-        v.range(prefix, "byte-drop-prob", self.byte_drop_prob, 0.0, 1.0);
-        v.range(prefix, "burst-rate-hz", self.burst_rate_hz, 0.0, 1000.0);
-        v.range_int(
-            prefix,
-            "burst-len-max",
-            i64::from(self.burst_len_max),
-            1,
-            CHUNK_MAX as i64,
-        );
-    }
-}
+// A burst as long as the configuration allows must fit one queued piece.
+const _: () = assert!(rt_config::serial::NOISE_BURST_LEN_MAX as usize <= CHUNK_MAX);
 
 /// What the noise did.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
@@ -558,13 +520,19 @@ pub struct SimRobotStats {
     /// Telemetry frames dropped because the line was still busy (never at the defaults).
     pub tx_overruns: u64,
     pub replugs: u64,
+    /// Times the device was unplugged (by `unplug` or `replug`).
+    pub unplugs: u64,
+    /// Telemetry frames the firmware produced while unplugged (lost on the floor).
+    pub telemetry_unplugged: u64,
 }
 
 /// The robot end of the RF link: decodes host frames, applies them to its [`RobotBody`],
 /// enforces the motor watchdog, and sends telemetry every control period.
 #[derive(Debug)]
 pub struct SimRobot<B: RobotBody> {
-    dev: PtyDevice,
+    /// `None` while unplugged.
+    dev: Option<PtyDevice>,
+    link_path: PathBuf,
     params: SimRobotParams,
     body: B,
     decoder: FrameDecoder<HostToRobot>,
@@ -587,8 +555,10 @@ impl<B: RobotBody> SimRobot<B> {
         params: SimRobotParams,
         body: B,
     ) -> Result<Self, SimDeviceError> {
+        let link_path = link_path.into();
         Ok(Self {
-            dev: PtyDevice::create(link_path)?,
+            dev: Some(PtyDevice::create(&link_path)?),
+            link_path,
             params,
             body,
             decoder: FrameDecoder::new(),
@@ -605,8 +575,16 @@ impl<B: RobotBody> SimRobot<B> {
         })
     }
 
-    pub fn device(&self) -> &PtyDevice {
-        &self.dev
+    /// The pty, `None` while unplugged.
+    pub fn device(&self) -> Option<&PtyDevice> {
+        self.dev.as_ref()
+    }
+    /// The stable path a reader opens.
+    pub fn link_path(&self) -> &Path {
+        &self.link_path
+    }
+    pub fn is_plugged(&self) -> bool {
+        self.dev.is_some()
     }
     pub fn body(&self) -> &B {
         &self.body
@@ -641,7 +619,9 @@ impl<B: RobotBody> SimRobot<B> {
             self.send_telemetry(now);
             self.next_tick = next_period(self.next_tick, self.params.control_period(), now);
         }
-        self.tx.release(&mut self.dev, now)?;
+        if let Some(dev) = self.dev.as_mut() {
+            self.tx.release(dev, now)?;
+        }
         let mut wake = self.next_tick;
         if let Some(d) = self.tx.next_due() {
             wake = wake.min(d);
@@ -670,7 +650,12 @@ impl<B: RobotBody> SimRobot<B> {
     /// Unplugs and replugs the device: closes this pty (the reader sees a hang-up) and makes a
     /// new one behind the same symlink. Bytes in flight are lost; the sequence continues.
     pub fn replug(&mut self) -> Result<(), SimDeviceError> {
-        self.dev = PtyDevice::create(self.dev.link_path().to_path_buf())?;
+        // The new pty first, so it gets another device number than the one it replaces and the
+        // link is never missing.
+        let new = PtyDevice::create(&self.link_path)?;
+        if self.dev.replace(new).is_some() {
+            self.stats.unplugs += 1;
+        }
         self.tx.clear();
         self.decoder.resync();
         self.pending_len = 0;
@@ -678,9 +663,32 @@ impl<B: RobotBody> SimRobot<B> {
         Ok(())
     }
 
+    /// Pulls the cable: closes the pty (the reader sees a hang-up) and removes the symlink.
+    /// The firmware keeps running (its watchdog stops the wheels); its telemetry is lost.
+    pub fn unplug(&mut self) {
+        if self.dev.take().is_some() {
+            self.tx.clear();
+            self.decoder.resync();
+            self.pending_len = 0;
+            self.stats.unplugs += 1;
+        }
+    }
+
+    /// Plugs the cable back in: a new pty behind the same symlink. No-op when plugged.
+    pub fn plug(&mut self) -> Result<(), SimDeviceError> {
+        if self.dev.is_none() {
+            self.dev = Some(PtyDevice::create(&self.link_path)?);
+        }
+        Ok(())
+    }
+
     fn wait_for_input(&mut self, wait: Duration) -> Result<(), SimDeviceError> {
-        if self.pending_len == 0 {
-            self.pending_len = self.dev.read(&mut self.pending, wait)?;
+        match self.dev.as_mut() {
+            Some(dev) if self.pending_len == 0 => {
+                self.pending_len = dev.read(&mut self.pending, wait)?;
+            }
+            Some(_) => {}
+            None => std::thread::sleep(wait),
         }
         Ok(())
     }
@@ -690,7 +698,10 @@ impl<B: RobotBody> SimRobot<B> {
             let n = if self.pending_len > 0 {
                 std::mem::take(&mut self.pending_len)
             } else {
-                self.dev.read(&mut self.pending, Duration::ZERO)?
+                match self.dev.as_mut() {
+                    Some(dev) => dev.read(&mut self.pending, Duration::ZERO)?,
+                    None => 0,
+                }
             };
             if n == 0 {
                 break;
@@ -765,6 +776,10 @@ impl<B: RobotBody> SimRobot<B> {
         let mut frame = [0u8; MAX_ENCODED_LEN];
         let n = msg.encode(self.seq, &mut frame);
         self.seq = self.seq.wrapping_add(1);
+        if self.dev.is_none() {
+            self.stats.telemetry_unplugged += 1;
+            return;
+        }
         let interval_s = self.params.control_period().as_secs_f64();
         if self.tx.send(&frame[..n], interval_s, now) {
             self.stats.telemetry_sent += 1;
@@ -846,13 +861,19 @@ pub struct SimVisionStats {
     /// Bytes the host wrote to the vision port (it should write none).
     pub bytes_ignored: u64,
     pub replugs: u64,
+    /// Times the device was unplugged (by `unplug` or `replug`).
+    pub unplugs: u64,
+    /// Pose frames the camera produced while unplugged (lost on the floor).
+    pub frames_unplugged: u64,
 }
 
 /// The vision PC end of its serial link: one pose frame per camera frame from a source
 /// callback `(frame number, now) -> Option<PoseSample>`.
 #[derive(Debug)]
 pub struct SimVision<F: FnMut(u32, Instant) -> Option<PoseSample>> {
-    dev: PtyDevice,
+    /// `None` while unplugged.
+    dev: Option<PtyDevice>,
+    link_path: PathBuf,
     params: SimVisionParams,
     source: F,
     tx: PacedTransmitter,
@@ -872,8 +893,10 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
         params: SimVisionParams,
         source: F,
     ) -> Result<Self, SimDeviceError> {
+        let link_path = link_path.into();
         Ok(Self {
-            dev: PtyDevice::create(link_path)?,
+            dev: Some(PtyDevice::create(&link_path)?),
+            link_path,
             params,
             source,
             tx: PacedTransmitter::new(params.baud, &params.noise),
@@ -886,8 +909,16 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
         })
     }
 
-    pub fn device(&self) -> &PtyDevice {
-        &self.dev
+    /// The pty, `None` while unplugged.
+    pub fn device(&self) -> Option<&PtyDevice> {
+        self.dev.as_ref()
+    }
+    /// The stable path a reader opens.
+    pub fn link_path(&self) -> &Path {
+        &self.link_path
+    }
+    pub fn is_plugged(&self) -> bool {
+        self.dev.is_some()
     }
     pub fn stats(&self) -> SimVisionStats {
         SimVisionStats {
@@ -917,7 +948,10 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
     pub fn poll(&mut self, now: Instant) -> Result<Instant, SimDeviceError> {
         let start = *self.start.get_or_insert(now);
         for _ in 0..MAX_READS_PER_POLL {
-            let n = self.dev.read(&mut self.scratch, Duration::ZERO)?;
+            let n = match self.dev.as_mut() {
+                Some(dev) => dev.read(&mut self.scratch, Duration::ZERO)?,
+                None => 0,
+            };
             if n == 0 {
                 break;
             }
@@ -932,7 +966,9 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
                 self.stats.frames_late += 1;
             }
         }
-        self.tx.release(&mut self.dev, now)?;
+        if let Some(dev) = self.dev.as_mut() {
+            self.tx.release(dev, now)?;
+        }
         let next = self.frame_time(start, self.frame_index);
         Ok(self.tx.next_due().map_or(next, |d| d.min(next)))
     }
@@ -951,9 +987,29 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
 
     /// Unplugs and replugs the device (see [`SimRobot::replug`]).
     pub fn replug(&mut self) -> Result<(), SimDeviceError> {
-        self.dev = PtyDevice::create(self.dev.link_path().to_path_buf())?;
+        let new = PtyDevice::create(&self.link_path)?;
+        if self.dev.replace(new).is_some() {
+            self.stats.unplugs += 1;
+        }
         self.tx.clear();
         self.stats.replugs += 1;
+        Ok(())
+    }
+
+    /// Pulls the cable: closes the pty (the reader sees a hang-up) and removes the symlink.
+    /// The camera keeps counting frames; what it sees meanwhile is lost.
+    pub fn unplug(&mut self) {
+        if self.dev.take().is_some() {
+            self.tx.clear();
+            self.stats.unplugs += 1;
+        }
+    }
+
+    /// Plugs the cable back in: a new pty behind the same symlink. No-op when plugged.
+    pub fn plug(&mut self) -> Result<(), SimDeviceError> {
+        if self.dev.is_none() {
+            self.dev = Some(PtyDevice::create(&self.link_path)?);
+        }
         Ok(())
     }
 
@@ -964,6 +1020,12 @@ impl<F: FnMut(u32, Instant) -> Option<PoseSample>> SimVision<F> {
             self.stats.frames_without_pose += 1;
             return;
         };
+        if self.dev.is_none() {
+            // The vision PC sends on, into the void: the receiver sees the gap in the sequence.
+            self.seq = self.seq.wrapping_add(1);
+            self.stats.frames_unplugged += 1;
+            return;
+        }
         let latency_s = self.params.latency_ms / 1000.0;
         let Ok(pose) = VisionPose::from_pose(sample.pose, frame, sample.quality, latency_s) else {
             self.stats.encode_errors += 1;
@@ -1127,6 +1189,56 @@ mod tests {
         }
         assert!(dev.stale_flushes() > 0);
         assert!(t0.elapsed() < Duration::from_secs(5));
+    }
+
+    #[test]
+    fn sim_vision_unplug_removes_the_link_and_plug_restores_it() {
+        let link = temp_link("vision");
+        let mut v = SimVision::new(&link, SimVisionParams::default(), |k, _| {
+            Some(PoseSample {
+                pose: Pose {
+                    x: f64::from(k),
+                    y: 0.0,
+                    theta: 0.0,
+                },
+                quality: 100,
+            })
+        })
+        .unwrap();
+        let t0 = Instant::now();
+        v.poll(t0).unwrap();
+        assert_eq!(v.stats().frames_sent, 1);
+        v.unplug();
+        assert!(!v.is_plugged() && v.device().is_none());
+        assert!(fs::symlink_metadata(&link).is_err(), "link removed");
+        // The camera keeps counting frames; they go nowhere.
+        v.poll(t0 + Duration::from_millis(100)).unwrap();
+        assert!(v.stats().frames_unplugged >= 1, "{:?}", v.stats());
+        v.plug().unwrap();
+        v.plug().unwrap();
+        assert_eq!(
+            fs::read_link(&link).unwrap(),
+            v.device().unwrap().slave_path()
+        );
+        assert_eq!((v.stats().unplugs, v.stats().replugs), (1, 0));
+    }
+
+    #[test]
+    fn sim_robot_unplugged_keeps_its_watchdog_and_loses_telemetry() {
+        let link = temp_link("robot");
+        let mut robot =
+            SimRobot::new(&link, SimRobotParams::default(), Recorder::default()).unwrap();
+        let t0 = Instant::now();
+        robot.poll(t0).unwrap();
+        robot.unplug();
+        robot.unplug();
+        robot.poll(t0 + Duration::from_millis(60)).unwrap();
+        assert_eq!(robot.stats().unplugs, 1);
+        assert_eq!(robot.stats().telemetry_unplugged, 1);
+        assert!(fs::symlink_metadata(&link).is_err());
+        robot.plug().unwrap();
+        assert_eq!(robot.link_path(), link.as_path());
+        assert!(robot.is_plugged());
     }
 
     #[test]

@@ -1,9 +1,11 @@
 //! Helpers shared by the integration tests that run the real `yonder` binary: temporary
 //! directories, stack configs on isolated buses, and children with watchdogs that are killed
-//! if they overrun or outlive the test.
+//! if they overrun or outlive the test; [`stack`] runs the whole robot-PC stack.
 
 // Each test binary uses a different subset of these helpers.
 #![allow(dead_code, clippy::unwrap_used)]
+
+pub mod stack;
 
 use services::bus::BusConfig;
 use std::io::Read;

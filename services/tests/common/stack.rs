@@ -1,0 +1,314 @@
+//! The whole robot-PC stack as real processes on an isolated bus, for the integration tests:
+//! [`Stack`] (`yonder launch` with a generated config, `yonder stats`, `yonder inject`),
+//! [`TruthRecorder`] on `sim/truth`, the zero-delay prediction of the scripted path from the
+//! deterministic simulation, and the geometry to compare them.
+
+use super::*;
+use ipc_types::*;
+use services::bus::{Bus, BusConfig, files_under, shm_entries};
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use teleop::Pose;
+use teleop::delay::LinkSpec;
+use teleop::sim::{self, Architecture};
+
+/// The services `[stack]` launches when the config lists none.
+pub const DEFAULT_SERVICES: [&str; 4] =
+    ["plant-sim", "command-filter", "control", "supervisor-feed"];
+
+/// One running stack: its directory (removed on drop), bus, config and launcher.
+pub struct Stack {
+    pub dir: TempDir,
+    pub bus: BusConfig,
+    pub config: PathBuf,
+    pub services: Vec<String>,
+    launcher: Option<Watched>,
+}
+
+impl Stack {
+    /// The default four services; `extra` is appended to the `[plant-sim]` section (and may
+    /// open further sections).
+    pub fn start(tag: &str, extra: &str) -> Stack {
+        Self::start_services(tag, &DEFAULT_SERVICES, extra)
+    }
+
+    /// `services`, in this start order; waits until every one reports `running`.
+    pub fn start_services(tag: &str, services: &[&str], extra: &str) -> Stack {
+        let dir = TempDir::new(tag);
+        let bus = BusConfig {
+            root_path: dir.0.join("iox"),
+            prefix: format!("yt{}{tag}", std::process::id()),
+        };
+        let list: Vec<String> = services.iter().map(|s| format!("{s:?}")).collect();
+        let text = format!(
+            "[stack]\nname = \"{tag}\"\nroot-path = \"{}\"\nprefix = \"{}\"\narchitecture = \"final\"\nlog-dir = \"{}\"\n\
+             services = [{}]\n\
+             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n{extra}",
+            bus.root_path.display(),
+            bus.prefix,
+            dir.0.join("logs").display(),
+            list.join(", "),
+            repo("maps/thesis-sim.toml").display()
+        );
+        let config = dir.0.join("stack.toml");
+        std::fs::write(&config, text).unwrap();
+        let child = Command::new(YONDER)
+            .args(["launch", "--config", config.to_str().unwrap()])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let stack = Stack {
+            dir,
+            bus,
+            config,
+            services: services.iter().map(|s| s.to_string()).collect(),
+            launcher: Some(Watched::new(child)),
+        };
+        // Every service reports health once it is in its loop.
+        let t0 = Instant::now();
+        loop {
+            let s = stack.stats();
+            let running = s["services"]
+                .as_array()
+                .map_or(0, |v| v.iter().filter(|x| x["state"] == "running").count());
+            if running == services.len() {
+                break;
+            }
+            assert!(
+                t0.elapsed() < Duration::from_secs(30),
+                "stack did not start: {s}\n{}",
+                stack.output()
+            );
+            std::thread::sleep(Duration::from_millis(200));
+        }
+        stack
+    }
+
+    /// Everything the launcher printed so far (its services' lines are prefixed `[name]`).
+    pub fn output(&self) -> String {
+        self.launcher
+            .as_ref()
+            .map_or(String::new(), |l| format!("{}{}", l.stdout(), l.stderr()))
+    }
+
+    pub fn stats(&self) -> serde_json::Value {
+        let (status, out, err) = run_yonder(
+            &[
+                "stats",
+                "--config",
+                self.config.to_str().unwrap(),
+                "--once",
+                "--json",
+            ],
+            Duration::from_secs(20),
+        );
+        assert!(status.success(), "stats failed: {err}");
+        serde_json::from_str(&out).unwrap_or_else(|e| panic!("stats printed no JSON ({e}): {out}"))
+    }
+
+    /// `yonder inject` of the thesis-sim script for `seconds`.
+    pub fn inject(&self, seconds: f64) -> Watched {
+        let child = Command::new(YONDER)
+            .args([
+                "inject",
+                repo("scenarios/thesis-sim.toml").to_str().unwrap(),
+                "--config",
+                self.config.to_str().unwrap(),
+                "--duration-s",
+                &seconds.to_string(),
+            ])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        Watched::new(child)
+    }
+
+    /// Ctrl-C to the launcher; checks it exits 0 and that no iceoryx2 file remains. Returns
+    /// everything it printed.
+    pub fn stop(mut self) -> String {
+        let mut l = self.launcher.take().unwrap();
+        l.signal(libc::SIGINT);
+        let status = l.wait(Duration::from_secs(20));
+        let out = format!("{}{}", l.stdout(), l.stderr());
+        assert!(status.success(), "launcher exit {status:?}:\n{out}");
+        let left: Vec<_> = ["nodes", "services"]
+            .iter()
+            .flat_map(|d| files_under(&self.bus.root_path.join(d)))
+            .collect();
+        assert!(left.is_empty(), "iceoryx2 files left: {left:?}");
+        assert!(
+            shm_entries(&self.bus.file_prefix()).is_empty(),
+            "shared memory left: {:?}",
+            shm_entries(&self.bus.file_prefix())
+        );
+        out
+    }
+}
+
+impl Drop for Stack {
+    fn drop(&mut self) {
+        if let Some(l) = self.launcher.as_mut() {
+            l.signal(libc::SIGINT);
+            let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                l.wait(Duration::from_secs(20))
+            }));
+        }
+    }
+}
+
+/// Records `sim/truth` in a thread of its own (iceoryx2 ports stay on the thread that made them).
+pub struct TruthRecorder {
+    stop: Arc<AtomicBool>,
+    samples: Arc<Mutex<Vec<(Instant, Pose)>>>,
+    thread: Option<std::thread::JoinHandle<()>>,
+}
+
+impl TruthRecorder {
+    pub fn start(bus: &BusConfig) -> Self {
+        let stop = Arc::new(AtomicBool::new(false));
+        let samples = Arc::new(Mutex::new(Vec::with_capacity(4096)));
+        let (s, v, cfg) = (stop.clone(), samples.clone(), bus.clone());
+        let thread = std::thread::spawn(move || {
+            let bus = Bus::open(&format!("truth-{}", std::process::id()), &cfg).unwrap();
+            let mut sub = bus.subscriber_on(SIM_TRUTH_TOPIC).unwrap();
+            while !s.load(Ordering::Relaxed) {
+                sub.drain(services::clock::monotonic_ns(), |p| {
+                    v.lock()
+                        .unwrap()
+                        .push((Instant::now(), Pose::new(p.x_cm, p.y_cm, p.theta_rad)));
+                });
+                std::thread::sleep(Duration::from_millis(5));
+            }
+        });
+        Self {
+            stop,
+            samples,
+            thread: Some(thread),
+        }
+    }
+
+    pub fn samples(&self) -> Vec<(Instant, Pose)> {
+        self.samples.lock().unwrap().clone()
+    }
+
+    pub fn finish(mut self) -> Vec<(Instant, Pose)> {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            t.join().unwrap();
+        }
+        self.samples()
+    }
+}
+
+/// The last recorded pose at or before `t`.
+pub fn pose_at(samples: &[(Instant, Pose)], t: Instant) -> Pose {
+    samples
+        .iter()
+        .rev()
+        .find(|(s, _)| *s <= t)
+        .map(|(_, p)| *p)
+        .unwrap_or_else(|| panic!("no sample before {t:?}"))
+}
+
+/// Distance from `p` to the polyline through `path`.
+pub fn distance_to_polyline(path: &[Pose], x: f64, y: f64) -> f64 {
+    path.windows(2)
+        .map(|w| {
+            let (ax, ay, bx, by) = (w[0].x, w[0].y, w[1].x, w[1].y);
+            let (dx, dy) = (bx - ax, by - ay);
+            let len2 = dx * dx + dy * dy;
+            let t = if len2 > 0.0 {
+                (((x - ax) * dx + (y - ay) * dy) / len2).clamp(0.0, 1.0)
+            } else {
+                0.0
+            };
+            (x - (ax + t * dx)).hypot(y - (ay + t * dy))
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// (how far the real path strays from the prediction at most, how far the prediction is from
+/// being covered by the real path at most), cm.
+pub fn path_deviation(predicted: &[Pose], real: &[Pose]) -> (f64, f64) {
+    let off = real
+        .iter()
+        .map(|p| distance_to_polyline(predicted, p.x, p.y))
+        .fold(0.0, f64::max);
+    let covered = predicted
+        .iter()
+        .map(|p| distance_to_polyline(real, p.x, p.y))
+        .fold(0.0, f64::max);
+    (off, covered)
+}
+
+/// The `name` topic row of `service` in a stats report.
+pub fn topic<'a>(stats: &'a serde_json::Value, name: &str, service: &str) -> &'a serde_json::Value {
+    stats["topics"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|t| t["name"] == name && t["service"] == service)
+        .unwrap_or_else(|| panic!("no {name} at {service} in {stats}"))
+}
+
+/// The `name` service row of a stats report.
+pub fn service<'a>(stats: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    stats["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no service {name} in {stats}"))
+}
+
+pub fn rss_kb(stats: &serde_json::Value) -> Vec<(String, u64)> {
+    stats["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| {
+            (
+                s["name"].as_str().unwrap().to_string(),
+                s["rss_kb"].as_u64().unwrap(),
+            )
+        })
+        .collect()
+}
+
+/// Prints publish → receive latency and origin → receive data age (p50 / p99, ms) of each
+/// `(topic, reader)` in a stats report.
+pub fn print_latency(label: &str, stats: &serde_json::Value, rows: &[(&str, &str)]) {
+    let ms = |v: &serde_json::Value| v.as_u64().unwrap_or(0) as f64 / 1e6;
+    println!("{label}: per-topic latency and data age at the reader (ms), p50 / p99:");
+    for (name, svc) in rows {
+        let t = topic(stats, name, svc);
+        println!(
+            "  {name:16} at {svc:15}: latency {:7.3} / {:7.3}, age {:7.3} / {:7.3}",
+            ms(&t["latency_ns_p50"]),
+            ms(&t["latency_ns_p99"]),
+            ms(&t["age_ns_p50"]),
+            ms(&t["age_ns_p99"])
+        );
+    }
+}
+
+/// The deterministic simulation of the same script with zero delay: the path the real stack
+/// should drive.
+pub fn predicted_path(seconds: f64) -> Vec<Pose> {
+    let mut sc = services::scenario_io::load_scenario(&repo("scenarios/thesis-sim.toml")).unwrap();
+    sc.file.link.local_to_remote = LinkSpec::ideal();
+    sc.file.link.remote_to_local = LinkSpec::ideal();
+    sc.file.duration_s = seconds;
+    sim::run(&sc, Architecture::Final, 1)
+        .ticks
+        .iter()
+        .map(|t| t.pose)
+        .collect()
+}
