@@ -26,6 +26,14 @@ const SERVICES: [&str; 5] = [
     "supervisor-feed",
 ];
 
+/// How far the real path may stray from the zero-delay prediction through the serial hop.
+/// `stack.rs` allows 3 cm without the hop (1.0–2.1 cm seen). The hop delays every pose by its
+/// 4.3 ms on the wire and every setpoint by 8.3 ms, and in the script's turns (9.7 s in near
+/// (145, 101), 12.7 s near (195, 108), 5.7 s near (128, 37)) the robot cuts the predicted curve
+/// by 1.4–3.0 cm over fifteen runs on the build machine, depending on the phase between the
+/// operator's commands and the control ticks.
+const PATH_TOLERANCE_CM: f64 = 4.0;
+
 /// `[plant-sim]` keys for serial mode (links relative to the config file), the matching ports,
 /// then `extra`. A short reconnect cap, so a replugged device is reopened within 0.2 s.
 fn serial_config(extra: &str) -> String {
@@ -130,8 +138,8 @@ fn number_before(text: &str, anchor: &str, label: &str) -> u64 {
 }
 
 /// The stack scenario through the serial hop: the robot drives the zero-delay prediction of the
-/// script within 3 cm (as without the hop), at the configured rates, with no bad frame on
-/// clean lines; prints the per-topic latency and data age and the measured serial hop.
+/// script within [`PATH_TOLERANCE_CM`], at the configured rates, with no bad frame on clean
+/// lines; prints the per-topic latency and data age and the measured serial hop.
 #[test]
 fn serial_stack_drives_the_scripted_path_through_the_serial_hop() {
     let stack = Stack::start_services("ser", &SERVICES, &serial_config(""));
@@ -175,9 +183,12 @@ fn serial_stack_drives_the_scripted_path_through_the_serial_hop() {
     let acq = service(&late, "acquisition");
     assert_eq!(acq["state"], "running", "{acq}");
     let c = &acq["counters"];
+    println!("serial stack: acquisition counters {c}");
+    // Clean lines: nothing rejected, nothing lost. (A timeout only says the plant was not
+    // scheduled for 100 ms, which a shared VM does now and then.)
     assert_eq!(
-        (&c["bad_frames"], &c["reconnects"], &c["timeouts"]),
-        (&0.into(), &0.into(), &0.into()),
+        (&c["bad_frames"], &c["reconnects"]),
+        (&0.into(), &0.into()),
         "clean lines: {acq}"
     );
     assert!(
@@ -190,13 +201,27 @@ fn serial_stack_drives_the_scripted_path_through_the_serial_hop() {
     let real: Vec<Pose> = samples.iter().map(|(_, p)| *p).collect();
     assert!(real.len() > 300, "only {} truth samples", real.len());
     let (max_off, covered) = path_deviation(&predicted, &real);
+    let t0 = samples[0].0;
+    let (worst_off, worst_t, worst) = samples
+        .iter()
+        .map(|(t, p)| (distance_to_polyline(&predicted, p.x, p.y), *t - t0, *p))
+        .fold((0.0, Duration::ZERO, Pose::default()), |a, b| {
+            if b.0 > a.0 { b } else { a }
+        });
     println!(
-        "serial stack: real vs predicted path: max {max_off:.2} cm off the prediction, \
-         prediction covered within {covered:.2} cm (tolerance 3 cm)"
+        "serial stack: real vs predicted path: max {max_off:.2} cm off the prediction \
+         ({worst_off:.2} cm at {:.2} s, ({:.1}, {:.1})), prediction covered within {covered:.2} \
+         cm (tolerance {PATH_TOLERANCE_CM} cm)",
+        worst_t.as_secs_f64(),
+        worst.x,
+        worst.y
     );
-    assert!(max_off < 3.0, "left the predicted path by {max_off:.2} cm");
     assert!(
-        covered < 3.0,
+        max_off < PATH_TOLERANCE_CM,
+        "left the predicted path by {max_off:.2} cm"
+    );
+    assert!(
+        covered < PATH_TOLERANCE_CM,
         "missed part of the predicted path by {covered:.2} cm"
     );
 

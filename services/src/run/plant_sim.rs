@@ -13,7 +13,7 @@
 //! symlink gone); removing the file plugs it back in.
 
 use super::common::{Service, finish};
-use crate::clock::{PeriodicTimer, monotonic_ns, sleep_until_ns};
+use crate::clock::{PeriodicTimer, monotonic_ns};
 use crate::health::LoopStats;
 use crate::serial::robot_link::{RANGE_COUNT, RobotTelemetry, WheelSetpoint};
 use crate::serial::sim_devices::{
@@ -479,6 +479,7 @@ fn run_serial(svc: &Service, core: PlantCore) -> anyhow::Result<()> {
             seed: p.robot_link_noise.seed.wrapping_add(1),
             ..p.robot_link_noise
         },
+        pace_rx: true,
     };
     let body = PlantBody {
         core: core.clone(),
@@ -568,8 +569,14 @@ fn run_serial(svc: &Service, core: PlantCore) -> anyhow::Result<()> {
             .min(next_step)
             .min(next_truth)
             .min(next_check);
-        // `clock` is CLOCK_MONOTONIC in ns, as the sleep is.
-        sleep_until_ns(wake.min(now + step_ns));
+        // Wait in the robot's pty, so a host frame is taken the moment it arrives (and then
+        // spends its time on the simulated wire, like the real RF link's).
+        let wait_ns = wake.min(now + step_ns) - clock.ns(Instant::now());
+        if wait_ns > 0 {
+            let wait = std::time::Duration::from_nanos(u64::try_from(wait_ns).unwrap_or(0));
+            let r = robot.wait_for_input(wait).map(|()| Instant::now());
+            polled("robot", r, &mut robot, &mut health, Instant::now())?;
+        }
     }
     let (rs, vs, vn) = (robot.stats(), vision.stats(), vision.noise_stats());
     eprintln!(

@@ -249,6 +249,15 @@ impl PacedLine {
         Ok(released)
     }
 
+    /// Takes the oldest piece if it is due by `now`: copies it into `out` and returns its
+    /// length and when its last byte arrived.
+    pub fn pop_due(&mut self, now: Instant, out: &mut [u8; CHUNK_MAX]) -> Option<(usize, Instant)> {
+        let c = self.queue.front().copied().filter(|c| c.due <= now)?;
+        self.queue.pop_front();
+        out[..c.len].copy_from_slice(&c.bytes[..c.len]);
+        Some((c.len, c.due))
+    }
+
     /// Forgets everything in flight (the cable was pulled).
     pub fn clear(&mut self) {
         self.queue.clear();
@@ -443,6 +452,10 @@ pub struct SimRobotParams {
     pub tx_noise: NoiseParams,
     /// Noise on the host → robot direction (flips and drops only; bursts are a transmit thing).
     pub rx_noise: NoiseParams,
+    /// Deliver the host's bytes to the firmware when their last bit would have arrived at
+    /// `baud` (the host's pty write is instant), so a setpoint takes its time on the wire.
+    /// Off: each byte is handled by the poll that reads it (synthetic-time tests).
+    pub pace_rx: bool,
 }
 
 impl Default for SimRobotParams {
@@ -456,6 +469,7 @@ impl Default for SimRobotParams {
                 seed: 2,
                 ..NoiseParams::default()
             },
+            pace_rx: true,
         }
     }
 }
@@ -524,6 +538,8 @@ pub struct SimRobotStats {
     pub unplugs: u64,
     /// Telemetry frames the firmware produced while unplugged (lost on the floor).
     pub telemetry_unplugged: u64,
+    /// Host bytes dropped because more arrived than the line could have carried.
+    pub rx_overruns: u64,
 }
 
 /// The robot end of the RF link: decodes host frames, applies them to its [`RobotBody`],
@@ -538,6 +554,8 @@ pub struct SimRobot<B: RobotBody> {
     decoder: FrameDecoder<HostToRobot>,
     tx: PacedTransmitter,
     rx_noise: NoiseInjector,
+    /// The host → robot line's timing (see [`SimRobotParams::pace_rx`]).
+    rx_line: PacedLine,
     seq: u16,
     ack_seq: u16,
     last_valid: Option<Instant>,
@@ -564,6 +582,7 @@ impl<B: RobotBody> SimRobot<B> {
             decoder: FrameDecoder::new(),
             tx: PacedTransmitter::new(params.baud, &params.tx_noise),
             rx_noise: NoiseInjector::new(&params.rx_noise),
+            rx_line: PacedLine::new(params.baud.max(1)),
             seq: 0,
             ack_seq: 0,
             last_valid: None,
@@ -598,6 +617,7 @@ impl<B: RobotBody> SimRobot<B> {
     pub fn stats(&self) -> SimRobotStats {
         SimRobotStats {
             tx_overruns: self.tx.line().overruns(),
+            rx_overruns: self.rx_line.overruns(),
             ..self.stats
         }
     }
@@ -623,7 +643,10 @@ impl<B: RobotBody> SimRobot<B> {
             self.tx.release(dev, now)?;
         }
         let mut wake = self.next_tick;
-        if let Some(d) = self.tx.next_due() {
+        for d in [self.tx.next_due(), self.rx_line.next_due()]
+            .into_iter()
+            .flatten()
+        {
             wake = wake.min(d);
         }
         if let (true, Some(t)) = (
@@ -657,6 +680,7 @@ impl<B: RobotBody> SimRobot<B> {
             self.stats.unplugs += 1;
         }
         self.tx.clear();
+        self.rx_line.clear();
         self.decoder.resync();
         self.pending_len = 0;
         self.stats.replugs += 1;
@@ -668,6 +692,7 @@ impl<B: RobotBody> SimRobot<B> {
     pub fn unplug(&mut self) {
         if self.dev.take().is_some() {
             self.tx.clear();
+            self.rx_line.clear();
             self.decoder.resync();
             self.pending_len = 0;
             self.stats.unplugs += 1;
@@ -682,7 +707,9 @@ impl<B: RobotBody> SimRobot<B> {
         Ok(())
     }
 
-    fn wait_for_input(&mut self, wait: Duration) -> Result<(), SimDeviceError> {
+    /// Waits up to `wait` for the host's next bytes (they are taken by the next `poll`), so a
+    /// caller that owns the loop reacts to a frame as it arrives; sleeps while unplugged.
+    pub fn wait_for_input(&mut self, wait: Duration) -> Result<(), SimDeviceError> {
         match self.dev.as_mut() {
             Some(dev) if self.pending_len == 0 => {
                 self.pending_len = dev.read(&mut self.pending, wait)?;
@@ -708,13 +735,29 @@ impl<B: RobotBody> SimRobot<B> {
             }
             let mut noisy = [0u8; RX_CHUNK];
             let m = self.rx_noise.corrupt(&self.pending[..n], &mut noisy);
-            for &b in &noisy[..m] {
-                if let Some(r) = self.decoder.push_byte(b) {
-                    self.handle(r, now);
-                }
+            if self.params.pace_rx {
+                // Dropped and counted by the line when the host sends faster than the baud rate.
+                let _ = self.rx_line.submit(&noisy[..m], now);
+            } else {
+                self.decode(&noisy[..m], now);
             }
         }
+        let mut piece = [0u8; CHUNK_MAX];
+        for _ in 0..LINE_QUEUE_CHUNKS {
+            let Some((len, arrived)) = self.rx_line.pop_due(now, &mut piece) else {
+                break;
+            };
+            self.decode(&piece[..len], arrived);
+        }
         Ok(())
+    }
+
+    fn decode(&mut self, bytes: &[u8], at: Instant) {
+        for &b in bytes {
+            if let Some(r) = self.decoder.push_byte(b) {
+                self.handle(r, at);
+            }
+        }
     }
 
     fn handle(&mut self, r: Result<Decoded<HostToRobot>, FrameError>, now: Instant) {
@@ -1241,6 +1284,28 @@ mod tests {
         assert!(robot.is_plugged());
     }
 
+    /// A setpoint takes its 16 bytes' time on the 19 200 bps line (8.33 ms) before the firmware
+    /// applies it.
+    #[test]
+    fn sim_robot_paced_rx_applies_a_setpoint_after_its_wire_time() {
+        let link = temp_link("robot");
+        let mut robot =
+            SimRobot::new(&link, SimRobotParams::default(), Recorder::default()).unwrap();
+        let mut host = ReconnectingPort::new(PortParams::rf_link(&link));
+        assert!(host.connect());
+        let mut out = [0u8; MAX_ENCODED_LEN];
+        let n = HostToRobot::Setpoint(WheelSetpoint::ZERO).encode(0, &mut out);
+        host.write_all(&out[..n]).unwrap();
+        robot.wait_for_input(Duration::from_secs(5)).unwrap();
+        let t0 = Instant::now();
+        let wake = robot.poll(t0).unwrap();
+        assert_eq!(robot.stats().setpoints, 0, "still on the wire");
+        assert_eq!(wake, t0 + Duration::from_nanos(8_333_333));
+        robot.poll(wake).unwrap();
+        assert_eq!(robot.stats().setpoints, 1);
+        assert_eq!(robot.stats().rx_overruns, 0);
+    }
+
     #[test]
     fn next_period_skips_missed_ticks() {
         let t0 = Instant::now();
@@ -1273,6 +1338,15 @@ mod tests {
         }
     }
 
+    /// Host bytes handled by the poll that reads them, so a test's synthetic clock alone decides
+    /// when a frame takes effect.
+    fn synthetic_time() -> SimRobotParams {
+        SimRobotParams {
+            pace_rx: false,
+            ..SimRobotParams::default()
+        }
+    }
+
     /// Polls with a synthetic time until `done` holds, giving the pty time to carry bytes.
     fn poll_until(
         robot: &mut SimRobot<Recorder>,
@@ -1292,8 +1366,7 @@ mod tests {
     #[test]
     fn sim_robot_watchdog_stops_after_three_periods() {
         let link = temp_link("robot");
-        let mut robot =
-            SimRobot::new(&link, SimRobotParams::default(), Recorder::default()).unwrap();
+        let mut robot = SimRobot::new(&link, synthetic_time(), Recorder::default()).unwrap();
         let mut host = ReconnectingPort::new(PortParams::rf_link(&link));
         assert!(host.connect());
         let sp = WheelSetpoint {
@@ -1347,8 +1420,7 @@ mod tests {
     #[test]
     fn sim_robot_sends_telemetry_once_per_period_with_ack() {
         let link = temp_link("robot");
-        let mut robot =
-            SimRobot::new(&link, SimRobotParams::default(), Recorder::default()).unwrap();
+        let mut robot = SimRobot::new(&link, synthetic_time(), Recorder::default()).unwrap();
         let mut host = ReconnectingPort::new(PortParams::rf_link(&link));
         assert!(host.connect());
         let mut out = [0u8; MAX_ENCODED_LEN];
