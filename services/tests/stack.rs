@@ -19,6 +19,18 @@ fn stack_drives_the_scripted_path_at_configured_rates_and_leaves_nothing() {
     let mut inject = stack.inject(seconds);
     std::thread::sleep(Duration::from_secs(5));
     let early = stack.stats();
+    std::thread::sleep(Duration::from_secs(3));
+    print_latency(
+        "stack",
+        &stack.stats(),
+        &[
+            ("vision/pose", "control"),
+            ("robot/ranges", "control"),
+            ("robot/ranges", "supervisor-feed"),
+            ("robot/wheel_cmd", "plant-sim"),
+            ("filter/command", "control"),
+        ],
+    );
     let status = inject.wait(Duration::from_secs(60));
     assert!(status.success(), "inject failed: {}", inject.stderr());
     let late = stack.stats();
@@ -55,15 +67,7 @@ fn stack_drives_the_scripted_path_at_configured_rates_and_leaves_nothing() {
     let predicted = predicted_path(seconds);
     let real: Vec<Pose> = samples.iter().map(|(_, p)| *p).collect();
     assert!(real.len() > 300, "only {} truth samples", real.len());
-    let off: Vec<f64> = real
-        .iter()
-        .map(|p| distance_to_polyline(&predicted, p.x, p.y))
-        .collect();
-    let max_off = off.iter().copied().fold(0.0, f64::max);
-    let covered = predicted
-        .iter()
-        .map(|p| distance_to_polyline(&real, p.x, p.y))
-        .fold(0.0, f64::max);
+    let (max_off, covered) = path_deviation(&predicted, &real);
     println!(
         "real vs predicted path: max {max_off:.2} cm off the prediction, prediction covered within {covered:.2} cm"
     );
@@ -104,14 +108,7 @@ fn control_killed_plant_stops_launcher_restarts_robot_resumes() {
     assert!(status.success(), "inject failed: {}", inject.stderr());
     let stats = stack.stats();
     let samples = truth.finish();
-    let at = |t: Instant| {
-        samples
-            .iter()
-            .rev()
-            .find(|(s, _)| *s <= t)
-            .map(|(_, p)| *p)
-            .unwrap()
-    };
+    let at = |t: Instant| pose_at(&samples, t);
     // Moving before the kill.
     assert!(at(killed).distance(at(killed - Duration::from_secs(1))) > 5.0);
     // Stopped within 3 control periods (150 ms; plus one camera frame and scheduling).

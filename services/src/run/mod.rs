@@ -2,6 +2,7 @@
 //! inputs from iceoryx2, call a `teleop` step, publish outputs, record latency and loop timing,
 //! publish health, and shut down cleanly on SIGINT/SIGTERM.
 
+pub mod acquisition;
 pub mod command_filter;
 pub mod common;
 pub mod control;
@@ -33,25 +34,46 @@ impl std::str::FromStr for RunTarget {
 
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
-    /// What to run: a robot PC service (plant-sim, command-filter, control, supervisor-feed,
-    /// gateway) or the operator PC's `operator`.
+    /// What to run: a robot PC service (plant-sim, acquisition, command-filter, control,
+    /// supervisor-feed, gateway) or the operator PC's `operator`.
     pub service: RunTarget,
     /// The configuration file: the stack's (the same one `yonder launch` was given), or for
     /// `operator` the operator PC's (config/operator.toml).
     #[arg(long)]
     pub config: PathBuf,
+    /// plant-sim only: emulate the robot and the vision PC on pseudo-terminals for
+    /// `acquisition` (overrides `[plant-sim] serial = false`).
+    #[arg(long)]
+    pub serial: bool,
     #[command(flatten)]
     pub operator: crate::operator::OperatorArgs,
 }
 
 pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     let config = &args.config;
+    if args.serial && args.service != RunTarget::Stack(ServiceKind::PlantSim) {
+        anyhow::bail!("--serial is a plant-sim option");
+    }
     match args.service {
         RunTarget::Operator => crate::operator::run(config, &args.operator),
-        RunTarget::Stack(ServiceKind::PlantSim) => plant_sim::run(config),
+        RunTarget::Stack(ServiceKind::PlantSim) => plant_sim::run(config, args.serial),
+        RunTarget::Stack(ServiceKind::Acquisition) => acquisition::run(config),
         RunTarget::Stack(ServiceKind::CommandFilter) => command_filter::run(config),
         RunTarget::Stack(ServiceKind::Control) => control::run(config),
         RunTarget::Stack(ServiceKind::SupervisorFeed) => supervisor_feed::run(config),
         RunTarget::Stack(ServiceKind::Gateway) => gateway::run(config),
+    }
+}
+
+/// What each service's four health counters (`HealthV1::counters`) mean, for `yonder stats`;
+/// an empty name is an unused slot.
+pub fn counter_names(service: ServiceKind) -> [&'static str; 4] {
+    match service {
+        ServiceKind::PlantSim => plant_sim::COUNTERS,
+        ServiceKind::Acquisition => acquisition::COUNTERS,
+        ServiceKind::CommandFilter => command_filter::COUNTERS,
+        ServiceKind::Control => ["", "", "", ""],
+        ServiceKind::SupervisorFeed => supervisor_feed::COUNTERS,
+        ServiceKind::Gateway => gateway::COUNTERS,
     }
 }

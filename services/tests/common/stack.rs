@@ -1,6 +1,7 @@
-//! A whole stack for an integration test: `yonder launch` on an isolated bus with a generated
-//! configuration, `yonder stats --once --json`, `yonder inject`, a recorder of the simulated
-//! plant's true posture, and the zero-delay prediction from the deterministic simulation.
+//! The whole robot-PC stack as real processes on an isolated bus, for the integration tests:
+//! [`Stack`] (`yonder launch` with a generated config, `yonder stats`, `yonder inject`),
+//! [`TruthRecorder`] on `sim/truth`, the zero-delay prediction of the scripted path from the
+//! deterministic simulation, and the geometry to compare them.
 
 use super::*;
 use ipc_types::*;
@@ -14,54 +15,60 @@ use teleop::Pose;
 use teleop::delay::LinkSpec;
 use teleop::sim::{self, Architecture};
 
+/// The services `[stack]` launches when the config lists none.
+pub const DEFAULT_SERVICES: [&str; 4] =
+    ["plant-sim", "command-filter", "control", "supervisor-feed"];
+
 /// One running stack: its directory (removed on drop), bus, config and launcher.
 pub struct Stack {
-    _dir: TempDir,
+    pub dir: TempDir,
     pub bus: BusConfig,
     pub config: PathBuf,
+    pub services: Vec<String>,
     launcher: Option<Watched>,
 }
 
 impl Stack {
+    /// The default four services; `extra` is appended to the `[plant-sim]` section (and may
+    /// open further sections).
     pub fn start(tag: &str, extra: &str) -> Stack {
-        Self::start_with(tag, None, extra, |_| {})
+        Self::start_services(tag, &DEFAULT_SERVICES, extra)
     }
 
-    /// A stack running `services` (default: the four of the simulated stack), with `extra`
-    /// appended to the config; `prepare` runs in the stack's directory before the launch
-    /// (e.g. to write a key file). As on a robot PC, control runs SCHED_FIFO 80 with locked
-    /// memory and the plant FIFO 70, so that a busy build machine cannot make the 50 ms loop
-    /// overrun; where real time is not permitted they warn and run as normal processes.
+    /// `services`, in this start order; waits until every one reports `running`.
+    pub fn start_services(tag: &str, services: &[&str], extra: &str) -> Stack {
+        Self::start_with(tag, Some(services), extra, |_| {})
+    }
+
+    /// `services` (default: the four of the simulated stack) with `extra` appended to the
+    /// config; `prepare` runs in the stack's directory before the launch (e.g. to write a key
+    /// file). As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
+    /// FIFO 70, so that a busy build machine cannot make the 50 ms loop overrun; where real
+    /// time is not permitted they warn and run as normal processes.
     pub fn start_with(
         tag: &str,
         services: Option<&[&str]>,
         extra: &str,
         prepare: impl FnOnce(&std::path::Path),
     ) -> Stack {
+        let services = services.unwrap_or(&DEFAULT_SERVICES);
         let dir = TempDir::new(tag);
+        prepare(&dir.0);
         let bus = BusConfig {
             root_path: dir.0.join("iox"),
             prefix: format!("yt{}{tag}", std::process::id()),
         };
-        let list = services.map_or(String::new(), |s| {
-            format!(
-                "services = [{}]\n",
-                s.iter()
-                    .map(|x| format!("{x:?}"))
-                    .collect::<Vec<_>>()
-                    .join(", ")
-            )
-        });
-        let expected = services.map_or(4, <[&str]>::len);
-        prepare(&dir.0);
+        let list: Vec<String> = services.iter().map(|s| format!("{s:?}")).collect();
         let text = format!(
-            "[stack]\nname = \"{tag}\"\nroot-path = \"{}\"\nprefix = \"{}\"\narchitecture = \"final\"\nlog-dir = \"{}\"\n{list}\
-             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n\
+            "[stack]\nname = \"{tag}\"\nroot-path = \"{}\"\nprefix = \"{}\"\narchitecture = \"final\"\nlog-dir = \"{}\"\n\
+             services = [{}]\n\
+             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n{extra}\n\
              [plant-sim.rt]\npolicy = \"fifo\"\npriority = 70\n\
-             [control.rt]\npolicy = \"fifo\"\npriority = 80\nlock-memory = true\n{extra}",
+             [control.rt]\npolicy = \"fifo\"\npriority = 80\nlock-memory = true\n",
             bus.root_path.display(),
             bus.prefix,
             dir.0.join("logs").display(),
+            list.join(", "),
             repo("maps/thesis-sim.toml").display()
         );
         let config = dir.0.join("stack.toml");
@@ -74,9 +81,10 @@ impl Stack {
             .spawn()
             .unwrap();
         let stack = Stack {
-            _dir: dir,
+            dir,
             bus,
             config,
+            services: services.iter().map(|s| s.to_string()).collect(),
             launcher: Some(Watched::new(child)),
         };
         // Every service reports health once it is in its loop.
@@ -86,7 +94,7 @@ impl Stack {
             let running = s["services"]
                 .as_array()
                 .map_or(0, |v| v.iter().filter(|x| x["state"] == "running").count());
-            if running == expected {
+            if running == services.len() {
                 break;
             }
             assert!(
@@ -101,9 +109,10 @@ impl Stack {
 
     /// The stack's working directory.
     pub fn dir(&self) -> &std::path::Path {
-        &self._dir.0
+        &self.dir.0
     }
 
+    /// Everything the launcher printed so far (its services' lines are prefixed `[name]`).
     pub fn output(&self) -> String {
         self.launcher
             .as_ref()
@@ -125,6 +134,7 @@ impl Stack {
         serde_json::from_str(&out).unwrap_or_else(|e| panic!("stats printed no JSON ({e}): {out}"))
     }
 
+    /// `yonder inject` of the thesis-sim script for `seconds`.
     pub fn inject(&self, seconds: f64) -> Watched {
         let child = Command::new(YONDER)
             .args([
@@ -143,7 +153,8 @@ impl Stack {
         Watched::new(child)
     }
 
-    /// Ctrl-C to the launcher; checks it exits 0 and that no iceoryx2 file remains.
+    /// Ctrl-C to the launcher; checks it exits 0 and that no iceoryx2 file remains. Returns
+    /// everything it printed.
     pub fn stop(mut self) -> String {
         let mut l = self.launcher.take().unwrap();
         l.signal(libc::SIGINT);
@@ -219,6 +230,16 @@ impl TruthRecorder {
     }
 }
 
+/// The last recorded pose at or before `t`.
+pub fn pose_at(samples: &[(Instant, Pose)], t: Instant) -> Pose {
+    samples
+        .iter()
+        .rev()
+        .find(|(s, _)| *s <= t)
+        .map(|(_, p)| *p)
+        .unwrap_or_else(|| panic!("no sample before {t:?}"))
+}
+
 /// Distance from `p` to the polyline through `path`.
 pub fn distance_to_polyline(path: &[Pose], x: f64, y: f64) -> f64 {
     path.windows(2)
@@ -236,6 +257,21 @@ pub fn distance_to_polyline(path: &[Pose], x: f64, y: f64) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// (how far the real path strays from the prediction at most, how far the prediction is from
+/// being covered by the real path at most), cm.
+pub fn path_deviation(predicted: &[Pose], real: &[Pose]) -> (f64, f64) {
+    let off = real
+        .iter()
+        .map(|p| distance_to_polyline(predicted, p.x, p.y))
+        .fold(0.0, f64::max);
+    let covered = predicted
+        .iter()
+        .map(|p| distance_to_polyline(real, p.x, p.y))
+        .fold(0.0, f64::max);
+    (off, covered)
+}
+
+/// The `name` topic row of `service` in a stats report.
 pub fn topic<'a>(stats: &'a serde_json::Value, name: &str, service: &str) -> &'a serde_json::Value {
     stats["topics"]
         .as_array()
@@ -243,6 +279,16 @@ pub fn topic<'a>(stats: &'a serde_json::Value, name: &str, service: &str) -> &'a
         .iter()
         .find(|t| t["name"] == name && t["service"] == service)
         .unwrap_or_else(|| panic!("no {name} at {service} in {stats}"))
+}
+
+/// The `name` service row of a stats report.
+pub fn service<'a>(stats: &'a serde_json::Value, name: &str) -> &'a serde_json::Value {
+    stats["services"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|s| s["name"] == name)
+        .unwrap_or_else(|| panic!("no service {name} in {stats}"))
 }
 
 pub fn rss_kb(stats: &serde_json::Value) -> Vec<(String, u64)> {
@@ -257,6 +303,23 @@ pub fn rss_kb(stats: &serde_json::Value) -> Vec<(String, u64)> {
             )
         })
         .collect()
+}
+
+/// Prints publish → receive latency and origin → receive data age (p50 / p99, ms) of each
+/// `(topic, reader)` in a stats report.
+pub fn print_latency(label: &str, stats: &serde_json::Value, rows: &[(&str, &str)]) {
+    let ms = |v: &serde_json::Value| v.as_u64().unwrap_or(0) as f64 / 1e6;
+    println!("{label}: per-topic latency and data age at the reader (ms), p50 / p99:");
+    for (name, svc) in rows {
+        let t = topic(stats, name, svc);
+        println!(
+            "  {name:16} at {svc:15}: latency {:7.3} / {:7.3}, age {:7.3} / {:7.3}",
+            ms(&t["latency_ns_p50"]),
+            ms(&t["latency_ns_p99"]),
+            ms(&t["age_ns_p50"]),
+            ms(&t["age_ns_p99"])
+        );
+    }
 }
 
 /// The deterministic simulation of the same script with zero delay: the path the real stack
