@@ -134,8 +134,8 @@ fn install_dry_run_lists_every_step_and_writes_nothing() {
     // config/robot.toml's [stack] services.
     assert!(
         text.contains(
-            "Wants=yonder@command-filter.service yonder@control.service \
-             yonder@supervisor-feed.service"
+            "Wants=yonder@acquisition.service yonder@command-filter.service \
+             yonder@control.service yonder@supervisor-feed.service"
         ),
         "{text}"
     );
@@ -234,17 +234,19 @@ fn install_into_a_root_is_idempotent_and_keeps_an_edited_config() {
     // An edited configuration is kept, and the target is rendered from it ...
     let cfg = root.join("etc/yonder/robot.toml");
     let edited = std::fs::read_to_string(&cfg).unwrap().replace(
-        "services = [\"command-filter\", \"control\", \"supervisor-feed\"]",
-        "services = [\"command-filter\", \"control\"]",
+        "services = [\"acquisition\", \"command-filter\", \"control\", \"supervisor-feed\"]",
+        "services = [\"acquisition\", \"command-filter\", \"control\"]",
     );
-    assert!(edited.contains("services = [\"command-filter\", \"control\"]"));
+    assert!(edited.contains("services = [\"acquisition\", \"command-filter\", \"control\"]"));
     std::fs::write(&cfg, &edited).unwrap();
     let third = stdout(&install(&args, &tmp.0));
     assert!(third.contains("kept "), "{third}");
     assert_eq!(std::fs::read_to_string(&cfg).unwrap(), edited);
     let target = std::fs::read_to_string(root.join("etc/systemd/system/yonder.target")).unwrap();
     assert!(
-        target.contains("\nWants=yonder@command-filter.service yonder@control.service\n"),
+        target.contains(
+            "\nWants=yonder@acquisition.service yonder@command-filter.service yonder@control.service\n"
+        ),
         "{target}"
     );
 
