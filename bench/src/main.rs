@@ -6,6 +6,8 @@
 //! Benchmarks never assert timing: they report numbers and evaluate goals in the report.
 
 mod cyclictest;
+mod e2e;
+mod gateway;
 mod hog;
 mod ipc;
 mod lateness;
@@ -13,6 +15,7 @@ mod plot;
 mod report;
 mod run_all;
 mod sim;
+mod stack;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -38,11 +41,19 @@ enum Command {
     Ipc(ipc::IpcArgs),
     /// Control-loop wake-up lateness and compute time vs cyclictest.
     Loop(lateness::LoopArgs),
+    /// End to end on a running stack: capture → wheel command, gateway → wheel command,
+    /// compute per tick.
+    E2e(e2e::E2eArgs),
+    /// Gateway: authenticated round trip vs a raw UDP echo, highest rate with no loss.
+    Gateway(gateway::GatewayArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
     /// The echo peer of one ipc case (started by `ipc`).
     #[command(hide = true)]
     IpcEcho(ipc::EchoArgs),
+    /// The echo peer of one gateway case (started by `gateway`).
+    #[command(hide = true)]
+    GatewayEcho(gateway::EchoArgs),
     /// A busy-looping CPU hog (started by `loop`).
     #[command(hide = true)]
     Hog(hog::HogArgs),
@@ -89,7 +100,10 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(a) => write_outputs(&sim::run(&a)?, &a.out),
         Command::Ipc(a) => write_outputs(&ipc::run(&a)?, &a.out),
         Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),
+        Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
+        Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
+        Command::GatewayEcho(a) => gateway::run_echo(&a),
         Command::IpcEcho(a) => ipc::run_echo(&a),
         Command::Hog(a) => hog::run(&a),
     }

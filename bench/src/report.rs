@@ -1,6 +1,7 @@
 //! Results shared by every benchmark: one [`Case`] per measured configuration (HdrHistogram
-//! percentiles, its baseline and the p99 ratio to it), [`Goal`]s evaluated from the cases, and
-//! the [`Report`] a benchmark prints as lines, writes as JSON and renders as Markdown.
+//! percentiles, its baseline and the p99 ratio to it), [`Goal`]s evaluated from the cases,
+//! [`Table`]s for results that are not distributions (a rate sweep), and the [`Report`] a
+//! benchmark prints as lines, writes as JSON and renders as Markdown.
 //!
 //! Nothing here measures: this module only reads histograms and formats numbers.
 
@@ -216,6 +217,49 @@ pub struct PlotSpec {
     pub series: Vec<Series>,
 }
 
+/// Numbers that are not a latency distribution (one row per step of a rate sweep).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Table {
+    pub title: String,
+    /// Column headings, with their unit (`sent /s`).
+    pub columns: Vec<String>,
+    /// One value per column in each row.
+    pub rows: Vec<Vec<f64>>,
+}
+
+impl Table {
+    /// One line per row: `title: column value, column value, …`.
+    pub fn lines(&self) -> Vec<String> {
+        self.rows
+            .iter()
+            .map(|row| {
+                let cells: Vec<String> = self
+                    .columns
+                    .iter()
+                    .zip(row)
+                    .map(|(c, v)| format!("{c} {}", cell(*v)))
+                    .collect();
+                format!("{}: {}", self.title, cells.join(", "))
+            })
+            .collect()
+    }
+
+    /// The table in Markdown, its title in bold above it.
+    pub fn markdown(&self) -> String {
+        let mut s = format!(
+            "**{}**\n\n| {} |\n|{}\n",
+            self.title,
+            self.columns.join(" | "),
+            "---:|".repeat(self.columns.len())
+        );
+        for row in &self.rows {
+            let cells: Vec<String> = row.iter().map(|v| cell(*v)).collect();
+            let _ = writeln!(s, "| {} |", cells.join(" | "));
+        }
+        s
+    }
+}
+
 /// Everything one benchmark measured in one run.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Report {
@@ -228,6 +272,9 @@ pub struct Report {
     pub cases: Vec<Case>,
     pub goals: Vec<Goal>,
     pub plots: Vec<PlotSpec>,
+    /// Results that are not distributions (absent in reports written before tables existed).
+    #[serde(default)]
+    pub tables: Vec<Table>,
     /// Warnings and facts a reader needs (a permission that was missing, a tool not found).
     pub notes: Vec<String>,
     /// Wall time of the benchmark, s.
@@ -243,6 +290,7 @@ impl Report {
             cases: Vec::new(),
             goals: Vec::new(),
             plots: Vec::new(),
+            tables: Vec::new(),
             notes: Vec::new(),
             elapsed_s: 0.0,
         }
@@ -276,6 +324,7 @@ impl Report {
     /// The goal-line and case-line text printed after a benchmark.
     pub fn lines(&self) -> Vec<String> {
         let mut out: Vec<String> = self.cases.iter().map(Case::line).collect();
+        out.extend(self.tables.iter().flat_map(Table::lines));
         out.extend(self.goals.iter().map(Goal::line));
         out.extend(self.notes.iter().map(|n| format!("note: {n}")));
         out
@@ -323,6 +372,9 @@ impl Report {
                 c.ratio_p99.map_or("-".to_string(), |r| format!("{r:.2}"))
             );
         }
+        for t in &self.tables {
+            let _ = writeln!(s, "\n{}", t.markdown());
+        }
         if with_goals && !self.goals.is_empty() {
             let _ = writeln!(s, "\n{}", goals_table(&self.goals));
         }
@@ -359,6 +411,18 @@ pub fn goals_table(goals: &[Goal]) -> String {
         );
     }
     s
+}
+
+/// A table value: whole numbers (counts) in full, others as [`num`], a missing value (NaN)
+/// as `-`.
+pub fn cell(v: f64) -> String {
+    if v.is_nan() {
+        "-".to_string()
+    } else if v.fract() == 0.0 && v.abs() < 1e15 {
+        format!("{v:.0}")
+    } else {
+        num(v)
+    }
 }
 
 /// Three significant figures at most, no exponent for the ranges benchmarks produce.
@@ -523,6 +587,35 @@ mod tests {
         );
         assert!(md.contains("**NOT met**"), "{md}");
         assert!(!r.markdown(false).contains("NOT met"));
+    }
+
+    #[test]
+    fn table_prints_counts_whole_and_missing_values_as_dash() {
+        let mut r = Report::new("t", "test");
+        r.tables.push(Table {
+            title: "sweep".into(),
+            columns: vec!["offered /s".into(), "achieved /s".into(), "lost".into()],
+            rows: vec![vec![1000.0, 999.5, 0.0], vec![5000.0, 4998.25, f64::NAN]],
+        });
+        assert_eq!(
+            r.lines(),
+            vec![
+                "sweep: offered /s 1000, achieved /s 1000, lost 0".to_string(),
+                "sweep: offered /s 5000, achieved /s 4998, lost -".to_string(),
+            ]
+        );
+        let md = r.markdown(false);
+        assert!(md.contains("**sweep**"), "{md}");
+        assert!(
+            md.contains("| offered /s | achieved /s | lost |\n|---:|---:|---:|"),
+            "{md}"
+        );
+        assert!(md.contains("| 5000 | 4998 | - |"), "{md}");
+        // Older reports without tables still read.
+        let mut v: serde_json::Value = serde_json::from_str(&r.to_json().unwrap()).unwrap();
+        v.as_object_mut().unwrap().remove("tables");
+        let back: Report = serde_json::from_value(v).unwrap();
+        assert!(back.tables.is_empty());
     }
 
     #[test]

@@ -58,6 +58,14 @@ pub const PARTS: &[Part] = &[
         name: "sim",
         run: sim_part,
     },
+    Part {
+        name: "e2e",
+        run: e2e_part,
+    },
+    Part {
+        name: "gateway",
+        run: gateway_part,
+    },
 ];
 
 /// Part 1: every transport, mode and payload; 100k round trips per case (10k quick).
@@ -128,6 +136,41 @@ fn sim_part(ctx: &Ctx) -> anyhow::Result<Report> {
         scenario,
         iterations: None,
         quick: ctx.quick,
+        out: OutArgs::default(),
+    })
+}
+
+/// Part 3: the running stack with the simulated plant, final and direct architecture, 30 s
+/// of driving each (8 s quick).
+fn e2e_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::e2e::run(&crate::e2e::E2eArgs {
+        seconds: None,
+        quick: ctx.quick,
+        architectures: vec!["final".into(), "direct".into()],
+        policy: PolicyArg::Fifo,
+        priority: 80,
+        cpus: vec![1, 0],
+        yonder: None,
+        out: OutArgs::default(),
+    })
+}
+
+/// Part 4: authenticated round trip vs raw UDP echo (100k round trips per case, 10k quick),
+/// the core in process, and the rate sweep (1 s per rate, 0.5 s quick).
+fn gateway_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::gateway::run(&crate::gateway::GatewayArgs {
+        iterations: None,
+        quick: ctx.quick,
+        warmup: None,
+        rounds: 4,
+        modes: vec![Mode::Poll, Mode::Wait],
+        rates: vec![1000, 5000, 20_000, 50_000, 100_000],
+        step_s: None,
+        cpus: vec![0, 1],
+        policy: PolicyArg::Fifo,
+        priority: 80,
+        timeout_ms: 2000,
+        yonder: None,
         out: OutArgs::default(),
     })
 }

@@ -203,3 +203,159 @@ fn run_all_writes_report_md_json_and_names_the_machine() {
         assert!(c["ratio_p99"].as_f64().unwrap() > 0.0);
     }
 }
+
+/// The `yonder` binary beside this yonder-bench (same target directory and profile), built
+/// if needed: the e2e and gateway benchmarks start it.
+fn yonder_bin() -> PathBuf {
+    static BUILT: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    BUILT
+        .get_or_init(|| {
+            let bench = Path::new(BIN);
+            let profile_dir = bench.parent().unwrap();
+            let target_dir = profile_dir.parent().unwrap();
+            let mut cmd = Command::new(env!("CARGO"));
+            cmd.args([
+                "build",
+                "-q",
+                "-p",
+                "yonder",
+                "--bin",
+                "yonder",
+                "--target-dir",
+            ])
+            .arg(target_dir)
+            .current_dir(env!("CARGO_MANIFEST_DIR"));
+            if profile_dir.file_name().is_some_and(|n| n == "release") {
+                cmd.arg("--release");
+            }
+            let out = cmd.output().unwrap();
+            assert!(
+                out.status.success(),
+                "building yonder failed: {}",
+                String::from_utf8_lossy(&out.stderr)
+            );
+            let yonder = profile_dir.join("yonder");
+            assert!(yonder.is_file(), "{} missing", yonder.display());
+            yonder
+        })
+        .clone()
+}
+
+#[test]
+fn e2e_minimal_run_reports_capture_command_and_compute() {
+    let dir = TempDir::new("e2e");
+    let json = dir.0.join("e2e.json");
+    let yonder = yonder_bin();
+    let stdout = run(&[
+        "e2e",
+        "--seconds",
+        "3",
+        "--architectures",
+        "direct",
+        "--policy",
+        "other",
+        "--yonder",
+        yonder.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        dir.0.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "e2e");
+    let capture = case(&r, "direct capture → wheel cmd");
+    assert_eq!(capture["unit"], "ms");
+    assert_eq!(capture["baseline"], "direct frame age at tick");
+    assert!(capture["samples"].as_u64().unwrap() > 10, "{capture:#}");
+    assert_percentiles(capture);
+    let g = case(&r, "direct gateway → wheel cmd");
+    assert_eq!(g["baseline"], "direct gateway → next tick");
+    assert!(g["samples"].as_u64().unwrap() >= 1, "{g:#}");
+    assert!(g["ratio_p99"].as_f64().unwrap() > 0.0);
+    assert!(
+        case(&r, "direct gateway → filter/command")["samples"]
+            .as_u64()
+            .unwrap()
+            >= 1
+    );
+    let compute = case(&r, "direct compute per tick");
+    assert_eq!(compute["unit"], "µs");
+    assert!(compute["samples"].as_u64().unwrap() > 10);
+    assert!(compute["baseline"].is_null());
+    let goals = r["goals"].as_array().unwrap();
+    assert_eq!(goals.len(), 1);
+    assert!(goals[0]["met"].is_boolean(), "{:#}", goals[0]);
+    for plot in ["capture", "command", "loop"] {
+        assert!(
+            dir.0.join(format!("e2e-direct-{plot}.svg")).exists(),
+            "{plot}"
+        );
+    }
+    let notes = r["notes"].to_string();
+    assert!(
+        notes.contains("control loop as applied: policy other"),
+        "{notes}"
+    );
+    assert!(stdout.contains("direct capture → wheel cmd"), "{stdout}");
+}
+
+#[test]
+fn gateway_minimal_run_reports_both_echoes_the_core_and_the_sweep() {
+    let dir = TempDir::new("gateway");
+    let json = dir.0.join("gateway.json");
+    let yonder = yonder_bin();
+    let stdout = run(&[
+        "gateway",
+        "--iterations",
+        "200",
+        "--warmup",
+        "20",
+        "--rounds",
+        "2",
+        "--policy",
+        "other",
+        "--rates",
+        "200,1000",
+        "--step-s",
+        "0.2",
+        "--yonder",
+        yonder.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        dir.0.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "gateway");
+    for mode in ["poll", "wait"] {
+        let raw = case(&r, &format!("udp-echo {mode} round trip"));
+        assert_eq!(raw["samples"], 200);
+        assert!(raw["baseline"].is_null());
+        assert_percentiles(raw);
+        let gw = case(&r, &format!("gateway-echo {mode} round trip"));
+        assert_eq!(gw["samples"], 200);
+        assert_eq!(gw["baseline"], format!("udp-echo {mode} round trip"));
+        assert!(gw["ratio_p99"].as_f64().unwrap() > 0.0);
+        assert!(dir.0.join(format!("gateway-{mode}.svg")).exists());
+    }
+    for name in ["core on_datagram command", "core on_datagram ping → pong"] {
+        assert_eq!(case(&r, name)["samples"], 200);
+    }
+    let table = &r["tables"][0];
+    assert_eq!(table["columns"][0], "offered /s");
+    let rows = table["rows"].as_array().unwrap();
+    assert_eq!(rows.len(), 2);
+    // 200/s for 0.2 s: 40 datagrams offered and sent.
+    assert_eq!(rows[0][0], 200.0);
+    assert_eq!(rows[0][1], 40.0);
+    let notes = r["notes"].to_string();
+    assert!(
+        notes.contains("highest sustained rate with no loss"),
+        "{notes}"
+    );
+    assert!(
+        notes.contains("100 datagrams/s per sender address"),
+        "{notes}"
+    );
+    assert!(stdout.contains("rate sweep"), "{stdout}");
+}

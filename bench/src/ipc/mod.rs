@@ -320,20 +320,34 @@ pub struct EchoChild {
 
 impl EchoChild {
     pub fn spawn(spec: &CaseSpec, extra: &[String]) -> anyhow::Result<Self> {
-        let exe = std::env::current_exe().context("locating the yonder-bench binary")?;
         let rt = &spec.echo_rt;
-        let mut cmd = Command::new(&exe);
-        cmd.arg("ipc-echo")
-            .args(["--transport", spec.transport.name()])
-            .args(["--mode", spec.mode.name()])
-            .args(["--payload", &spec.payload.bytes().to_string()])
-            .args(["--policy", &rt.policy.to_string()])
-            .args(["--priority", &rt.priority.to_string()])
-            .args(["--idle-timeout-ms", &ECHO_IDLE_TIMEOUT_MS.to_string()]);
+        let mut args: Vec<String> = [
+            "ipc-echo",
+            "--transport",
+            spec.transport.name(),
+            "--mode",
+            spec.mode.name(),
+            "--payload",
+        ]
+        .map(String::from)
+        .to_vec();
+        args.push(spec.payload.bytes().to_string());
+        args.extend(["--policy".into(), rt.policy.to_string()]);
+        args.extend(["--priority".into(), rt.priority.to_string()]);
+        args.extend(["--idle-timeout-ms".into(), ECHO_IDLE_TIMEOUT_MS.to_string()]);
         if let Some(cpu) = rt.cpu_affinity.first() {
-            cmd.args(["--cpu", &cpu.to_string()]);
+            args.extend(["--cpu".into(), cpu.to_string()]);
         }
-        cmd.args(extra)
+        args.extend(extra.iter().cloned());
+        Self::spawn_args(&args)
+    }
+
+    /// Starts this binary with `args` (a hidden echo subcommand and its flags) and waits for
+    /// its ready line.
+    pub fn spawn_args(args: &[String]) -> anyhow::Result<Self> {
+        let exe = std::env::current_exe().context("locating the yonder-bench binary")?;
+        let mut cmd = Command::new(&exe);
+        cmd.args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::inherit());
