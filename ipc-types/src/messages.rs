@@ -106,7 +106,7 @@ message! {
         /// Number of consecutive commands that started at this tick, from `started_first`.
         pub started_count: u32,
         /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): 1 operator stop, 2 blocked
-        /// path, 3 missing command, 4 stale command, 5 controller start.
+        /// path, 3 missing command, 4 stale command, 5 controller start, 6 new operator session.
         pub resync_reason: u32,
     }
 }
@@ -137,7 +137,9 @@ pub enum CommandKind {
     Command = 1,
     /// Stop now: bypasses the command queue.
     Stop = 2,
-    /// Re-synchronise: the operator's virtual robot restarts from the real robot's state.
+    /// A new operator session (the gateway publishes it before the session's first message):
+    /// the controller starts a new epoch, so that the new operator's virtual robot starts from
+    /// the real robot's state now.
     Resync = 3,
 }
 

@@ -343,6 +343,13 @@ pub struct PlantSimSection {
     pub noise: NoiseSpec,
     /// Seed of the noise.
     pub seed: u64,
+    /// Where plant-sim keeps the robot's posture (rewritten every 100 ms), so that after a
+    /// crash the restarted plant continues from where the robot stood instead of putting it
+    /// back at `start`: a real robot does not move when a process restarts. Read only by a
+    /// restarted plant-sim (`yonder launch` tells it with `YONDER_RESTARTS`); relative to this
+    /// file unless absolute. Default: none (every start is at `start`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub resume_file: Option<PathBuf>,
     /// The wheels stop after this many control periods without a wheel command. Default 3.
     /// In serial mode the simulated robot firmware's watchdog, counted in setpoints or
     /// keep-alives.
@@ -385,6 +392,7 @@ impl Default for PlantSimSection {
                 range_cm: 0.5,
             },
             seed: 1,
+            resume_file: None,
             watchdog_periods: 3,
             serial: false,
             robot_link: None,
@@ -422,6 +430,17 @@ impl PlantSimSection {
             1,
             1000,
         );
+        if self
+            .resume_file
+            .as_ref()
+            .is_some_and(|p| p.as_os_str().is_empty())
+        {
+            v.push(
+                join(prefix, "resume-file"),
+                "\"\"",
+                "must name a file, e.g. \"plant.pose\", or be left out",
+            );
+        }
         if self.serial {
             for (key, link) in [
                 ("robot-link", &self.robot_link),
@@ -859,6 +878,7 @@ impl StackConfig {
         file.plant_sim.map = file.plant_sim.map.as_deref().map(|p| resolve(&base, p));
         let p = &mut file.plant_sim;
         p.robot_link = p.robot_link.as_deref().map(|l| resolve(&base, l));
+        p.resume_file = p.resume_file.as_deref().map(|l| resolve(&base, l));
         p.vision_link = p.vision_link.as_deref().map(|l| resolve(&base, l));
         let a = &mut file.acquisition;
         a.robot_port.path = resolve(&base, &a.robot_port.path);

@@ -382,6 +382,9 @@ fn print_result(r: &DemoResult) {
         trace: Default::default(),
         notices: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
+        clock: Default::default(),
+        clock_offset_ns: None,
+        schedule_jumps: 0,
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

@@ -48,6 +48,10 @@ pub enum ResyncReason {
     StaleCommand,
     /// The controller (re)started: whatever the operator believes about the path is void.
     Startup,
+    /// A new operator session (an operator that connects or reconnects, or a restarted
+    /// gateway): its virtual robot must start from where the real one is now, not from where
+    /// the epoch began. Our choice; the thesis has one session.
+    NewSession,
 }
 
 /// Controller parameters.
@@ -320,6 +324,14 @@ impl Controller {
         self.request_resync(ResyncReason::OperatorStop);
     }
 
+    /// A new operator session began: start a new epoch at the next tick, announced at the
+    /// posture measured then. The new operator learns the epoch from that announcement, which
+    /// every service is up to relay (an earlier one may have been published before the relay
+    /// subscribed), and nothing of an earlier session's epoch can run for it.
+    pub fn new_session(&mut self) {
+        self.request_resync(ResyncReason::NewSession);
+    }
+
     fn request_resync(&mut self, reason: ResyncReason) {
         // The first reason wins until the tick carries it out.
         self.pending_resync.get_or_insert(reason);
@@ -578,6 +590,19 @@ mod tests {
         let out = c.tick(TR, here, &CLEAR, 30.0);
         assert_eq!((out.resync, out.epoch), (Some(ResyncReason::Startup), 1001));
         assert_eq!(c.path_end(), here);
+    }
+
+    #[test]
+    fn a_new_session_starts_an_epoch_at_the_posture_then() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        assert!(c.command(cmd(0, 10.0, 0)));
+        c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        c.new_session();
+        let here = Pose::new(5.0, 6.0, 0.5);
+        let out = c.tick(3 * TR, here, &CLEAR, 30.0);
+        assert_eq!((out.resync, out.epoch), (Some(ResyncReason::NewSession), 1));
+        assert_eq!(c.path_end(), here);
+        assert!(!c.command(cmd(1, 10.0, 0)), "the old epoch is void");
     }
 
     #[test]

@@ -22,7 +22,7 @@ pub mod replay;
 pub mod stats;
 pub mod wire;
 
-pub use clocksync::{ClockSync, ClockSyncParams, SampleOutcome};
+pub use clocksync::{ClockSync, ClockSyncCounters, ClockSyncParams, SampleOutcome};
 pub use endpoint::{LinkReceiver, LinkSender, Received, ReceiverParams};
 pub use keys::{KeyFileError, Keys, generate_key, load_key_file, write_key_file};
 pub use replay::{ReplayWindow, SessionGuard, SessionParams, session_id};

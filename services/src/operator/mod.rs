@@ -8,10 +8,11 @@
 pub mod config;
 pub mod keyboard;
 
-use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::clock::MonotonicClock;
 use crate::link::wire::{self, Direction, Message, NoticeReason};
 use crate::link::{
-    ClockSync, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id, unix_ms_now,
+    ClockSync, ClockSyncCounters, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id,
+    unix_ms_now,
 };
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
@@ -28,6 +29,7 @@ use teleop::sim::{
     Architecture, CommandRecord, LocalRecord, Metrics, PacketRecord, ScenarioOperator, TickRecord,
     Trace,
 };
+use teleop::time::Clock;
 use teleop::time::s_to_ns;
 use teleop::{Pose, Twist};
 
@@ -227,7 +229,9 @@ impl OperatorCore {
 
     /// A ping, when due.
     pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        if now_ns < self.next_ping_ns {
+        // Further away than a period: the clock jumped back; ping now rather than after the
+        // jump's length.
+        if now_ns < self.next_ping_ns && self.next_ping_ns - now_ns <= self.ping_period_ns {
             return None;
         }
         self.next_ping_ns = now_ns + self.ping_period_ns;
@@ -284,10 +288,11 @@ impl OperatorCore {
                 None
             }
             Message::Ping(p) => {
+                // Sent right away: the hold time t3 − t2 is the microseconds of this call.
                 let pong = Message::Pong(wire::Pong {
                     t1_ns: p.t1_ns,
                     t2_ns: now_ns,
-                    t3_ns: monotonic_ns(),
+                    t3_ns: now_ns,
                 });
                 self.seal(&pong, now_ns, out)
             }
@@ -419,7 +424,17 @@ pub struct OperatorRun {
     pub trace: Trace,
     pub notices: Vec<wire::Notice>,
     pub dropped_datagrams: u64,
+    /// The clock synchronisation at the end: its counters (steps = clock jumps detected) and
+    /// the estimated offset robot clock − operator clock.
+    pub clock: ClockSyncCounters,
+    pub clock_offset_ns: Option<i64>,
+    /// Times the issue schedule was re-anchored because the operator's clock jumped.
+    pub schedule_jumps: u32,
 }
+
+/// How far the clock may run past the next step before the schedule counts as broken by a
+/// clock jump rather than by a late wake-up (in periods).
+const SCHEDULE_JUMP_PERIODS: i64 = 10;
 
 /// Runs the operator until the scenario (or the keyboard) is done, `shutdown` is requested,
 /// or the issue window closes. `report` prints the table at the end.
@@ -428,6 +443,23 @@ pub fn run_with(
     keyboard: bool,
     shutdown: &Shutdown,
 ) -> anyhow::Result<OperatorRun> {
+    run_with_clock(cfg, keyboard, shutdown, &MonotonicClock)
+}
+
+/// [`run_with`] on `clock`: every stamp the operator sends or compares comes from it, and the
+/// issue schedule follows it. `CLOCK_MONOTONIC` never jumps, but the operator PC's clock as the
+/// robot sees it does (suspend and resume, a migrated VM); tests pass a clock that jumps. A
+/// jump is absorbed, not replayed: forward, the schedule restarts at the new time instead of
+/// issuing the missed periods in a burst; backward, it restarts at once instead of falling
+/// silent for the jump's length. The index sequence continues either way, so no command is
+/// sent twice or skipped.
+pub fn run_with_clock(
+    cfg: &OperatorConfig,
+    keyboard: bool,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+) -> anyhow::Result<OperatorRun> {
+    let monotonic_ns = || clock.now_ns();
     let s = &cfg.section;
     let scenario = load_scenario(&s.scenario)?;
     let keys = load_key_file(&s.key_file)
@@ -457,13 +489,14 @@ pub fn run_with(
     }
     let period_ns = s_to_ns(scenario.file.local.period_s);
     let start = monotonic_ns();
-    let end_issue = start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+    let mut end_issue = start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
     let mut next_step = start;
     let mut done_at: Option<i64> = None;
     let mut next_status = start;
     let mut buf = [0u8; 2048];
     let mut out = [0u8; 2048];
     let mut last_issue = start;
+    let mut schedule_jumps = 0u32;
     // SAFETY: isatty only inspects the descriptor.
     let tty = unsafe { libc::isatty(2) } == 1;
     loop {
@@ -481,6 +514,22 @@ pub fn run_with(
         }
         if let Some(len) = core.ping(now, &mut out) {
             let _ = socket.send_to(&out[..len], cfg.gateway);
+        }
+        if now < next_step - period_ns || now > next_step + SCHEDULE_JUMP_PERIODS * period_ns {
+            // The clock jumped: move the schedule, and the windows measured on it, along.
+            let jump = now - next_step;
+            eprintln!(
+                "operator: the clock jumped by {:.3} s; the schedule follows it",
+                jump as f64 * 1e-9
+            );
+            schedule_jumps += 1;
+            for t in [&mut next_step, &mut next_status, &mut last_issue] {
+                *t += jump;
+            }
+            end_issue += jump;
+            if let Some(d) = done_at.as_mut() {
+                *d += jump;
+            }
         }
         let issuing = done_at.is_none() && now < end_issue;
         if issuing && now >= next_step {
@@ -516,7 +565,10 @@ pub fn run_with(
         } else {
             now + 2_000_000
         };
-        sleep_until_ns(wake);
+        // Relative: `clock` need not be CLOCK_MONOTONIC.
+        std::thread::sleep(std::time::Duration::from_nanos(
+            u64::try_from(wake - now).unwrap_or(0),
+        ));
     }
     drop(terminal.take());
     core.update_status(monotonic_ns());
@@ -534,6 +586,9 @@ pub fn run_with(
         trace,
         notices: core.notices.iter().map(|(_, n)| *n).collect(),
         dropped_datagrams: core.receiver().counters().dropped_total(),
+        clock: core.clock().counters(),
+        clock_offset_ns: core.clock().offset_ns(),
+        schedule_jumps,
     })
 }
 
@@ -574,6 +629,12 @@ pub fn print_report(r: &OperatorRun) {
         r.notices.len(),
         r.dropped_datagrams
     );
+    if r.clock.steps > 0 || r.schedule_jumps > 0 {
+        println!(
+            "clock: {} step(s) of the robot's clock offset detected; the issue schedule followed {} jump(s) of this PC's clock",
+            r.clock.steps, r.schedule_jumps
+        );
+    }
 }
 
 /// The report's JSON, CSV and plots in `dir`.

@@ -118,8 +118,20 @@ impl FilterCore {
                     })),
                 }
             }
-            // Resync requests are the gateway's business; unknown kinds never reach the robot.
-            _ => {}
+            Some(CommandKind::Resync) => {
+                // A new operator session: nothing queued for the old one may run.
+                if let Some(f) = self.filter.as_mut() {
+                    f.flush(now_ns);
+                }
+                out(FilterCommandV1 {
+                    kind: CommandKind::Resync as u8,
+                    epoch: c.epoch,
+                    emit_ns: stamp_u64(now_ns),
+                    ..FilterCommandV1::default()
+                });
+            }
+            // Unknown kinds never reach the robot.
+            None => {}
         }
     }
 

@@ -94,6 +94,7 @@ impl ControlCore {
     pub fn on_filter_command(&mut self, c: &FilterCommandV1) {
         match CommandKind::from_u8(c.kind) {
             Some(CommandKind::Stop) => self.controller.stop(),
+            Some(CommandKind::Resync) => self.controller.new_session(),
             Some(CommandKind::Command) => {
                 self.controller.command(Available {
                     index: c.index,
@@ -103,8 +104,8 @@ impl ControlCore {
                     at_ns: stamp_i64(c.emit_ns),
                 });
             }
-            // A resync request or an unknown kind never moves the robot.
-            _ => {}
+            // An unknown kind never moves the robot.
+            None => {}
         }
     }
 
@@ -194,6 +195,7 @@ impl ControlCore {
                 ResyncReason::MissingCommand => 3,
                 ResyncReason::StaleCommand => 4,
                 ResyncReason::Startup => 5,
+                ResyncReason::NewSession => 6,
             };
         }
         cmd
@@ -266,6 +268,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         ..WheelCmdV1::default()
     };
     let _ = wheel.publish(stop, monotonic_ns());
+    eprintln!(
+        "control: {} ticks, {} overrun(s) (deadlines missed)",
+        stats.ticks(),
+        stats.overruns()
+    );
     finish(
         "control",
         health,

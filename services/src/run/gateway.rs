@@ -52,6 +52,9 @@ pub struct GatewayCore {
     /// started later, or the datagram was lost) would otherwise send commands the robot must
     /// refuse.
     announcement: Option<RemoteFeedbackV1>,
+    /// A new operator session began (its low 32 bits) and `operator/command` has not been
+    /// told yet.
+    session_started: Option<u32>,
     /// When the announcement is due again (`i64::MAX`: not requested).
     next_announcement_ns: i64,
     last_announced_ns: i64,
@@ -78,6 +81,7 @@ impl GatewayCore {
             peer: None,
             last_rx_ns: None,
             announcement: None,
+            session_started: None,
             next_announcement_ns: i64::MAX,
             last_announced_ns: i64::MIN / 2,
             link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
@@ -130,9 +134,11 @@ impl GatewayCore {
             Err(reason) => return Inbound::Dropped(reason),
         };
         if rx.new_session {
-            // A restarted operator: its clock relation is new, and it must learn the epoch.
+            // A restarted operator: its clock relation is new, it must learn the epoch, and
+            // the robot starts a fresh one if the old session drove it.
             self.clock.reset();
             self.request_announcement(now_ns);
+            self.session_started = Some((rx.header.session & 0xffff_ffff) as u32);
         }
         // Replies go where authentic traffic comes from (the operator may change address).
         self.peer = Some(from);
@@ -194,6 +200,20 @@ impl GatewayCore {
                 Inbound::Accepted
             }
         }
+    }
+
+    /// The resync request of a new operator session, once: publish it on `operator/command`
+    /// before anything the session sent.
+    pub fn take_session_start(&mut self, now_ns: i64) -> Option<OperatorCommandV1> {
+        let session = self.session_started.take()?;
+        Some(OperatorCommandV1 {
+            kind: CommandKind::Resync as u8,
+            epoch: self.announcement.map_or(0, |a| a.epoch),
+            session,
+            arrival_ns: stamp_u64(now_ns),
+            issue_ns: now_ns,
+            ..OperatorCommandV1::default()
+        })
     }
 
     /// A feedback for the operator, and a notice when it started a new epoch.
@@ -484,7 +504,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 Ok(x) => x,
                 Err(_) => break,
             };
-            match core.on_datagram(&buf[..n], from, now, unix_ms, &mut out) {
+            let inbound = core.on_datagram(&buf[..n], from, now, unix_ms, &mut out);
+            if let Some(r) = core.take_session_start(now)
+                && commands.publish(r, now).is_err()
+            {
+                health.count_error();
+            }
+            match inbound {
                 Inbound::Publish(c) => {
                     if commands.publish(c, now).is_err() {
                         health.count_error();

@@ -27,6 +27,7 @@ use rand_pcg::Pcg64Mcg;
 use rt_config::ServiceKind;
 use rt_config::serial::Lm629Scale;
 use std::cell::RefCell;
+use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use std::rc::Rc;
 use std::time::Instant;
@@ -237,6 +238,33 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
             config.display()
         )
     })?;
+    let restarts: u32 = std::env::var(crate::health::RESTARTS_ENV)
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    let start = match (&p.resume_file, restarts) {
+        (Some(file), 1..) => match read_resume_file(file, &map, robot.body_cm) {
+            Ok(pose) => {
+                eprintln!(
+                    "plant-sim: restarted: the robot stands where it stood, ({:.1}, {:.1}) cm {:.1}° ({})",
+                    pose.x,
+                    pose.y,
+                    pose.theta.to_degrees(),
+                    file.display()
+                );
+                pose
+            }
+            Err(e) => {
+                eprintln!(
+                    "plant-sim: restarted, but {}: {e}; the robot starts at [plant-sim] start",
+                    file.display()
+                );
+                p.start.pose()
+            }
+        },
+        _ => p.start.pose(),
+    };
+    let keeper = p.resume_file.clone().map(PoseKeeper::new);
     let core = PlantCore::new(
         map,
         cfg.thesis().sensors,
@@ -250,18 +278,93 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
         } else {
             cfg.plant_watchdog_ns()
         },
-        p.start.pose(),
+        start,
         p.seed,
     );
     if p.serial {
-        run_serial(&mut svc, core)
+        run_serial(&mut svc, core, keeper)
     } else {
-        run_bus(&mut svc, core)
+        run_bus(&mut svc, core, keeper)
+    }
+}
+
+/// The posture in a resume file (`x-cm y-cm theta-rad`), if it is sound and free in `map`.
+pub fn read_resume_file(path: &Path, map: &Map, body_cm: f64) -> anyhow::Result<Pose> {
+    let text = std::fs::read_to_string(path).context("cannot read it")?;
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(str::parse)
+        .collect::<Result<_, _>>()
+        .with_context(|| format!("{:?} is not \"x-cm y-cm theta-rad\"", text.trim()))?;
+    let [x, y, theta] = v[..] else {
+        anyhow::bail!("{:?} is not \"x-cm y-cm theta-rad\"", text.trim());
+    };
+    let pose = Pose::new(x, y, theta);
+    anyhow::ensure!(pose.is_finite(), "{pose:?} is not finite");
+    anyhow::ensure!(
+        !map.collides(pose, body_cm),
+        "({x:.1}, {y:.1}) cm is not free in the map"
+    );
+    Ok(pose)
+}
+
+/// Rewrites the resume file every 100 ms: written beside it, then renamed over it, so a crash
+/// never leaves half a file. No allocation per write.
+#[derive(Debug)]
+pub struct PoseKeeper {
+    path: PathBuf,
+    tmp: PathBuf,
+    next_ns: i64,
+    failed: bool,
+}
+
+impl PoseKeeper {
+    const PERIOD_NS: i64 = 100_000_000;
+
+    pub fn new(path: PathBuf) -> Self {
+        let mut tmp = path.clone().into_os_string();
+        tmp.push(".tmp");
+        Self {
+            path,
+            tmp: tmp.into(),
+            next_ns: 0,
+            failed: false,
+        }
+    }
+
+    /// Writes `pose` when due; the first failure is reported, later ones counted by the caller.
+    pub fn keep(&mut self, pose: Pose, now_ns: i64) -> bool {
+        if now_ns < self.next_ns {
+            return true;
+        }
+        self.next_ns = now_ns + Self::PERIOD_NS;
+        let mut buf = [0u8; 96];
+        let mut cur = std::io::Cursor::new(&mut buf[..]);
+        let ok = write!(cur, "{:.4} {:.4} {:.6}\n", pose.x, pose.y, pose.theta).is_ok() && {
+            let n = usize::try_from(cur.position()).unwrap_or(0);
+            std::fs::write(&self.tmp, &buf[..n])
+                .and_then(|()| std::fs::rename(&self.tmp, &self.path))
+                .inspect_err(|e| {
+                    if !self.failed {
+                        eprintln!(
+                            "plant-sim: cannot keep the posture in {}: {e}",
+                            self.path.display()
+                        );
+                    }
+                })
+                .is_ok()
+        };
+        self.failed |= !ok;
+        ok
     }
 }
 
 /// The plant on the bus: `robot/wheel_cmd` in, `vision/pose`, `robot/ranges`, `sim/truth` out.
-fn run_bus(svc: &mut Service, mut core: PlantCore) -> anyhow::Result<()> {
+fn run_bus(
+    svc: &mut Service,
+    mut core: PlantCore,
+    mut keeper: Option<PoseKeeper>,
+) -> anyhow::Result<()> {
     let p = svc.cfg.plant_sim();
     let mut wheel = svc.bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?;
     let mut vision = svc.bus.publisher_on(VISION_POSE_TOPIC)?;
@@ -286,6 +389,11 @@ fn run_bus(svc: &mut Service, mut core: PlantCore) -> anyhow::Result<()> {
             core.on_wheel_cmd(&c, now);
         }
         core.step(now);
+        if let Some(k) = keeper.as_mut()
+            && !k.keep(core.pose(), now)
+        {
+            health.count_error();
+        }
         if now >= next_vision {
             next_vision += vision_ns * ((now - next_vision) / vision_ns + 1);
             let v = core.vision(now);
@@ -464,7 +572,11 @@ fn polled(
 }
 
 /// The plant behind serial devices on ptys; only `sim/truth` on the bus.
-fn run_serial(svc: &mut Service, core: PlantCore) -> anyhow::Result<()> {
+fn run_serial(
+    svc: &mut Service,
+    core: PlantCore,
+    mut keeper: Option<PoseKeeper>,
+) -> anyhow::Result<()> {
     let cfg = &svc.cfg;
     let p = cfg.plant_sim();
     let a = cfg.acquisition();
@@ -544,6 +656,11 @@ fn run_serial(svc: &mut Service, core: PlantCore) -> anyhow::Result<()> {
             let lateness = now - next_step;
             next_step += step_ns * (lateness / step_ns + 1);
             core.borrow_mut().step(now);
+            if let Some(k) = keeper.as_mut()
+                && !k.keep(core.borrow().pose(), now)
+            {
+                health.count_error();
+            }
             lateness
         });
         let r = robot.poll(now_i);
@@ -621,6 +738,33 @@ fn run_serial(svc: &mut Service, core: PlantCore) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn resume_file_round_trips_and_refuses_what_it_cannot_trust() {
+        let dir = std::env::temp_dir().join(format!("yonder-resume-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let file = dir.join("plant.pose");
+        let map = Map::empty(300.0, 150.0).unwrap();
+        let mut k = PoseKeeper::new(file.clone());
+        assert!(k.keep(Pose::new(123.4567, 45.6, -2.5), 0));
+        assert!(k.keep(Pose::new(1.0, 1.0, 0.0), 50_000_000), "not due yet");
+        let back = read_resume_file(&file, &map, 7.5).unwrap();
+        assert!((back.x - 123.4567).abs() < 1e-4 && (back.theta + 2.5).abs() < 1e-6);
+        for (text, why) in [
+            ("12 x 0\n", "is not"),
+            ("12 30\n", "is not"),
+            ("NaN 30 0\n", "not finite"),
+            ("2 30 0\n", "not free"),
+        ] {
+            std::fs::write(&file, text).unwrap();
+            let e = read_resume_file(&file, &map, 7.5).unwrap_err().to_string();
+            assert!(e.contains(why), "{text:?}: {e}");
+        }
+        std::fs::remove_file(&file).unwrap();
+        let e = read_resume_file(&file, &map, 7.5).unwrap_err().to_string();
+        assert!(e.contains("cannot read"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
 
     fn plant() -> PlantCore {
         PlantCore::new(

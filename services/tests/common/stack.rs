@@ -42,7 +42,7 @@ impl Stack {
 
     /// `services` (default: the four of the simulated stack) with `extra` appended to the
     /// config; `prepare` runs in the stack's directory before the launch (e.g. to write a key
-    /// file). As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
+    /// file). A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
     /// FIFO 70, so that a busy build machine cannot make the 50 ms loop overrun; where real
     /// time is not permitted they warn and run as normal processes.
     pub fn start_with(
@@ -62,7 +62,7 @@ impl Stack {
         let text = format!(
             "[stack]\nname = \"{tag}\"\nroot-path = \"{}\"\nprefix = \"{}\"\narchitecture = \"final\"\nlog-dir = \"{}\"\n\
              services = [{}]\n\
-             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n{extra}\n\
+             [plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\nresume-file = \"plant.pose\"\n{extra}\n\
              [plant-sim.rt]\npolicy = \"fifo\"\npriority = 70\n\
              [control.rt]\npolicy = \"fifo\"\npriority = 80\nlock-memory = true\n",
             bus.root_path.display(),
@@ -136,10 +136,15 @@ impl Stack {
 
     /// `yonder inject` of the thesis-sim script for `seconds`.
     pub fn inject(&self, seconds: f64) -> Watched {
+        self.inject_scenario(&repo("scenarios/thesis-sim.toml"), seconds)
+    }
+
+    /// `yonder inject` of `scenario` for `seconds`.
+    pub fn inject_scenario(&self, scenario: &std::path::Path, seconds: f64) -> Watched {
         let child = Command::new(YONDER)
             .args([
                 "inject",
-                repo("scenarios/thesis-sim.toml").to_str().unwrap(),
+                scenario.to_str().unwrap(),
                 "--config",
                 self.config.to_str().unwrap(),
                 "--duration-s",
@@ -186,30 +191,38 @@ impl Drop for Stack {
     }
 }
 
-/// Records `sim/truth` in a thread of its own (iceoryx2 ports stay on the thread that made them).
-pub struct TruthRecorder {
+/// Records every message of one topic, with its receive time, in a thread of its own
+/// (iceoryx2 ports stay on the thread that made them).
+pub struct Recorder<T: HasHeader + Copy + Send + 'static> {
     stop: Arc<AtomicBool>,
-    samples: Arc<Mutex<Vec<(Instant, Pose)>>>,
+    samples: Arc<Mutex<Vec<(Instant, T)>>>,
     thread: Option<std::thread::JoinHandle<()>>,
 }
 
-impl TruthRecorder {
-    pub fn start(bus: &BusConfig) -> Self {
+impl<T: HasHeader + Copy + Send + 'static> Recorder<T> {
+    /// Subscribes before returning, so nothing published afterwards is missed.
+    pub fn start(bus: &BusConfig, topic: TopicSpec<T>) -> Self {
         let stop = Arc::new(AtomicBool::new(false));
         let samples = Arc::new(Mutex::new(Vec::with_capacity(4096)));
         let (s, v, cfg) = (stop.clone(), samples.clone(), bus.clone());
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
         let thread = std::thread::spawn(move || {
-            let bus = Bus::open(&format!("truth-{}", std::process::id()), &cfg).unwrap();
-            let mut sub = bus.subscriber_on(SIM_TRUTH_TOPIC).unwrap();
+            let name = format!(
+                "rec-{}-{}",
+                std::process::id(),
+                services::clock::monotonic_ns()
+            );
+            let bus = Bus::open(&name, &cfg).unwrap();
+            let mut sub = bus.subscriber_on(topic).unwrap();
+            ready_tx.send(()).unwrap();
             while !s.load(Ordering::Relaxed) {
-                sub.drain(services::clock::monotonic_ns(), |p| {
-                    v.lock()
-                        .unwrap()
-                        .push((Instant::now(), Pose::new(p.x_cm, p.y_cm, p.theta_rad)));
+                sub.drain(services::clock::monotonic_ns(), |m| {
+                    v.lock().unwrap().push((Instant::now(), *m));
                 });
                 std::thread::sleep(Duration::from_millis(5));
             }
         });
+        ready_rx.recv().unwrap();
         Self {
             stop,
             samples,
@@ -217,16 +230,48 @@ impl TruthRecorder {
         }
     }
 
-    pub fn samples(&self) -> Vec<(Instant, Pose)> {
+    pub fn samples(&self) -> Vec<(Instant, T)> {
         self.samples.lock().unwrap().clone()
     }
 
-    pub fn finish(mut self) -> Vec<(Instant, Pose)> {
+    pub fn finish(mut self) -> Vec<(Instant, T)> {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             t.join().unwrap();
         }
         self.samples()
+    }
+}
+
+impl<T: HasHeader + Copy + Send + 'static> Drop for Recorder<T> {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+/// The simulated plant's true posture on `sim/truth`.
+pub struct TruthRecorder(Recorder<VisionPoseV1>);
+
+impl TruthRecorder {
+    pub fn start(bus: &BusConfig) -> Self {
+        Self(Recorder::start(bus, SIM_TRUTH_TOPIC))
+    }
+
+    fn poses(v: Vec<(Instant, VisionPoseV1)>) -> Vec<(Instant, Pose)> {
+        v.into_iter()
+            .map(|(t, p)| (t, Pose::new(p.x_cm, p.y_cm, p.theta_rad)))
+            .collect()
+    }
+
+    pub fn samples(&self) -> Vec<(Instant, Pose)> {
+        Self::poses(self.0.samples())
+    }
+
+    pub fn finish(self) -> Vec<(Instant, Pose)> {
+        Self::poses(self.0.finish())
     }
 }
 
