@@ -266,6 +266,31 @@ mod tests {
     }
 
     #[test]
+    fn a_new_session_flushes_and_is_forwarded_at_once() {
+        for stop in [CommandKind::Stop, CommandKind::Resync] {
+            let mut f = FilterCore::new(Architecture::III, 0.4, 0.05, 64, 0);
+            let mut out = vec![];
+            for k in 0..3 {
+                f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
+            }
+            let before = out.len();
+            let request = OperatorCommandV1 {
+                kind: stop as u8,
+                ..OperatorCommandV1::default()
+            };
+            f.on_command(&request, 10, &mut |m| out.push(m));
+            f.advance(5_000_000_000, &mut |m| out.push(m));
+            assert_eq!(
+                out.len(),
+                before + 1,
+                "{stop:?}: the backlog was not flushed"
+            );
+            assert_eq!(out[before].kind, stop as u8);
+            assert_eq!(out[before].emit_ns, 10);
+        }
+    }
+
+    #[test]
     fn newer_epoch_flushes_older_backlog_and_older_epoch_is_refused() {
         let mut f = FilterCore::new(Architecture::II, 0.4, 0.05, 64, 0);
         let mut out = vec![];

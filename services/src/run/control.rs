@@ -370,4 +370,21 @@ mod tests {
         assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 1));
     }
+
+    #[test]
+    fn a_new_session_starts_a_new_epoch_and_the_old_one_is_void() {
+        let mut c = core(Architecture::III);
+        c.on_pose(&pose(0.0, 0));
+        c.on_filter_command(&command(0, 10.0, 0));
+        c.tick(10_000_000);
+        c.on_filter_command(&FilterCommandV1 {
+            kind: CommandKind::Resync as u8,
+            ..FilterCommandV1::default()
+        });
+        c.on_filter_command(&command(1, 10.0, 20_000_000));
+        let cmd = c.tick(60_000_000);
+        assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
+        assert_eq!((cmd.epoch, cmd.resync_reason), (1, 6));
+        assert_eq!(cmd.flags & WheelCmdV1::STOP, WheelCmdV1::STOP, "{cmd:?}");
+    }
 }

@@ -591,3 +591,50 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::session_id;
+
+    fn keys() -> Keys {
+        Keys::from_bytes(&[7u8; 32])
+    }
+
+    #[test]
+    fn each_new_operator_session_asks_for_a_new_epoch_once_before_its_first_message() {
+        let now_unix_ms = unix_ms_now();
+        let mut core = GatewayCore::new(keys(), &GatewaySection::default(), 0, 1);
+        let from: SocketAddr = "127.0.0.1:4000".parse().unwrap();
+        let (mut buf, mut out) = ([0u8; RECV_BUF], [0u8; RECV_BUF]);
+        let command = |epoch| {
+            Message::Command(wire::Command {
+                index: 0,
+                epoch,
+                v_cm_s: 10.0,
+                omega_rad_s: 0.0,
+                issue_ns: 0,
+            })
+        };
+        for (session, n) in [
+            (session_id(now_unix_ms, 1), 1),
+            (session_id(now_unix_ms + 5, 2), 2),
+        ] {
+            let mut op = LinkSender::new(keys(), Direction::LocalToRemote, session);
+            assert_eq!(core.take_session_start(0), None);
+            for i in 0..3 {
+                let len = op.seal(&command(0), i, &mut buf).unwrap();
+                let inbound = core.on_datagram(&buf[..len], from, i, now_unix_ms + 10, &mut out);
+                assert!(matches!(inbound, Inbound::Publish(_)), "{inbound:?}");
+                let start = core.take_session_start(i);
+                if i == 0 {
+                    let r = start.unwrap_or_else(|| panic!("session {n}: no resync request"));
+                    assert_eq!(r.kind(), Some(CommandKind::Resync));
+                    assert_eq!(r.session, (session & 0xffff_ffff) as u32);
+                } else {
+                    assert_eq!(start, None, "session {n}: asked twice");
+                }
+            }
+        }
+    }
+}
