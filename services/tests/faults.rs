@@ -91,7 +91,7 @@ fn peak_speeds(truth: &[(Instant, VisionPoseV1)]) -> (f64, f64) {
     for j in 1..truth.len() {
         let (a, b) = (&truth[i].1, &truth[j].1);
         let dt = stamp_s(b) - stamp_s(a);
-        if dt < 0.0 || dt > 0.5 {
+        if !(0.0..=0.5).contains(&dt) {
             i = j;
             continue;
         }

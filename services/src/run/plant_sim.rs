@@ -340,7 +340,7 @@ impl PoseKeeper {
         self.next_ns = now_ns + Self::PERIOD_NS;
         let mut buf = [0u8; 96];
         let mut cur = std::io::Cursor::new(&mut buf[..]);
-        let ok = write!(cur, "{:.4} {:.4} {:.6}\n", pose.x, pose.y, pose.theta).is_ok() && {
+        let ok = writeln!(cur, "{:.4} {:.4} {:.6}", pose.x, pose.y, pose.theta).is_ok() && {
             let n = usize::try_from(cur.position()).unwrap_or(0);
             std::fs::write(&self.tmp, &buf[..n])
                 .and_then(|()| std::fs::rename(&self.tmp, &self.path))
