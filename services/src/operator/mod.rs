@@ -515,8 +515,11 @@ pub fn run_with_clock(
         if let Some(len) = core.ping(now, &mut out) {
             let _ = socket.send_to(&out[..len], cfg.gateway);
         }
-        if now < next_step - period_ns || now > next_step + SCHEDULE_JUMP_PERIODS * period_ns {
-            // The clock jumped: move the schedule, and the windows measured on it, along.
+        let off_schedule =
+            now < next_step - period_ns || now > next_step + SCHEDULE_JUMP_PERIODS * period_ns;
+        if done_at.is_none() && off_schedule {
+            // The clock jumped (while issuing, the schedule keeps up with a steady clock): move
+            // the schedule, and the windows measured on it, along.
             let jump = now - next_step;
             eprintln!(
                 "operator: the clock jumped by {:.3} s; the schedule follows it",
@@ -527,9 +530,6 @@ pub fn run_with_clock(
                 *t += jump;
             }
             end_issue += jump;
-            if let Some(d) = done_at.as_mut() {
-                *d += jump;
-            }
         }
         let issuing = done_at.is_none() && now < end_issue;
         if issuing && now >= next_step {
