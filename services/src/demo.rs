@@ -381,6 +381,7 @@ fn print_result(r: &DemoResult) {
         metrics: r.metrics.clone(),
         trace: Default::default(),
         notices: Vec::new(),
+        pings: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");

@@ -9,6 +9,7 @@ pub mod config;
 pub mod keyboard;
 
 use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::link::clocksync::ClockSample;
 use crate::link::wire::{self, Direction, Message, NoticeReason};
 use crate::link::{
     ClockSync, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id, unix_ms_now,
@@ -73,6 +74,15 @@ pub struct FeedbackRecord {
     pub flags: u32,
 }
 
+/// One clock-sync ping to the gateway, and the round trip of its pong.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PingRecord {
+    /// When it was sent (t1, this PC's clock).
+    pub sent_ns: i64,
+    /// (t4 − t1) − (t3 − t2) of its pong; `None` if no usable pong came.
+    pub rtt_ns: Option<i64>,
+}
+
 /// The live state the status line shows.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Status {
@@ -110,6 +120,8 @@ pub struct OperatorCore {
     pub feedback: Vec<FeedbackRecord>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
+    /// Every ping sent, in send order, with its round trip.
+    pub pings: Vec<PingRecord>,
     pub health: Option<wire::Health>,
     pub status: Status,
     /// Virtual posture at issue, by command index, for the path error of the status line.
@@ -159,6 +171,7 @@ impl OperatorCore {
             feedback: Vec::with_capacity(4096),
             local_steps: Vec::with_capacity(4096),
             notices: Vec::new(),
+            pings: Vec::with_capacity(4096),
             health: None,
             status: Status::default(),
             issued: Default::default(),
@@ -231,7 +244,12 @@ impl OperatorCore {
             return None;
         }
         self.next_ping_ns = now_ns + self.ping_period_ns;
-        self.seal(&Message::Ping(wire::Ping { t1_ns: now_ns }), now_ns, out)
+        let n = self.seal(&Message::Ping(wire::Ping { t1_ns: now_ns }), now_ns, out)?;
+        self.pings.push(PingRecord {
+            sent_ns: now_ns,
+            rtt_ns: None,
+        });
+        Some(n)
     }
 
     /// One datagram from the network. Returns the length of a reply to send, if any.
@@ -293,6 +311,11 @@ impl OperatorCore {
             }
             Message::Pong(p) => {
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns)
+                    && let Some(r) = self.pings.iter_mut().rev().find(|r| r.sent_ns == p.t1_ns)
+                {
+                    r.rtt_ns = r.rtt_ns.or(Some(s.rtt_ns));
+                }
                 None
             }
             Message::Health(h) => {
@@ -418,6 +441,8 @@ pub struct OperatorRun {
     pub metrics: Metrics,
     pub trace: Trace,
     pub notices: Vec<wire::Notice>,
+    /// Every clock-sync ping with its round trip: the link's latency as the operator saw it.
+    pub pings: Vec<PingRecord>,
     pub dropped_datagrams: u64,
 }
 
@@ -533,6 +558,7 @@ pub fn run_with(
         metrics,
         trace,
         notices: core.notices.iter().map(|(_, n)| *n).collect(),
+        pings: core.pings.clone(),
         dropped_datagrams: core.receiver().counters().dropped_total(),
     })
 }
