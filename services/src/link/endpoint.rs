@@ -3,7 +3,9 @@
 //! drop by reason.
 //!
 //! Receive order: rate limit (cheap, before any cryptography), structure, tag, field domains,
-//! then session and replay rules. Replay state moves only for authentic datagrams, so forged
+//! then session and replay rules. A datagram that passes them all makes its address the
+//! established peer's, which the rate limiter then keeps apart from the global limit on
+//! unknown senders. Replay state moves only for authentic datagrams, so forged
 //! traffic can never push genuine sequence numbers out of the window. Neither end reads a clock
 //! or allocates after `new`: the socket owner passes the times in.
 
@@ -147,6 +149,8 @@ impl LinkReceiver {
         }
         let Decoded { header, msg } = wire::decode(bytes, &self.keys, self.expected)?;
         let accepted = self.guard.accept(header.session, header.seq, now_unix_ms)?;
+        // Authentic and of the current session: its address is the established peer's.
+        self.limiter.trust(from, now_ns);
         Ok(Received {
             header,
             msg,
@@ -160,6 +164,12 @@ impl LinkReceiver {
 
     pub fn rate_limit_counters(&self) -> RateLimitCounters {
         self.limiter.counters()
+    }
+
+    /// The address the current session's authentic traffic last came from: the rate limiter
+    /// gives it a bucket of its own, outside the global limit on unknown senders.
+    pub fn trusted_peer(&self) -> Option<SocketAddr> {
+        self.limiter.trusted()
     }
 
     /// The peer session currently followed.
@@ -339,6 +349,57 @@ mod tests {
         assert_eq!(c.dropped(DropReason::BadMagic), 5);
         assert_eq!(c.dropped(DropReason::RateLimited), 95);
         assert_eq!(rx.rate_limit_counters().limited_peer, 95);
+    }
+
+    /// Junk from thousands of addresses keeps the global bucket empty; the operator, once one
+    /// datagram of its session authenticated, still gets every datagram through.
+    #[test]
+    fn flood_from_many_addresses_does_not_starve_the_authenticated_operator() {
+        let (mut tx, mut rx) = pair(NOW_MS);
+        let op = peer();
+        let junk = |k: u16| SocketAddr::new(IpAddr::V4(Ipv4Addr::new(127, 0, 0, 2)), k);
+        rx.receive(&seal(&mut tx, &command(0)), op, 0, NOW_MS)
+            .unwrap();
+        assert_eq!(rx.trusted_peer(), Some(op));
+        let mut accepted = 0;
+        for k in 0..100_000u32 {
+            let t = i64::from(k) * 10_000; // 100 000/s
+            let _ = rx.receive(&[0x59u8; 80], junk(k as u16 % 5000), t, NOW_MS);
+            if k % 4_000 == 0 {
+                let d = seal(&mut tx, &command(1 + k / 4_000));
+                accepted += usize::from(rx.receive(&d, op, t, NOW_MS).is_ok());
+            }
+        }
+        assert_eq!(accepted, 25, "{}", rx.counters());
+        let rl = rx.rate_limit_counters();
+        assert_eq!(rl.allowed_trusted, 25);
+        assert!(rl.limited_global > 95_000, "{rl:?}");
+        assert_eq!(rx.trusted_peer(), Some(op));
+    }
+
+    /// Trust follows authentic traffic only: forged and replayed datagrams from another
+    /// address leave it where it is; the operator's authentic datagram from a new address
+    /// moves it there.
+    #[test]
+    fn trust_follows_authentic_traffic_only() {
+        let (mut tx, mut rx) = pair(NOW_MS);
+        let (op, other) = (
+            peer(),
+            SocketAddr::new(IpAddr::V4(Ipv4Addr::LOCALHOST), 40_001),
+        );
+        let d0 = seal(&mut tx, &command(0));
+        rx.receive(&d0, op, 0, NOW_MS).unwrap();
+        let mut forged = seal(&mut tx, &command(1));
+        forged[40] ^= 1;
+        assert_eq!(
+            rx.receive(&forged, other, 1, NOW_MS),
+            Err(DropReason::AuthFailed)
+        );
+        assert_eq!(rx.receive(&d0, other, 2, NOW_MS), Err(DropReason::Replayed));
+        assert_eq!(rx.trusted_peer(), Some(op));
+        rx.receive(&seal(&mut tx, &command(2)), other, 3, NOW_MS)
+            .unwrap();
+        assert_eq!(rx.trusted_peer(), Some(other));
     }
 
     #[test]
