@@ -611,8 +611,14 @@ pub struct GatewaySection {
     pub ping_period_ms: u64,
     /// How often it sends the health summary (ms). Default 1000.
     pub summary_period_ms: u64,
-    /// How often it polls its socket and topics (µs). Default 500.
+    /// How often it polls its socket and topics (µs). Default 500. While datagrams keep
+    /// arriving faster than one poll reads, it reads on without sleeping.
     pub poll_us: u64,
+    /// The socket's receive buffer (KiB, `SO_RCVBUF`; Linux doubles it for its bookkeeping).
+    /// Default 4096: at 100 000 datagrams/s of junk a few tens of ms pass before it
+    /// overflows, instead of the kernel default's 2 ms. Above `net.core.rmem_max` it needs
+    /// CAP_NET_ADMIN; without, the gateway warns and runs with what it got.
+    pub recv_buffer_kb: u64,
     /// Where the lowest operator session still accepted is kept across restarts, so that a
     /// restarted gateway refuses captures of older sessions. Optional, relative to this file.
     pub session_floor_file: Option<PathBuf>,
@@ -633,6 +639,7 @@ impl Default for GatewaySection {
             ping_period_ms: 500,
             summary_period_ms: 1000,
             poll_us: 500,
+            recv_buffer_kb: 16384,
             session_floor_file: None,
             link: crate::link::ReceiverParams::default(),
             clock: crate::link::ClockSyncParams::default(),
@@ -672,6 +679,13 @@ impl GatewaySection {
             60_000,
         );
         v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        v.range_int(
+            prefix,
+            "recv-buffer-kb",
+            int(self.recv_buffer_kb),
+            16,
+            1_048_576,
+        );
         self.link.validate(&join(prefix, "link"), v);
         self.clock.validate(&join(prefix, "clock"), v);
         self.rt.validate(&join(prefix, "rt"), v);
@@ -1648,6 +1662,16 @@ mod tests {
         assert!(
             e.lines().any(|l| l
                 == "/etc/yonder/test.toml: [control] period-ms = 0: must be between 1 and 1000"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn gateway_recv_buffer_out_of_range_is_named() {
+        let e = error_of("[gateway]\nrecv-buffer-kb = 8\n");
+        assert!(
+            e.lines().any(|l| l
+                == "/etc/yonder/test.toml: [gateway] recv-buffer-kb = 8: must be between 16 and 1048576"),
             "{e}"
         );
     }

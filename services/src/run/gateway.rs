@@ -3,8 +3,14 @@
 //! sends `remote/feedback` and a health summary back, answers and sends clock-sync pings, and
 //! publishes `link/state`. Forged, malformed, replayed or rate-limited datagrams are counted by
 //! reason and dropped: nothing of them reaches a topic.
+//!
+//! Under a flood it reads the socket in batches and, while datagrams keep coming faster than one
+//! pass reads, goes round again without sleeping, servicing the topics between passes; the
+//! socket's receive buffer is deep enough to ride out a scheduling gap
+//! ([`super::gateway_socket`]), and what the kernel still drops is counted as `queue_full`.
 
 use super::common::{Service, finish};
+use super::gateway_socket::{BatchReceiver, set_recv_buffer};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
 use crate::link::wire::{self, Direction, Message, NoticeReason};
@@ -21,10 +27,16 @@ use std::path::Path;
 /// What `health/gateway`'s counters mean.
 pub const COUNTERS: [&str; 4] = ["rx_accepted", "rx_dropped", "send_failures", "unexpected"];
 
-/// Largest datagram the gateway reads; anything longer is dropped as too long.
-const RECV_BUF: usize = 2048;
-/// Datagrams handled per poll, so a flood cannot starve the topics.
-const MAX_DATAGRAMS_PER_POLL: usize = 256;
+/// Largest datagram the gateway sends.
+const SEND_BUF: usize = 2048;
+/// Datagrams handled per pass before the topics are serviced, so a flood cannot starve them
+/// (about 1 ms of work in a release build, 2.5 ms in a debug build). When a pass reads this
+/// many, the next one starts after [`BACKLOG_PAUSE_NS`] instead of a whole poll period.
+const MAX_DATAGRAMS_PER_PASS: usize = 1024;
+/// The pause between passes while a backlog lasts: short, so the gateway drains a flood as
+/// fast as it comes, but a pause, so that a gateway running SCHED_FIFO cannot keep the other
+/// services on its CPU waiting for longer than one pass however long the flood lasts.
+const BACKLOG_PAUSE_NS: i64 = 50_000;
 
 /// What to do with one received datagram.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -58,6 +70,8 @@ pub struct GatewayCore {
     link_timeout_ns: i64,
     ping_period_ns: i64,
     next_ping_ns: i64,
+    /// Datagrams the kernel dropped at the socket because its receive buffer was full.
+    kernel_dropped: u64,
     /// Datagrams this side could not send (no peer yet, or encoding refused).
     pub send_failures: u64,
     /// Authentic datagrams of a type the operator never sends (a peer bug).
@@ -83,6 +97,7 @@ impl GatewayCore {
             link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
             ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
             next_ping_ns: 0,
+            kernel_dropped: 0,
             send_failures: 0,
             unexpected: 0,
         }
@@ -98,6 +113,12 @@ impl GatewayCore {
 
     pub fn clock(&self) -> &ClockSync {
         &self.clock
+    }
+
+    /// The kernel's count of datagrams it dropped at the socket (a full receive buffer): they
+    /// never reached [`Self::on_datagram`], so only the socket knows. Shown as `queue_full`.
+    pub fn set_kernel_dropped(&mut self, total: u64) {
+        self.kernel_dropped = total;
     }
 
     /// Up: an authenticated datagram arrived within the link timeout.
@@ -319,8 +340,13 @@ impl GatewayCore {
             service_restarts: 0,
             services_alive: 0,
             link_rx_ok: u32::try_from(self.receiver.counters().accepted).unwrap_or(u32::MAX),
-            link_rx_dropped: u32::try_from(self.receiver.counters().dropped_total())
-                .unwrap_or(u32::MAX),
+            link_rx_dropped: u32::try_from(
+                self.receiver
+                    .counters()
+                    .dropped_total()
+                    .saturating_add(self.kernel_dropped),
+            )
+            .unwrap_or(u32::MAX),
             link_rtt_us: self
                 .clock
                 .rtt_ns()
@@ -389,6 +415,7 @@ impl GatewayCore {
             };
             dropped[slot] += n;
         }
+        dropped[drop_reason::QUEUE_FULL] += self.kernel_dropped;
         LinkStateV1 {
             up: u8::from(self.link_up(now_ns)),
             rtt_last_ns: self.clock.rtt_ns().map_or(0, |r| r.max(0) as u64),
@@ -433,10 +460,39 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     socket
         .set_nonblocking(true)
         .context("gateway: non-blocking socket")?;
+    let rcvbuf =
+        set_recv_buffer(&socket, usize::try_from(g.recv_buffer_kb)? * 1024).with_context(|| {
+            format!(
+                "gateway: setting the socket's receive buffer to [gateway] recv-buffer-kb = {}",
+                g.recv_buffer_kb
+            )
+        })?;
+    let mut rx = BatchReceiver::new(&socket)
+        .context("gateway: asking the kernel to count its drops (SO_RXQ_OVFL)")?;
     eprintln!(
-        "gateway: listening on {} (key fingerprint {fingerprint})",
-        socket.local_addr()?
+        "gateway: listening on {} (key fingerprint {fingerprint}); receive buffer {} KiB asked, \
+         {} KiB granted{}",
+        socket.local_addr()?,
+        g.recv_buffer_kb,
+        rcvbuf.granted / 1024,
+        if rcvbuf.forced {
+            " (past net.core.rmem_max, CAP_NET_ADMIN)"
+        } else {
+            " (the kernel doubles it for its bookkeeping)"
+        }
     );
+    let limited = rcvbuf.limited();
+    if limited {
+        eprintln!(
+            "gateway: warning: the kernel granted {} KiB of receive buffer for [gateway] \
+             recv-buffer-kb = {}: net.core.rmem_max is lower. A flood will overflow it sooner \
+             and the kernel will drop the operator's datagrams with the junk; raise it \
+             (sysctl -w net.core.rmem_max={}) or lower recv-buffer-kb",
+            rcvbuf.granted / 1024,
+            g.recv_buffer_kb,
+            rcvbuf.requested
+        );
+    }
     let mut commands = svc.bus.publisher_on(OPERATOR_COMMAND_TOPIC)?;
     let mut link = svc.bus.publisher_on(LINK_STATE_TOPIC)?;
     let mut feedback = svc.bus.subscriber_on(REMOTE_FEEDBACK_TOPIC)?;
@@ -456,15 +512,17 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut latest: Vec<Option<HealthV1>> = vec![None; names.len()];
     let mut stats = LoopStats::new("gateway");
     let mut health = svc.health(monotonic_ns())?;
+    if limited {
+        health.count_warning();
+    }
     let poll_ns = i64::try_from(g.poll_us)? * 1_000;
     let summary_ns = i64::try_from(g.summary_period_ms)? * 1_000_000;
     let mut next_summary = monotonic_ns();
     let mut next_link_state = monotonic_ns();
     let mut was_up = false;
     let mut floor = core.receiver().session_floor();
-    let mut buf = [0u8; RECV_BUF];
-    let mut out = [0u8; RECV_BUF];
-    let mut notice = [0u8; RECV_BUF];
+    let mut out = [0u8; SEND_BUF];
+    let mut notice = [0u8; SEND_BUF];
     svc.ready()?;
     let send = |core: &mut GatewayCore, bytes: &[u8]| {
         if let Some(peer) = core.peer()
@@ -479,21 +537,38 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
-        for _ in 0..MAX_DATAGRAMS_PER_POLL {
-            let (n, from) = match socket.recv_from(&mut buf) {
-                Ok(x) => x,
-                Err(_) => break,
-            };
-            match core.on_datagram(&buf[..n], from, now, unix_ms, &mut out) {
-                Inbound::Publish(c) => {
-                    if commands.publish(c, now).is_err() {
-                        health.count_error();
-                    }
-                }
-                Inbound::Reply(len) => send(&mut core, &out[..len]),
-                Inbound::Accepted | Inbound::Dropped(_) => {}
+        let mut read = 0;
+        while read < MAX_DATAGRAMS_PER_PASS {
+            let n = rx.recv().unwrap_or_else(|_| {
+                health.count_error();
+                0
+            });
+            if n == 0 {
+                break;
             }
+            // Stamped when read: one call returns the whole batch.
+            let t = monotonic_ns();
+            for i in 0..n {
+                let (bytes, from) = rx.datagram(i);
+                let Some(from) = from else {
+                    health.count_error();
+                    continue;
+                };
+                match core.on_datagram(bytes, from, t, unix_ms, &mut out) {
+                    Inbound::Publish(c) => {
+                        if commands.publish(c, t).is_err() {
+                            health.count_error();
+                        }
+                    }
+                    Inbound::Reply(len) => send(&mut core, &out[..len]),
+                    Inbound::Accepted | Inbound::Dropped(_) => {}
+                }
+            }
+            read += n;
         }
+        // More may be waiting: go round again after a short pause (the topics below first).
+        let backlog = read >= MAX_DATAGRAMS_PER_PASS;
+        core.set_kernel_dropped(rx.kernel_drops());
         feedback.drain(now, |f| {
             let (fb, n) = core.feedback(f, now, &mut out, &mut notice);
             if let Some(len) = fb {
@@ -553,7 +628,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             &mut [&mut stats],
             &mut [&mut commands, &mut link, &mut feedback],
         );
-        sleep_until_ns(now + poll_ns);
+        sleep_until_ns(if backlog {
+            monotonic_ns() + BACKLOG_PAUSE_NS
+        } else {
+            now + poll_ns
+        });
     }
     svc.stopping();
     finish(
@@ -564,4 +643,29 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         &mut [&mut commands, &mut link, &mut feedback],
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// What the kernel dropped at the socket is shown as `queue_full`, beside the receiver's
+    /// own drops, and counted in the summary the operator gets.
+    #[test]
+    fn kernel_drops_show_as_queue_full() {
+        let mut core =
+            GatewayCore::new(Keys::from_bytes(&[1; 32]), &GatewaySection::default(), 0, 1);
+        let mut out = [0u8; SEND_BUF];
+        let from: SocketAddr = "127.0.0.1:9".parse().unwrap();
+        assert_eq!(
+            core.on_datagram(&[0u8; 60], from, 0, 0, &mut out),
+            Inbound::Dropped(DropReason::BadMagic)
+        );
+        core.set_kernel_dropped(7);
+        let s = core.link_state(0);
+        assert_eq!(s.dropped[drop_reason::QUEUE_FULL], 7);
+        assert_eq!(s.dropped[drop_reason::MALFORMED], 1);
+        assert_eq!(s.dropped.iter().sum::<u64>(), 8);
+        assert_eq!(core.health_summary(&[]).link_rx_dropped, 8);
+    }
 }

@@ -7,6 +7,7 @@ pub mod command_filter;
 pub mod common;
 pub mod control;
 pub mod gateway;
+pub mod gateway_socket;
 pub mod plant_sim;
 pub mod supervisor_feed;
 
