@@ -17,6 +17,7 @@
 #   /etc/systemd/system/yonder@*.service.d/10-order.conf   the start order
 #   /etc/sysusers.d/yonder.conf            the unprivileged user yonder
 #   /etc/udev/rules.d/60-yonder-cpu-dma-latency.rules      /dev/cpu_dma_latency for group yonder
+#   /etc/sysctl.d/90-yonder.conf           net.core.rmem_max for the gateway's receive buffer
 # and then, on the live system only (not with --root): creates user yonder
 # (systemd-sysusers, or useradd), reloads udev rules and runs `systemctl daemon-reload`.
 # It never enables or starts anything: it prints the commands for that.
@@ -57,6 +58,7 @@ CONFIG_PATH=/etc/yonder/robot.toml
 UNIT_DIR=/etc/systemd/system
 SYSUSERS_PATH=/etc/sysusers.d/yonder.conf
 UDEV_PATH=/etc/udev/rules.d/60-yonder-cpu-dma-latency.rules
+SYSCTL_PATH=/etc/sysctl.d/90-yonder.conf
 # Must match yonder@.service: RuntimeDirectory=yonder, LogsDirectory=yonder.
 RUN_DIR=/run/yonder
 LOG_DIR=/var/log/yonder
@@ -271,6 +273,7 @@ for dropin in "$DEPLOY"/systemd/yonder@*.service.d/*.conf; do
 done
 install_file "$DEPLOY/sysusers.d/yonder.conf" "$(dest "$SYSUSERS_PATH")" 0644
 install_file "$DEPLOY/udev/60-yonder-cpu-dma-latency.rules" "$(dest "$UDEV_PATH")" 0644
+install_file "$DEPLOY/sysctl.d/90-yonder.conf" "$(dest "$SYSCTL_PATH")" 0644
 
 # ------------------------------------------------------------------------------ system
 
@@ -289,6 +292,12 @@ if [[ $LIVE == 1 ]]; then
     fi
   else
     die "neither systemd-sysusers nor useradd found: create the system user 'yonder' (group yonder, member of dialout) by hand"
+  fi
+
+  if command -v sysctl >/dev/null 2>&1; then
+    act sysctl -q -p "$SYSCTL_PATH"
+  else
+    say "skipped     sysctl: not found (the setting applies at next boot)"
   fi
 
   if command -v udevadm >/dev/null 2>&1 && [[ -d /run/udev ]]; then

@@ -381,6 +381,7 @@ fn print_result(r: &DemoResult) {
         metrics: r.metrics.clone(),
         trace: Default::default(),
         notices: Vec::new(),
+        pings: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
         clock: Default::default(),
         clock_offset_ns: None,

@@ -122,6 +122,7 @@ fn install_dry_run_lists_every_step_and_writes_nothing() {
         "/etc/systemd/system/yonder@control.service.d/10-order.conf".to_owned(),
         "/etc/sysusers.d/yonder.conf".to_owned(),
         "/etc/udev/rules.d/60-yonder-cpu-dma-latency.rules".to_owned(),
+        "/etc/sysctl.d/90-yonder.conf".to_owned(),
     ] {
         assert!(planned(&path), "the dry run does not plan {path}:\n{text}");
     }
@@ -200,6 +201,7 @@ fn install_into_a_root_is_idempotent_and_keeps_an_edited_config() {
     let first = install(&args, &tmp.0);
     assert!(first.status.success());
     let expected = [
+        "etc/sysctl.d/90-yonder.conf",
         "etc/systemd/system/yonder.target",
         "etc/systemd/system/yonder@.service",
         "etc/systemd/system/yonder@command-filter.service.d/10-order.conf",
