@@ -8,7 +8,8 @@
 //! a service holding one knows every rule holds. Every violation is reported, each with its
 //! field path and what it must satisfy.
 //!
-//! This module must never touch the operating system beyond reading the config and map files:
+//! This module must never touch the operating system beyond reading the config and map files
+//! and looking whether the key file exists ([`ConfigFiles`], which tests replace):
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
 use crate::rt::{RtSettings, SchedPolicy};
@@ -801,6 +802,30 @@ fn render_one(file: &Path, x: &teleop::validate::Violation, tag: &str) -> String
     )
 }
 
+// ------------------------------------------------------------- the files a config names
+
+/// The files a configuration names, as [`StackConfig::parse_with_files`] sees them: always
+/// by their resolved, absolute path.
+pub trait ConfigFiles {
+    /// The contents of a text file (the plant-sim map).
+    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String>;
+    /// Whether a regular file exists there (the gateway's key file).
+    fn is_file(&mut self, path: &Path) -> bool;
+}
+
+/// The real file system: what [`StackConfig::load`] and [`StackConfig::parse`] use.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DiskFiles;
+
+impl ConfigFiles for DiskFiles {
+    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String> {
+        std::fs::read_to_string(path)
+    }
+    fn is_file(&mut self, path: &Path) -> bool {
+        path.is_file()
+    }
+}
+
 // ------------------------------------------------------------------- the validated config
 
 /// A stack configuration whose every rule holds, with paths resolved and the plant-sim map
@@ -848,6 +873,18 @@ impl StackConfig {
         text: &str,
         edit: impl FnOnce(&mut StackFile),
     ) -> Result<Self, ConfigError> {
+        Self::parse_with_files(path, text, edit, &mut DiskFiles)
+    }
+
+    /// [`StackConfig::parse_with`] looking at the files the configuration names (the plant-sim
+    /// map, the gateway's key file) through `files` instead of the disk: tests and the fuzz
+    /// targets serve them from memory, so that nothing but `text` decides the outcome.
+    pub fn parse_with_files(
+        path: &Path,
+        text: &str,
+        edit: impl FnOnce(&mut StackFile),
+        files: &mut dyn ConfigFiles,
+    ) -> Result<Self, ConfigError> {
         let mut file: StackFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
             file: path.to_path_buf(),
             message: e.to_string().trim_end().to_owned(),
@@ -881,7 +918,16 @@ impl StackConfig {
         file.gateway.validate("gateway", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
-        let map = load_map(&file, &services, &mut v);
+        // The gateway needs its key before it starts.
+        if services.contains(&ServiceKind::Gateway) && !files.is_file(&file.gateway.key_file) {
+            let key = file.gateway.key_file.display();
+            v.push(
+                "gateway.key-file",
+                format!("{:?}", key.to_string()),
+                format!("does not exist: create it with `yonder keygen --out {key}`"),
+            );
+        }
+        let map = load_map(&file, &services, &mut v, files);
         let warnings = cross_warnings(&file, &services);
         match architecture {
             // cross_checks pushes a violation whenever it returns no architecture.
@@ -1288,18 +1334,6 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
             ),
         );
     }
-
-    // The gateway needs its key before it starts.
-    if services.contains(&ServiceKind::Gateway) && !f.gateway.key_file.is_file() {
-        v.push(
-            "gateway.key-file",
-            format!("{:?}", f.gateway.key_file.display().to_string()),
-            format!(
-                "does not exist: create it with `yonder keygen --out {}`",
-                f.gateway.key_file.display()
-            ),
-        );
-    }
     (architecture, services)
 }
 
@@ -1437,10 +1471,15 @@ pub fn cross_warnings(f: &StackFile, services: &[ServiceKind]) -> Violations {
 }
 
 /// Loads `plant-sim.map` if set, and checks the start pose is free in it.
-fn load_map(f: &StackFile, services: &[ServiceKind], v: &mut Violations) -> Option<Map> {
+fn load_map(
+    f: &StackFile,
+    services: &[ServiceKind],
+    v: &mut Violations,
+    files: &mut dyn ConfigFiles,
+) -> Option<Map> {
     let path = f.plant_sim.map.as_ref()?;
     let shown = format!("{:?}", path.display().to_string());
-    let text = match std::fs::read_to_string(path) {
+    let text = match files.read_to_string(path) {
         Ok(t) => t,
         Err(e) => {
             // Only an error where the map will be used; elsewhere a stale path is harmless.

@@ -15,7 +15,8 @@ pub mod rt;
 pub mod serial;
 
 pub use config::{
-    AcquisitionSection, ConfigError, GatewaySection, ServiceKind, StackConfig, StackFile,
+    AcquisitionSection, ConfigError, ConfigFiles, DiskFiles, GatewaySection, ServiceKind,
+    StackConfig, StackFile,
 };
 
 pub use rt::{
