@@ -31,6 +31,19 @@ use teleop::validate::{Violations, join};
 /// services' `BusConfig`, which this crate cannot import).
 pub const MAX_PREFIX_LEN: usize = 32;
 
+/// Longest bus root path, resolved, in bytes: iceoryx2 0.10 keeps a path in 255 bytes.
+pub const MAX_ROOT_PATH_LEN: usize = 255;
+
+/// Whether iceoryx2 0.10 takes `p` as its root path: printable ASCII except `< > " | ? *`
+/// (its portable path rules), at most [`MAX_ROOT_PATH_LEN`] bytes. The services' bus hands
+/// the path to iceoryx2 as it is, so a path outside these rules would pass `yonder config
+/// check` and then stop every service at start-up.
+pub fn is_bus_root_path(p: &str) -> bool {
+    p.len() <= MAX_ROOT_PATH_LEN
+        && p.bytes()
+            .all(|b| (b' '..=b'~').contains(&b) && !b"<>\"|?*".contains(&b))
+}
+
 const NS_PER_MS: i64 = 1_000_000;
 const NS_PER_US: i64 = 1_000;
 
@@ -217,12 +230,21 @@ impl StackSection {
                 "must be 1 to 32 ASCII letters, digits, '_' or '-'",
             );
         }
-        if self.root_path.to_str().is_none_or(str::is_empty) {
-            v.push(
+        match self.root_path.to_str() {
+            None | Some("") => v.push(
                 join(prefix, "root-path"),
                 format!("{:?}", self.root_path),
                 "must be a non-empty UTF-8 path",
-            );
+            ),
+            Some(p) if !is_bus_root_path(p) => v.push(
+                join(prefix, "root-path"),
+                format!("{p:?}"),
+                format!(
+                    "must resolve to at most {MAX_ROOT_PATH_LEN} printable ASCII characters \
+                     without any of < > \" | ? * (iceoryx2's path rules)"
+                ),
+            ),
+            Some(_) => {}
         }
         v.range_int(
             prefix,
@@ -1730,6 +1752,28 @@ mod tests {
             e.contains("[stack] health-period-ms = 1: must be between 10 and 60000"),
             "{e}"
         );
+    }
+
+    /// Found by the stack_config fuzz target: a root path iceoryx2 refuses passed the check,
+    /// and every service then failed at start-up.
+    #[test]
+    fn root_path_outside_iceoryx2_rules_is_reported() {
+        for bad in [
+            "/tmp/yonder/s\u{e9}",
+            "/tmp/a|b",
+            "/tmp/tab\there",
+            "/tmp/q?",
+        ] {
+            let text = MINIMAL.replace("/tmp/yonder-cfg-test", bad);
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.contains("[stack] root-path = "), "{e}");
+            assert!(e.contains("iceoryx2's path rules"), "{e}");
+        }
+        let long = format!("/{}", "a".repeat(MAX_ROOT_PATH_LEN));
+        let text = MINIMAL.replace("/tmp/yonder-cfg-test", &long);
+        assert!(parse(&text).unwrap_err().to_string().contains("root-path"));
+        let fits = MINIMAL.replace("/tmp/yonder-cfg-test", &long[..MAX_ROOT_PATH_LEN]);
+        parse(&fits).unwrap();
     }
 
     #[test]

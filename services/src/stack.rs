@@ -46,4 +46,37 @@ mod tests {
             Some(Path::new("/tmp/yonder/sim/logs"))
         );
     }
+
+    /// rt-config cannot ask iceoryx2, so it carries iceoryx2's path rules itself: on every
+    /// ASCII character and a few others, a root path that `yonder config check` accepts is one
+    /// iceoryx2 accepts too (the stack_config fuzz target found a Unicode one that was not).
+    #[test]
+    fn validated_root_path_is_one_iceoryx2_accepts() {
+        let mut accepted = Vec::new();
+        for c in (1u8..=127)
+            .map(char::from)
+            .chain(['\u{e9}', '\u{fffd}', '\u{20ac}'])
+        {
+            let root = toml::Value::String(format!("/tmp/yonder-{c}-bus"));
+            let text = format!(
+                "[stack]\nname = \"t\"\nroot-path = {root}\nprefix = \"p\"\n\
+                 services = [\"control\"]\n"
+            );
+            match StackConfig::parse(Path::new("/etc/yonder/t.toml"), &text) {
+                Ok(cfg) => {
+                    if let Err(e) = bus_config(&cfg).iceoryx_config() {
+                        panic!("{root} passes the config check, iceoryx2 refuses it: {e}");
+                    }
+                    accepted.push(c);
+                }
+                Err(e) => assert!(e.to_string().contains("[stack] root-path"), "{e}"),
+            }
+        }
+        for c in ['a', 'Z', '0', '-', '_', '.', ' ', '~', '@'] {
+            assert!(accepted.contains(&c), "{c:?} refused");
+        }
+        for c in ['|', '?', '*', '<', '>', '"', '\t', '\u{e9}'] {
+            assert!(!accepted.contains(&c), "{c:?} accepted");
+        }
+    }
 }
