@@ -7,7 +7,8 @@
 //! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
-//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]).
+//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]). The checks of the
+//! fuzz targets and the hostile-input test ([`fuzzing`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
@@ -24,6 +25,7 @@ pub mod clock;
 pub mod config_cmd;
 pub mod demo;
 pub mod experiment;
+pub mod fuzzing;
 pub mod health;
 pub mod inject;
 pub mod keygen;
