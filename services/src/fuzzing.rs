@@ -468,7 +468,13 @@ pub fn stack_config(data: &[u8]) -> Verdict {
     assert!(crate::stack::health_config(&cfg).period_ns > 0);
     for &s in cfg.services() {
         assert!(cfg.loop_period_ns(s) > 0, "{s} has no loop period");
-        let _ = cfg.rt(s);
+        let _ = (cfg.rt(s), cfg.warnings_for(s));
+    }
+    for w in cfg.rendered_warnings() {
+        assert!(
+            w.starts_with(CONFIG_PATH),
+            "warning does not name the file: {w}"
+        );
     }
     let t = cfg.thesis();
     let pose_timeout_ns = i64::try_from(cfg.control().pose_timeout_ms)
@@ -532,8 +538,9 @@ const SCENARIO_FILE: &str = "scenarios/fuzz.toml";
 /// same scenario; everything the simulation and the operator build from it succeeds (the
 /// local site with and without the supervisor, the controller in every execution mode with
 /// and without the guard, both links, which deliver no datagram before it was sent, the
-/// Command Filter and the operator). A rejected one says so with a message that starts with
-/// a file and names a line, a key or, for every violation, its field.
+/// Command Filter and the operator), and a short simulation runs. A rejected one says so
+/// with a message that starts with a file and names a line, a key or, for every violation,
+/// its field.
 pub fn scenario(data: &[u8]) -> Verdict {
     let text = String::from_utf8_lossy(data);
     let bundle = Bundle::split(&text);
@@ -558,12 +565,12 @@ pub fn scenario(data: &[u8]) -> Verdict {
     assert_eq!(again.file, sc.file, "printing changed values:\n{printed}");
     assert_eq!(again.virtual_map, sc.virtual_map);
     assert_eq!(again.real_map, sc.real_map);
-    scenario_builds(&sc);
+    scenario_builds(&sc, data.len());
     Verdict::Accepted
 }
 
 /// What `teleop::sim` and the operator build from a loaded scenario (they `expect` it).
-fn scenario_builds(sc: &Scenario) {
+fn scenario_builds(sc: &Scenario, pick: usize) {
     let f = &sc.file;
     let start = sc.start();
     let mut estimator = f.local.estimator;
@@ -620,7 +627,20 @@ fn scenario_builds(sc: &Scenario) {
     let site = LocalSite::new(estimator, true, None, sc.virtual_map.clone(), start)
         .expect("checked above");
     let _ = ScenarioOperator::new(sc, &site.view(0));
+
+    // The simulation itself, cut to at most 2 s of commands and 2 s to finish, in one
+    // architecture (which one depends on the input, so a corpus covers all five), and its
+    // report as `yonder experiment` computes it.
+    let mut short = sc.clone();
+    short.file.duration_s = short.file.duration_s.min(SIM_DURATION_MAX_S);
+    short.file.drain_s = short.file.drain_s.min(SIM_DURATION_MAX_S);
+    let arch = Architecture::ALL[pick % Architecture::ALL.len()];
+    let trace = teleop::sim::run(&short, arch, f.seed);
+    let _ = teleop::sim::Metrics::from_trace(arch.name(), &trace);
 }
+
+/// The longest command phase and drain of the simulation run on a fuzzed scenario (s).
+const SIM_DURATION_MAX_S: f64 = 2.0;
 
 fn scenario_error_checks(e: &ScenarioError) {
     let message = e.to_string();

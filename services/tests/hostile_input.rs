@@ -14,11 +14,15 @@ use services::fuzzing::{self, Verdict};
 use std::panic::{AssertUnwindSafe, catch_unwind};
 use std::path::{Path, PathBuf};
 
-/// Mutated inputs per target. Chosen so the file runs in well under a minute in a debug build
-/// on the 2-core build machine. `YONDER_HOSTILE_SCALE=N` multiplies them for a longer soak
-/// (e.g. `YONDER_HOSTILE_SCALE=20 cargo test --release -p yonder --test hostile_input`).
-const MUTATIONS_BINARY: usize = 50_000;
-const MUTATIONS_TEXT: usize = 12_000;
+/// Mutated inputs per target, chosen so that the file takes about 30 s in a debug build on
+/// the 2-core build machine (a datagram costs about 0.4 ms in both modes, a serial stream
+/// 0.15 ms, a config 0.2 ms, a scenario 2 ms on average, most of it the short simulation of
+/// the ones that load). `YONDER_HOSTILE_SCALE=N` multiplies them for a longer soak (e.g.
+/// `YONDER_HOSTILE_SCALE=20 cargo test --release -p yonder --test hostile_input`).
+const MUTATIONS_DECODE: usize = 40_000;
+const MUTATIONS_SERIAL: usize = 50_000;
+const MUTATIONS_CONFIG: usize = 40_000;
+const MUTATIONS_SCENARIO: usize = 10_000;
 
 fn scaled(n: usize) -> usize {
     let scale = std::env::var("YONDER_HOSTILE_SCALE").map_or(1, |s| {
@@ -413,7 +417,7 @@ fn hostile(target: &str, check: fn(&[u8]) -> Verdict, mutations: usize, text: bo
 
 #[test]
 fn decode_hostile_datagrams_never_panic() {
-    hostile("decode", fuzzing::wire_datagram, MUTATIONS_BINARY, false);
+    hostile("decode", fuzzing::wire_datagram, MUTATIONS_DECODE, false);
 }
 
 #[test]
@@ -421,19 +425,24 @@ fn serial_frames_hostile_streams_never_panic() {
     hostile(
         "serial_frames",
         fuzzing::serial_frames,
-        MUTATIONS_BINARY,
+        MUTATIONS_SERIAL,
         false,
     );
 }
 
 #[test]
 fn stack_config_hostile_files_never_panic() {
-    hostile("stack_config", fuzzing::stack_config, MUTATIONS_TEXT, true);
+    hostile(
+        "stack_config",
+        fuzzing::stack_config,
+        MUTATIONS_CONFIG,
+        true,
+    );
 }
 
 #[test]
 fn scenario_hostile_files_never_panic() {
-    hostile("scenario", fuzzing::scenario, MUTATIONS_TEXT, true);
+    hostile("scenario", fuzzing::scenario, MUTATIONS_SCENARIO, true);
 }
 
 #[test]
