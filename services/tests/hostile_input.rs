@@ -24,13 +24,6 @@ const MUTATIONS_SERIAL: usize = 50_000;
 const MUTATIONS_CONFIG: usize = 40_000;
 const MUTATIONS_SCENARIO: usize = 10_000;
 
-fn scaled(n: usize) -> usize {
-    let scale = std::env::var("YONDER_HOSTILE_SCALE").map_or(1, |s| {
-        s.parse()
-            .unwrap_or_else(|_| panic!("YONDER_HOSTILE_SCALE={s:?}: must be a whole number"))
-    });
-    n * scale
-}
 /// Mutants that were accepted join the pool they are drawn from, up to this many, so later
 /// mutations start from inputs that got past the parser.
 const POOL_EXTRA_MAX: usize = 512;
@@ -38,6 +31,14 @@ const POOL_EXTRA_MAX: usize = 512;
 const MAX_INPUT_LEN: usize = 8192;
 /// Failing inputs reported per target before giving up on it.
 const MAX_FAILURES: usize = 5;
+
+fn scaled(n: usize) -> usize {
+    let scale = std::env::var("YONDER_HOSTILE_SCALE").map_or(1, |s| {
+        s.parse()
+            .unwrap_or_else(|_| panic!("YONDER_HOSTILE_SCALE={s:?}: must be a whole number"))
+    });
+    n * scale
+}
 
 /// splitmix64: small, seedable, the same on every machine.
 #[derive(Debug)]
