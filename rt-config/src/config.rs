@@ -8,7 +8,8 @@
 //! a service holding one knows every rule holds. Every violation is reported, each with its
 //! field path and what it must satisfy.
 //!
-//! This module must never touch the operating system beyond reading the config and map files:
+//! This module must never touch the operating system beyond reading the config and map files
+//! and looking whether the key file exists ([`ConfigFiles`], which tests replace):
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
 use crate::rt::{RtSettings, SchedPolicy};
@@ -29,6 +30,19 @@ use teleop::validate::{Violations, join};
 /// Longest bus prefix: it is part of every file name iceoryx2 creates (same rule as the
 /// services' `BusConfig`, which this crate cannot import).
 pub const MAX_PREFIX_LEN: usize = 32;
+
+/// Longest bus root path, resolved, in bytes: iceoryx2 0.10 keeps a path in 255 bytes.
+pub const MAX_ROOT_PATH_LEN: usize = 255;
+
+/// Whether iceoryx2 0.10 takes `p` as its root path: printable ASCII except `< > " | ? *`
+/// (its portable path rules), at most [`MAX_ROOT_PATH_LEN`] bytes. The services' bus hands
+/// the path to iceoryx2 as it is, so a path outside these rules would pass `yonder config
+/// check` and then stop every service at start-up.
+pub fn is_bus_root_path(p: &str) -> bool {
+    p.len() <= MAX_ROOT_PATH_LEN
+        && p.bytes()
+            .all(|b| (b' '..=b'~').contains(&b) && !b"<>\"|?*".contains(&b))
+}
 
 const NS_PER_MS: i64 = 1_000_000;
 const NS_PER_US: i64 = 1_000;
@@ -216,12 +230,21 @@ impl StackSection {
                 "must be 1 to 32 ASCII letters, digits, '_' or '-'",
             );
         }
-        if self.root_path.to_str().is_none_or(str::is_empty) {
-            v.push(
+        match self.root_path.to_str() {
+            None | Some("") => v.push(
                 join(prefix, "root-path"),
                 format!("{:?}", self.root_path),
                 "must be a non-empty UTF-8 path",
-            );
+            ),
+            Some(p) if !is_bus_root_path(p) => v.push(
+                join(prefix, "root-path"),
+                format!("{p:?}"),
+                format!(
+                    "must resolve to at most {MAX_ROOT_PATH_LEN} printable ASCII characters \
+                     without any of < > \" | ? * (iceoryx2's path rules)"
+                ),
+            ),
+            Some(_) => {}
         }
         v.range_int(
             prefix,
@@ -834,6 +857,30 @@ fn render_one(file: &Path, x: &teleop::validate::Violation, tag: &str) -> String
     )
 }
 
+// ------------------------------------------------------------- the files a config names
+
+/// The files a configuration names, as [`StackConfig::parse_with_files`] sees them: always
+/// by their resolved, absolute path.
+pub trait ConfigFiles {
+    /// The contents of a text file (the plant-sim map).
+    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String>;
+    /// Whether a regular file exists there (the gateway's key file).
+    fn is_file(&mut self, path: &Path) -> bool;
+}
+
+/// The real file system: what [`StackConfig::load`] and [`StackConfig::parse`] use.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct DiskFiles;
+
+impl ConfigFiles for DiskFiles {
+    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String> {
+        std::fs::read_to_string(path)
+    }
+    fn is_file(&mut self, path: &Path) -> bool {
+        path.is_file()
+    }
+}
+
 // ------------------------------------------------------------------- the validated config
 
 /// A stack configuration whose every rule holds, with paths resolved and the plant-sim map
@@ -881,6 +928,18 @@ impl StackConfig {
         text: &str,
         edit: impl FnOnce(&mut StackFile),
     ) -> Result<Self, ConfigError> {
+        Self::parse_with_files(path, text, edit, &mut DiskFiles)
+    }
+
+    /// [`StackConfig::parse_with`] looking at the files the configuration names (the plant-sim
+    /// map, the gateway's key file) through `files` instead of the disk: tests and the fuzz
+    /// targets serve them from memory, so that nothing but `text` decides the outcome.
+    pub fn parse_with_files(
+        path: &Path,
+        text: &str,
+        edit: impl FnOnce(&mut StackFile),
+        files: &mut dyn ConfigFiles,
+    ) -> Result<Self, ConfigError> {
         let mut file: StackFile = toml::from_str(text).map_err(|e| ConfigError::Parse {
             file: path.to_path_buf(),
             message: e.to_string().trim_end().to_owned(),
@@ -915,7 +974,16 @@ impl StackConfig {
         file.gateway.validate("gateway", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
-        let map = load_map(&file, &services, &mut v);
+        // The gateway needs its key before it starts.
+        if services.contains(&ServiceKind::Gateway) && !files.is_file(&file.gateway.key_file) {
+            let key = file.gateway.key_file.display();
+            v.push(
+                "gateway.key-file",
+                format!("{:?}", key.to_string()),
+                format!("does not exist: create it with `yonder keygen --out {key}`"),
+            );
+        }
+        let map = load_map(&file, &services, &mut v, files);
         let warnings = cross_warnings(&file, &services);
         match architecture {
             // cross_checks pushes a violation whenever it returns no architecture.
@@ -1322,18 +1390,6 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
             ),
         );
     }
-
-    // The gateway needs its key before it starts.
-    if services.contains(&ServiceKind::Gateway) && !f.gateway.key_file.is_file() {
-        v.push(
-            "gateway.key-file",
-            format!("{:?}", f.gateway.key_file.display().to_string()),
-            format!(
-                "does not exist: create it with `yonder keygen --out {}`",
-                f.gateway.key_file.display()
-            ),
-        );
-    }
     (architecture, services)
 }
 
@@ -1471,10 +1527,15 @@ pub fn cross_warnings(f: &StackFile, services: &[ServiceKind]) -> Violations {
 }
 
 /// Loads `plant-sim.map` if set, and checks the start pose is free in it.
-fn load_map(f: &StackFile, services: &[ServiceKind], v: &mut Violations) -> Option<Map> {
+fn load_map(
+    f: &StackFile,
+    services: &[ServiceKind],
+    v: &mut Violations,
+    files: &mut dyn ConfigFiles,
+) -> Option<Map> {
     let path = f.plant_sim.map.as_ref()?;
     let shown = format!("{:?}", path.display().to_string());
-    let text = match std::fs::read_to_string(path) {
+    let text = match files.read_to_string(path) {
         Ok(t) => t,
         Err(e) => {
             // Only an error where the map will be used; elsewhere a stale path is harmless.
@@ -1735,6 +1796,28 @@ mod tests {
             e.contains("[stack] health-period-ms = 1: must be between 10 and 60000"),
             "{e}"
         );
+    }
+
+    /// Found by the stack_config fuzz target: a root path iceoryx2 refuses passed the check,
+    /// and every service then failed at start-up.
+    #[test]
+    fn root_path_outside_iceoryx2_rules_is_reported() {
+        for bad in [
+            "/tmp/yonder/s\u{e9}",
+            "/tmp/a|b",
+            "/tmp/tab\there",
+            "/tmp/q?",
+        ] {
+            let text = MINIMAL.replace("/tmp/yonder-cfg-test", bad);
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(e.contains("[stack] root-path = "), "{e}");
+            assert!(e.contains("iceoryx2's path rules"), "{e}");
+        }
+        let long = format!("/{}", "a".repeat(MAX_ROOT_PATH_LEN));
+        let text = MINIMAL.replace("/tmp/yonder-cfg-test", &long);
+        assert!(parse(&text).unwrap_err().to_string().contains("root-path"));
+        let fits = MINIMAL.replace("/tmp/yonder-cfg-test", &long[..MAX_ROOT_PATH_LEN]);
+        parse(&fits).unwrap();
     }
 
     #[test]
