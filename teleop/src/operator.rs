@@ -174,6 +174,17 @@ impl Goal {
     }
 }
 
+/// Largest [`WaypointParams::laps`]: bounds the goal sequence a trace lists.
+pub const MAX_LAPS: i64 = 10_000;
+
+/// The goals in the order the operator drives them: the list `laps` times.
+pub fn goal_sequence(goals: &[Goal], laps: u32) -> impl Iterator<Item = &Goal> + '_ {
+    goals
+        .iter()
+        .cycle()
+        .take(goals.len().saturating_mul(laps as usize))
+}
+
 /// Parameters of the [`WaypointOperator`]. The operator is not part of the thesis; the
 /// defaults describe a careful person driving a Table 4.4 robot.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -215,6 +226,9 @@ pub struct WaypointParams {
     /// Default: the body half-diagonal 5.3 cm plus 0.7 cm. It only acts when an obstacle is
     /// reported inside the inflation, e.g. right in front of the robot.
     pub stop_clearance_cm: f64,
+    /// How many times the goal list is driven, in order: after the last goal the operator
+    /// drives to the first again (a long run that loops around the map). 1: once.
+    pub laps: u32,
     pub planner: PlannerParams,
 }
 
@@ -236,6 +250,7 @@ impl Default for WaypointParams {
             replan_period_s: 4.0,
             give_up_after_s: 20.0,
             stop_clearance_cm: 6.0,
+            laps: 1,
             planner: PlannerParams::default(),
         }
     }
@@ -295,6 +310,7 @@ impl WaypointParams {
             0.0,
             100.0,
         );
+        v.range_int(prefix, "laps", i64::from(self.laps), 1, MAX_LAPS);
         self.planner.validate(&join(prefix, "planner"), v);
     }
 
@@ -429,7 +445,7 @@ impl WaypointOperator {
         &self.params
     }
 
-    /// Goals reached so far.
+    /// Goals reached so far, every lap counted.
     pub fn goals_reached(&self) -> u32 {
         self.reached
     }
@@ -439,9 +455,12 @@ impl WaypointOperator {
         self.skipped
     }
 
-    /// The goal being driven to, or `None` when all are done.
+    /// The goal being driven to, or `None` when all are done (every lap).
     pub fn current_goal(&self) -> Option<(f64, f64)> {
-        self.goals.get(self.next_goal).map(|g| (g.x_cm, g.y_cm))
+        let total = self.goals.len().saturating_mul(self.params.laps as usize);
+        (self.next_goal < total)
+            .then(|| &self.goals[self.next_goal % self.goals.len()])
+            .map(|g| (g.x_cm, g.y_cm))
     }
 
     /// The current plan's waypoints (cm), start and goal included; empty without a plan.
@@ -966,6 +985,64 @@ mod tests {
         assert!(op.plan_waypoints().is_empty());
     }
 
+    #[test]
+    fn waypoint_operator_drives_the_goal_list_laps_times_then_is_done() {
+        let mut view = TestView::room();
+        let goals = [Goal::new(160.0, 125.0), Goal::new(280.0, 30.0)];
+        let params = WaypointParams {
+            laps: 3,
+            ..WaypointParams::default()
+        };
+        let mut op = WaypointOperator::new(&params, &goals, &view);
+        // Which goal is current at every step: it must cycle A, B, A, B, A, B.
+        let mut order: Vec<(f64, f64)> = Vec::new();
+        let mut probe = WaypointOperator::new(&params, &goals, &view);
+        let mut pose = Pose::new(25.0, 25.0, 0.0);
+        for i in 0..1000 {
+            if let Some(g) = probe.current_goal()
+                && order.last() != Some(&g)
+            {
+                order.push(g);
+            }
+            match probe.next_command(i, pose, &view) {
+                OperatorAction::Drive(t) => pose = pose.advance(t, T),
+                OperatorAction::Stop => {}
+                OperatorAction::Done => break,
+            }
+        }
+        let a = (160.0, 125.0);
+        let b = (280.0, 30.0);
+        assert_eq!(order, vec![a, b, a, b, a, b]);
+        let r = run(
+            &mut op,
+            &mut view,
+            Pose::new(25.0, 25.0, 0.0),
+            1000,
+            |_, _, _| {},
+        );
+        assert!(r.done, "not done after {} steps: {:?}", r.steps, op.stats());
+        assert_eq!(op.goals_reached(), 6);
+        assert_eq!(op.current_goal(), None);
+        assert!(r.end.distance(Pose::new(280.0, 30.0, 0.0)) <= 5.0);
+        assert!(r.min_clearance_cm >= BODY_R_CM);
+        // One lap (the default) stops after the list.
+        let mut once = WaypointOperator::new(&WaypointParams::default(), &goals, &view);
+        let r1 = run(
+            &mut once,
+            &mut view,
+            Pose::new(25.0, 25.0, 0.0),
+            1000,
+            |_, _, _| {},
+        );
+        assert!(r1.done);
+        assert_eq!(once.goals_reached(), 2);
+        assert!(r1.steps < r.steps);
+        let seq: Vec<(f64, f64)> = goal_sequence(&goals, 3).map(|g| (g.x_cm, g.y_cm)).collect();
+        assert_eq!(seq, order);
+        assert_eq!(goal_sequence(&goals, 1).count(), 2);
+        assert_eq!(goal_sequence(&[], 5).count(), 0);
+    }
+
     /// A wall of reported 1 cm cells across the straight path, shown when the robot gets
     /// within `show_at_cm` of it.
     fn reported_wall_run(show_at_cm: f64) -> (Run, WaypointOperator, TestView) {
@@ -1301,9 +1378,13 @@ mod tests {
         assert_eq!(p.cruise_v_cm_s, 12.0);
         assert_eq!(p.planner.inflation_cm, 8.0);
         assert_eq!(p.lookahead_cm, 12.0);
+        assert_eq!(p.laps, 1);
+        let p: WaypointParams = toml::from_str("laps = 20").unwrap();
+        assert_eq!(p.laps, 20);
         assert!(toml::from_str::<WaypointParams>("cruise = 1.0").is_err());
         let bad = WaypointParams {
             turn_in_place_until_rad: 1.3,
+            laps: 0,
             planner: PlannerParams {
                 resolution_cm: 0.0,
                 ..PlannerParams::default()
@@ -1320,6 +1401,7 @@ mod tests {
             fields.contains(&"operator.planner.resolution-cm"),
             "{fields:?}"
         );
+        assert!(fields.contains(&"operator.laps"), "{fields:?}");
         let g: Goal = toml::from_str("x-cm = 10.0\ny-cm = 20.0\nheading-rad = 1.0").unwrap();
         assert_eq!(g.heading_rad, Some(1.0));
         let g: Goal = toml::from_str("x-cm = 10.0\ny-cm = 20.0").unwrap();

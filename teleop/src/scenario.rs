@@ -10,7 +10,7 @@ use crate::delay::{LinkSpec, parse_trace_csv};
 use crate::env::{Map, MapError, RangeSensorParams};
 use crate::estimator::EstimatorParams;
 use crate::kinematics::Pose;
-use crate::operator::{Goal, ScriptSegment, WaypointParams, validate_script};
+use crate::operator::{Goal, ScriptSegment, WaypointParams, goal_sequence, validate_script};
 use crate::path::PathParams;
 use crate::robot::RobotParams;
 use crate::supervisor::{ObstacleGuardParams, SupervisorParams};
@@ -98,6 +98,19 @@ pub enum OperatorSpec {
     },
     /// The sine experiment of spec §4.
     Sine(SineSpec),
+}
+
+impl OperatorSpec {
+    /// The waypoint goals (cm) in the order they are driven, every lap; empty for the other
+    /// operators.
+    pub fn goal_points(&self) -> Vec<(f64, f64)> {
+        match self {
+            OperatorSpec::Waypoint { goals, params } => goal_sequence(goals, params.laps)
+                .map(|g| (g.x_cm, g.y_cm))
+                .collect(),
+            _ => Vec::new(),
+        }
+    }
 }
 
 /// The local site.

@@ -356,12 +356,7 @@ impl<'a> Simulation<'a> {
             start,
         )
         .expect("scenario validated the remote parameters");
-        let goals = match &f.operator {
-            OperatorSpec::Waypoint { goals, .. } => {
-                goals.iter().map(|g| (g.x_cm, g.y_cm)).collect()
-            }
-            _ => Vec::new(),
-        };
+        let goals = f.operator.goal_points();
         let end_issue_ns = s_to_ns(f.duration_s);
         Simulation {
             sc,
