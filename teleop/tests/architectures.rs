@@ -190,3 +190,27 @@ fn thesis_sim_path_follower_options_show_their_effect() {
         assert_eq!(m.collisions, 0, "{name}");
     }
 }
+
+/// The soak scenario's waypoint operator laps the map for as long as the issue window lasts:
+/// in two minutes the final architecture drives well over one lap of its five goals on the
+/// lossy link without touching anything, and the supervisor creates no cell (the maps agree).
+#[test]
+fn soak_waypoint_laps_keep_the_robot_driving_without_collision() {
+    let mut sc = common::load("soak");
+    sc.file.duration_s = 120.0;
+    sc.file.drain_s = 5.0;
+    let trace = run(&sc, Architecture::Final, sc.file.seed);
+    let m = Metrics::from_trace("final", &trace);
+    // The goal list is driven `laps` = 100 times.
+    assert_eq!(trace.goals.len(), 500);
+    assert_eq!(trace.goals[5], trace.goals[0]);
+    assert!(
+        trace.goals_reached >= 7,
+        "{} goals reached in 120 s",
+        trace.goals_reached
+    );
+    assert_eq!(m.goal_reached, Some(false), "the laps outlast the window");
+    assert_eq!(m.collisions, 0);
+    assert!(trace.cells_hit.is_empty(), "{:?}", trace.cells_hit);
+    assert!(m.commands_issued >= 290, "{} commands", m.commands_issued);
+}
