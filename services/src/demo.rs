@@ -382,6 +382,12 @@ fn print_result(r: &DemoResult) {
         trace: Default::default(),
         notices: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
+        rx: Default::default(),
+        foreign: 0,
+        clock_rtt: crate::health::new_histogram(),
+        clock_rtt_best_ns: None,
+        clock_offset_ns: None,
+        command_epochs: Vec::new(),
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

@@ -9,14 +9,17 @@ pub mod config;
 pub mod keyboard;
 
 use crate::clock::{monotonic_ns, sleep_until_ns};
+use crate::link::clocksync::ClockSample;
 use crate::link::wire::{self, Direction, Message, NoticeReason};
 use crate::link::{
-    ClockSync, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id, unix_ms_now,
+    ClockSync, Keys, LinkReceiver, LinkSender, RxCounters, load_key_file, new_session_id,
+    unix_ms_now,
 };
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
 use anyhow::Context;
 use config::{Input, OperatorConfig};
+use hdrhistogram::Histogram;
 use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
 use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
@@ -107,11 +110,16 @@ pub struct OperatorCore {
     next_ping_ns: i64,
     /// What the report needs.
     pub commands: Vec<CommandRecord>,
+    /// The epoch each of `commands` was issued in (the record itself has none).
+    pub command_epochs: Vec<u32>,
     pub feedback: Vec<FeedbackRecord>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
     pub health: Option<wire::Health>,
     pub status: Status,
+    /// Round-trip time of every clock-sync exchange with the gateway (ns): the histogram has
+    /// a fixed size, so a long run costs no memory.
+    pub clock_rtt: Histogram<u64>,
     /// Virtual posture at issue, by command index, for the path error of the status line.
     issued: std::collections::BTreeMap<u32, Pose>,
 }
@@ -156,11 +164,13 @@ impl OperatorCore {
             ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
             next_ping_ns: 0,
             commands: Vec::with_capacity(4096),
+            command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
             local_steps: Vec::with_capacity(4096),
             notices: Vec::new(),
             health: None,
             status: Status::default(),
+            clock_rtt: crate::health::new_histogram(),
             issued: Default::default(),
         })
     }
@@ -207,6 +217,7 @@ impl OperatorCore {
                     start_ns: None,
                     start_pose: None,
                 });
+                self.command_epochs.push(epoch);
                 self.issued.insert(index, step.virtual_pose);
                 self.status.last_issued = Some(index);
                 Some(Message::Command(wire::Command {
@@ -292,6 +303,10 @@ impl OperatorCore {
                 self.seal(&pong, now_ns, out)
             }
             Message::Pong(p) => {
+                if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns) {
+                    self.clock_rtt
+                        .saturating_record(u64::try_from(s.rtt_ns).unwrap_or(0));
+                }
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
                 None
             }
@@ -366,12 +381,7 @@ impl OperatorCore {
             s.for_each_cell(|p, q, _| cells.push((p, q)));
             cells.sort_unstable();
         }
-        let goals = match &scenario.file.operator {
-            teleop::scenario::OperatorSpec::Waypoint { goals, .. } => {
-                goals.iter().map(|g| (g.x_cm, g.y_cm)).collect()
-            }
-            _ => Vec::new(),
-        };
+        let goals = scenario.file.operator.goal_points();
         Trace {
             commands,
             ticks,
@@ -419,6 +429,18 @@ pub struct OperatorRun {
     pub trace: Trace,
     pub notices: Vec<wire::Notice>,
     pub dropped_datagrams: u64,
+    /// What the receiver did with every datagram from the gateway's address: accepted, and
+    /// dropped by reason (`dropped_datagrams` is their total).
+    pub rx: RxCounters,
+    /// Datagrams from any other address, ignored.
+    pub foreign: u64,
+    /// The epoch each command of `trace.commands` was issued in, in the same order.
+    pub command_epochs: Vec<u32>,
+    /// Round-trip time of every clock-sync exchange (ns).
+    pub clock_rtt: Histogram<u64>,
+    /// The clock-sync estimate at the end: best round trip of its window and offset (ns).
+    pub clock_rtt_best_ns: Option<i64>,
+    pub clock_offset_ns: Option<i64>,
 }
 
 /// Runs the operator until the scenario (or the keyboard) is done, `shutdown` is requested,
@@ -534,6 +556,12 @@ pub fn run_with(
         trace,
         notices: core.notices.iter().map(|(_, n)| *n).collect(),
         dropped_datagrams: core.receiver().counters().dropped_total(),
+        rx: core.receiver().counters(),
+        foreign: core.foreign,
+        clock_rtt_best_ns: core.clock().rtt_ns(),
+        clock_offset_ns: core.clock().offset_ns(),
+        command_epochs: core.command_epochs,
+        clock_rtt: core.clock_rtt,
     })
 }
 
