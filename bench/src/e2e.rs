@@ -187,12 +187,54 @@ fn histogram_of(values_ns: &[i64]) -> Histogram<u64> {
     h
 }
 
+/// Where the stack's services run and how the control loop is scheduled: the control loop
+/// alone on `control_cpu` (as config/robot.toml has it), every other service on `other_cpu`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Placement {
+    pub policy: PolicyArg,
+    pub priority: u8,
+    pub control_cpu: usize,
+    pub other_cpu: usize,
+}
+
+/// The simulated plant: its map (an absolute path) and start posture.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlantSpec {
+    pub map: PathBuf,
+    pub start_x_cm: f64,
+    pub start_y_cm: f64,
+    pub start_theta_deg: f64,
+}
+
+impl PlantSpec {
+    /// The thesis-sim map and start, which `scenarios/thesis-sim.toml` drives.
+    pub fn thesis_sim() -> Self {
+        Self {
+            map: repo_path("maps/thesis-sim.toml"),
+            start_x_cm: 30.0,
+            start_y_cm: 40.0,
+            start_theta_deg: 0.0,
+        }
+    }
+}
+
 /// The stack's configuration sections besides `[stack]`.
 pub fn stack_sections(args: &E2eArgs, gateway_port: u16) -> String {
-    let (control_cpu, other_cpu) = (args.cpus[0], args.cpus[1]);
-    let policy = rt_config::SchedPolicy::from(args.policy);
+    let placement = Placement {
+        policy: args.policy,
+        priority: args.priority,
+        control_cpu: args.cpus[0],
+        other_cpu: args.cpus[1],
+    };
+    stack_sections_for(&placement, &PlantSpec::thesis_sim(), gateway_port)
+}
+
+/// The configuration sections besides `[stack]` for any placement and plant.
+pub fn stack_sections_for(p: &Placement, plant: &PlantSpec, gateway_port: u16) -> String {
+    let (control_cpu, other_cpu) = (p.control_cpu, p.other_cpu);
+    let policy = rt_config::SchedPolicy::from(p.policy);
     format!(
-        "[plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = 30.0, y-cm = 40.0, theta-deg = 0.0 }}\n\n\
+        "[plant-sim]\nmap = \"{}\"\nstart = {{ x-cm = {:?}, y-cm = {:?}, theta-deg = {:?} }}\n\n\
          [plant-sim.rt]\ncpu-affinity = [{other_cpu}]\n\n\
          [command-filter.rt]\ncpu-affinity = [{other_cpu}]\n\n\
          [supervisor-feed.rt]\ncpu-affinity = [{other_cpu}]\n\n\
@@ -200,8 +242,11 @@ pub fn stack_sections(args: &E2eArgs, gateway_port: u16) -> String {
          lock-memory = true\ncpu-dma-latency-us = 0\nrequire = false\n\n\
          [gateway]\nlisten = \"127.0.0.1:{gateway_port}\"\nkey-file = \"link.key\"\n\n\
          [gateway.rt]\ncpu-affinity = [{other_cpu}]\n",
-        repo_path("maps/thesis-sim.toml").display(),
-        args.priority,
+        plant.map.display(),
+        plant.start_x_cm,
+        plant.start_y_cm,
+        plant.start_theta_deg,
+        p.priority,
     )
 }
 

@@ -802,13 +802,13 @@ fn measure_all(
             sender_rt,
             gateway_rt,
         }) => {
-            report.tables.push(Table {
-                title: "rate sweep (one sender, authenticated commands, to a gateway process \
-                        with its rate limits raised)"
-                    .into(),
-                columns: RateStep::COLUMNS.map(String::from).to_vec(),
-                rows: steps.iter().map(RateStep::row).collect(),
-            });
+            let mut table = Table::new(
+                "rate sweep (one sender, authenticated commands, to a gateway process with its \
+                 rate limits raised)",
+                &RateStep::COLUMNS,
+            );
+            table.rows = steps.iter().map(RateStep::row).collect();
+            report.tables.push(table);
             report.notes.push(match highest_lossless(&steps) {
                 Some(s) => format!(
                     "highest sustained rate with no loss: {} datagrams/s offered, {} /s \

@@ -15,6 +15,7 @@ mod plot;
 mod report;
 mod run_all;
 mod sim;
+mod soak;
 mod stack;
 
 use anyhow::Context;
@@ -48,6 +49,9 @@ enum Command {
     Gateway(gateway::GatewayArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
+    /// Soak: the whole stack for ten minutes through the link emulator; memory per process,
+    /// message accounting, overruns, whole-run loop timing (report.md in --out).
+    Soak(soak::SoakArgs),
     /// The echo peer of one ipc case (started by `ipc`).
     #[command(hide = true)]
     IpcEcho(ipc::EchoArgs),
@@ -103,6 +107,18 @@ fn main() -> anyhow::Result<()> {
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
+        Command::Soak(a) => {
+            let machine = run_all::machine_info();
+            let report = soak::run(&a)?;
+            write_outputs(&report, &a.out)?;
+            if let Some(dir) = &a.out.out {
+                let path = dir.join("report.md");
+                std::fs::write(&path, soak::markdown(&report, &machine))
+                    .with_context(|| format!("writing {}", path.display()))?;
+                println!("{} written", path.display());
+            }
+            Ok(())
+        }
         Command::GatewayEcho(a) => gateway::run_echo(&a),
         Command::IpcEcho(a) => ipc::run_echo(&a),
         Command::Hog(a) => hog::run(&a),

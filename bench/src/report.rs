@@ -217,7 +217,8 @@ pub struct PlotSpec {
     pub series: Vec<Series>,
 }
 
-/// Numbers that are not a latency distribution (one row per step of a rate sweep).
+/// Numbers that are not a latency distribution (one row per step of a rate sweep, or one
+/// named row per process).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct Table {
     pub title: String,
@@ -225,36 +226,87 @@ pub struct Table {
     pub columns: Vec<String>,
     /// One value per column in each row.
     pub rows: Vec<Vec<f64>>,
+    /// Heading of the name column, when the rows are named.
+    #[serde(default, skip_serializing_if = "String::is_empty")]
+    pub row_heading: String,
+    /// One name per row (a process, a direction), shown first; empty: unnamed rows.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub row_names: Vec<String>,
 }
 
 impl Table {
-    /// One line per row: `title: column value, column value, …`.
+    /// A table of unnamed rows.
+    pub fn new(title: impl Into<String>, columns: &[&str]) -> Self {
+        Self {
+            title: title.into(),
+            columns: columns.iter().map(|c| c.to_string()).collect(),
+            rows: Vec::new(),
+            row_heading: String::new(),
+            row_names: Vec::new(),
+        }
+    }
+
+    /// A table whose rows are named under `row_heading`.
+    pub fn named(title: impl Into<String>, row_heading: &str, columns: &[&str]) -> Self {
+        Self {
+            row_heading: row_heading.to_string(),
+            ..Self::new(title, columns)
+        }
+    }
+
+    /// Appends a named row.
+    pub fn push_named(&mut self, name: impl Into<String>, row: Vec<f64>) {
+        assert_eq!(row.len(), self.columns.len(), "one value per column");
+        self.row_names.push(name.into());
+        self.rows.push(row);
+    }
+
+    fn row_name(&self, i: usize) -> Option<&str> {
+        self.row_names.get(i).map(String::as_str)
+    }
+
+    /// One line per row: `title: [name:] column value, column value, …`.
     pub fn lines(&self) -> Vec<String> {
         self.rows
             .iter()
-            .map(|row| {
+            .enumerate()
+            .map(|(i, row)| {
                 let cells: Vec<String> = self
                     .columns
                     .iter()
                     .zip(row)
                     .map(|(c, v)| format!("{c} {}", cell(*v)))
                     .collect();
-                format!("{}: {}", self.title, cells.join(", "))
+                match self.row_name(i) {
+                    Some(n) => format!("{}: {n}: {}", self.title, cells.join(", ")),
+                    None => format!("{}: {}", self.title, cells.join(", ")),
+                }
             })
             .collect()
     }
 
     /// The table in Markdown, its title in bold above it.
     pub fn markdown(&self) -> String {
+        let named = !self.row_names.is_empty();
+        let (head, rule) = if named {
+            (format!("{} | ", self.row_heading), "---|")
+        } else {
+            (String::new(), "")
+        };
         let mut s = format!(
-            "**{}**\n\n| {} |\n|{}\n",
+            "**{}**\n\n| {head}{} |\n|{rule}{}\n",
             self.title,
             self.columns.join(" | "),
             "---:|".repeat(self.columns.len())
         );
-        for row in &self.rows {
+        for (i, row) in self.rows.iter().enumerate() {
             let cells: Vec<String> = row.iter().map(|v| cell(*v)).collect();
-            let _ = writeln!(s, "| {} |", cells.join(" | "));
+            let name = match (named, self.row_name(i)) {
+                (true, Some(n)) => format!("{n} | "),
+                (true, None) => "- | ".to_string(),
+                (false, _) => String::new(),
+            };
+            let _ = writeln!(s, "| {name}{} |", cells.join(" | "));
         }
         s
     }
@@ -592,11 +644,9 @@ mod tests {
     #[test]
     fn table_prints_counts_whole_and_missing_values_as_dash() {
         let mut r = Report::new("t", "test");
-        r.tables.push(Table {
-            title: "sweep".into(),
-            columns: vec!["offered /s".into(), "achieved /s".into(), "lost".into()],
-            rows: vec![vec![1000.0, 999.5, 0.0], vec![5000.0, 4998.25, f64::NAN]],
-        });
+        let mut t = Table::new("sweep", &["offered /s", "achieved /s", "lost"]);
+        t.rows = vec![vec![1000.0, 999.5, 0.0], vec![5000.0, 4998.25, f64::NAN]];
+        r.tables.push(t);
         assert_eq!(
             r.lines(),
             vec![
@@ -616,6 +666,33 @@ mod tests {
         v.as_object_mut().unwrap().remove("tables");
         let back: Report = serde_json::from_value(v).unwrap();
         assert!(back.tables.is_empty());
+    }
+
+    #[test]
+    fn named_table_shows_the_names_first_and_round_trips() {
+        let mut t = Table::named("memory", "process", &["start KiB", "growth KiB"]);
+        t.push_named("control", vec![5120.0, 0.0]);
+        t.push_named("gateway", vec![3072.0, 12.5]);
+        assert_eq!(
+            t.lines(),
+            vec![
+                "memory: control: start KiB 5120, growth KiB 0".to_string(),
+                "memory: gateway: start KiB 3072, growth KiB 12.5".to_string(),
+            ]
+        );
+        let md = t.markdown();
+        assert!(
+            md.contains("| process | start KiB | growth KiB |\n|---|---:|---:|\n"),
+            "{md}"
+        );
+        assert!(md.contains("| control | 5120 | 0 |"), "{md}");
+        let mut r = Report::new("t", "test");
+        r.tables.push(t);
+        let back: Report = serde_json::from_str(&r.to_json().unwrap()).unwrap();
+        assert_eq!(back, r);
+        // Unnamed tables keep their JSON without the new keys.
+        let plain = serde_json::to_value(Table::new("x", &["a"])).unwrap();
+        assert!(plain.get("row_names").is_none() && plain.get("row_heading").is_none());
     }
 
     #[test]

@@ -155,6 +155,16 @@ impl BenchStack {
         Ok(me)
     }
 
+    /// The stack's configuration file (for `yonder stats --config`).
+    pub fn config_path(&self) -> PathBuf {
+        self.dir.join("stack.toml")
+    }
+
+    /// The process id of `yonder launch`, while it runs.
+    pub fn launcher_pid(&self) -> Option<u32> {
+        self.launcher.as_ref().map(Child::id)
+    }
+
     /// The launcher's output so far (its own lines and every service's).
     pub fn log(&self) -> String {
         std::fs::read_to_string(&self.launcher_log).unwrap_or_default()

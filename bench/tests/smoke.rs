@@ -359,3 +359,128 @@ fn gateway_minimal_run_reports_both_echoes_the_core_and_the_sweep() {
     );
     assert!(stdout.contains("rate sweep"), "{stdout}");
 }
+
+#[test]
+fn soak_short_run_accounts_for_every_datagram_and_reports_memory_and_the_loop() {
+    let dir = TempDir::new("soak");
+    let json = dir.0.join("soak.json");
+    let yonder = yonder_bin();
+    let scenario = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/soak.toml");
+    let stdout = run(&[
+        "soak",
+        "--seconds",
+        "6",
+        "--warmup-s",
+        "2",
+        "--sample-s",
+        "2",
+        "--settle-s",
+        "2",
+        "--policy",
+        "other",
+        "--scenario",
+        scenario.to_str().unwrap(),
+        "--yonder",
+        yonder.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+        "--out",
+        dir.0.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "soak");
+    let table = |prefix: &str| {
+        r["tables"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|t| t["title"].as_str().unwrap().starts_with(prefix))
+            .unwrap_or_else(|| panic!("no table {prefix} in {r:#}"))
+    };
+    // Memory: every service, the launcher and the bench itself, sampled after the warm-up.
+    let mem = table("resident memory per process");
+    let names: Vec<&str> = mem["row_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|n| n.as_str().unwrap())
+        .collect();
+    for n in [
+        "plant-sim",
+        "command-filter",
+        "control",
+        "supervisor-feed",
+        "gateway",
+        "launch",
+        "yonder-bench",
+    ] {
+        assert!(names.contains(&n), "{n} missing in {names:?}");
+    }
+    for row in mem["rows"].as_array().unwrap() {
+        assert!(row[0].as_f64().unwrap() > 1000.0, "start RSS {row}");
+        assert!(row[5].as_f64().unwrap() >= 2.0, "samples {row}");
+    }
+    // Every datagram the emulator forwarded was read on the other side, both ways.
+    let dgrams = table("datagrams per direction");
+    assert_eq!(dgrams["row_names"][0], "robot → operator");
+    for row in dgrams["rows"].as_array().unwrap() {
+        let v = |i: usize| row[i].as_f64().unwrap();
+        assert!(v(0) > 20.0, "{row}");
+        assert_eq!(v(0), v(1) + v(2) + v(3) + v(4), "emulator counts {row}");
+        assert_eq!(v(4), v(5), "forwarded = received {row}");
+        assert_eq!(v(6), 0.0);
+    }
+    // The end-of-run cut caught the gateway's last datagrams.
+    assert!(dgrams["rows"][0][3].as_f64().unwrap() > 0.0, "{dgrams}");
+    let msgs = table("messages");
+    let feedback = &msgs["rows"][0];
+    let commands = &msgs["rows"][1];
+    assert!(feedback[0].as_f64().unwrap() >= 5.0, "{feedback}");
+    assert!(feedback[1].as_f64().unwrap() >= 5.0, "{feedback}");
+    assert!(commands[0].as_f64().unwrap() >= 10.0, "{commands}");
+    assert!(commands[6].as_f64().unwrap() >= 5.0, "executed {commands}");
+    // Whole-run loop timing from the control service's histogram log.
+    for name in [
+        "control wake-up lateness, whole run",
+        "control compute per tick, whole run",
+    ] {
+        let c = case(&r, name);
+        assert_eq!(c["unit"], "µs");
+        assert!(c["samples"].as_u64().unwrap() > 60, "{c:#}");
+        assert_percentiles(c);
+    }
+    assert!(
+        case(&r, "clock-sync round trip, operator")["samples"]
+            .as_u64()
+            .unwrap()
+            >= 5
+    );
+    let goals = r["goals"].as_array().unwrap();
+    let goal = |rule: &str| {
+        goals
+            .iter()
+            .find(|g| g["rule"] == rule)
+            .unwrap_or_else(|| panic!("no goal {rule}"))
+    };
+    for rule in [
+        "robot → operator datagrams lost beyond the emulator's drops = 0",
+        "operator → robot datagrams lost beyond the emulator's drops = 0",
+    ] {
+        assert_eq!(goal(rule)["met"], true, "{:#}", goal(rule));
+    }
+    assert!(goal("control overruns = 0")["met"].is_boolean());
+    assert_eq!(goal("service restarts = 0")["met"], true);
+    assert!(
+        goal("memory flat: control RSS growth after the warm-up ≤ 1024 KiB")["met"].is_boolean()
+    );
+    let md = std::fs::read_to_string(dir.0.join("report.md")).unwrap();
+    assert!(md.starts_with("# Yonder soak"), "{md}");
+    for needle in ["## Machine", "## Goals", "| process |", "| direction |"] {
+        assert!(md.contains(needle), "{needle} missing");
+    }
+    assert!(dir.0.join("soak-loop.svg").exists());
+    assert!(
+        stdout.contains("control wake-up lateness, whole run"),
+        "{stdout}"
+    );
+}
