@@ -17,6 +17,12 @@
 //!   log the control service writes when it stops;
 //! * the clock-sync round trip of every ping the operator made.
 //!
+//! The baseline of the loop's lateness, measured in the same run: a thread of this process
+//! that does nothing but sleep to 50 ms deadlines on the control loop's CPU, with its policy
+//! and one priority level below it. What both see is the platform (a descheduled vCPU stops
+//! even a SCHED_FIFO thread); what only the control loop sees is Yonder's. The CPU steal time
+//! the kernel counted is reported beside it.
+//!
 //! The end-of-run cut: the robot→operator direction is cut `--settle-s` after the issue window
 //! closes (the robot has finished its last command by then, so no feedback is pending), and
 //! the operator keeps reading for 3 s more. Every datagram the emulator forwarded before the
@@ -28,7 +34,7 @@
 
 use crate::e2e::{Placement, PlantSpec, stack_sections_for};
 use crate::ipc::PolicyArg;
-use crate::lateness::GOAL_COMPUTE_P99_US;
+use crate::lateness::{GOAL_COMPUTE_P99_US, GOAL_LATENESS_MARGIN_US};
 use crate::report::{Case, Goal, PlotSpec, Report, Series, Table, num};
 use crate::stack::{BenchStack, StackSpec, applied_rt, free_udp_port, repo_path, yonder_binary};
 use anyhow::{Context, bail};
@@ -75,9 +81,10 @@ pub struct SoakArgs {
     /// Seconds the operator issues commands.
     #[arg(long, default_value_t = 600.0)]
     pub seconds: f64,
-    /// Memory is compared from the first sample this many seconds into the run.
-    #[arg(long, default_value_t = 30.0)]
-    pub warmup_s: f64,
+    /// Memory is compared from the first sample this many seconds into the run (default 30,
+    /// or a quarter of --seconds when that is shorter).
+    #[arg(long)]
+    pub warmup_s: Option<f64>,
     /// Period of the `yonder stats` samples (s).
     #[arg(long, default_value_t = 10.0)]
     pub sample_s: f64,
@@ -113,7 +120,15 @@ pub struct SoakArgs {
     pub out: crate::OutArgs,
 }
 
+/// The default warm-up (s).
+pub const WARMUP_S: f64 = 30.0;
+
 impl SoakArgs {
+    /// `--warmup-s`, or its default.
+    pub fn warmup_s(&self) -> f64 {
+        self.warmup_s.unwrap_or(WARMUP_S.min(self.seconds / 4.0))
+    }
+
     /// Every range violation, each naming its flag.
     pub fn validate(&self) -> anyhow::Result<()> {
         let mut errors = Vec::new();
@@ -126,11 +141,12 @@ impl SoakArgs {
             self.seconds.is_finite() && self.seconds >= 1.0 && self.seconds <= 86_400.0,
             format!("--seconds {}: must be between 1 and 86400", self.seconds),
         );
+        let warmup_s = self.warmup_s();
         check(
-            self.warmup_s.is_finite() && self.warmup_s >= 0.0 && self.warmup_s < self.seconds,
+            warmup_s.is_finite() && warmup_s >= 0.0 && warmup_s < self.seconds,
             format!(
-                "--warmup-s {}: must be at least 0 and less than --seconds {}",
-                self.warmup_s, self.seconds
+                "--warmup-s {warmup_s}: must be at least 0 and less than --seconds {}",
+                self.seconds
             ),
         );
         check(
@@ -632,6 +648,41 @@ fn sample_until(
     (samples, errors)
 }
 
+/// What the baseline sleeper measured.
+#[derive(Debug)]
+struct Sleeper {
+    lateness: hdrhistogram::Histogram<u64>,
+    overruns: u64,
+    ticks: u64,
+    /// The real-time settings as applied.
+    rt: String,
+}
+
+/// Sleeps to absolute deadlines `period_ns` apart with `rt` applied to this thread, recording
+/// the wake-up lateness, until `stop`.
+fn sleep_probe(period_ns: i64, rt: &rt_config::RtSettings, stop: &AtomicBool) -> Sleeper {
+    let applied = match rt_config::apply(rt) {
+        Ok(r) => r.to_string(),
+        Err(e) => format!("not applied: {e}"),
+    };
+    let mut lateness = services::health::new_histogram();
+    let mut overruns = 0;
+    let mut ticks = 0;
+    let mut timer = services::clock::PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
+    while !stop.load(Ordering::Relaxed) {
+        let tick = timer.wait();
+        lateness.saturating_record(u64::try_from(tick.lateness_ns).unwrap_or(0));
+        overruns += tick.missed;
+        ticks += 1;
+    }
+    Sleeper {
+        lateness,
+        overruns,
+        ticks,
+        rt: applied,
+    }
+}
+
 /// What the recorder saw on the stack's bus.
 #[derive(Debug, Default)]
 struct Recording {
@@ -661,6 +712,7 @@ struct Run {
     operator_s: f64,
     lateness: Option<hdrhistogram::Histogram<u64>>,
     compute: Option<hdrhistogram::Histogram<u64>>,
+    sleeper: Sleeper,
     control_rt: Option<String>,
     log_warnings: Vec<String>,
 }
@@ -767,6 +819,20 @@ fn run_soak(
     );
     let operator =
         std::thread::spawn(move || services::operator::run_with(&op_cfg, false, &Shutdown::new()));
+    let stop_sleeper = Arc::new(AtomicBool::new(false));
+    let sleeper = {
+        let stop = stop_sleeper.clone();
+        let rt = rt_config::RtSettings {
+            policy: rt_config::SchedPolicy::from(args.policy),
+            priority: args.priority.saturating_sub(1).max(1),
+            cpu_affinity: vec![args.cpus[0]],
+            lock_memory: false,
+            cpu_dma_latency_us: None,
+            require: false,
+        };
+        let period_ns = 50_000_000;
+        std::thread::spawn(move || sleep_probe(period_ns, &rt, &stop))
+    };
     let stop_sampler = Arc::new(AtomicBool::new(false));
     let sampler = {
         let stop = stop_sampler.clone();
@@ -809,6 +875,7 @@ fn run_soak(
         }
         if Instant::now() > deadline {
             stop_sampler.store(true, Ordering::Relaxed);
+            stop_sleeper.store(true, Ordering::Relaxed);
             stop_netem.store(true, Ordering::Relaxed);
             bail!("the operator did not finish within the run + 60 s");
         }
@@ -817,7 +884,11 @@ fn run_soak(
     let operator_s = t0.elapsed().as_secs_f64();
     let op = operator.join();
     stop_netem.store(true, Ordering::Relaxed);
+    stop_sleeper.store(true, Ordering::Relaxed);
     let netem = netem_thread.join();
+    let sleeper = sleeper
+        .join()
+        .map_err(|_| anyhow::anyhow!("the baseline sleeper thread panicked"))?;
     let op = op.map_err(|_| anyhow::anyhow!("the operator thread panicked"))?;
     let op = match op {
         Ok(op) => op,
@@ -873,6 +944,7 @@ fn run_soak(
         operator_s,
         lateness,
         compute,
+        sleeper,
         control_rt: applied_rt(&log, "control"),
         log_warnings,
     })
@@ -927,7 +999,7 @@ pub fn run(args: &SoakArgs) -> anyhow::Result<Report> {
          operator, memory, message accounting and control-loop timing over the whole run",
     );
     report.setting("operator seconds", args.seconds);
-    report.setting("warm-up s", args.warmup_s);
+    report.setting("warm-up s", args.warmup_s());
     report.setting("stats sample period s", args.sample_s);
     report.setting("scenario", scenario_path.display());
     report.setting("architecture", arch.name());
@@ -962,11 +1034,11 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
     let last = last.unwrap_or(&null);
 
     // Memory.
-    let rows = memory_rows(&run.samples, args.warmup_s);
+    let rows = memory_rows(&run.samples, args.warmup_s());
     let mut mem = Table::named(
         format!(
             "resident memory per process (KiB), from the first sample at ≥ {} s to the last",
-            args.warmup_s
+            args.warmup_s()
         ),
         "process",
         &[
@@ -1202,7 +1274,11 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
                 overruns as f64,
                 0.0,
                 "ticks",
-                format!("{overruns} overruns in {ticks} ticks"),
+                format!(
+                    "{overruns} overruns in {ticks} ticks; the bare sleeper on the same CPU: {} \
+                     in {}",
+                    run.sleeper.overruns, run.sleeper.ticks
+                ),
             ));
         }
         None => report.goals.push(Goal::skipped(
@@ -1275,16 +1351,14 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
     // Control-loop timing over the whole run.
     let lateness_case = "control wake-up lateness, whole run";
     let compute_case = "control compute per tick, whole run";
+    let sleeper_case = "bare 50 ms sleeper on the control CPU (baseline)";
     let mut loop_series = Vec::new();
     if let Some(h) = &run.lateness {
-        report.cases.push(Case::from_histogram(
-            lateness_case,
-            "wake-up lateness",
-            "µs",
-            h,
-            1000.0,
-        ));
-        loop_series.push((lateness_case, "wake-up lateness"));
+        report.cases.push(
+            Case::from_histogram(lateness_case, "wake-up lateness", "µs", h, 1000.0)
+                .against(sleeper_case),
+        );
+        loop_series.push((lateness_case, "control wake-up lateness"));
     } else {
         report
             .notes
@@ -1300,6 +1374,39 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
         ));
         loop_series.push((compute_case, "compute per tick"));
     }
+    report.cases.push(Case::from_histogram(
+        sleeper_case,
+        "bare sleeper",
+        "µs",
+        &run.sleeper.lateness,
+        1000.0,
+    ));
+    loop_series.push((sleeper_case, "bare sleeper (baseline)"));
+    report.link_baselines();
+    let rule = format!(
+        "control lateness p99.9 ≤ the bare sleeper's + {GOAL_LATENESS_MARGIN_US} µs (whole run)"
+    );
+    report.goals.push(
+        match (report.case(lateness_case), report.case(sleeper_case)) {
+            (Some(c), Some(b)) if c.samples > 0 && b.samples > 0 => Goal::at_most(
+                &rule,
+                lateness_case,
+                c.p999,
+                b.p999 + GOAL_LATENESS_MARGIN_US,
+                "µs",
+                format!(
+                    "control p99.9 {} µs over {} ticks, sleeper p99.9 {} µs over {} ticks \
+                     ({} overruns)",
+                    num(c.p999),
+                    c.samples,
+                    num(b.p999),
+                    b.samples,
+                    run.sleeper.overruns
+                ),
+            ),
+            _ => Goal::skipped(&rule, lateness_case, "a histogram is missing".into()),
+        },
+    );
     let rule = format!("compute per tick p99 < {GOAL_COMPUTE_P99_US} µs (whole run)");
     report.goals.push(match report.case(compute_case) {
         Some(c) if c.samples > 0 => Goal::at_most(
@@ -1453,8 +1560,11 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
         run.rec.missed[2]
     ));
     report.notes.push(format!(
-        "control loop as applied: {}",
-        run.control_rt.as_deref().unwrap_or("not reported")
+        "control loop as applied: {}; the baseline sleeper: {} ({} ticks, {} overruns)",
+        run.control_rt.as_deref().unwrap_or("not reported"),
+        run.sleeper.rt,
+        run.sleeper.ticks,
+        run.sleeper.overruns
     ));
     report.notes.push(format!(
         "memory: services' rss_kb from yonder stats, {LAUNCHER} and {BENCH} from /proc; \
@@ -1536,12 +1646,18 @@ mod tests {
     fn defaults_are_ten_minutes_after_a_30_s_warm_up_sampled_every_10_s() {
         let a = P::parse_from(["x"]).a;
         assert_eq!(
-            (a.seconds, a.warmup_s, a.sample_s, a.settle_s),
+            (a.seconds, a.warmup_s(), a.sample_s, a.settle_s),
             (600.0, 30.0, 10.0, 5.0)
         );
         assert_eq!(a.cpus, vec![1, 0]);
         assert_eq!(a.policy, PolicyArg::Fifo);
         a.validate().unwrap();
+        // A short run warms up for a quarter of it.
+        assert_eq!(P::parse_from(["x", "--seconds", "20"]).a.warmup_s(), 5.0);
+        P::parse_from(["x", "--seconds", "20"])
+            .a
+            .validate()
+            .unwrap();
         let bad = P::parse_from([
             "x",
             "--seconds",

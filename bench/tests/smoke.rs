@@ -449,6 +449,13 @@ fn soak_short_run_accounts_for_every_datagram_and_reports_memory_and_the_loop() 
         assert!(c["samples"].as_u64().unwrap() > 60, "{c:#}");
         assert_percentiles(c);
     }
+    // The lateness is compared with a bare sleeper on the same CPU, measured in the same run.
+    let sleeper = case(&r, "bare 50 ms sleeper on the control CPU (baseline)");
+    assert!(sleeper["samples"].as_u64().unwrap() > 60, "{sleeper:#}");
+    assert_eq!(
+        case(&r, "control wake-up lateness, whole run")["baseline"],
+        "bare 50 ms sleeper on the control CPU (baseline)"
+    );
     assert!(
         case(&r, "clock-sync round trip, operator")["samples"]
             .as_u64()
@@ -469,6 +476,9 @@ fn soak_short_run_accounts_for_every_datagram_and_reports_memory_and_the_loop() 
         assert_eq!(goal(rule)["met"], true, "{:#}", goal(rule));
     }
     assert!(goal("control overruns = 0")["met"].is_boolean());
+    assert!(
+        goal("control lateness p99.9 ≤ the bare sleeper's + 50 µs (whole run)")["met"].is_boolean()
+    );
     assert_eq!(goal("service restarts = 0")["met"], true);
     assert!(
         goal("memory flat: control RSS growth after the warm-up ≤ 1024 KiB")["met"].is_boolean()
