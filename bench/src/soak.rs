@@ -193,7 +193,7 @@ pub struct Sample {
     /// Steal time per CPU so far (`/proc/stat`, clock ticks): time the hypervisor ran
     /// something else while this guest's vCPU wanted to run.
     pub steal_ticks: Vec<u64>,
-    /// The whole `yonder stats --once --json` report.
+    /// The whole `yonder stats --once --json` report (the sampler keeps only the latest).
     pub stats: Value,
 }
 
@@ -524,6 +524,16 @@ pub fn feedback_sent(feedback: &[FeedbackObs], cut_ns: i64) -> (u64, u64) {
     (before, after)
 }
 
+/// `v` to one decimal, without a negative zero.
+fn round1(v: f64) -> f64 {
+    (v * 10.0).round() / 10.0 + 0.0
+}
+
+/// `v` to two decimals, without a negative zero.
+fn round2(v: f64) -> f64 {
+    (v * 100.0).round() / 100.0 + 0.0
+}
+
 /// A number from a `yonder stats` JSON object.
 fn u64_at(v: &Value, key: &str) -> u64 {
     v[key].as_u64().unwrap_or(0)
@@ -619,7 +629,7 @@ fn sample_until(
     period: Duration,
     stop: &AtomicBool,
 ) -> (Vec<Sample>, Vec<String>) {
-    let mut samples = Vec::new();
+    let mut samples: Vec<Sample> = Vec::new();
     let mut errors = Vec::new();
     let mut next = t0;
     while !stop.load(Ordering::Relaxed) {
@@ -635,6 +645,10 @@ fn sample_until(
                             .collect::<Vec<_>>()
                             .join(", ")
                     );
+                    // Only the latest whole report is kept: the rest is in `processes`.
+                    if let Some(prev) = samples.last_mut() {
+                        prev.stats = Value::Null;
+                    }
                     samples.push(s);
                 }
                 Err(e) => errors.push(format!("{:.0} s: {e:#}", t0.elapsed().as_secs_f64())),
@@ -1059,7 +1073,7 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
                 r.end_kib as f64,
                 r.max_kib as f64,
                 r.max_growth_kib as f64,
-                (r.trend_kib_per_min * 10.0).round() / 10.0,
+                round1(r.trend_kib_per_min),
                 r.samples as f64,
                 f64::from(r.restarts),
             ],
@@ -1102,7 +1116,7 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
         .columns
         .extend(names.iter().map(|n| format!("{n} KiB")));
     for s in &run.samples {
-        let mut row = vec![(s.t_s * 10.0).round() / 10.0];
+        let mut row = vec![round1(s.t_s)];
         for n in &names {
             row.push(
                 s.processes
@@ -1339,9 +1353,9 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
                     }
                 ),
                 vec![
-                    (r.steal_s * 100.0).round() / 100.0,
-                    (r.share_pct * 100.0).round() / 100.0,
-                    (r.max_interval_pct * 100.0).round() / 100.0,
+                    round2(r.steal_s),
+                    round2(r.share_pct),
+                    round2(r.max_interval_pct),
                 ],
             );
         }
@@ -1740,6 +1754,14 @@ mod tests {
         // A process that appears only in the warm-up has no row.
         let only_early = vec![sample(0.0, vec![proc("c", 9, 1)]), sample(40.0, vec![])];
         assert!(memory_rows(&only_early, 30.0).is_empty());
+    }
+
+    #[test]
+    fn rounding_never_shows_a_negative_zero() {
+        assert_eq!(round1(-0.04).to_string(), "0");
+        assert_eq!(round1(-0.06), -0.1);
+        assert_eq!(round2(1.234), 1.23);
+        assert_eq!(crate::report::cell(round1(-0.001)), "0");
     }
 
     #[test]
