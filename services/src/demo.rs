@@ -384,8 +384,13 @@ fn print_result(r: &DemoResult) {
         pings: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
         clock: Default::default(),
-        clock_offset_ns: None,
         schedule_jumps: 0,
+        rx: Default::default(),
+        foreign: 0,
+        clock_rtt: crate::health::new_histogram(),
+        clock_rtt_best_ns: None,
+        clock_offset_ns: None,
+        command_epochs: Vec::new(),
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

@@ -12,13 +12,14 @@ use crate::clock::MonotonicClock;
 use crate::link::clocksync::ClockSample;
 use crate::link::wire::{self, Direction, Message, NoticeReason};
 use crate::link::{
-    ClockSync, ClockSyncCounters, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id,
-    unix_ms_now,
+    ClockSync, ClockSyncCounters, Keys, LinkReceiver, LinkSender, RxCounters, load_key_file,
+    new_session_id, unix_ms_now,
 };
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
 use anyhow::Context;
 use config::{Input, OperatorConfig};
+use hdrhistogram::Histogram;
 use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
 use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
@@ -119,6 +120,8 @@ pub struct OperatorCore {
     next_ping_ns: i64,
     /// What the report needs.
     pub commands: Vec<CommandRecord>,
+    /// The epoch each of `commands` was issued in (the record itself has none).
+    pub command_epochs: Vec<u32>,
     pub feedback: Vec<FeedbackRecord>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
@@ -126,6 +129,9 @@ pub struct OperatorCore {
     pub pings: Vec<PingRecord>,
     pub health: Option<wire::Health>,
     pub status: Status,
+    /// Round-trip time of every clock-sync exchange with the gateway (ns): the histogram has
+    /// a fixed size, so a long run costs no memory.
+    pub clock_rtt: Histogram<u64>,
     /// Virtual posture at issue, by command index, for the path error of the status line.
     issued: std::collections::BTreeMap<u32, Pose>,
 }
@@ -170,12 +176,14 @@ impl OperatorCore {
             ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
             next_ping_ns: 0,
             commands: Vec::with_capacity(4096),
+            command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
             local_steps: Vec::with_capacity(4096),
             notices: Vec::new(),
             pings: Vec::with_capacity(4096),
             health: None,
             status: Status::default(),
+            clock_rtt: crate::health::new_histogram(),
             issued: Default::default(),
         })
     }
@@ -222,6 +230,7 @@ impl OperatorCore {
                     start_ns: None,
                     start_pose: None,
                 });
+                self.command_epochs.push(epoch);
                 self.issued.insert(index, step.virtual_pose);
                 self.status.last_issued = Some(index);
                 Some(Message::Command(wire::Command {
@@ -315,6 +324,10 @@ impl OperatorCore {
                 self.seal(&pong, now_ns, out)
             }
             Message::Pong(p) => {
+                if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns) {
+                    self.clock_rtt
+                        .saturating_record(u64::try_from(s.rtt_ns).unwrap_or(0));
+                }
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
                 if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns)
                     && let Some(r) = self.pings.iter_mut().rev().find(|r| r.sent_ns == p.t1_ns)
@@ -394,12 +407,7 @@ impl OperatorCore {
             s.for_each_cell(|p, q, _| cells.push((p, q)));
             cells.sort_unstable();
         }
-        let goals = match &scenario.file.operator {
-            teleop::scenario::OperatorSpec::Waypoint { goals, .. } => {
-                goals.iter().map(|g| (g.x_cm, g.y_cm)).collect()
-            }
-            _ => Vec::new(),
-        };
+        let goals = scenario.file.operator.goal_points();
         Trace {
             commands,
             ticks,
@@ -449,12 +457,22 @@ pub struct OperatorRun {
     /// Every clock-sync ping with its round trip: the link's latency as the operator saw it.
     pub pings: Vec<PingRecord>,
     pub dropped_datagrams: u64,
-    /// The clock synchronisation at the end: its counters (steps = clock jumps detected) and
-    /// the estimated offset robot clock − operator clock.
+    /// The clock synchronisation's counters at the end (steps = clock jumps detected).
     pub clock: ClockSyncCounters,
-    pub clock_offset_ns: Option<i64>,
     /// Times the issue schedule was re-anchored because the operator's clock jumped.
     pub schedule_jumps: u32,
+    /// What the receiver did with every datagram from the gateway's address: accepted, and
+    /// dropped by reason (`dropped_datagrams` is their total).
+    pub rx: RxCounters,
+    /// Datagrams from any other address, ignored.
+    pub foreign: u64,
+    /// The epoch each command of `trace.commands` was issued in, in the same order.
+    pub command_epochs: Vec<u32>,
+    /// Round-trip time of every clock-sync exchange (ns).
+    pub clock_rtt: Histogram<u64>,
+    /// The clock-sync estimate at the end: best round trip of its window and offset (ns).
+    pub clock_rtt_best_ns: Option<i64>,
+    pub clock_offset_ns: Option<i64>,
 }
 
 /// How far the clock may run past the next step before the schedule counts as broken by a
@@ -613,8 +631,13 @@ pub fn run_with_clock(
         pings: core.pings.clone(),
         dropped_datagrams: core.receiver().counters().dropped_total(),
         clock: core.clock().counters(),
-        clock_offset_ns: core.clock().offset_ns(),
         schedule_jumps,
+        rx: core.receiver().counters(),
+        foreign: core.foreign,
+        clock_rtt_best_ns: core.clock().rtt_ns(),
+        clock_offset_ns: core.clock().offset_ns(),
+        command_epochs: core.command_epochs,
+        clock_rtt: core.clock_rtt,
     })
 }
 
