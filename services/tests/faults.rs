@@ -4,7 +4,9 @@
 //! must stay within its speed limits, stop when it should, never execute a command it should
 //! not trust, and the stack must recover by itself.
 //!
-//! The tests run one at a time (the CPU hog would disturb the others' timing).
+//! The tests run one at a time (the CPU hog would disturb the others' timing). With
+//! `FAULTS_DEBUG=1` each prints the robot's wheel commands and posture every 0.25 s and
+//! everything its stack printed.
 
 #![allow(clippy::unwrap_used)]
 
