@@ -477,20 +477,7 @@ pub fn stack_config(data: &[u8]) -> Verdict {
         );
     }
     let t = cfg.thesis();
-    let pose_timeout_ns = i64::try_from(cfg.control().pose_timeout_ms)
-        .ok()
-        .and_then(|ms| ms.checked_mul(1_000_000))
-        .expect("pose-timeout-ms fits in ns");
-    if let Err(e) = ControlCore::new(
-        cfg.architecture(),
-        t.control,
-        t.robot,
-        &t.path,
-        t.guard,
-        t.command_period_s,
-        cfg.plant_sim().start.pose(),
-        pose_timeout_ns,
-    ) {
+    if let Err(e) = ControlCore::from_config(&cfg) {
         panic!("a valid configuration's controller is refused: {e}");
     }
     let _ = FilterCore::new(

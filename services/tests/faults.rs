@@ -16,14 +16,12 @@ use common::stack::*;
 use common::{Watched, repo};
 use ipc_types::*;
 use services::bus::{files_under, shm_entries};
-use services::link::keys::{generate_key, write_key_file};
 use services::link::wire::NoticeReason;
 use services::netem::{Netem, NetemConfig, Outage, OutageDirection};
 use services::operator::OperatorRun;
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
 use std::collections::BTreeMap;
-use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard};
@@ -247,52 +245,6 @@ fn circling_scenario(dir: &Path, seconds: f64, on_the_circle: bool) -> std::path
     path
 }
 
-fn free_port() -> u16 {
-    UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port()
-}
-
-/// The simulated stack with the gateway on `gateway`, keyed; `extra` as for [`Stack::start`].
-fn stack_with_gateway(tag: &str, gateway: SocketAddr, extra: &str) -> Stack {
-    let key = generate_key().unwrap();
-    Stack::start_with(
-        tag,
-        Some(&[
-            "plant-sim",
-            "command-filter",
-            "control",
-            "supervisor-feed",
-            "gateway",
-        ]),
-        &format!("{extra}\n[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n"),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
-    )
-}
-
-/// An operator config in the stack's directory.
-fn operator_config(
-    stack: &Stack,
-    name: &str,
-    gateway: SocketAddr,
-    scenario: &Path,
-    seconds: f64,
-) -> std::path::PathBuf {
-    let path = stack.dir().join(name);
-    std::fs::write(
-        &path,
-        format!(
-            "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
-             architecture = \"final\"\nduration-s = {seconds}\ndrain-s = 2.0\nstatus = false\n",
-            scenario.display()
-        ),
-    )
-    .unwrap();
-    path
-}
-
 fn run_operator(config: &Path) -> OperatorRun {
     services::operator::run_with(
         &OperatorConfig::load(config).unwrap(),
@@ -418,21 +370,19 @@ fn fifty_kill_restart_cycles_leave_no_growth_in_shared_memory_or_the_root_path()
 #[test]
 fn gateway_killed_the_robot_finishes_its_path_stops_and_resumes_with_the_session() {
     let _one = one_at_a_time();
-    let gateway: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
     // The gateway stays down for 6 s.
-    let stack = stack_with_gateway(
+    let (stack, _, gateway) = Stack::start_with_gateway(
         "gwkill",
-        gateway,
         "[launch]\nrestart-initial-ms = 6000\nrestart-max-ms = 10000\n",
     );
     let truth = Recorder::start(&stack.bus, SIM_TRUTH_TOPIC);
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
-    let op = operator_config(
-        &stack,
+    let op = stack.operator_config(
         "operator.toml",
         gateway,
         &circling_scenario(stack.dir(), 22.0, false),
         22.0,
+        "",
     );
     let started_at = Instant::now();
     let operator = std::thread::spawn(move || run_operator(&op));
@@ -476,16 +426,15 @@ fn gateway_killed_the_robot_finishes_its_path_stops_and_resumes_with_the_session
 #[test]
 fn operator_killed_and_restarted_a_new_session_resumes_and_the_virtual_robot_resyncs() {
     let _one = one_at_a_time();
-    let gateway: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-    let stack = stack_with_gateway("opkill", gateway, "");
+    let (stack, _, gateway) = Stack::start_with_gateway("opkill", "");
     let truth = Recorder::start(&stack.bus, SIM_TRUTH_TOPIC);
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
-    let first = operator_config(
-        &stack,
+    let first = stack.operator_config(
         "first.toml",
         gateway,
         &circling_scenario(stack.dir(), 30.0, false),
         30.0,
+        "",
     );
     let mut child = Watched::new(
         std::process::Command::new(common::YONDER)
@@ -506,12 +455,12 @@ fn operator_killed_and_restarted_a_new_session_resumes_and_the_virtual_robot_res
     let epoch_before = wheels.samples().last().unwrap().1.epoch;
     std::thread::sleep(Duration::from_secs(3));
     // The second operator continues on the same circle.
-    let second = operator_config(
-        &stack,
+    let second = stack.operator_config(
         "second.toml",
         gateway,
         &circling_scenario(stack.dir(), 14.0, true),
         14.0,
+        "",
     );
     let restarted = Instant::now();
     let run = run_operator(&second);
@@ -559,8 +508,7 @@ fn operator_killed_and_restarted_a_new_session_resumes_and_the_virtual_robot_res
 #[test]
 fn link_flapping_for_a_minute_executes_no_stale_command_and_crashes_nothing() {
     let _one = one_at_a_time();
-    let gateway: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-    let stack = stack_with_gateway("flap", gateway, "");
+    let (stack, _, gateway) = Stack::start_with_gateway("flap", "");
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
     let truth = Recorder::start(&stack.bus, SIM_TRUTH_TOPIC);
     let seconds = 60.0;
@@ -592,7 +540,7 @@ fn link_flapping_for_a_minute_executes_no_stale_command_and_crashes_nothing() {
     let s2 = stop.clone();
     let netem_thread = std::thread::spawn(move || netem.run(&s2));
     let scenario = circling_scenario(stack.dir(), seconds, false);
-    let op = operator_config(&stack, "operator.toml", front, &scenario, seconds);
+    let op = stack.operator_config("operator.toml", front, &scenario, seconds, "");
     let run = run_operator(&op);
     stop.store(true, Ordering::Relaxed);
     netem_thread.join().unwrap().unwrap();
@@ -662,14 +610,13 @@ impl Clock for JumpingClock {
 #[test]
 fn operator_clock_jumps_forward_and_backward_estimates_recover_no_command_twice_or_lost_silently() {
     let _one = one_at_a_time();
-    let gateway: SocketAddr = format!("127.0.0.1:{}", free_port()).parse().unwrap();
-    let stack = stack_with_gateway("jump", gateway, "");
+    let (stack, _, gateway) = Stack::start_with_gateway("jump", "");
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
     let truth = Recorder::start(&stack.bus, SIM_TRUTH_TOPIC);
     let link = Recorder::start(&stack.bus, LINK_STATE_TOPIC);
     let seconds = 36.0;
     let scenario = circling_scenario(stack.dir(), seconds, false);
-    let op = operator_config(&stack, "operator.toml", gateway, &scenario, seconds);
+    let op = stack.operator_config("operator.toml", gateway, &scenario, seconds, "");
     let offset = Arc::new(AtomicI64::new(0));
     let (forward, backward) = (15_000_000_000i64, -40_000_000_000i64);
     let o2 = offset.clone();

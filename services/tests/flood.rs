@@ -14,12 +14,12 @@ use common::stack::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use services::clock::monotonic_ns;
-use services::link::keys::{Keys, generate_key, write_key_file};
+use services::link::keys::Keys;
 use services::link::wire::{self, Direction, Message};
 use services::link::{LinkSender, session_id, unix_ms_now};
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
-use std::net::{SocketAddr, UdpSocket};
+use std::net::UdpSocket;
 use std::time::{Duration, Instant};
 use teleop::stats::quantile;
 
@@ -261,28 +261,11 @@ fn ms(ns: i64) -> f64 {
 
 #[test]
 fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let key = generate_key().unwrap();
-    let stack = Stack::start_with(
+    let (stack, _, gateway) = Stack::start_with_gateway(
         "flood",
-        Some(&[
-            "plant-sim",
-            "command-filter",
-            "control",
-            "supervisor-feed",
-            "gateway",
-        ]),
-        &format!(
-            "[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n\
-             [gateway.rt]\npolicy = \"fifo\"\npriority = {GATEWAY_PRIORITY}\n"
-        ),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+        &format!("[gateway.rt]\npolicy = \"fifo\"\npriority = {GATEWAY_PRIORITY}\n"),
     );
+    let port = gateway.port();
     let mut rng = Pcg64Mcg::seed_from_u64(SEED);
     let pool = junk(4096, &mut rng);
     let sockets: Vec<UdpSocket> = (0..SOURCES)
@@ -292,16 +275,13 @@ fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
             s
         })
         .collect();
-    let op = stack.dir().join("operator.toml");
-    std::fs::write(
-        &op,
-        format!(
-            "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
-             architecture = \"final\"\nduration-s = {RUN_S}\ndrain-s = 2.0\nstatus = false\nping-period-ms = {PING_MS}\n",
-            repo("scenarios/thesis-sim.toml").display()
-        ),
-    )
-    .unwrap();
+    let op = stack.operator_config(
+        "operator.toml",
+        gateway,
+        &repo("scenarios/thesis-sim.toml"),
+        RUN_S,
+        &format!("ping-period-ms = {PING_MS}\n"),
+    );
     let cfg = OperatorConfig::load(&op).unwrap();
     let started = Instant::now();
     let start_ns = monotonic_ns();

@@ -8,11 +8,9 @@ mod common;
 
 use common::repo;
 use common::stack::*;
-use services::link::keys::{generate_key, write_key_file};
 use services::netem::{Netem, NetemConfig, Outage, OutageDirection};
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
-use std::net::UdpSocket;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -20,25 +18,7 @@ use teleop::delay::LinkSpec;
 
 #[test]
 fn link_cut_for_ten_seconds_robot_stops_no_stale_command_virtual_robot_resyncs() {
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let gateway: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let key = generate_key().unwrap();
-    let stack = Stack::start_with(
-        "loss",
-        Some(&[
-            "plant-sim",
-            "command-filter",
-            "control",
-            "supervisor-feed",
-            "gateway",
-        ]),
-        &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n"),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
-    );
+    let (stack, _, gateway) = Stack::start_with_gateway("loss", "");
     let truth = TruthRecorder::start(&stack.bus);
     // The emulator's clock starts when it runs: cut local→remote from 6 s to 16 s.
     let (cut_from, cut_len) = (6.0, 10.0);
@@ -60,16 +40,13 @@ fn link_cut_for_ten_seconds_robot_stops_no_stale_command_virtual_robot_resyncs()
     let s2 = stop.clone();
     let netem_thread = std::thread::spawn(move || netem.run(&s2));
     let started = Instant::now();
-    let op = stack.dir().join("operator.toml");
-    std::fs::write(
-        &op,
-        format!(
-            "[operator]\ngateway = \"{front}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
-             architecture = \"final\"\nduration-s = 24.0\ndrain-s = 2.0\nstatus = false\n",
-            repo("scenarios/thesis-sim.toml").display()
-        ),
-    )
-    .unwrap();
+    let op = stack.operator_config(
+        "operator.toml",
+        front,
+        &repo("scenarios/thesis-sim.toml"),
+        24.0,
+        "",
+    );
     let run =
         services::operator::run_with(&OperatorConfig::load(&op).unwrap(), false, &Shutdown::new())
             .unwrap();

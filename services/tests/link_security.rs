@@ -7,38 +7,15 @@
 mod common;
 
 use common::stack::*;
-use services::link::keys::{Keys, generate_key, write_key_file};
+use services::link::keys::Keys;
 use services::link::wire::{self, Direction, Message};
 use services::link::{LinkSender, session_id, unix_ms_now};
 use std::net::UdpSocket;
 use std::time::Duration;
 
-fn gateway_stack(tag: &str) -> (Stack, Keys, std::net::SocketAddr) {
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let addr: std::net::SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let key = generate_key().unwrap();
-    let stack = Stack::start_with(
-        tag,
-        Some(&[
-            "plant-sim",
-            "command-filter",
-            "control",
-            "supervisor-feed",
-            "gateway",
-        ]),
-        &format!("[gateway]\nlisten = \"{addr}\"\nkey-file = \"link.key\"\n"),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
-    );
-    (stack, Keys::from_bytes(&key), addr)
-}
-
 #[test]
 fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
-    let (stack, keys, gateway) = gateway_stack("sec");
+    let (stack, keys, gateway) = Stack::start_with_gateway("sec", "");
     let truth = TruthRecorder::start(&stack.bus);
     let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let now_session = session_id(unix_ms_now(), 7);

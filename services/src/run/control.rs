@@ -10,7 +10,7 @@ use super::common::{Service, finish};
 use crate::clock::{PeriodicTimer, monotonic_ns};
 use crate::health::LoopStats;
 use ipc_types::*;
-use rt_config::ServiceKind;
+use rt_config::{ServiceKind, StackConfig};
 use std::path::Path;
 use teleop::control::{Available, ControlParams, Controller, ExecutionMode, ResyncReason};
 use teleop::env::{N_SENSORS, Ranges};
@@ -79,6 +79,25 @@ impl ControlCore {
             ranges: None,
             tick: 0,
         })
+    }
+
+    /// The controller a stack configuration describes: what `yonder run control` runs.
+    pub fn from_config(cfg: &StackConfig) -> anyhow::Result<Self> {
+        let t = cfg.thesis();
+        let pose_timeout_ns = i64::try_from(cfg.control().pose_timeout_ms)
+            .ok()
+            .and_then(|ms| ms.checked_mul(1_000_000))
+            .ok_or_else(|| anyhow::anyhow!("control.pose-timeout-ms does not fit in ns"))?;
+        Self::new(
+            cfg.architecture(),
+            t.control,
+            t.robot,
+            &t.path,
+            t.guard,
+            t.command_period_s,
+            cfg.plant_sim().start.pose(),
+            pose_timeout_ns,
+        )
     }
 
     pub fn controller(&self) -> &Controller {
@@ -205,17 +224,7 @@ impl ControlCore {
 pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut svc = Service::start(ServiceKind::Control, config)?;
     let cfg = &svc.cfg;
-    let t = cfg.thesis();
-    let mut core = ControlCore::new(
-        cfg.architecture(),
-        t.control,
-        t.robot,
-        &t.path,
-        t.guard,
-        t.command_period_s,
-        cfg.plant_sim().start.pose(),
-        i64::try_from(cfg.control().pose_timeout_ms)? * 1_000_000,
-    )?;
+    let mut core = ControlCore::from_config(cfg)?;
     // A (re)started controller knows nothing of the path the operator drove: it announces a new
     // epoch at the robot's posture. Milliseconds of the monotonic clock keep epochs increasing
     // across restarts.

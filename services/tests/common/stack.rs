@@ -6,6 +6,9 @@
 use super::*;
 use ipc_types::*;
 use services::bus::{Bus, BusConfig, files_under, shm_entries};
+use services::link::Keys;
+use services::link::keys::{generate_key, write_key_file};
+use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -18,6 +21,15 @@ use teleop::sim::{self, Architecture};
 /// The services `[stack]` launches when the config lists none.
 pub const DEFAULT_SERVICES: [&str; 4] =
     ["plant-sim", "command-filter", "control", "supervisor-feed"];
+
+/// The simulated stack with the gateway.
+pub const GATEWAY_SERVICES: [&str; 5] = [
+    "plant-sim",
+    "command-filter",
+    "control",
+    "supervisor-feed",
+    "gateway",
+];
 
 /// One running stack: its directory (removed on drop), bus, config and launcher.
 pub struct Stack {
@@ -105,6 +117,50 @@ impl Stack {
             std::thread::sleep(Duration::from_millis(200));
         }
         stack
+    }
+
+    /// The simulated stack with the gateway, on a free 127.0.0.1 port with a fresh key (in
+    /// `link.key`); `extra` follows the `[gateway]` section and may open further sections.
+    /// Returns the stack, its key and the gateway's address.
+    pub fn start_with_gateway(tag: &str, extra: &str) -> (Stack, Keys, SocketAddr) {
+        let port = UdpSocket::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
+        let key = generate_key().unwrap();
+        let stack = Self::start_with(
+            tag,
+            Some(&GATEWAY_SERVICES),
+            &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{extra}"),
+            |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+        );
+        (stack, Keys::from_bytes(&key), gateway)
+    }
+
+    /// Writes the operator config `name` into the stack's directory: `scenario` in the final
+    /// architecture for `seconds` through `gateway` with the stack's `link.key`; `extra` lines
+    /// go into `[operator]`.
+    pub fn operator_config(
+        &self,
+        name: &str,
+        gateway: SocketAddr,
+        scenario: &std::path::Path,
+        seconds: f64,
+        extra: &str,
+    ) -> PathBuf {
+        let path = self.dir().join(name);
+        std::fs::write(
+            &path,
+            format!(
+                "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
+                 architecture = \"final\"\nduration-s = {seconds}\ndrain-s = 2.0\nstatus = false\n{extra}",
+                scenario.display()
+            ),
+        )
+        .unwrap();
+        path
     }
 
     /// The stack's working directory.
