@@ -44,6 +44,11 @@ pub struct DemoArgs {
     /// Keep the stack's working directory (configs, logs) after the run.
     #[arg(long)]
     pub keep: bool,
+    /// Serve the operator's browser console on this address (e.g. 127.0.0.1:8080): the page
+    /// shows the scenario as it runs; afterwards the stack stays up and you drive from the
+    /// page until Ctrl-C. One architecture only.
+    #[arg(long, value_name = "ADDR")]
+    pub web: Option<SocketAddr>,
 }
 
 /// Per-topic latency of the running stack, from `yonder stats --once --json`.
@@ -275,6 +280,7 @@ fn run_one(
         link_timeout_ms: 1000,
         status: !args.json,
         out_dir: None,
+        web: None,
         link: Default::default(),
         clock: Default::default(),
     };
@@ -296,7 +302,22 @@ fn run_one(
         std::thread::sleep(half);
         stats_json(&snapshot_config).unwrap_or_default()
     });
-    let run: OperatorRun = crate::operator::run_with(&op_cfg, false, shutdown)?;
+    let console = crate::operator::ConsoleOptions {
+        addr: args.web,
+        keep_open: args.web.is_some(),
+    };
+    if args.web.is_some() && !args.json {
+        eprintln!(
+            "demo: the page shows the scenario as it runs; when it ends (or when you press \"Take control\"), drive from the page; Ctrl-C ends the demo"
+        );
+    }
+    let run: OperatorRun = crate::operator::run_operator(
+        &op_cfg,
+        false,
+        shutdown,
+        &crate::clock::MonotonicClock,
+        console,
+    )?;
     let stats = snapshot.join().unwrap_or_default();
     stop.store(true, Ordering::Relaxed);
     let _ = netem_thread.join();
@@ -332,6 +353,10 @@ fn run_one(
 pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let scenario = load_scenario(&args.scenario)?;
     let seed = args.seed.unwrap_or(scenario.file.seed);
+    anyhow::ensure!(
+        args.web.is_none() || args.arch.list().len() == 1,
+        "demo: --web drives one architecture; choose it with --arch (e.g. --arch final)"
+    );
     let shutdown =
         Shutdown::install_signal_handlers().context("demo: installing signal handlers")?;
     let work = std::env::temp_dir().join(format!("yonder-demo-{}", std::process::id()));
@@ -391,6 +416,8 @@ fn print_result(r: &DemoResult) {
         clock_rtt_best_ns: None,
         clock_offset_ns: None,
         command_epochs: Vec::new(),
+        issue_lateness: crate::health::new_histogram(),
+        wake_lateness: crate::health::new_histogram(),
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

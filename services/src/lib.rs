@@ -8,7 +8,8 @@
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
 //! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]). The checks of the
-//! fuzz targets and the hostile-input test ([`fuzzing`]).
+//! fuzz targets and the hostile-input test ([`fuzzing`]); headless Chromium for the browser
+//! console's tests and benchmark ([`browser`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
@@ -20,6 +21,7 @@
 //! This library must never contain a service's algorithm (that is `teleop`), and never turns
 //! configuration into OS settings itself (that is `rt-config`).
 
+pub mod browser;
 pub mod bus;
 pub mod clock;
 pub mod config_cmd;

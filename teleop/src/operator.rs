@@ -463,6 +463,15 @@ impl WaypointOperator {
             .map(|g| (g.x_cm, g.y_cm))
     }
 
+    /// The goals still to drive to, the current one first, in order (every lap).
+    pub fn remaining_goals(&self) -> impl Iterator<Item = (f64, f64)> + '_ {
+        let total = self.goals.len().saturating_mul(self.params.laps as usize);
+        (self.next_goal..total).map(|k| {
+            let g = &self.goals[k % self.goals.len()];
+            (g.x_cm, g.y_cm)
+        })
+    }
+
     /// The current plan's waypoints (cm), start and goal included; empty without a plan.
     pub fn plan_waypoints(&self) -> &[(f64, f64)] {
         if self.has_plan {

@@ -56,6 +56,10 @@ pub struct OperatorSection {
     /// Write the run report, the time series and the plots here.
     #[serde(default)]
     pub out_dir: Option<PathBuf>,
+    /// Serve the browser console on this address:port (`--web` overrides it). Loopback is
+    /// the safe choice; any other address needs the token printed at start.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub web: Option<String>,
     #[serde(default)]
     pub link: ReceiverParams,
     #[serde(default)]
@@ -98,6 +102,8 @@ pub struct OperatorConfig {
     pub gateway: SocketAddr,
     pub bind: SocketAddr,
     pub architecture: Architecture,
+    /// Where the browser console listens, if anywhere.
+    pub web: Option<SocketAddr>,
 }
 
 impl OperatorConfig {
@@ -133,6 +139,17 @@ impl OperatorConfig {
                 "must be an address:port such as 0.0.0.0:0",
             );
         }
+        let web = match &s.web {
+            None => Ok(None),
+            Some(w) => w.parse::<SocketAddr>().map(Some),
+        };
+        if web.is_err() {
+            v.push(
+                join(p, "web"),
+                format!("{:?}", s.web.as_deref().unwrap_or_default()),
+                "must be an address:port such as 127.0.0.1:8080",
+            );
+        }
         let architecture = s.architecture.parse::<Architecture>();
         if let Err(e) = &architecture {
             v.push(
@@ -161,12 +178,13 @@ impl OperatorConfig {
         );
         s.link.validate(&join(p, "link"), &mut v);
         s.clock.validate(&join(p, "clock"), &mut v);
-        match (gateway, bind, architecture) {
-            (Ok(gateway), Ok(bind), Ok(architecture)) if v.is_empty() => Ok(Self {
+        match (gateway, bind, architecture, web) {
+            (Ok(gateway), Ok(bind), Ok(architecture), Ok(web)) if v.is_empty() => Ok(Self {
                 section: s,
                 gateway,
                 bind,
                 architecture,
+                web,
             }),
             _ => Err(anyhow::anyhow!("{}:\n{v}", path.display())),
         }
@@ -189,7 +207,7 @@ mod tests {
     fn bad_values_name_the_field_and_the_rule() {
         let e = OperatorConfig::parse(
             Path::new("op.toml"),
-            "[operator]\ngateway = \"nowhere\"\nkey-file = \"k\"\nscenario = \"s.toml\"\narchitecture = \"IV+\"\ndrain-s = -1.0\n",
+            "[operator]\ngateway = \"nowhere\"\nkey-file = \"k\"\nscenario = \"s.toml\"\narchitecture = \"IV+\"\ndrain-s = -1.0\nweb = \"localhost\"\n",
         )
         .unwrap_err()
         .to_string();
@@ -199,6 +217,10 @@ mod tests {
             "{e}"
         );
         assert!(e.contains("operator.architecture"), "{e}");
+        assert!(
+            e.contains("operator.web = \"localhost\": must be an address:port"),
+            "{e}"
+        );
         assert!(
             e.contains("operator.drain-s = -1: must be between 0 and 600"),
             "{e}"

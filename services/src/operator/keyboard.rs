@@ -83,6 +83,15 @@ impl KeyboardOperator {
         self.held
     }
 
+    /// Sets the held command directly (held driving in the browser console), within the
+    /// limits.
+    pub fn hold(&mut self, t: Twist) {
+        self.held = Twist::new(
+            t.v.clamp(-self.v_max_cm_s, self.v_max_cm_s),
+            t.omega.clamp(-self.omega_max_rad_s, self.omega_max_rad_s),
+        );
+    }
+
     pub fn press(&mut self, k: Key) {
         let t = &mut self.held;
         match k {

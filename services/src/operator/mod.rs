@@ -3,10 +3,13 @@
 //! scenario's, or the keyboard) for u_r(i) and sends it to the robot's gateway; it applies the
 //! delayed feedback as it arrives, builds the supervisor's obstacle cells, keeps the clocks in
 //! sync with four-stamp pings, shows a live status line, and at the end writes a run report with
-//! the same metrics as `yonder experiment`.
+//! the same metrics as `yonder experiment`. With `--web ADDR` it also serves the browser
+//! console (`web/`), fed by [`snapshot`]s through a bounded queue.
 
 pub mod config;
 pub mod keyboard;
+pub mod snapshot;
+pub mod web;
 
 use crate::clock::MonotonicClock;
 use crate::link::clocksync::ClockSample;
@@ -40,12 +43,29 @@ pub struct OperatorArgs {
     /// Drive with the arrow keys instead of the scenario's operator.
     #[arg(long)]
     pub keyboard: bool,
+    /// Serve the browser console on this address (e.g. 127.0.0.1:8080; overrides
+    /// `[operator] web`). Any address but loopback needs the token printed at start.
+    #[arg(long, value_name = "ADDR")]
+    pub web: Option<SocketAddr>,
 }
 
 /// The operator's decision source.
 pub enum Driver {
     Scenario(ScenarioOperator),
     Keyboard(KeyboardOperator),
+    /// The browser console, in front of the scenario's operator or the keyboard.
+    Console(Box<web::ConsoleOperator>),
+}
+
+impl Driver {
+    /// A key typed in the terminal.
+    pub fn terminal_key(&mut self, key: keyboard::Key) {
+        match self {
+            Driver::Keyboard(k) => k.press(key),
+            Driver::Console(c) => c.terminal_key(key),
+            Driver::Scenario(_) => {}
+        }
+    }
 }
 
 impl std::fmt::Debug for Driver {
@@ -53,6 +73,7 @@ impl std::fmt::Debug for Driver {
         f.write_str(match self {
             Driver::Scenario(_) => "Driver::Scenario",
             Driver::Keyboard(_) => "Driver::Keyboard",
+            Driver::Console(_) => "Driver::Console",
         })
     }
 }
@@ -62,6 +83,7 @@ impl Operator for Driver {
         match self {
             Driver::Scenario(o) => o.next_command(i, pe, view),
             Driver::Keyboard(k) => k.next_command(i, pe, view),
+            Driver::Console(c) => c.next_command(i, pe, view),
         }
     }
 }
@@ -134,6 +156,8 @@ pub struct OperatorCore {
     pub clock_rtt: Histogram<u64>,
     /// Virtual posture at issue, by command index, for the path error of the status line.
     issued: std::collections::BTreeMap<u32, Pose>,
+    /// One-way delays and downlink loss, for the console.
+    pub figures: snapshot::LinkFigures,
 }
 
 impl OperatorCore {
@@ -185,6 +209,7 @@ impl OperatorCore {
             status: Status::default(),
             clock_rtt: crate::health::new_histogram(),
             issued: Default::default(),
+            figures: Default::default(),
         })
     }
 
@@ -284,7 +309,9 @@ impl OperatorCore {
             .ok()?;
         if rx.new_session {
             self.clock.reset();
+            self.figures.on_new_session(rx.header.seq);
         }
+        self.figures.on_accepted(rx.header.seq);
         self.last_rx_ns = Some(now_ns);
         match rx.msg {
             Message::Feedback(f) => {
@@ -329,6 +356,8 @@ impl OperatorCore {
                         .saturating_record(u64::try_from(s.rtt_ns).unwrap_or(0));
                 }
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                self.figures
+                    .on_exchange([p.t1_ns, p.t2_ns, p.t3_ns, now_ns], self.clock.offset_ns());
                 if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns)
                     && let Some(r) = self.pings.iter_mut().rev().find(|r| r.sent_ns == p.t1_ns)
                 {
@@ -353,11 +382,30 @@ impl OperatorCore {
         }
     }
 
+    /// Whether a datagram came from the gateway within `link-timeout-ms`.
+    pub fn link_up(&self, now_ns: i64) -> bool {
+        self.last_rx_ns
+            .is_some_and(|t| now_ns - t <= self.link_timeout_ns)
+    }
+
+    /// Of the pings sent in the last minute: (unanswered after `timeout_ns`, sent).
+    pub fn pings_unanswered(&self, now_ns: i64, timeout_ns: i64) -> (u64, u64) {
+        let (mut lost, mut sent) = (0, 0);
+        for p in self.pings.iter().rev() {
+            if now_ns - p.sent_ns > 60_000_000_000 {
+                break;
+            }
+            sent += 1;
+            if p.rtt_ns.is_none() && now_ns - p.sent_ns > timeout_ns {
+                lost += 1;
+            }
+        }
+        (lost, sent)
+    }
+
     /// Refreshes the link part of the status.
     pub fn update_status(&mut self, now_ns: i64) {
-        self.status.link_up = self
-            .last_rx_ns
-            .is_some_and(|t| now_ns - t <= self.link_timeout_ns);
+        self.status.link_up = self.link_up(now_ns);
         self.status.rtt_ns = self.clock.rtt_ns();
         self.status.offset_ns = self.clock.offset_ns();
     }
@@ -473,6 +521,10 @@ pub struct OperatorRun {
     /// The clock-sync estimate at the end: best round trip of its window and offset (ns).
     pub clock_rtt_best_ns: Option<i64>,
     pub clock_offset_ns: Option<i64>,
+    /// How late each local step ran after its scheduled time iT (ns): the issue-time jitter.
+    pub issue_lateness: Histogram<u64>,
+    /// How late the loop woke after each sleep (ns).
+    pub wake_lateness: Histogram<u64>,
 }
 
 /// How far the clock may run past the next step before the schedule counts as broken by a
@@ -502,6 +554,68 @@ pub fn run_with_clock(
     shutdown: &Shutdown,
     clock: &dyn Clock,
 ) -> anyhow::Result<OperatorRun> {
+    let console = ConsoleOptions {
+        addr: cfg.web,
+        keep_open: false,
+    };
+    run_operator(cfg, keyboard, shutdown, clock, console)
+}
+
+/// The browser console beside the loop.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct ConsoleOptions {
+    /// Serve it on this address; None: no console.
+    pub addr: Option<SocketAddr>,
+    /// When the scenario's operator finishes, publish the report and keep issuing (the console
+    /// holds the robot still until a person drives from the page) until shutdown.
+    pub keep_open: bool,
+}
+
+/// The console's operator in front of `core`'s driver, with the scenario's waypoint
+/// parameters (or the defaults) for clicked goals.
+fn console_driver(
+    core: &mut OperatorCore,
+    scenario: &Scenario,
+    keep_open: bool,
+) -> web::ConsoleLimits {
+    let robot = scenario.file.remote.robot;
+    let limits = web::ConsoleLimits {
+        v_cm_s: robot.v_max_cm_s,
+        omega_rad_s: robot.omega_max_rad_s.min(CONSOLE_OMEGA_RAD_S),
+    };
+    let mut waypoint = match &scenario.file.operator {
+        teleop::scenario::OperatorSpec::Waypoint { params, .. } => *params,
+        _ => teleop::operator::WaypointParams::default(),
+    };
+    waypoint.period_s = scenario.file.local.period_s;
+    waypoint.cruise_v_cm_s = waypoint.cruise_v_cm_s.min(robot.v_max_cm_s);
+    let base = std::mem::replace(
+        &mut core.driver,
+        Driver::Keyboard(KeyboardOperator::new(0.0, 0.0)),
+    );
+    core.driver = Driver::Console(Box::new(web::ConsoleOperator::new(
+        base,
+        keep_open,
+        robot.v_max_cm_s,
+        robot.omega_max_rad_s,
+        limits,
+        waypoint,
+    )));
+    limits
+}
+
+/// Largest turn rate of held driving in the console (rad/s): a full stick turns at most this
+/// fast, however fast the robot could (Table 4.4's 6 rad/s is hard to steer by hand).
+const CONSOLE_OMEGA_RAD_S: f64 = 2.5;
+
+/// [`run_with_clock`] with the browser console as `console` says.
+pub fn run_operator(
+    cfg: &OperatorConfig,
+    keyboard: bool,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+    console: ConsoleOptions,
+) -> anyhow::Result<OperatorRun> {
     let monotonic_ns = || clock.now_ns();
     let s = &cfg.section;
     let scenario = load_scenario(&s.scenario)?;
@@ -521,6 +635,21 @@ pub fn run_with_clock(
     let socket =
         UdpSocket::bind(cfg.bind).with_context(|| format!("operator: binding {}", cfg.bind))?;
     socket.set_nonblocking(true)?;
+    let period_ns = s_to_ns(scenario.file.local.period_s);
+    let start = monotonic_ns();
+    let mut web = match console.addr {
+        Some(addr) => {
+            let limits = console_driver(&mut core, &scenario, console.keep_open);
+            let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
+            let c =
+                web::Console::start(addr, &scenario, cfg.architecture, start, timeout_ns, limits)
+                    .with_context(|| format!("operator: web = {addr}"))?;
+            // The user interface, like the status line: always shown.
+            eprintln!("operator: console at {}\r", c.url());
+            Some(c)
+        }
+        None => None,
+    };
     let mut terminal = if keyboard {
         Some(RawTerminal::enter().context("operator: keyboard driving needs a terminal on stdin")?)
     } else {
@@ -530,9 +659,11 @@ pub fn run_with_clock(
     if keyboard {
         eprintln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
     }
-    let period_ns = s_to_ns(scenario.file.local.period_s);
-    let start = monotonic_ns();
-    let mut end_issue = start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+    let mut end_issue = if console.keep_open {
+        i64::MAX
+    } else {
+        start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s))
+    };
     let mut next_step = start;
     let mut done_at: Option<i64> = None;
     let mut next_status = start;
@@ -540,15 +671,24 @@ pub fn run_with_clock(
     let mut out = [0u8; 2048];
     let mut last_issue = start;
     let mut schedule_jumps = 0u32;
+    let mut issue_lateness = crate::health::new_histogram();
+    let mut wake_lateness = crate::health::new_histogram();
+    let mut wake_at: Option<i64> = None;
     // SAFETY: isatty only inspects the descriptor.
     let tty = unsafe { libc::isatty(2) } == 1;
     loop {
         let now = monotonic_ns();
+        if let Some(w) = wake_at {
+            wake_lateness.saturating_record(u64::try_from(now - w).unwrap_or(0));
+        }
         if shutdown.is_requested() {
             break;
         }
-        if let (Some(t), Driver::Keyboard(k)) = (terminal.as_mut(), &mut core.driver) {
-            t.poll(&mut parser, |key| k.press(key));
+        if let Some(t) = terminal.as_mut() {
+            t.poll(&mut parser, |key| core.driver.terminal_key(key));
+        }
+        if let Some(w) = web.as_mut() {
+            w.drain_inputs(&mut core, now);
         }
         while let Ok((n, from)) = socket.recv_from(&mut buf) {
             if let Some(len) = core.on_datagram(&buf[..n], from, monotonic_ns(), &mut out) {
@@ -572,10 +712,11 @@ pub fn run_with_clock(
             for t in [&mut next_step, &mut next_status, &mut last_issue] {
                 *t += jump;
             }
-            end_issue += jump;
+            end_issue = end_issue.saturating_add(jump);
         }
         let issuing = done_at.is_none() && now < end_issue;
         if issuing && now >= next_step {
+            issue_lateness.saturating_record(u64::try_from(now - next_step).unwrap_or(0));
             let (step, n) = core.step(next_step, &mut out);
             if let Some(len) = n {
                 let _ = socket.send_to(&out[..len], cfg.gateway);
@@ -584,6 +725,9 @@ pub fn run_with_clock(
             if step.outgoing == Outgoing::Nothing {
                 done_at = Some(now);
             }
+            if let Some(w) = web.as_mut() {
+                w.on_step(&step, next_step);
+            }
             next_step += period_ns;
         }
         if !issuing && done_at.is_none() {
@@ -591,6 +735,28 @@ pub fn run_with_clock(
         }
         if done_at.is_some() && now > last_issue + s_to_ns(s.drain_s) {
             break;
+        }
+        if let Some(w) = web.as_mut() {
+            let console_active = matches!(&core.driver, Driver::Console(c) if c.active());
+            if console.keep_open && console_active && !w.report_sent() {
+                // The scenario's part of the run is over: its report, while the loop goes on.
+                let label = match &core.driver {
+                    Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
+                    _ => format!(
+                        "the scenario was interrupted at command {} when a tab took control",
+                        core.local.next_index()
+                    ),
+                };
+                w.report(core.trace(&scenario), label);
+            }
+            let phase = if done_at.is_some() {
+                snapshot::Phase::Draining
+            } else if console_active && console.keep_open {
+                snapshot::Phase::ScenarioDone
+            } else {
+                snapshot::Phase::Running
+            };
+            w.publish(&core, now, phase, false);
         }
         if s.status && now >= next_status {
             core.update_status(now);
@@ -608,6 +774,7 @@ pub fn run_with_clock(
         } else {
             now + 2_000_000
         };
+        wake_at = Some(wake);
         // Relative: `clock` need not be CLOCK_MONOTONIC.
         std::thread::sleep(std::time::Duration::from_nanos(
             u64::try_from(wake - now).unwrap_or(0),
@@ -624,6 +791,13 @@ pub fn run_with_clock(
     }
     let trace = core.trace(&scenario);
     let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
+    if let Some(mut w) = web.take() {
+        if !w.report_sent() {
+            w.report(trace.clone(), "the run has ended".into());
+        }
+        w.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true);
+        w.finish(std::time::Duration::from_secs(2));
+    }
     Ok(OperatorRun {
         metrics,
         trace,
@@ -638,6 +812,8 @@ pub fn run_with_clock(
         clock_offset_ns: core.clock().offset_ns(),
         command_epochs: core.command_epochs,
         clock_rtt: core.clock_rtt,
+        issue_lateness,
+        wake_lateness,
     })
 }
 
@@ -652,6 +828,10 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
         cfg.gateway,
         cfg.architecture
     );
+    let mut cfg = cfg;
+    if args.web.is_some() {
+        cfg.web = args.web;
+    }
     let r = run_with(&cfg, args.keyboard, &shutdown)?;
     print_report(&r);
     if let Some(dir) = &cfg.section.out_dir {
