@@ -5,6 +5,7 @@
 //!
 //! Benchmarks never assert timing: they report numbers and evaluate goals in the report.
 
+mod console;
 mod cyclictest;
 mod e2e;
 mod gateway;
@@ -47,6 +48,9 @@ enum Command {
     E2e(e2e::E2eArgs),
     /// Gateway: authenticated round trip vs a raw UDP echo, highest rate with no loss.
     Gateway(gateway::GatewayArgs),
+    /// The operator's T-loop with and without the browser console (0 and 5 tabs): issue-time
+    /// jitter, the state rate and the page's frame rate in headless Chromium.
+    Console(console::ConsoleArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
     /// Soak: the whole stack for ten minutes through the link emulator; memory per process,
@@ -106,6 +110,7 @@ fn main() -> anyhow::Result<()> {
         Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
+        Command::Console(a) => write_outputs(&console::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
         Command::Soak(a) => {
             let machine = run_all::machine_info();

@@ -66,6 +66,10 @@ pub const PARTS: &[Part] = &[
         name: "gateway",
         run: gateway_part,
     },
+    Part {
+        name: "console",
+        run: console_part,
+    },
 ];
 
 /// Part 1: every transport, mode and payload; 100k round trips per case (10k quick).
@@ -150,6 +154,17 @@ fn e2e_part(ctx: &Ctx) -> anyhow::Result<Report> {
         policy: PolicyArg::Fifo,
         priority: 80,
         cpus: vec![1, 0],
+        yonder: None,
+        out: OutArgs::default(),
+    })
+}
+
+/// Part 5: the operator's T-loop with and without the browser console, 60 s per case (15 s
+/// quick).
+fn console_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::console::run(&crate::console::ConsoleArgs {
+        seconds: None,
+        quick: ctx.quick,
         yonder: None,
         out: OutArgs::default(),
     })

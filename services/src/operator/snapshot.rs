@@ -476,6 +476,7 @@ pub struct SnapshotBuilder {
     link_up: bool,
     next_cells_ns: i64,
     cells_version: Option<u64>,
+    cells_total: u32,
     link_timeout_ns: i64,
 }
 
@@ -493,6 +494,7 @@ impl SnapshotBuilder {
             link_up: false,
             next_cells_ns: i64::MIN,
             cells_version: None,
+            cells_total: 0,
             link_timeout_ns,
         }
     }
@@ -657,12 +659,13 @@ impl SnapshotBuilder {
                         remaining_s: remaining_life_s(life, &params) as f32,
                     });
                 });
-                s.cells_total = total;
+                self.cells_total = total;
             }
         } else {
             s.cells.clear();
-            s.cells_total = 0;
         }
+        // A recycled buffer holds an older snapshot's count: always the newest.
+        s.cells_total = self.cells_total;
 
         s.plan.goals.clear();
         s.plan.waypoints.clear();

@@ -35,14 +35,14 @@ pub enum ClientMessage {
     Key { k: KeyName },
     /// Held driving: v and ω as fractions of the console's limits, each in [−1, 1].
     Hold { v: f64, w: f64 },
-    /// The STOP button.
-    Stop,
+    /// The STOP button. (Empty braces: serde refuses unknown fields only in struct variants.)
+    Stop {},
     /// A goal on the map (cm).
     Goal { x: f64, y: f64 },
     /// Take control (from another tab, if one drives).
-    Take,
+    Take {},
     /// Give control back.
-    Release,
+    Release {},
 }
 
 /// The keys of [`ClientMessage::Key`].
@@ -100,10 +100,10 @@ impl ClientMessage {
                 KeyName::Right => Key::Right,
                 KeyName::Space => Key::Space,
             }),
-            ClientMessage::Stop => ConsoleInput::Key(Key::Space),
+            ClientMessage::Stop {} => ConsoleInput::Key(Key::Space),
             ClientMessage::Hold { v, w } => ConsoleInput::Hold { v, w },
             ClientMessage::Goal { x, y } => ConsoleInput::Goal { x_cm: x, y_cm: y },
-            ClientMessage::Take | ClientMessage::Release => return None,
+            ClientMessage::Take {} | ClientMessage::Release {} => return None,
         })
     }
 }
@@ -375,6 +375,9 @@ mod tests {
             r#"{"t":"quit"}"#,
             r#"{"t":"key","k":"q"}"#,
             r#"{"t":"stop","extra":1}"#,
+            r#"{"t":"take","x":1}"#,
+            // JSON has no infinity: too large a number does not parse.
+            r#"{"t":"hold","v":1e999,"w":0}"#,
             r#"{"t":"hold","v":"x","w":0}"#,
         ] {
             assert_eq!(
@@ -385,7 +388,6 @@ mod tests {
         }
         for bad in [
             r#"{"t":"hold","v":1.5,"w":0}"#,
-            r#"{"t":"hold","v":1e999,"w":0}"#,
             r#"{"t":"goal","x":-1,"y":10}"#,
             r#"{"t":"goal","x":10,"y":151}"#,
         ] {
@@ -438,7 +440,7 @@ mod tests {
             c.next_command(0, P, &Empty),
             OperatorAction::Drive(Twist::new(5.0, 0.0))
         );
-        c.apply(ClientMessage::Stop.input().unwrap(), 0, &Empty);
+        c.apply(ClientMessage::Stop {}.input().unwrap(), 0, &Empty);
         assert_eq!(c.next_command(1, P, &Empty), OperatorAction::Stop);
         for i in 2..5 {
             assert_eq!(

@@ -632,19 +632,14 @@ fn tab(sh: &Arc<Shared>, mut ws: WebSocket<TcpStream>, id: u64) {
                 sent_control = h.control.version;
                 outbox.push(h.control.to_json(h.t0_ns).to_string());
             }
-            if h.frame > sent_frame {
-                let whole = sent_frame == 0 || h.frame != sent_frame + 1;
-                let msg = if whole {
-                    h.full()
-                } else {
-                    Some(h.delta.to_string())
-                };
-                if let Some(m) = msg {
-                    if whole {
-                        Counters::add(&c.full_frames_sent);
-                    }
+            let (msgs, whole) = h.since(sent_frame);
+            if !msgs.is_empty() {
+                if whole {
+                    Counters::add(&c.full_frames_sent);
+                }
+                for m in msgs {
                     Counters::add(&c.frames_sent);
-                    outbox.push(m);
+                    outbox.push(m.to_string());
                 }
                 sent_frame = h.frame;
             }
@@ -693,14 +688,14 @@ fn on_message(
     };
     let driver = sh.hub().control.driver;
     match msg {
-        ClientMessage::Take => sh.set_driver(Some(id), Some(id), "take"),
-        ClientMessage::Release => {
+        ClientMessage::Take {} => sh.set_driver(Some(id), Some(id), "take"),
+        ClientMessage::Release {} => {
             if driver == Some(id) {
                 sh.set_driver(None, Some(id), "release");
             }
         }
         // Anyone watching may stop the robot.
-        ClientMessage::Stop => {
+        ClientMessage::Stop {} => {
             if let Some(i) = msg.input() {
                 sh.send_input(i);
             }

@@ -30,6 +30,8 @@ pub const TRAIL_MAX: usize = 6000;
 const TRAIL_STEP_CM: f64 = 0.5;
 /// Log entries kept for a new tab.
 const LOG_MAX: usize = 200;
+/// Deltas kept for a tab that is a few frames behind (beyond: a whole frame).
+pub const DELTAS_KEPT: usize = 16;
 /// One-way delay history kept for the plot (ns).
 const DELAY_WINDOW_NS: i64 = 70_000_000_000;
 
@@ -114,8 +116,9 @@ pub struct Hub {
     pub t0_ns: i64,
     /// Frames made so far; a frame is one snapshot turned into messages.
     pub frame: u64,
-    /// The newest frame as a delta against the previous frame, shared by every tab.
-    pub delta: Arc<str>,
+    /// The newest frames as deltas against their previous frame, shared by every tab:
+    /// (frame, message), oldest first, at most [`DELTAS_KEPT`].
+    pub deltas: VecDeque<(u64, Arc<str>)>,
     last: Option<Value>,
     virtual_trail: VecDeque<[f64; 2]>,
     real_trail: VecDeque<[f64; 2]>,
@@ -188,7 +191,7 @@ impl Hub {
         Self {
             t0_ns,
             frame: 0,
-            delta: Arc::from(""),
+            deltas: VecDeque::with_capacity(DELTAS_KEPT),
             last: None,
             virtual_trail: VecDeque::with_capacity(TRAIL_MAX),
             real_trail: VecDeque::with_capacity(TRAIL_MAX),
@@ -310,8 +313,31 @@ impl Hub {
                 m.insert("cells".into(), self.cells.clone());
             }
         }
-        self.delta = Arc::from(delta.to_string());
+        if self.deltas.len() == DELTAS_KEPT {
+            self.deltas.pop_front();
+        }
+        self.deltas
+            .push_back((self.frame, Arc::from(delta.to_string())));
         self.last = Some(base);
+    }
+
+    /// What a tab that has taken frame `seen` gets next: the deltas after it, in order, or
+    /// one whole frame when it is further behind (or new). Empty when it is up to date.
+    pub fn since(&self, seen: u64) -> (Vec<Arc<str>>, bool) {
+        if seen >= self.frame {
+            return (Vec::new(), false);
+        }
+        match self.deltas.front() {
+            Some((oldest, _)) if seen > 0 && *oldest <= seen + 1 => (
+                self.deltas
+                    .iter()
+                    .filter(|(f, _)| *f > seen)
+                    .map(|(_, m)| m.clone())
+                    .collect(),
+                false,
+            ),
+            _ => (self.full().map(Arc::from).into_iter().collect(), true),
+        }
     }
 
     /// The newest frame with whole trails, log, delay history and cells.
@@ -468,7 +494,7 @@ mod tests {
         h.on_snapshot(&snap(1, 10.0, None), &c);
         h.on_snapshot(&snap(2, 10.1, Some(0)), &c); // moved less than the step: no point
         h.on_snapshot(&snap(3, 12.0, Some(1)), &c);
-        let d: Value = serde_json::from_str(&h.delta).unwrap();
+        let d: Value = serde_json::from_str(&h.deltas.back().unwrap().1).unwrap();
         assert_eq!(d["full"], false);
         assert_eq!(d["trail"]["v"], json!([[12.0, 10.0]]));
         assert_eq!(d["trail"]["r"], json!([[7.0, 10.0]]));
@@ -477,6 +503,11 @@ mod tests {
         assert_eq!(f["trail"]["v"], json!([[10.0, 10.0], [12.0, 10.0]]));
         assert_eq!(f["trail"]["r"], json!([[5.1, 10.0], [7.0, 10.0]]));
         assert_eq!(f["frame"], 3);
+        // A tab one or two frames behind gets the deltas in order; a new tab a whole frame.
+        let (m, whole) = h.since(1);
+        assert!(!whole && m.len() == 2);
+        assert!(h.since(3).0.is_empty());
+        assert!(h.since(0).1);
     }
 
     #[test]
@@ -490,12 +521,12 @@ mod tests {
             kind: EventKind::Link { up: true },
         });
         h.on_snapshot(&s, &c);
-        let d: Value = serde_json::from_str(&h.delta).unwrap();
+        let d: Value = serde_json::from_str(&h.deltas.back().unwrap().1).unwrap();
         assert_eq!(d["events"][0]["kind"], "link");
         assert_eq!(d["events"][0]["t_ms"], 5.0);
         // The same ring again (the loop repeats it): nothing new.
         h.on_snapshot(&s, &c);
-        let d: Value = serde_json::from_str(&h.delta).unwrap();
+        let d: Value = serde_json::from_str(&h.deltas.back().unwrap().1).unwrap();
         assert_eq!(d["events"], json!([]));
         let f: Value = serde_json::from_str(&h.full().unwrap()).unwrap();
         assert_eq!(f["events"].as_array().unwrap().len(), 1);

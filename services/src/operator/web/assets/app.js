@@ -14,7 +14,10 @@ const Y = (window.yonder = {
   trailV: [], trailR: [], delays: [], cells: [],
   view: { scale: 1, ox: 0, oy: 0, fitted: false },
   send: (m) => send(m),
+  sendRaw: (text) => ws && ws.readyState === 1 && ws.send(text),
   worldToScreen: (x, y) => worldToScreen(x, y),
+  // Where a map point is in the page (CSS pixels from the window's top left).
+  toPage: (x, y) => { const r = canvas.getBoundingClientRect(); const [sx, sy] = worldToScreen(x, y); return [r.left + sx, r.top + sy]; },
 });
 const TRAIL_MAX = 6000;
 let ws = null;
@@ -400,7 +403,7 @@ function drawScale(r) {
 // The last minute of one-way delays, from the operator's clock-sync exchanges.
 const dcv = $('delays'), dctx = dcv.getContext('2d');
 function drawDelays(m) {
-  const W = dcv.width, H = dcv.height, L = 34, B = 16;
+  const W = dcv.width, H = dcv.height, L = 46, B = 16;
   dctx.clearRect(0, 0, W, H);
   const t1 = m.now_ms, t0 = t1 - 60000;
   const pts = Y.delays.filter((d) => d.t_ms >= t0);

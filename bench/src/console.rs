@@ -1,0 +1,350 @@
+//! `yonder-bench console`: what the browser console costs the operator's T-loop. One stack
+//! (plant-sim, command-filter, control, supervisor-feed, gateway) and, in one run, the real
+//! operator (`run_operator`, the waypoint laps of `scenarios/soak.toml`) driving it in turn:
+//!
+//! * without the console (the baseline);
+//! * with the console and no tab;
+//! * with five WebSocket clients that read every message (as a tab does);
+//! * with five headless Chromium tabs on the page (when Chromium is installed), which also
+//!   give the page's frame rate (`requestAnimationFrame` calls over the window).
+//!
+//! Each run records the loop's own histograms: how late each step issued after iT (the
+//! issue-time jitter, one sample per T = 0.4 s) and how late each loop iteration woke (one
+//! sample per ≤ 2 ms sleep). The goal: the page moves the issue-time p99 by ≤ 1 ms.
+
+use crate::e2e::{Placement, PlantSpec, stack_sections_for};
+use crate::ipc::PolicyArg;
+use crate::report::{Case, Goal, Report, Table};
+use crate::stack::{BenchStack, StackSpec, free_udp_port, repo_path, yonder_binary};
+use anyhow::Context;
+use services::browser::{Browser, find_chromium};
+use services::clock::MonotonicClock;
+use services::link::keys::generate_key;
+use services::operator::config::OperatorConfig;
+use services::operator::{ConsoleOptions, OperatorRun, run_operator};
+use services::shutdown::Shutdown;
+use std::net::{SocketAddr, TcpStream};
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+/// The goal: the page moves the operator's issue-time p99 by at most this (ms).
+pub const GOAL_P99_DELTA_MS: f64 = 1.0;
+/// Tabs of the loaded cases.
+pub const TABS: usize = 5;
+
+#[derive(Debug, clap::Args)]
+pub struct ConsoleArgs {
+    /// Seconds the operator drives in each case (default 60, or 15 with --quick).
+    #[arg(long)]
+    pub seconds: Option<f64>,
+    #[arg(long)]
+    pub quick: bool,
+    /// The yonder binary for the stack (default: beside this one).
+    #[arg(long)]
+    pub yonder: Option<PathBuf>,
+    #[command(flatten)]
+    pub out: crate::OutArgs,
+}
+
+impl ConsoleArgs {
+    pub fn seconds(&self) -> f64 {
+        self.seconds.unwrap_or(if self.quick { 15.0 } else { 60.0 })
+    }
+}
+
+/// The load on the console in one case.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Load {
+    Off,
+    NoTab,
+    Clients,
+    Chromium,
+}
+
+impl Load {
+    fn name(self) -> &'static str {
+        match self {
+            Load::Off => "no console",
+            Load::NoTab => "console, 0 tabs",
+            Load::Clients => "console, 5 WebSocket clients",
+            Load::Chromium => "console, 5 Chromium tabs",
+        }
+    }
+}
+
+/// What the tabs of one case saw.
+#[derive(Debug, Default, Clone, Copy)]
+struct Seen {
+    states_per_s: f64,
+    bytes_per_s: f64,
+    fps: Option<f64>,
+}
+
+/// Five WebSocket clients reading every message until `stop`; returns (states, bytes) read.
+fn clients(addr: SocketAddr, stop: Arc<AtomicBool>) -> Vec<std::thread::JoinHandle<(u64, u64)>> {
+    (0..TABS)
+        .map(|_| {
+            let stop = stop.clone();
+            std::thread::spawn(move || {
+                let t0 = Instant::now();
+                let stream = loop {
+                    match TcpStream::connect(addr) {
+                        Ok(s) => break s,
+                        Err(_) if t0.elapsed() < Duration::from_secs(10) => {
+                            std::thread::sleep(Duration::from_millis(50))
+                        }
+                        Err(_) => return (0, 0),
+                    }
+                };
+                let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
+                let req = tungstenite::http::Request::builder()
+                    .uri(format!("ws://{addr}/ws"))
+                    .header("Host", addr.to_string())
+                    .header("Origin", format!("http://{addr}"))
+                    .header("Connection", "Upgrade")
+                    .header("Upgrade", "websocket")
+                    .header("Sec-WebSocket-Version", "13")
+                    .header(
+                        "Sec-WebSocket-Key",
+                        tungstenite::handshake::client::generate_key(),
+                    )
+                    .body(());
+                let Ok(req) = req else { return (0, 0) };
+                let Ok((mut ws, _)) = tungstenite::client::client(req, stream) else {
+                    return (0, 0);
+                };
+                let (mut states, mut bytes) = (0u64, 0u64);
+                while !stop.load(Ordering::Relaxed) {
+                    match ws.read() {
+                        Ok(tungstenite::Message::Text(t)) => {
+                            bytes += t.len() as u64;
+                            if t.as_str().contains("\"t\":\"state\"") {
+                                states += 1;
+                            }
+                        }
+                        Ok(_) => {}
+                        Err(tungstenite::Error::Io(e))
+                            if matches!(
+                                e.kind(),
+                                std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                            ) => {}
+                        Err(_) => break,
+                    }
+                }
+                (states, bytes)
+            })
+        })
+        .collect()
+}
+
+/// One operator run of `seconds` under `load`.
+fn run_case(
+    stack_dir: &std::path::Path,
+    gateway_port: u16,
+    seconds: f64,
+    load: Load,
+    chromium: Option<&std::path::Path>,
+) -> anyhow::Result<(OperatorRun, Seen)> {
+    let op_path = stack_dir.join("operator.toml");
+    std::fs::write(
+        &op_path,
+        format!(
+            "[operator]\ngateway = \"127.0.0.1:{gateway_port}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\n\
+             scenario = \"{}\"\narchitecture = \"final\"\nduration-s = {seconds}\ndrain-s = 1.0\nstatus = false\n",
+            repo_path("scenarios/soak.toml").display()
+        ),
+    )?;
+    let cfg = OperatorConfig::load(&op_path)?;
+    let addr: Option<SocketAddr> = match load {
+        Load::Off => None,
+        _ => {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
+            Some(format!("127.0.0.1:{port}").parse()?)
+        }
+    };
+    let console = ConsoleOptions {
+        addr,
+        keep_open: false,
+    };
+    let operator = std::thread::spawn(move || {
+        run_operator(&cfg, false, &Shutdown::new(), &MonotonicClock, console)
+    });
+    let mut seen = Seen::default();
+    // Measure over the middle of the run: after the tabs connected, before the end.
+    let settle = Duration::from_secs_f64((seconds * 0.15).clamp(2.0, 8.0));
+    let window = Duration::from_secs_f64(seconds * 0.6);
+    match (load, addr) {
+        (Load::Clients, Some(a)) => {
+            let stop = Arc::new(AtomicBool::new(false));
+            let handles = clients(a, stop.clone());
+            // The clients count from their start; the rate is over their whole time.
+            std::thread::sleep(settle);
+            let t0 = Instant::now();
+            std::thread::sleep(window);
+            stop.store(true, Ordering::Relaxed);
+            let mut total = (0u64, 0u64);
+            for h in handles {
+                let (s, b) = h.join().unwrap_or((0, 0));
+                total.0 += s;
+                total.1 += b;
+            }
+            let span = (t0.elapsed() + settle).as_secs_f64();
+            seen.states_per_s = total.0 as f64 / TABS as f64 / span;
+            seen.bytes_per_s = total.1 as f64 / TABS as f64 / span;
+        }
+        (Load::Chromium, Some(a)) => {
+            let exe = chromium.context("no chromium")?;
+            let mut b = Browser::launch(exe, &std::env::temp_dir())?;
+            let url = format!("http://{a}/");
+            std::thread::sleep(Duration::from_millis(500));
+            let tabs: Vec<_> = (0..TABS)
+                .map(|_| b.open(&url, 1280, 800))
+                .collect::<anyhow::Result<_>>()?;
+            for t in &tabs {
+                b.wait_for(t, "yonder.state !== null", Duration::from_secs(30))?;
+            }
+            std::thread::sleep(settle);
+            let read = |b: &mut Browser| -> anyhow::Result<(f64, f64)> {
+                let (mut s, mut f) = (0.0, 0.0);
+                for t in &tabs {
+                    let v = b.eval(t, "[yonder.states, yonder.frames]")?;
+                    s += v[0].as_f64().unwrap_or(0.0);
+                    f += v[1].as_f64().unwrap_or(0.0);
+                }
+                Ok((s / TABS as f64, f / TABS as f64))
+            };
+            let (s0, f0) = read(&mut b)?;
+            let t0 = Instant::now();
+            std::thread::sleep(window);
+            let (s1, f1) = read(&mut b)?;
+            let dt = t0.elapsed().as_secs_f64();
+            seen.states_per_s = (s1 - s0) / dt;
+            seen.fps = Some((f1 - f0) / dt);
+        }
+        _ => {}
+    }
+    let run = operator
+        .join()
+        .map_err(|_| anyhow::anyhow!("the operator thread panicked"))??;
+    Ok((run, seen))
+}
+
+pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
+    let t0 = Instant::now();
+    let seconds = args.seconds();
+    let yonder = yonder_binary(args.yonder.as_deref())?;
+    let chromium = find_chromium();
+    let port = free_udp_port()?;
+    let placement = Placement {
+        policy: PolicyArg::Fifo,
+        priority: 80,
+        control_cpu: 1,
+        other_cpu: 0,
+    };
+    let spec = StackSpec {
+        tag: "console".into(),
+        services: [
+            "plant-sim",
+            "command-filter",
+            "control",
+            "supervisor-feed",
+            "gateway",
+        ]
+        .map(String::from)
+        .to_vec(),
+        architecture: "final".into(),
+        health_period_ms: 1000,
+        key: Some(generate_key()?),
+        sections: stack_sections_for(&placement, &PlantSpec::thesis_sim(), port),
+    };
+    eprintln!("console: starting the stack");
+    let mut stack = BenchStack::start(&yonder, &spec)?;
+    let mut report = Report::new(
+        "console",
+        "The operator's T-loop with and without the browser console: issue-time jitter and wake-up lateness",
+    );
+    report.setting("seconds per case", seconds);
+    report.setting("scenario", "scenarios/soak.toml (waypoint laps)");
+    report.setting("tabs", TABS);
+    let mut loads = vec![Load::Off, Load::NoTab, Load::Clients];
+    match &chromium {
+        Some(_) => loads.push(Load::Chromium),
+        None => report.notes.push(
+            "no chromium: the Chromium case and the page's frame rate were not measured".into(),
+        ),
+    }
+    let mut rates = Table::named(
+        "What the tabs received",
+        "case",
+        &[
+            "states/s per tab",
+            "KiB/s per tab",
+            "frames/s (rAF) per tab",
+        ],
+    );
+    for load in loads {
+        eprintln!("console: {} for {seconds} s", load.name());
+        let (run, seen) = run_case(&stack.dir, port, seconds, load, chromium.as_deref())?;
+        let slug = match load {
+            Load::Off => "off",
+            Load::NoTab => "0-tabs",
+            Load::Clients => "5-clients",
+            Load::Chromium => "5-chromium",
+        };
+        let mut issue = Case::from_histogram(
+            &format!("issue lateness, {slug}"),
+            load.name(),
+            "ms",
+            &run.issue_lateness,
+            1e6,
+        );
+        let mut wake = Case::from_histogram(
+            &format!("wake-up lateness, {slug}"),
+            load.name(),
+            "ms",
+            &run.wake_lateness,
+            1e6,
+        );
+        if load != Load::Off {
+            issue = issue.against("issue lateness, off");
+            wake = wake.against("wake-up lateness, off");
+            rates.push_named(
+                load.name(),
+                vec![
+                    seen.states_per_s,
+                    seen.bytes_per_s / 1024.0,
+                    seen.fps.unwrap_or(f64::NAN),
+                ],
+            );
+        }
+        report.cases.push(issue);
+        report.cases.push(wake);
+    }
+    report.tables.push(rates);
+    report.link_baselines();
+    let base = report.case("issue lateness, off").map(|c| c.p99);
+    for slug in ["0-tabs", "5-clients", "5-chromium"] {
+        let name = format!("issue lateness, {slug}");
+        if let (Some(b), Some(c)) = (base, report.case(&name)) {
+            let delta = c.p99 - b;
+            report.goals.push(Goal::at_most(
+                &format!("the console moves the issue-time p99 by ≤ {GOAL_P99_DELTA_MS} ms"),
+                &name,
+                delta,
+                GOAL_P99_DELTA_MS,
+                "ms",
+                format!(
+                    "p99 {:.3} ms vs {:.3} ms without the console ({} steps each)",
+                    c.p99, b, c.samples
+                ),
+            ));
+        }
+    }
+    stack.stop()?;
+    report.elapsed_s = t0.elapsed().as_secs_f64();
+    Ok(report)
+}
