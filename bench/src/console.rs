@@ -6,9 +6,11 @@
 //! * with the console and no tab;
 //! * with five WebSocket clients that read every message (as a tab does);
 //! * with five headless Chromium tabs on the page (when Chromium is installed), which also
-//!   give the page's frame rate (`requestAnimationFrame` calls over the window).
+//!   give the page's frame rate (`requestAnimationFrame` calls over the window);
+//! * the same with the browser at nice 10, as an operator PC short of cores would run it.
 //!
-//! Each run records the loop's own histograms: how late each step issued after iT (the
+//! The cases alternate, round after round, so that a change of the machine's load during the
+//! run spreads over all of them. Each run records the loop's own histograms: how late each step issued after iT (the
 //! issue-time jitter, one sample per T = 0.4 s) and how late each loop iteration woke (one
 //! sample per ≤ 2 ms sleep). The goal: the page moves the issue-time p99 by ≤ 1 ms.
 
@@ -36,9 +38,12 @@ pub const TABS: usize = 5;
 
 #[derive(Debug, clap::Args)]
 pub struct ConsoleArgs {
-    /// Seconds the operator drives in each case (default 60, or 15 with --quick).
+    /// Seconds the operator drives in each case and round (default 30, or 15 with --quick).
     #[arg(long)]
     pub seconds: Option<f64>,
+    /// Rounds of all cases (default 2, or 1 with --quick).
+    #[arg(long)]
+    pub rounds: Option<u32>,
     #[arg(long)]
     pub quick: bool,
     /// The yonder binary for the stack (default: beside this one).
@@ -50,7 +55,11 @@ pub struct ConsoleArgs {
 
 impl ConsoleArgs {
     pub fn seconds(&self) -> f64 {
-        self.seconds.unwrap_or(if self.quick { 15.0 } else { 60.0 })
+        self.seconds.unwrap_or(if self.quick { 15.0 } else { 30.0 })
+    }
+
+    pub fn rounds(&self) -> u32 {
+        self.rounds.unwrap_or(if self.quick { 1 } else { 2 }).max(1)
     }
 }
 
@@ -61,6 +70,7 @@ enum Load {
     NoTab,
     Clients,
     Chromium,
+    ChromiumNice,
 }
 
 impl Load {
@@ -70,6 +80,7 @@ impl Load {
             Load::NoTab => "console, 0 tabs",
             Load::Clients => "console, 5 WebSocket clients",
             Load::Chromium => "console, 5 Chromium tabs",
+            Load::ChromiumNice => "console, 5 Chromium tabs at nice 10",
         }
     }
 }
@@ -79,7 +90,9 @@ impl Load {
 struct Seen {
     states_per_s: f64,
     bytes_per_s: f64,
+    /// Animation frames the browser gave the page, and the frames it redrew (on new state).
     fps: Option<f64>,
+    redraws_per_s: Option<f64>,
 }
 
 /// Five WebSocket clients reading every message until `stop`; returns (states, bytes) read.
@@ -196,9 +209,10 @@ fn run_case(
             seen.states_per_s = total.0 as f64 / TABS as f64 / span;
             seen.bytes_per_s = total.1 as f64 / TABS as f64 / span;
         }
-        (Load::Chromium, Some(a)) => {
+        (Load::Chromium | Load::ChromiumNice, Some(a)) => {
             let exe = chromium.context("no chromium")?;
-            let mut b = Browser::launch(exe, &std::env::temp_dir())?;
+            let nice = (load == Load::ChromiumNice).then_some(10);
+            let mut b = Browser::launch_with(exe, &std::env::temp_dir(), nice)?;
             let url = format!("http://{a}/");
             std::thread::sleep(Duration::from_millis(500));
             let tabs: Vec<_> = (0..TABS)
@@ -208,22 +222,24 @@ fn run_case(
                 b.wait_for(t, "yonder.state !== null", Duration::from_secs(30))?;
             }
             std::thread::sleep(settle);
-            let read = |b: &mut Browser| -> anyhow::Result<(f64, f64)> {
-                let (mut s, mut f) = (0.0, 0.0);
+            let read = |b: &mut Browser| -> anyhow::Result<[f64; 3]> {
+                let mut sum = [0.0; 3];
                 for t in &tabs {
-                    let v = b.eval(t, "[yonder.states, yonder.frames]")?;
-                    s += v[0].as_f64().unwrap_or(0.0);
-                    f += v[1].as_f64().unwrap_or(0.0);
+                    let v = b.eval(t, "[yonder.states, yonder.frames, yonder.redraws]")?;
+                    for (k, x) in sum.iter_mut().enumerate() {
+                        *x += v[k].as_f64().unwrap_or(0.0) / TABS as f64;
+                    }
                 }
-                Ok((s / TABS as f64, f / TABS as f64))
+                Ok(sum)
             };
-            let (s0, f0) = read(&mut b)?;
+            let a = read(&mut b)?;
             let t0 = Instant::now();
             std::thread::sleep(window);
-            let (s1, f1) = read(&mut b)?;
+            let z = read(&mut b)?;
             let dt = t0.elapsed().as_secs_f64();
-            seen.states_per_s = (s1 - s0) / dt;
-            seen.fps = Some((f1 - f0) / dt);
+            seen.states_per_s = (z[0] - a[0]) / dt;
+            seen.fps = Some((z[1] - a[1]) / dt);
+            seen.redraws_per_s = Some((z[2] - a[2]) / dt);
         }
         _ => {}
     }
@@ -267,67 +283,89 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
         "console",
         "The operator's T-loop with and without the browser console: issue-time jitter and wake-up lateness",
     );
-    report.setting("seconds per case", seconds);
+    report.setting("seconds per case and round", seconds);
+    report.setting("rounds", args.rounds());
     report.setting("scenario", "scenarios/soak.toml (waypoint laps)");
     report.setting("tabs", TABS);
     let mut loads = vec![Load::Off, Load::NoTab, Load::Clients];
     match &chromium {
-        Some(_) => loads.push(Load::Chromium),
+        Some(_) => loads.extend([Load::Chromium, Load::ChromiumNice]),
         None => report.notes.push(
             "no chromium: the Chromium case and the page's frame rate were not measured".into(),
         ),
     }
     let mut rates = Table::named(
-        "What the tabs received",
+        "What the tabs received (last round)",
         "case",
         &[
             "states/s per tab",
             "KiB/s per tab",
-            "frames/s (rAF) per tab",
+            "animation frames/s per tab",
+            "redraws/s per tab",
         ],
     );
-    for load in loads {
-        eprintln!("console: {} for {seconds} s", load.name());
-        let (run, seen) = run_case(&stack.dir, port, seconds, load, chromium.as_deref())?;
-        let slug = match load {
-            Load::Off => "off",
-            Load::NoTab => "0-tabs",
-            Load::Clients => "5-clients",
-            Load::Chromium => "5-chromium",
-        };
-        let mut issue = Case::from_histogram(
-            &format!("issue lateness, {slug}"),
+    let slug = |load: Load| match load {
+        Load::Off => "off",
+        Load::NoTab => "0-tabs",
+        Load::Clients => "5-clients",
+        Load::Chromium => "5-chromium",
+        Load::ChromiumNice => "5-chromium-nice",
+    };
+    let mut issue: Vec<_> = loads
+        .iter()
+        .map(|_| services::health::new_histogram())
+        .collect();
+    let mut wake: Vec<_> = loads
+        .iter()
+        .map(|_| services::health::new_histogram())
+        .collect();
+    let mut seen_last = vec![Seen::default(); loads.len()];
+    for round in 1..=args.rounds() {
+        for (k, &load) in loads.iter().enumerate() {
+            eprintln!("console: round {round}: {} for {seconds} s", load.name());
+            let (run, seen) = run_case(&stack.dir, port, seconds, load, chromium.as_deref())?;
+            issue[k].add(&run.issue_lateness)?;
+            wake[k].add(&run.wake_lateness)?;
+            seen_last[k] = seen;
+        }
+    }
+    for (k, &load) in loads.iter().enumerate() {
+        let s = slug(load);
+        let mut i = Case::from_histogram(
+            &format!("issue lateness, {s}"),
             load.name(),
             "ms",
-            &run.issue_lateness,
+            &issue[k],
             1e6,
         );
-        let mut wake = Case::from_histogram(
-            &format!("wake-up lateness, {slug}"),
+        let mut w = Case::from_histogram(
+            &format!("wake-up lateness, {s}"),
             load.name(),
             "ms",
-            &run.wake_lateness,
+            &wake[k],
             1e6,
         );
         if load != Load::Off {
-            issue = issue.against("issue lateness, off");
-            wake = wake.against("wake-up lateness, off");
+            i = i.against("issue lateness, off");
+            w = w.against("wake-up lateness, off");
+            let seen = seen_last[k];
             rates.push_named(
                 load.name(),
                 vec![
                     seen.states_per_s,
                     seen.bytes_per_s / 1024.0,
                     seen.fps.unwrap_or(f64::NAN),
+                    seen.redraws_per_s.unwrap_or(f64::NAN),
                 ],
             );
         }
-        report.cases.push(issue);
-        report.cases.push(wake);
+        report.cases.push(i);
+        report.cases.push(w);
     }
     report.tables.push(rates);
     report.link_baselines();
     let base = report.case("issue lateness, off").map(|c| c.p99);
-    for slug in ["0-tabs", "5-clients", "5-chromium"] {
+    for slug in ["0-tabs", "5-clients", "5-chromium", "5-chromium-nice"] {
         let name = format!("issue lateness, {slug}");
         if let (Some(b), Some(c)) = (base, report.case(&name)) {
             let delta = c.p99 - b;

@@ -159,11 +159,12 @@ fn e2e_part(ctx: &Ctx) -> anyhow::Result<Report> {
     })
 }
 
-/// Part 5: the operator's T-loop with and without the browser console, 60 s per case (15 s
-/// quick).
+/// Part 5: the operator's T-loop with and without the browser console, two rounds of 30 s per
+/// case (one of 15 s quick).
 fn console_part(ctx: &Ctx) -> anyhow::Result<Report> {
     crate::console::run(&crate::console::ConsoleArgs {
         seconds: None,
+        rounds: None,
         quick: ctx.quick,
         yonder: None,
         out: OutArgs::default(),

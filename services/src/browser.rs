@@ -68,13 +68,26 @@ pub struct Browser {
 impl Browser {
     /// Starts `exe` with a fresh profile under `tmp`.
     pub fn launch(exe: &Path, tmp: &Path) -> anyhow::Result<Self> {
+        Self::launch_with(exe, tmp, None)
+    }
+
+    /// [`Browser::launch`], at nice value `nice` when given (through `nice(1)`).
+    pub fn launch_with(exe: &Path, tmp: &Path, nice: Option<i32>) -> anyhow::Result<Self> {
         let profile = tmp.join(format!(
             "chromium-profile-{}-{}",
             std::process::id(),
             crate::clock::monotonic_ns()
         ));
         std::fs::create_dir_all(&profile)?;
-        let mut child = Command::new(exe)
+        let mut command = match nice {
+            Some(n) => {
+                let mut c = Command::new("nice");
+                c.arg("-n").arg(n.to_string()).arg(exe);
+                c
+            }
+            None => Command::new(exe),
+        };
+        let mut child = command
             .args(FLAGS)
             .arg("--remote-debugging-port=0")
             .arg(format!("--user-data-dir={}", profile.display()))

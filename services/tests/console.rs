@@ -298,6 +298,14 @@ fn demo_page_draws_the_virtual_robot_moving_and_the_ghost_following() {
     let m = eval(&mut b, &tab, "yonder.report.metrics");
     assert!(m["commands_issued"].as_u64().unwrap() >= 90, "{m}");
     save(&mut b, &tab, "1-demo-report.png");
+    // STOP stays reachable over the report; the person closes it and takes control.
+    let top = eval(
+        &mut b,
+        &tab,
+        "(() => { const r = document.getElementById('stop').getBoundingClientRect(); return document.elementFromPoint(r.x + r.width / 2, r.y + r.height / 2).closest('button').id; })()",
+    );
+    assert_eq!(top, "stop");
+    click_id(&mut b, &tab, "close-report");
     take_control(&mut b, &tab);
     arrow(&mut b, &tab, "ArrowUp");
     wait(&mut b, &tab, "yonder.state.cmd[0] === 5", 20);

@@ -274,3 +274,76 @@ fn watchdog_tick_allocates_nothing() {
     drop(server);
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn console_snapshot_allocates_nothing() {
+    use services::link::Keys;
+    use services::operator::OperatorCore;
+    use services::operator::config::OperatorConfig;
+    use services::operator::snapshot::{Phase, SnapshotBuilder, SnapshotQueue};
+    use teleop::Pose;
+    use teleop::local::FeedbackIn;
+
+    // The waypoint operator on the room whose real twin has a box: plans, a backlog and
+    // supervisor cells, everything a snapshot carries.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let scenario_path = root.join("scenarios/unknown-obstacle.toml");
+    let cfg = OperatorConfig::parse(
+        &root.join("config/operator.toml"),
+        &format!(
+            "[operator]\ngateway = \"127.0.0.1:9\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n",
+            scenario_path.display()
+        ),
+    )
+    .unwrap();
+    let scenario = services::scenario_io::load_scenario(&scenario_path).unwrap();
+    let keys = Keys::from_bytes(&services::link::keys::generate_key().unwrap());
+    let mut core = OperatorCore::new(&cfg, &scenario, keys, 1, None).unwrap();
+    let (mut queue, rx) = SnapshotQueue::new();
+    let mut builder = SnapshotBuilder::new(0.4, 1_000_000_000);
+    let mut out = [0u8; 2048];
+    let period = 400_000_000i64;
+    let (mut saw_plan, mut saw_backlog) = (false, false);
+    for i in 0..40i64 {
+        let now = i * period;
+        let (step, _) = core.step(now, &mut out);
+        builder.on_step(&step, now);
+        // The real robot sees the box's face ahead of it on every sensor.
+        core.local.on_feedback(
+            &FeedbackIn {
+                j: i as u32,
+                epoch: 0,
+                pose: Pose::new(120.0, 75.0, 0.0),
+                ranges: [22.0; 5],
+                measured_ns: now,
+                resync: false,
+            },
+            now,
+        );
+        // Up to the queue's depth the consumer is slow, then it takes every snapshot.
+        for k in 0..8 {
+            let t = now + k * 33_000_000;
+            let ((), n) = counted(|| {
+                if let Some(mut s) = queue.take() {
+                    builder.fill(&mut s, &core, t, Phase::Running);
+                    queue.push(s);
+                }
+            });
+            if i >= 2 {
+                assert_eq!(n, 0, "snapshot {i}/{k} allocated {n} times");
+            }
+            if i >= 20 {
+                while let Ok(s) = rx.full.try_recv() {
+                    assert!(!s.cells_fresh || (s.cells_total > 0 && !s.cells.is_empty()));
+                    saw_plan |= !s.plan.waypoints.is_empty();
+                    saw_backlog |= !s.backlog.is_empty();
+                    rx.recycle(s);
+                }
+            }
+        }
+    }
+    assert!(
+        queue.dropped() > 0,
+        "the slow phase dropped the oldest snapshots"
+    );
+}

@@ -278,7 +278,8 @@ pub struct LinkView {
     /// Robot → operator datagrams lost (sequence gaps) and expected, this session.
     pub down_lost: u64,
     pub down_expected: u64,
-    /// Pings older than `link-timeout-ms` with no pong, and pings sent.
+    /// Of the pings sent in the last minute: those with no pong after `link-timeout-ms`, and
+    /// all of them.
     pub pings_unanswered: u64,
     pub pings_sent: u64,
     /// Datagrams from the gateway's address that failed a check.

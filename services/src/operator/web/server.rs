@@ -39,6 +39,22 @@ pub const STALL_CUT_NS: u128 = 2_000_000_000;
 const SEND_BUFFER_BYTES: libc::c_int = 256 * 1024;
 /// How long a connection thread waits for a tab's message before looking for a new frame.
 const POLL: Duration = Duration::from_millis(10);
+/// The console's threads run at this nice value: when the PC is busy the T-loop, at the
+/// process's own priority, gets the processor first.
+const CONSOLE_NICE: libc::c_int = 10;
+
+/// Lowers the calling thread's priority to [`CONSOLE_NICE`] (raising nice needs no
+/// privilege; if it fails anyway the thread runs as it is).
+fn lower_priority() {
+    // SAFETY: setpriority on this thread's own id; no memory is passed.
+    unsafe {
+        libc::setpriority(
+            libc::PRIO_PROCESS,
+            libc::gettid() as libc::id_t,
+            CONSOLE_NICE,
+        );
+    }
+}
 
 /// A report to publish: the run's trace, computed into metrics and plots on the hub thread.
 #[derive(Debug)]
@@ -212,14 +228,20 @@ impl Server {
         threads.push(
             std::thread::Builder::new()
                 .name("console-hub".into())
-                .spawn(move || hub_thread(&sh, &snapshots, &reports, &scenario, arch))
+                .spawn(move || {
+                    lower_priority();
+                    hub_thread(&sh, &snapshots, &reports, &scenario, arch)
+                })
                 .map_err(StartError::Thread)?,
         );
         let sh = shared.clone();
         threads.push(
             std::thread::Builder::new()
                 .name("console-accept".into())
-                .spawn(move || accept_thread(&sh, &listener))
+                .spawn(move || {
+                    lower_priority();
+                    accept_thread(&sh, &listener)
+                })
                 .map_err(StartError::Thread)?,
         );
         Ok(Self {
@@ -302,9 +324,9 @@ fn hub_thread(
 }
 
 fn accept_thread(sh: &Arc<Shared>, listener: &TcpListener) {
-    let mut workers: Vec<JoinHandle<()>> = Vec::new();
+    // Connection threads end on their own within a poll (a tab) or the head deadline (a
+    // request): they are not joined, so stopping never hangs on a silent client.
     while !sh.stop.load(Ordering::Relaxed) {
-        workers.retain(|w| !w.is_finished());
         match listener.accept() {
             Ok((stream, _)) => {
                 Counters::add(&sh.counters.connections);
@@ -319,14 +341,12 @@ fn accept_thread(sh: &Arc<Shared>, listener: &TcpListener) {
                 let spawned = std::thread::Builder::new()
                     .name("console-conn".into())
                     .spawn(move || {
+                        lower_priority();
                         connection(&s, stream);
                         s.counters.open.fetch_sub(1, Ordering::Relaxed);
                     });
-                match spawned {
-                    Ok(h) => workers.push(h),
-                    Err(_) => {
-                        sh.counters.open.fetch_sub(1, Ordering::Relaxed);
-                    }
+                if spawned.is_err() {
+                    sh.counters.open.fetch_sub(1, Ordering::Relaxed);
                 }
             }
             Err(e) if e.kind() == ErrorKind::WouldBlock => {
@@ -334,9 +354,6 @@ fn accept_thread(sh: &Arc<Shared>, listener: &TcpListener) {
             }
             Err(_) => std::thread::sleep(Duration::from_millis(20)),
         }
-    }
-    for w in workers {
-        let _ = w.join();
     }
 }
 
@@ -603,7 +620,7 @@ fn tab(sh: &Arc<Shared>, mut ws: WebSocket<TcpStream>, id: u64) {
         match ws.read() {
             Ok(Message::Text(t)) => {
                 Counters::add(&c.messages);
-                on_message(sh, &mut ws, id, t.as_str(), &mut outbox);
+                on_message(sh, id, t.as_str(), &mut outbox);
             }
             Ok(Message::Binary(_)) => Counters::add(&c.malformed),
             Ok(Message::Close(_)) => return,
@@ -671,13 +688,7 @@ fn tab(sh: &Arc<Shared>, mut ws: WebSocket<TcpStream>, id: u64) {
     }
 }
 
-fn on_message(
-    sh: &Arc<Shared>,
-    _ws: &mut WebSocket<TcpStream>,
-    id: u64,
-    text: &str,
-    outbox: &mut Vec<String>,
-) {
+fn on_message(sh: &Arc<Shared>, id: u64, text: &str, outbox: &mut Vec<String>) {
     let c = &sh.counters;
     let msg = match ClientMessage::parse(text, sh.map_cm) {
         Ok(m) => m,

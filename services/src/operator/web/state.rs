@@ -204,7 +204,10 @@ impl Hub {
             last_delay: 0,
             cells: Value::Array(Vec::new()),
             report: None,
-            control: Control::default(),
+            control: Control {
+                at_ns: t0_ns,
+                ..Control::default()
+            },
             hello,
         }
     }
@@ -431,7 +434,8 @@ impl Hub {
     }
 
     /// The run report: metrics from the trace (as `yonder experiment` computes them) and the
-    /// paths, time-difference and delay plots as SVG.
+    /// paths and time-difference plots as SVG. (The console's own plot shows the link's
+    /// delays.)
     pub fn set_report(
         &mut self,
         scenario: &Scenario,
@@ -441,7 +445,7 @@ impl Hub {
     ) {
         let metrics = Metrics::from_trace(arch.name(), trace);
         let plot = |r: anyhow::Result<String>| r.unwrap_or_default();
-        let traces = [(arch, trace.clone())];
+        let traces = [(arch, from_first_issue(trace))];
         let v = json!({
             "t": "report",
             "label": label,
@@ -449,11 +453,27 @@ impl Hub {
             "plots": {
                 "paths": plot(crate::plot::paths(scenario, &[(arch, trace)])),
                 "time_difference": plot(crate::plot::time_difference(&traces)),
-                "delays": plot(crate::plot::delays(trace)),
             },
         });
         self.report = Some(Arc::from(v.to_string()));
     }
+}
+
+/// The trace's commands with their times counted from the first issue: the operator's clock
+/// is the PC's monotonic clock, whose zero means nothing to a reader of the plot.
+fn from_first_issue(trace: &Trace) -> Trace {
+    let t0 = trace.commands.first().map_or(0, |c| c.issue_ns);
+    let mut t = Trace {
+        commands: trace.commands.clone(),
+        ..Trace::default()
+    };
+    for c in &mut t.commands {
+        c.issue_ns -= t0;
+        c.start_ns = c.start_ns.map(|s| s - t0);
+        c.arrival_ns = c.arrival_ns.map(|s| s - t0);
+        c.emit_ns = c.emit_ns.map(|s| s - t0);
+    }
+    t
 }
 
 fn push_capped(q: &mut VecDeque<[f64; 2]>, p: [f64; 2]) {

@@ -10,7 +10,7 @@ const token = params.get('token');
 
 const Y = (window.yonder = {
   hello: null, state: null, control: null, you: null, report: null,
-  frames: 0, messages: 0, states: 0, fullStates: 0, refused: [], log: [], connected: false,
+  frames: 0, redraws: 0, messages: 0, states: 0, fullStates: 0, refused: [], log: [], connected: false,
   trailV: [], trailR: [], delays: [], cells: [],
   view: { scale: 1, ox: 0, oy: 0, fitted: false },
   send: (m) => send(m),
@@ -22,6 +22,9 @@ const Y = (window.yonder = {
 const TRAIL_MAX = 6000;
 let ws = null;
 let ended = false;
+// The map is redrawn on the next animation frame after anything it shows changed.
+let dirty = true;
+const redraw = () => { dirty = true; };
 
 // ---------------------------------------------------------------------------------------
 // Connection
@@ -37,6 +40,7 @@ function connect() {
   };
   ws.onmessage = (ev) => {
     Y.messages++;
+    dirty = true;
     let m;
     try { m = JSON.parse(ev.data); } catch (e) { return; }
     if (m.t === 'hello') onHello(m);
@@ -107,9 +111,11 @@ function onState(m) {
   if (m.cells) Y.cells = m.cells;
   for (const e of m.events) addEvent(e);
   Y.state = m;
-  if (Y.control == null || m.control.version > Y.control.version) { /* a control message follows */ }
-  panels(m);
+  // Text is for reading: five times a second is plenty, and it spares the browser layout work.
+  const t = performance.now();
+  if (t - panelsAt >= 200 || m.phase !== lastPhase) { panelsAt = t; lastPhase = m.phase; panels(m); }
 }
+let panelsAt = 0, lastPhase = null;
 
 function onReport(m) {
   Y.report = m;
@@ -131,7 +137,7 @@ function onReport(m) {
     tr.append(a, b); t.append(tr);
   }
   const plots = $('plots'); plots.innerHTML = '';
-  for (const k of ['paths', 'time_difference', 'delays']) {
+  for (const k of ['paths', 'time_difference']) {
     if (!m.plots[k]) continue;
     // As images: an SVG in an <img> runs no script.
     const img = document.createElement('img');
@@ -154,16 +160,23 @@ const DRIVERS = {
 };
 const PHASES = { 'running': 'running', 'scenario-done': 'scenario done · drive from the page', 'draining': 'draining', 'ended': 'ended' };
 
+// Sets an element's text only when it changes.
+function text(id, value) {
+  const e = $(id);
+  if (e.textContent !== value) e.textContent = value;
+  return e;
+}
+
 function panels(m) {
-  $('phase').textContent = PHASES[m.phase] || m.phase;
+  text('phase', PHASES[m.phase] || m.phase);
   if (m.phase === 'ended') { ended = true; }
-  $('driver').textContent = DRIVERS[m.driver_kind] || m.driver_kind;
-  $('cmd').textContent = f1(m.cmd[0], ' cm/s') + ', ' + f2(m.cmd[1], ' rad/s');
-  $('step').textContent = (m.step == null ? '–' : m.step) + ' / ' + m.epoch + (m.resyncs ? ' · ' + m.resyncs + ' resyncs' : '');
-  $('fb').textContent = m.fb ? 'j = ' + m.fb.j + ', ' + m.fb.age_ms.toFixed(0) + ' ms' + (m.fb.synced ? '' : ' (unsynced)') : '–';
-  $('err').textContent = f2(m.err_cm, ' cm');
-  $('backlog').textContent = m.backlog_len + ' command' + (m.backlog_len === 1 ? '' : 's');
-  $('cells').textContent = Y.hello && Y.hello.supervisor ? String(m.cells_total) : 'no supervisor';
+  text('driver', DRIVERS[m.driver_kind] || m.driver_kind);
+  text('cmd', f1(m.cmd[0], ' cm/s') + ', ' + f2(m.cmd[1], ' rad/s'));
+  text('step', (m.step == null ? '–' : m.step) + ' / ' + m.epoch + (m.resyncs ? ' · ' + m.resyncs + ' resyncs' : ''));
+  text('fb', m.fb ? 'j = ' + m.fb.j + ', ' + m.fb.age_ms.toFixed(0) + ' ms' + (m.fb.synced ? '' : ' (unsynced)') : '–');
+  text('err', f2(m.err_cm, ' cm'));
+  text('backlog', m.backlog_len + ' command' + (m.backlog_len === 1 ? '' : 's'));
+  text('cells', Y.hello && Y.hello.supervisor ? String(m.cells_total) : 'no supervisor');
   const st = $('stopstate');
   if (m.stop.state === 'sent') { st.textContent = 'STOP sent (step ' + m.stop.index + ', ' + (m.stop.age_ms / 1000).toFixed(1) + ' s ago)'; st.style.color = '#ff8787'; }
   else { st.textContent = 'driving'; st.style.color = ''; }
@@ -171,12 +184,14 @@ function panels(m) {
   const ls = $('linkstate');
   ls.textContent = l.up ? 'up' : 'DOWN';
   ls.style.background = l.up ? '#173a22' : '#5c1a1a';
-  $('rtt').textContent = f1(l.rtt_ms, ' ms');
-  $('offset').textContent = f1(l.offset_ms, ' ms');
-  $('oneway').textContent = f1(l.up_ms, ' ms') + ' / ' + f1(l.down_ms, ' ms');
+  text('rtt', f1(l.rtt_ms, ' ms'));
+  text('offset', f1(l.offset_ms, ' ms'));
+  text('oneway', f1(l.up_ms, ' ms') + ' / ' + f1(l.down_ms, ' ms'));
   const pct = (a, b) => (b ? (100 * a / b).toFixed(1) + ' %' : '–');
-  $('loss').textContent = pct(l.down_lost, l.down_expected) + ' / ' + l.pings_unanswered + ' of ' + l.pings_sent + ' unanswered';
-  $('robot').textContent = f1(l.robot_rtt_ms, ' ms') + ', ' + l.robot_overruns;
+  text('loss', pct(l.down_lost, l.down_expected) + ' / ' + l.pings_unanswered + ' of ' + l.pings_sent + ' unanswered');
+  text('robot', f1(l.robot_rtt_ms, ' ms') + ', ' + l.robot_overruns);
+  text('readout', 'P_e (' + m.vp[0].toFixed(1) + ', ' + m.vp[1].toFixed(1) + ') cm, ' +
+    (m.vp[2] * 180 / Math.PI).toFixed(0) + '°' + (m.fb ? '   P_r(' + m.fb.j + ') (' + m.fb.pose[0].toFixed(1) + ', ' + m.fb.pose[1].toFixed(1) + ')' : ''));
 }
 
 function addEvent(e) {
@@ -251,22 +266,26 @@ function niceStep(px) {
 
 function draw() {
   Y.frames++;
+  pollGamepad();
+  requestAnimationFrame(draw);
   const dpr = window.devicePixelRatio || 1;
   const r = canvas.getBoundingClientRect();
   if (canvas.width !== Math.round(r.width * dpr) || canvas.height !== Math.round(r.height * dpr)) {
     canvas.width = Math.round(r.width * dpr); canvas.height = Math.round(r.height * dpr);
     if (!Y.view.fitted) fit();
+    dirty = true;
   }
+  if (!dirty) return;
+  dirty = false;
+  Y.redraws++;
   ctx.setTransform(dpr, 0, 0, dpr, 0, 0);
   ctx.fillStyle = '#0b1117';
   ctx.fillRect(0, 0, r.width, r.height);
-  pollGamepad();
   if (Y.hello) {
     drawMap(r);
     if (Y.state) drawState(Y.state);
     drawScale(r);
   }
-  requestAnimationFrame(draw);
 }
 
 function drawMap(r) {
@@ -377,10 +396,10 @@ function drawState(m) {
   robot(m.vp, '#4da3ff', '#cfe5ff', false);
   const [vx, vy] = worldToScreen(m.vp[0], m.vp[1]);
   label(vx + 12, vy - 12, 'P_e · ' + m.cmd[0].toFixed(0) + ' cm/s', '#9ccbff');
-  $('readout').textContent = 'P_e (' + m.vp[0].toFixed(1) + ', ' + m.vp[1].toFixed(1) + ') cm, ' +
-    (m.vp[2] * 180 / Math.PI).toFixed(0) + '°' + (m.fb ? '   P_r(' + m.fb.j + ') (' + m.fb.pose[0].toFixed(1) + ', ' + m.fb.pose[1].toFixed(1) + ')' : '');
-  drawDelays(m);
+  const t = performance.now();
+  if (t - delaysAt >= 500) { delaysAt = t; drawDelays(m); }
 }
+let delaysAt = 0;
 
 function label(x, y, text, color) {
   ctx.font = '11px "DejaVu Sans", sans-serif'; ctx.textAlign = 'left'; ctx.textBaseline = 'middle';
@@ -439,7 +458,7 @@ canvas.addEventListener('pointermove', (e) => {
   if (!drag) return;
   const dx = e.clientX - drag.x, dy = e.clientY - drag.y;
   if (Math.abs(dx) + Math.abs(dy) > 4) drag.moved = true;
-  if (drag.moved) { Y.view.ox = drag.ox + dx; Y.view.oy = drag.oy + dy; }
+  if (drag.moved) { Y.view.ox = drag.ox + dx; Y.view.oy = drag.oy + dy; redraw(); }
 });
 canvas.addEventListener('pointerup', (e) => {
   const d = drag; drag = null;
@@ -457,9 +476,10 @@ canvas.addEventListener('wheel', (e) => {
   const [wx, wy] = screenToWorld(sx, sy);
   Y.view.scale = Math.min(80, Math.max(0.05, Y.view.scale * Math.exp(-e.deltaY * 0.0015)));
   Y.view.ox = sx - wx * Y.view.scale; Y.view.oy = sy + wy * Y.view.scale;
+  redraw();
 }, { passive: false });
-canvas.addEventListener('dblclick', () => fit());
-window.addEventListener('resize', () => { Y.view.fitted = false; });
+canvas.addEventListener('dblclick', () => { fit(); redraw(); });
+window.addEventListener('resize', () => { Y.view.fitted = false; redraw(); });
 
 // ---------------------------------------------------------------------------------------
 // Input: keys, WASD, joystick, gamepad, STOP.
