@@ -346,4 +346,8 @@ fn console_snapshot_allocates_nothing() {
         queue.dropped() > 0,
         "the slow phase dropped the oldest snapshots"
     );
+    assert!(
+        saw_plan && saw_backlog,
+        "plan {saw_plan}, backlog {saw_backlog}"
+    );
 }

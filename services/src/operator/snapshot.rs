@@ -1,8 +1,8 @@
 //! The operator's state snapshot: what the local site knows at one moment, as a typed value
 //! that leaves the T-loop through a bounded queue. The browser console (`web/`) is its first
 //! consumer; a recorder can be another. Everything in it comes from the real operator core
-//! (teleop's [`LocalSite`], its supervisor and estimator, the link receiver and clock sync):
-//! a consumer formats it, it never recomputes it.
+//! (teleop's [`LocalSite`](teleop::local::LocalSite), its supervisor and estimator, the link
+//! receiver and clock sync): a consumer formats it, it never recomputes it.
 //!
 //! The T-loop must never wait for a consumer, nor allocate per step: [`SnapshotQueue`] keeps a
 //! fixed pool of boxed snapshots whose vectors are reserved at start-up and reused. When every

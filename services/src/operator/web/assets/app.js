@@ -430,14 +430,18 @@ function drawDelays(m) {
   for (const d of pts) max = Math.max(max, d.up_ms || 0, d.down_ms || 0);
   max = Math.ceil(max / 10) * 10;
   dctx.font = '10px "DejaVu Sans", sans-serif'; dctx.fillStyle = '#6b7d90'; dctx.strokeStyle = '#22313f';
-  dctx.textAlign = 'right'; dctx.textBaseline = 'middle';
+  dctx.textAlign = 'right';
   for (const f of [0, 0.5, 1]) {
     const y = H - B - f * (H - B - 6);
     dctx.beginPath(); dctx.moveTo(L, y + .5); dctx.lineTo(W - 4, y + .5); dctx.stroke();
+    dctx.textBaseline = f === 0 ? 'bottom' : 'middle';
     dctx.fillText((max * f).toFixed(0) + ' ms', L - 3, y);
   }
   dctx.textAlign = 'center'; dctx.textBaseline = 'top';
-  for (const s of [60, 30, 0]) dctx.fillText(s === 0 ? 'now' : '−' + s + ' s', L + (W - 4 - L) * (1 - s / 60), H - B + 2);
+  for (const s of [60, 30, 0]) {
+    dctx.textAlign = s === 60 ? 'left' : (s === 0 ? 'right' : 'center');
+    dctx.fillText(s === 0 ? 'now' : '−' + s + ' s', L + (W - 4 - L) * (1 - s / 60), H - B + 2);
+  }
   for (const [key, color] of [['up_ms', '#4da3ff'], ['down_ms', '#ffa94d']]) {
     dctx.strokeStyle = color; dctx.lineWidth = 1.5; dctx.beginPath();
     let started = false;
