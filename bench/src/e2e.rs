@@ -299,7 +299,7 @@ fn run_stack(
         key: Some(generate_key()?),
         sections: stack_sections(args, port),
     };
-    eprintln!("e2e {arch}: starting the stack");
+    tracing::info!("e2e {arch}: starting the stack");
     let mut stack = BenchStack::start(yonder, &spec)?;
     let op_path = stack.dir.join("operator.toml");
     std::fs::write(&op_path, operator_text(arch, port, seconds))
@@ -313,7 +313,7 @@ fn run_stack(
         let mut filtered = bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
         let expected = (seconds * 25.0) as usize + 1000;
         rec.wheels.reserve(expected);
-        eprintln!("e2e {arch}: the operator drives for {seconds} s");
+        tracing::info!("e2e {arch}: the operator drives for {seconds} s");
         let operator = std::thread::spawn(move || {
             services::operator::run_with(&op_cfg, false, &Shutdown::new())
         });
@@ -413,7 +413,7 @@ pub fn run(args: &E2eArgs) -> anyhow::Result<Report> {
         let rec = match run_stack(args, arch, &yonder) {
             Ok(r) => r,
             Err(e) => {
-                eprintln!("e2e {a}: failed: {e:#}");
+                tracing::error!("e2e {a}: failed: {e:#}");
                 report.notes.push(format!("{a}: failed: {e:#}"));
                 continue;
             }
@@ -466,7 +466,7 @@ pub fn run(args: &E2eArgs) -> anyhow::Result<Report> {
             ));
             series_loop.push((names.lateness.clone(), "wake-up lateness"));
         }
-        eprintln!(
+        tracing::info!(
             "e2e {a}: {} wheel commands, {} commands started",
             rec.wheels.len(),
             starts.latency_ns.len()

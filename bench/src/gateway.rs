@@ -512,7 +512,7 @@ fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
             args.cpus[1]
         ),
     };
-    eprintln!("gateway: starting a gateway process for the rate sweep");
+    tracing::info!("gateway: starting a gateway process for the rate sweep");
     let mut stack = BenchStack::start(yonder, &spec)?;
     let bus_cfg = stack.bus.clone();
     let rates = args.rates.clone();
@@ -582,10 +582,11 @@ fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
                 lost: sent.saturating_sub(accepted + dropped),
                 rcvbuf_errors: rcvbuf0.zip(rcvbuf1).map(|(a, b)| b.saturating_sub(a)),
             };
-            eprintln!(
+            tracing::info!(
                 "gateway sweep: offered {rate}/s: sent {sent} at {:.0}/s, accepted {accepted}, \
                  dropped {dropped}, lost {}",
-                step.achieved_per_s, step.lost
+                step.achieved_per_s,
+                step.lost
             );
             steps.push(step);
             before = after;
@@ -694,7 +695,7 @@ fn measure_all(
                         }
                     }
                     Ok(Err(e)) => {
-                        eprintln!("gateway {name}: round {round} failed: {e:#}");
+                        tracing::error!("gateway {name}: round {round} failed: {e:#}");
                         report
                             .notes
                             .push(format!("{name}: failed in round {round}: {e:#}"));
@@ -717,7 +718,7 @@ fn measure_all(
             if *kind == EchoKind::Gateway {
                 case = case.against(case_name(EchoKind::Udp, mode));
             }
-            eprintln!("{}", case.line());
+            tracing::info!("{}", case.line());
             series.push(Series {
                 case: name,
                 label: kind.label().into(),
@@ -771,7 +772,7 @@ fn measure_all(
                 ),
             ] {
                 let case = Case::from_histogram(name, label, "µs", h, 1000.0);
-                eprintln!("{}", case.line());
+                tracing::info!("{}", case.line());
                 report.notes.push(format!(
                     "{name}: mean {:.2} µs, i.e. at most {:.0} datagrams/s on one CPU",
                     h.mean() / 1000.0,
@@ -829,7 +830,7 @@ fn measure_all(
             ));
         }
         Err(e) => {
-            eprintln!("gateway sweep failed: {e:#}");
+            tracing::error!("gateway sweep failed: {e:#}");
             report.notes.push(format!("rate sweep failed: {e:#}"));
         }
     }

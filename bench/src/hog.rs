@@ -24,7 +24,7 @@ pub fn run(a: &HogArgs) -> anyhow::Result<()> {
         ..RtSettings::default()
     })?;
     if !rt.warnings.is_empty() {
-        eprintln!("hog on cpu {}: {rt}", a.cpu);
+        tracing::info!("hog on cpu {}: {rt}", a.cpu);
     }
     // SAFETY: getppid has no preconditions.
     let parent = unsafe { libc::getppid() };

@@ -398,7 +398,7 @@ pub fn run_configs(
                         ct_samples += out.samples();
                     }
                     Outcome::Missing(m) | Outcome::Failed(m) => {
-                        eprintln!("loop {ct_name}: {m}");
+                        tracing::info!("loop {ct_name}: {m}");
                         report.notes.push(format!("{ct_name}: {m}"));
                         ct_hist = None;
                     }
@@ -421,7 +421,7 @@ pub fn run_configs(
                     acc.publish_errors += o.publish_errors;
                 }
                 (Err(e), _) => {
-                    eprintln!("loop {y_name}: failed: {e:#}");
+                    tracing::error!("loop {y_name}: failed: {e:#}");
                     report.notes.push(format!("{y_name}: failed: {e:#}"));
                     loop_failed = true;
                 }
@@ -429,7 +429,7 @@ pub fn run_configs(
         }
         let ct_case = ct_hist.map(|h| {
             let c = Case::from_histogram(&ct_name, "cyclictest", "µs", &h, 1000.0);
-            eprintln!("{}", c.line());
+            tracing::info!("{}", c.line());
             c
         });
         if ct_case.is_some() {
@@ -460,8 +460,8 @@ pub fn run_configs(
             y = y.against(&ct_name);
         }
         let c = Case::from_histogram(&c_name, "compute per tick", "µs", &out.compute, 1000.0);
-        eprintln!("{}", y.line());
-        eprintln!("{}", c.line());
+        tracing::info!("{}", y.line());
+        tracing::info!("{}", c.line());
         if out.overruns > 0 || out.publish_errors > 0 || out.rt.contains("warning") {
             report.notes.push(format!(
                 "{y_name}: {} overruns, {} publish errors; {}",

@@ -100,7 +100,9 @@ pub fn write_outputs(report: &Report, out: &OutArgs) -> anyhow::Result<()> {
 }
 
 fn main() -> anyhow::Result<()> {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    services::logging::init("bench");
+    match cli.command {
         Command::Sim(a) => write_outputs(&sim::run(&a)?, &a.out),
         Command::Ipc(a) => write_outputs(&ipc::run(&a)?, &a.out),
         Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),

@@ -348,7 +348,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
                 reports.push(report);
             }
             Err(e) => {
-                eprintln!("part {} failed: {e:#}", part.name);
+                tracing::error!("part {} failed: {e:#}", part.name);
                 failures.push((part.name.to_string(), format!("{e:#}")));
             }
         }

@@ -636,7 +636,7 @@ fn sample_until(
         if Instant::now() >= next {
             match take_sample(yonder, config, launcher_pid, t0) {
                 Ok(s) => {
-                    eprintln!(
+                    tracing::info!(
                         "soak: {:>4.0} s: {}",
                         s.t_s,
                         s.processes
@@ -783,7 +783,7 @@ fn run_soak(
         key: Some(generate_key()?),
         sections: stack_sections_for(&placement, &plant, port),
     };
-    eprintln!("soak: starting the stack");
+    tracing::info!("soak: starting the stack");
     let mut stack = BenchStack::start(yonder, &spec)?;
     let gateway: std::net::SocketAddr = format!("127.0.0.1:{port}").parse()?;
     let cut_s = args.seconds + args.settle_s;
@@ -827,7 +827,7 @@ fn run_soak(
     let netem_thread = std::thread::spawn(move || netem.run(&netem_stop));
     let cut_ns = netem_t0 + (cut_s * 1e9) as i64;
     let t0 = Instant::now();
-    eprintln!(
+    tracing::info!(
         "soak: the operator drives for {} s through the link emulator {front} → gateway {gateway}",
         args.seconds
     );
@@ -926,7 +926,7 @@ fn run_soak(
         Ok(s) => samples.push(s),
         Err(e) => sample_errors.push(format!("final sample: {e:#}")),
     }
-    eprintln!("soak: stopping the stack");
+    tracing::info!("soak: stopping the stack");
     let log = stack.stop()?;
     let mut lateness = None;
     let mut compute = None;

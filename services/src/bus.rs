@@ -415,9 +415,11 @@ impl Bus {
             dead_nodes_failed: cleanup.failed_cleanups,
         };
         if report != OpenReport::default() {
-            eprintln!(
-                "yonder {service}: bus {}: cleaned up {} dead node(s), {} could not be cleaned",
-                cfg.prefix, report.dead_nodes_cleaned, report.dead_nodes_failed
+            tracing::info!(
+                "bus {}: cleaned up {} dead node(s), {} could not be cleaned",
+                cfg.prefix,
+                report.dead_nodes_cleaned,
+                report.dead_nodes_failed
             );
         }
 

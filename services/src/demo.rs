@@ -284,8 +284,8 @@ fn run_one(
     )?;
     let op_cfg = OperatorConfig::load(&op_file)?;
     if !args.json {
-        eprintln!(
-            "demo: architecture {arch}: stack up, link emulator {front} → gateway {gateway}, operator driving {}",
+        tracing::info!(
+            "architecture {arch}: stack up, link emulator {front} → gateway {gateway}, operator driving {}",
             f.name
         );
     }
@@ -369,7 +369,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         println!("reports, CSV and plots: {}", args.out.display());
     }
     if args.keep {
-        eprintln!("demo: working directory kept at {}", work.display());
+        tracing::info!("working directory kept at {}", work.display());
     } else {
         let _ = std::fs::remove_dir_all(&work);
     }

@@ -228,8 +228,8 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
         }
         sleep_until_ns(wake.max(now));
     }
-    eprintln!(
-        "inject: {} commands, {} stops, {} feedback, {} resyncs; virtual robot at ({:.1}, {:.1}), last real ({})",
+    tracing::info!(
+        "{} commands, {} stops, {} feedback, {} resyncs; virtual robot at ({:.1}, {:.1}), last real ({})",
         summary.commands,
         summary.stops,
         summary.feedback,

@@ -31,6 +31,7 @@ pub mod inject;
 pub mod keygen;
 pub mod launch;
 pub mod link;
+pub mod logging;
 pub mod netem;
 pub mod operator;
 pub mod plot;

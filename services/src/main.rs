@@ -41,7 +41,9 @@ enum Command {
 }
 
 fn main() -> anyhow::Result<ExitCode> {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    services::logging::init(process_name(&cli.command));
+    match cli.command {
         Command::Demo(a) => services::demo::run(&a)?,
         Command::Experiment(a) => services::experiment::run(&a)?,
         Command::Run(a) => services::run::run(&a)?,
@@ -61,6 +63,26 @@ fn main() -> anyhow::Result<ExitCode> {
         }
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// The name this process's log lines carry: the service for `yonder run`, else the tool.
+fn process_name(command: &Command) -> &'static str {
+    use services::run::RunTarget;
+    match command {
+        Command::Demo(_) => "demo",
+        Command::Experiment(_) => "experiment",
+        Command::Run(a) => match a.service {
+            RunTarget::Operator => "operator",
+            RunTarget::Stack(kind) => kind.name(),
+        },
+        Command::Inject(_) => "inject",
+        Command::Config(_) => "config",
+        Command::Launch(_) => "launch",
+        Command::Stats(_) => "stats",
+        Command::Keygen(_) => "keygen",
+        Command::Netem(_) => "netem",
+        Command::Version => "yonder",
+    }
 }
 
 /// The iceoryx2 type names of every topic's message, i.e. the wire contract of this build.

@@ -505,7 +505,7 @@ impl Observer {
             match bus.subscriber::<HealthV1>(&health_topic(name), HEALTH_QOS) {
                 Ok(s) => health.push(Some(s)),
                 Err(e) => {
-                    eprintln!("yonder stats: {name}: not observed: {e}");
+                    tracing::warn!("{name}: not observed: {e}");
                     health.push(None);
                 }
             }

@@ -598,7 +598,7 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<Report> {
                             }
                         }
                         Err(e) => {
-                            eprintln!("ipc {name}: round {round} failed: {e:#}");
+                            tracing::error!("ipc {name}: round {round} failed: {e:#}");
                             report
                                 .notes
                                 .push(format!("{name}: failed in round {round}: {e:#}"));
@@ -622,7 +622,7 @@ pub fn run(args: &IpcArgs) -> anyhow::Result<Report> {
                 if args.transports.contains(&base) {
                     case = case.against(case_name(base, mode, payload));
                 }
-                eprintln!("{}", case.line());
+                tracing::info!("{}", case.line());
                 series.push(Series {
                     case: name.clone(),
                     label: transport.label().to_string(),

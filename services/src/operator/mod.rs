@@ -564,8 +564,8 @@ pub fn run_with_clock(
             // The clock jumped (while issuing, the schedule keeps up with a steady clock): move
             // the schedule, and the windows measured on it, along.
             let jump = now - next_step;
-            eprintln!(
-                "operator: the clock jumped by {:.3} s; the schedule follows it",
+            tracing::warn!(
+                "the clock jumped by {:.3} s; the schedule follows it",
                 jump as f64 * 1e-9
             );
             schedule_jumps += 1;
@@ -646,8 +646,8 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
     let cfg = OperatorConfig::load(config)?;
     let shutdown =
         Shutdown::install_signal_handlers().context("operator: installing signal handlers")?;
-    eprintln!(
-        "operator: driving {} through {} ({} architecture)",
+    tracing::info!(
+        "driving {} through {} ({} architecture)",
         cfg.section.scenario.display(),
         cfg.gateway,
         cfg.architecture

@@ -535,8 +535,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         Link::Vision => paths[0].as_path(),
         Link::Robot => paths[1].as_path(),
     };
-    eprintln!(
-        "acquisition: vision {} at {} bps, robot {} at {} bps; keep-alive {} ms, command \
+    tracing::info!(
+        "vision {} at {} bps, robot {} at {} bps; keep-alive {} ms, command \
          timeout {} ms",
         a.vision_port.path.display(),
         a.vision_port.baud,
@@ -609,11 +609,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                         .filter(|(b, _)| raised & b != 0)
                         .map(|(_, w)| *w)
                         .collect();
-                    eprintln!(
-                        "acquisition: robot status {:#04x}: {}",
-                        t.status.0,
-                        what.join(", ")
-                    );
+                    tracing::warn!("robot status {:#04x}: {}", t.status.0, what.join(", "));
                 }
                 links.robot_status = t.status;
                 let msg = ranges_message(&t, max_range_cm);
@@ -626,8 +622,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 let failing = !s.connected && s.port.open_failures > before.port.open_failures;
                 if failing && (before.port.open_failures == 0 || s.last_error != before.last_error)
                 {
-                    eprintln!(
-                        "acquisition: {} {}: {}; retrying (at most every {} ms). Check \
+                    tracing::warn!(
+                        "{} {}: {}; retrying (at most every {} ms). Check \
                          [acquisition.{}-port] path and that this user may open it (group \
                          dialout, docs/real-robot.md)",
                         link.name(),
@@ -643,15 +639,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 }
                 if s.connected != before.connected {
                     if s.connected {
-                        eprintln!(
-                            "acquisition: {} {} connected",
-                            link.name(),
-                            path_of(link).display()
-                        );
+                        tracing::info!("{} {} connected", link.name(), path_of(link).display());
                     } else if before.port.opens > 0 {
                         health.count_warning();
-                        eprintln!(
-                            "acquisition: {} {} lost ({}); reopening it",
+                        tracing::warn!(
+                            "{} {} lost ({}); reopening it",
                             link.name(),
                             path_of(link).display(),
                             s.last_error
@@ -729,7 +721,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                         || s.timeouts != r.timeouts
                         || s.port.reconnects != r.port.reconnects
                     {
-                        eprintln!("acquisition: {}", describe(l.name(), path_of(l), s));
+                        tracing::info!("{}", describe(l.name(), path_of(l), s));
                     }
                 }
                 reported = links;
@@ -759,13 +751,10 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
     }
     for l in [Link::Vision, Link::Robot] {
-        eprintln!(
-            "acquisition: {}",
-            describe(l.name(), path_of(l), links.get(l))
-        );
+        tracing::info!("{}", describe(l.name(), path_of(l), links.get(l)));
     }
-    eprintln!(
-        "acquisition: robot: {} setpoints, {} stops ({} for a stale command), {} keep-alives; \
+    tracing::info!(
+        "robot: {} setpoints, {} stops ({} for a stale command), {} keep-alives; \
          wheel travel left {:.1} cm, right {:.1} cm",
         downlink.setpoints,
         downlink.stops,
@@ -777,7 +766,6 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     *health.counters_mut() = links.counters();
     svc.stopping();
     finish(
-        "acquisition",
         health,
         monotonic_ns(),
         &mut [&mut stats],

@@ -204,7 +204,6 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     }
     svc.stopping();
     finish(
-        "command-filter",
         health,
         monotonic_ns(),
         &mut [&mut stats],

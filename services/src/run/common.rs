@@ -48,7 +48,7 @@ impl Service {
         let name = kind.name();
         let cfg = StackConfig::load_with(config, edit)?;
         for w in cfg.warnings_for(kind) {
-            eprintln!("{name}: {w}");
+            tracing::warn!("{w}");
         }
         let watchdog = Watchdog::from_env()
             .with_context(|| format!("{name}: reading systemd's notification environment"))?;
@@ -58,23 +58,23 @@ impl Service {
             .with_context(|| format!("{name}: opening the bus"))?;
         let report = bus.open_report();
         if report.dead_nodes_cleaned > 0 {
-            eprintln!(
-                "{name}: cleaned up {} dead node(s) of an earlier run",
+            tracing::info!(
+                "cleaned up {} dead node(s) of an earlier run",
                 report.dead_nodes_cleaned
             );
         }
         let rt = rt_config::apply(cfg.rt(kind))
             .with_context(|| format!("{name}: applying [{name}.rt]"))?;
-        eprintln!(
-            "{name}: stack {} architecture {} on {} (prefix {}); {rt}",
+        tracing::info!(
+            "stack {} architecture {} on {} (prefix {}); {rt}",
             cfg.name(),
             cfg.architecture(),
             cfg.bus_root_path().display(),
             cfg.bus_prefix()
         );
         if let Some(interval_ns) = watchdog.interval_ns() {
-            eprintln!(
-                "{name}: systemd watchdog: keep-alive every {} ms",
+            tracing::info!(
+                "systemd watchdog: keep-alive every {} ms",
                 interval_ns / 1_000_000
             );
         }
@@ -103,12 +103,11 @@ impl Service {
     /// keep-alives, if any. Call once when the loop ends.
     pub fn stopping(&mut self) {
         if let Err(e) = self.watchdog.stopping() {
-            eprintln!("{}: {e}", self.name);
+            tracing::warn!("{e}");
         }
         if let (n @ 1.., Some(errno)) = self.watchdog.failures() {
-            eprintln!(
-                "{}: {n} systemd watchdog keep-alive(s) failed, the last with: {}",
-                self.name,
+            tracing::warn!(
+                "{n} systemd watchdog keep-alive(s) failed, the last with: {}",
                 std::io::Error::from_raw_os_error(errno)
             );
         }
@@ -131,15 +130,14 @@ impl Service {
 
 /// Publishes the last health report and writes the histogram log.
 pub fn finish(
-    name: &str,
     health: HealthReporter,
     now_ns: i64,
     loops: &mut [&mut LoopStats],
     ports: &mut [&mut dyn PortStats],
 ) {
     match health.finish(now_ns, loops, ports) {
-        Ok(Some(path)) => eprintln!("{name}: histograms written to {}", path.display()),
+        Ok(Some(path)) => tracing::info!("histograms written to {}", path.display()),
         Ok(None) => {}
-        Err(e) => eprintln!("{name}: {e}"),
+        Err(e) => tracing::error!("{e}"),
     }
 }

@@ -237,6 +237,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut health = svc.health(monotonic_ns())?;
     let period_ns = cfg.control_period_ns();
     let mut timer = PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
+    let mut publish_errors = 0u64;
+    let mut first_publish_error: Option<String> = None;
     svc.ready()?;
     while !svc.shutdown.is_requested() {
         let tick = timer.wait();
@@ -259,8 +261,10 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             ServiceState::Running
         });
         if let Err(e) = wheel.publish(cmd, now) {
+            // Counted, never logged in the tick: the first error is kept for the summary.
             health.count_error();
-            eprintln!("control: publishing robot/wheel_cmd: {e}");
+            publish_errors += 1;
+            first_publish_error.get_or_insert_with(|| e.to_string());
         }
         stats.record(&tick, monotonic_ns() - now);
         let _ = health.tick(
@@ -277,13 +281,15 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         ..WheelCmdV1::default()
     };
     let _ = wheel.publish(stop, monotonic_ns());
-    eprintln!(
-        "control: {} ticks, {} overrun(s) (deadlines missed)",
+    tracing::info!(
+        "{} ticks, {} overrun(s) (deadlines missed)",
         stats.ticks(),
         stats.overruns()
     );
+    if let Some(e) = first_publish_error {
+        tracing::error!("{publish_errors} wheel command(s) could not be published; the first: {e}");
+    }
     finish(
-        "control",
         health,
         monotonic_ns(),
         &mut [&mut stats],

@@ -489,8 +489,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         })?;
     let mut rx = BatchReceiver::new(&socket)
         .context("gateway: asking the kernel to count its drops (SO_RXQ_OVFL)")?;
-    eprintln!(
-        "gateway: listening on {} (key fingerprint {fingerprint}); receive buffer {} KiB asked, \
+    tracing::info!(
+        "listening on {} (key fingerprint {fingerprint}); receive buffer {} KiB asked, \
          {} KiB granted{}",
         socket.local_addr()?,
         g.recv_buffer_kb,
@@ -503,8 +503,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     );
     let limited = rcvbuf.limited();
     if limited {
-        eprintln!(
-            "gateway: warning: the kernel granted {} KiB of receive buffer for [gateway] \
+        tracing::warn!(
+            "the kernel granted {} KiB of receive buffer for [gateway] \
              recv-buffer-kb = {}: net.core.rmem_max is lower. A flood will overflow it sooner \
              and the kernel will drop the operator's datagrams with the junk; raise it \
              (sysctl -w net.core.rmem_max={}) or lower recv-buffer-kb",
@@ -624,8 +624,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         let up = core.link_up(now);
         if up != was_up || now >= next_link_state {
             if up != was_up {
-                eprintln!(
-                    "gateway: link {}",
+                tracing::info!(
+                    "link {}",
                     if up {
                         "up"
                     } else {
@@ -662,7 +662,6 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     }
     svc.stopping();
     finish(
-        "gateway",
         health,
         monotonic_ns(),
         &mut [&mut stats],

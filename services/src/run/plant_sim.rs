@@ -245,8 +245,8 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
     let start = match (&p.resume_file, restarts) {
         (Some(file), 1..) => match read_resume_file(file, &map, robot.body_cm) {
             Ok(pose) => {
-                eprintln!(
-                    "plant-sim: restarted: the robot stands where it stood, ({:.1}, {:.1}) cm {:.1}° ({})",
+                tracing::info!(
+                    "restarted: the robot stands where it stood, ({:.1}, {:.1}) cm {:.1}° ({})",
                     pose.x,
                     pose.y,
                     pose.theta.to_degrees(),
@@ -255,8 +255,8 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
                 pose
             }
             Err(e) => {
-                eprintln!(
-                    "plant-sim: restarted, but {}: {e}; the robot starts at [plant-sim] start",
+                tracing::warn!(
+                    "restarted, but {}: {e}; the robot starts at [plant-sim] start",
                     file.display()
                 );
                 p.start.pose()
@@ -346,10 +346,7 @@ impl PoseKeeper {
                 .and_then(|()| std::fs::rename(&self.tmp, &self.path))
                 .inspect_err(|e| {
                     if !self.failed {
-                        eprintln!(
-                            "plant-sim: cannot keep the posture in {}: {e}",
-                            self.path.display()
-                        );
+                        tracing::warn!("cannot keep the posture in {}: {e}", self.path.display());
                     }
                 })
                 .is_ok()
@@ -418,7 +415,6 @@ fn run_bus(
     }
     svc.stopping();
     finish(
-        "plant-sim",
         health,
         monotonic_ns(),
         &mut [&mut stats],
@@ -537,14 +533,11 @@ fn follow_marker(name: &str, dev: &mut dyn Cable, marker: &Path) -> anyhow::Resu
     let want_unplugged = marker.exists();
     if want_unplugged && dev.plugged() {
         dev.unplug();
-        eprintln!(
-            "plant-sim: {name} device unplugged ({} exists)",
-            marker.display()
-        );
+        tracing::info!("{name} device unplugged ({} exists)", marker.display());
     } else if !want_unplugged && !dev.plugged() {
         dev.plug()
             .with_context(|| format!("plant-sim: plugging the {name} device back in"))?;
-        eprintln!("plant-sim: {name} device plugged back in");
+        tracing::info!("{name} device plugged back in");
     }
     Ok(())
 }
@@ -562,7 +555,7 @@ fn polled(
         Ok(next) => Ok(next),
         Err(e) => {
             health.count_error();
-            eprintln!("plant-sim: {name} device: {e}; replugging it");
+            tracing::warn!("{name} device: {e}; replugging it");
             dev.unplug();
             dev.plug()
                 .with_context(|| format!("plant-sim: replugging the {name} device"))?;
@@ -626,8 +619,8 @@ fn run_serial(
     let pty = |d: Option<&crate::serial::sim_devices::PtyDevice>| {
         d.map_or("-".to_owned(), |d| d.slave_path().display().to_string())
     };
-    eprintln!(
-        "plant-sim: serial mode: robot at {} ({}, {} bps), vision at {} ({}, {} bps); \
+    tracing::info!(
+        "serial mode: robot at {} ({}, {} bps), vision at {} ({}, {} bps); \
          `touch {}` unplugs the camera",
         robot_link.display(),
         pty(robot.device()),
@@ -705,8 +698,8 @@ fn run_serial(
         }
     }
     let (rs, vs, vn) = (robot.stats(), vision.stats(), vision.noise_stats());
-    eprintln!(
-        "plant-sim: robot: {} setpoints, {} stops, {} keep-alives, {} watchdog stops, {} \
+    tracing::info!(
+        "robot: {} setpoints, {} stops, {} keep-alives, {} watchdog stops, {} \
          telemetry frames, host frames rejected {} (of {}); vision: {} frames sent, {} while \
          unplugged, {} vision frames touched by the noise ({} bits flipped, {} bytes dropped), \
          {} garbage bursts",
@@ -725,13 +718,7 @@ fn run_serial(
         vn.bursts
     );
     svc.stopping();
-    finish(
-        "plant-sim",
-        health,
-        monotonic_ns(),
-        &mut [&mut stats],
-        &mut [&mut truth],
-    );
+    finish(health, monotonic_ns(), &mut [&mut stats], &mut [&mut truth]);
     Ok(())
 }
 

@@ -110,7 +110,6 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     }
     svc.stopping();
     finish(
-        "supervisor-feed",
         health,
         monotonic_ns(),
         &mut [&mut stats],
