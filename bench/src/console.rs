@@ -353,7 +353,12 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
                 load.name(),
                 vec![
                     seen.states_per_s,
-                    seen.bytes_per_s / 1024.0,
+                    // The page's bytes are not counted (a browser does not say).
+                    if seen.bytes_per_s > 0.0 {
+                        seen.bytes_per_s / 1024.0
+                    } else {
+                        f64::NAN
+                    },
                     seen.fps.unwrap_or(f64::NAN),
                     seen.redraws_per_s.unwrap_or(f64::NAN),
                 ],

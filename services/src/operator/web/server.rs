@@ -125,6 +125,10 @@ impl Shared {
             at_ns: now,
         };
         drop(h);
+        match driver {
+            Some(d) => tracing::info!("console: tab {d} drives ({why})"),
+            None => tracing::info!("console: nobody drives ({why} by tab {})", by.unwrap_or(0)),
+        }
         self.send_input(if driver.is_some() {
             ConsoleInput::Engage
         } else {
@@ -333,6 +337,7 @@ fn accept_thread(sh: &Arc<Shared>, listener: &TcpListener) {
                 let _ = stream.set_nonblocking(false);
                 if sh.counters.open.load(Ordering::Relaxed) >= MAX_CONNECTIONS {
                     Counters::add(&sh.counters.refused_busy);
+                    tracing::warn!("console: {MAX_CONNECTIONS} connections open; refused one more");
                     let _ = respond(&stream, 503, "text/plain", b"too many connections\n");
                     continue;
                 }
@@ -534,6 +539,11 @@ fn websocket(sh: &Arc<Shared>, mut stream: TcpStream, req: &Request, token_ok: b
     };
     if !origin_ok {
         Counters::add(&c.ws_bad_origin);
+        tracing::warn!(
+            "console: refused a WebSocket from origin {:?} (host {:?})",
+            req.header("origin").unwrap_or_default(),
+            req.header("host").unwrap_or_default()
+        );
         let _ = respond(
             &stream,
             403,
@@ -544,6 +554,7 @@ fn websocket(sh: &Arc<Shared>, mut stream: TcpStream, req: &Request, token_ok: b
     }
     if !token_ok {
         Counters::add(&c.ws_bad_token);
+        tracing::warn!("console: refused a WebSocket without the right token");
         let _ = respond(&stream, 403, "text/plain", b"missing or wrong token\n");
         return;
     }
@@ -680,6 +691,7 @@ fn tab(sh: &Arc<Shared>, mut ws: WebSocket<TcpStream>, id: u64) {
                 let since = *stalled.get_or_insert_with(Instant::now);
                 if since.elapsed().as_nanos() > STALL_CUT_NS {
                     Counters::add(&c.slow_cut);
+                    tracing::warn!("console: tab {id} stopped reading; cut off");
                     return;
                 }
             }
