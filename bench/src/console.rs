@@ -35,6 +35,8 @@ use std::time::{Duration, Instant};
 pub const GOAL_P99_DELTA_MS: f64 = 1.0;
 /// Tabs of the loaded cases.
 pub const TABS: usize = 5;
+/// Shortest run with browser tabs (s).
+pub const MIN_BROWSER_S: f64 = 10.0;
 
 #[derive(Debug, clap::Args)]
 pub struct ConsoleArgs {
@@ -289,9 +291,15 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
     report.setting("tabs", TABS);
     let mut loads = vec![Load::Off, Load::NoTab, Load::Clients];
     match &chromium {
-        Some(_) => loads.extend([Load::Chromium, Load::ChromiumNice]),
+        // Five tabs take a few seconds to start and load before anything is measured.
+        Some(_) if seconds >= MIN_BROWSER_S => {
+            loads.extend([Load::Chromium, Load::ChromiumNice])
+        }
+        Some(_) => report.notes.push(format!(
+            "runs shorter than {MIN_BROWSER_S} s: the Chromium cases and the page's frame rate were not measured"
+        )),
         None => report.notes.push(
-            "no chromium: the Chromium case and the page's frame rate were not measured".into(),
+            "no chromium: the Chromium cases and the page's frame rate were not measured".into(),
         ),
     }
     let mut rates = Table::named(

@@ -494,3 +494,50 @@ fn soak_short_run_accounts_for_every_datagram_and_reports_memory_and_the_loop() 
         "{stdout}"
     );
 }
+
+#[test]
+fn console_minimal_run_reports_every_load_against_the_loop_without_it() {
+    let dir = TempDir::new("console");
+    let json = dir.0.join("console.json");
+    let yonder = yonder_bin();
+    let stdout = run(&[
+        "console",
+        "--seconds",
+        "4",
+        "--rounds",
+        "1",
+        "--yonder",
+        yonder.to_str().unwrap(),
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    let r = read_json(&json);
+    assert_eq!(r["benchmark"], "console");
+    let off = case(&r, "issue lateness, off");
+    assert!(off["baseline"].is_null());
+    // 4 s at T = 0.4 s.
+    assert!(off["samples"].as_u64().unwrap() >= 8, "{off:#}");
+    assert_percentiles(off);
+    for load in ["0-tabs", "5-clients"] {
+        let c = case(&r, &format!("issue lateness, {load}"));
+        assert_eq!(c["baseline"], "issue lateness, off");
+        assert!(c["ratio_p99"].as_f64().unwrap() > 0.0, "{c:#}");
+        let w = case(&r, &format!("wake-up lateness, {load}"));
+        assert!(w["samples"].as_u64().unwrap() > 100, "{w:#}");
+    }
+    // The five clients received states: the console served them while the loop ran.
+    let table = &r["tables"][0];
+    let row = table["row_names"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .position(|n| n == "console, 5 WebSocket clients")
+        .unwrap();
+    assert!(table["rows"][row][0].as_f64().unwrap() > 1.0, "{table:#}");
+    let goals = r["goals"].as_array().unwrap();
+    assert!(
+        goals.len() >= 2 && goals.iter().all(|g| g["met"].is_boolean()),
+        "{goals:?}"
+    );
+    assert!(stdout.contains("issue lateness, 5-clients"), "{stdout}");
+}

@@ -455,19 +455,26 @@ fn unknown_obstacle_cells_appear_on_the_page_where_the_box_is() {
     let cells = eval(&mut b, &tab, "yonder.cells");
     let c = cells.as_array().unwrap();
     let cell_cm = eval(&mut b, &tab, "yonder.hello.cell_cm").as_f64().unwrap();
-    let (mut near, mut total) = (0, 0);
+    // A hit lies on the sensor's axis at the range of the nearest point in its ±12.5° cone
+    // (eq. 4.16): up to D_max·tan 12.5° ≈ 9 cm beside the face it saw.
+    let m = 9.0;
+    let (mut near, mut total, mut away) = (0, 0, Vec::new());
     for k in (0..c.len()).step_by(4) {
         let (x, y) = (
             c[k].as_f64().unwrap() * cell_cm,
             c[k + 1].as_f64().unwrap() * cell_cm,
         );
         total += 1;
-        // The supervisor dilates a hit by one cell; sensors read ±1 cm.
-        if x >= bx0 - 4.0 && x <= bx1 + 4.0 && y >= by0 - 4.0 && y <= by1 + 4.0 {
+        if x >= bx0 - m && x <= bx1 + m && y >= by0 - m && y <= by1 + m {
             near += 1;
+        } else {
+            away.push((x, y));
         }
     }
-    assert!(near * 10 >= total * 9, "{near} of {total} cells at the box");
+    assert!(
+        near >= 30 && near * 10 >= total * 9,
+        "{near} of {total} cells at the box; elsewhere: {away:?}"
+    );
     // And a person sees them there: red pixels inside the box's outline on the screenshot,
     // none in the same area of free floor to its left.
     let rect = |x0: f64, y0: f64, x1: f64, y1: f64, b: &mut Browser| {
@@ -838,4 +845,161 @@ fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
     );
     assert!(page.starts_with("HTTP/1.1 200"), "{page}");
     drop(op);
+}
+
+/// Drags the mouse from `from` to `to` (page pixels), holds it there `hold`, releases.
+fn drag(b: &mut Browser, tab: &Tab, from: (f64, f64), to: (f64, f64), hold: Duration) {
+    let ev = |b: &mut Browser, kind: &str, p: (f64, f64)| {
+        b.call(
+            Some(tab),
+            "Input.dispatchMouseEvent",
+            serde_json::json!({ "type": kind, "x": p.0, "y": p.1, "button": "left", "buttons": 1, "clickCount": 1 }),
+        )
+        .unwrap();
+    };
+    ev(b, "mouseMoved", from);
+    ev(b, "mousePressed", from);
+    for k in 1..=5 {
+        let f = f64::from(k) / 5.0;
+        ev(
+            b,
+            "mouseMoved",
+            (from.0 + (to.0 - from.0) * f, from.1 + (to.1 - from.1) * f),
+        );
+    }
+    std::thread::sleep(hold);
+    ev(b, "mouseReleased", to);
+}
+
+#[test]
+fn wasd_the_joystick_a_gamepad_and_a_click_on_the_map_drive_the_robot() {
+    let _t = turn();
+    let Some(mut b) = browser("held driving and goals") else {
+        return;
+    };
+    let o = operator("console-held", 150.0);
+    let cmds = Recorder::start(&o.stack.bus, FILTER_COMMAND_TOPIC);
+    let truth = TruthRecorder::start(&o.stack.bus);
+    let tab = open(&mut b, &o.url);
+    wait(&mut b, &tab, "yonder.state.link.up === true", 30);
+    take_control(&mut b, &tab);
+    let limits = eval(&mut b, &tab, "yonder.hello.hold");
+    let (v_max, w_max) = (
+        limits["v_cm_s"].as_f64().unwrap(),
+        limits["omega_rad_s"].as_f64().unwrap(),
+    );
+
+    // W held: full speed forward while held, zero once released.
+    b.key(&tab, "keyDown", "w", "KeyW", 87).unwrap();
+    let t = Instant::now();
+    wait_until("W on filter/command", 30, || {
+        commands_after(&cmds, t)
+            .iter()
+            .any(|c| c.v_cm_s == v_max && c.omega_rad_s == 0.0)
+    });
+    b.key(&tab, "keyUp", "w", "KeyW", 87).unwrap();
+    let t = Instant::now();
+    wait_until("W released", 30, || {
+        commands_after(&cmds, t)
+            .iter()
+            .rev()
+            .take(2)
+            .all(|c| c.v_cm_s == 0.0)
+            && commands_after(&cmds, t).len() >= 2
+    });
+
+    // The joystick pushed up (forward) and a little left.
+    let j = eval(
+        &mut b,
+        &tab,
+        "(() => { const r = document.getElementById('joystick').getBoundingClientRect(); return [r.x + r.width / 2, r.y + r.height / 2, r.height]; })()",
+    );
+    let (cx, cy, size) = (
+        j[0].as_f64().unwrap(),
+        j[1].as_f64().unwrap(),
+        j[2].as_f64().unwrap(),
+    );
+    let t = Instant::now();
+    drag(
+        &mut b,
+        &tab,
+        (cx, cy),
+        (cx - size * 0.1, cy - size * 0.35),
+        Duration::from_millis(2500),
+    );
+    let c = commands_after(&cmds, t);
+    assert!(
+        c.iter()
+            .any(|c| c.v_cm_s > 0.5 * v_max && c.omega_rad_s > 0.0 && c.omega_rad_s < 0.5 * w_max),
+        "joystick: {:?}",
+        c.iter()
+            .map(|c| (c.v_cm_s, c.omega_rad_s))
+            .collect::<Vec<_>>()
+    );
+    let t = Instant::now();
+    wait_until("joystick released", 30, || {
+        let c = commands_after(&cmds, t);
+        c.len() >= 2 && c.iter().rev().take(2).all(|c| c.v_cm_s == 0.0)
+    });
+
+    // A gamepad (the page's Gamepad API, given one pad): stick right turns right; A stops.
+    eval(
+        &mut b,
+        &tab,
+        "window.__pad = { connected: true, id: 'test pad', axes: [0.5, 0], buttons: [{ pressed: false }, { pressed: false }] }; navigator.getGamepads = () => [window.__pad]; true",
+    );
+    let t = Instant::now();
+    wait_until("the stick on filter/command", 30, || {
+        commands_after(&cmds, t)
+            .iter()
+            .any(|c| c.v_cm_s == 0.0 && (c.omega_rad_s + 0.5 * w_max).abs() < 1e-9)
+    });
+    eval(
+        &mut b,
+        &tab,
+        "window.__pad.axes = [0, 0]; window.__pad.buttons[0].pressed = true; true",
+    );
+    wait(&mut b, &tab, "yonder.state.stop.state === 'sent'", 20);
+    eval(
+        &mut b,
+        &tab,
+        "window.__pad.buttons[0].pressed = false; true",
+    );
+
+    // A click on the map: a goal, planned around the map and driven to.
+    let goal = (150.0, 60.0);
+    let p = eval(
+        &mut b,
+        &tab,
+        &format!("yonder.toPage({}, {})", goal.0, goal.1),
+    );
+    b.click(&tab, p[0].as_f64().unwrap(), p[1].as_f64().unwrap())
+        .unwrap();
+    wait(
+        &mut b,
+        &tab,
+        "yonder.state.driver_kind === 'console-goal' && yonder.state.plan.path.length >= 2",
+        20,
+    );
+    let g = eval(&mut b, &tab, "yonder.state.plan.goals[0]");
+    assert!(
+        (g[0].as_f64().unwrap() - goal.0).abs() < 1.0
+            && (g[1].as_f64().unwrap() - goal.1).abs() < 1.0,
+        "{g}"
+    );
+    let start = truth.samples().last().unwrap().1;
+    let d0 = (start.x - goal.0).hypot(start.y - goal.1);
+    save(&mut b, &tab, "7-goal.png");
+    wait_until("the real robot near the goal", 90, || {
+        let p = truth.samples().last().unwrap().1;
+        (p.x - goal.0).hypot(p.y - goal.1) < 10.0
+    });
+    assert!(d0 > 30.0, "the goal was only {d0:.1} cm away");
+    wait(
+        &mut b,
+        &tab,
+        "yonder.state.driver_kind === 'console-idle'",
+        30,
+    );
+    drop(o.op);
 }

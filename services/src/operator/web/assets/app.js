@@ -526,6 +526,8 @@ function wasd() {
 function setHold(v, w, source) {
   const active = v !== 0 || w !== 0;
   if (!active && !hold.active) return;
+  // Unchanged: the 100 ms refresh below keeps it alive.
+  if (active && hold.active && hold.v === v && hold.w === w && hold.source === source) return;
   if (!active && hold.source && hold.source !== source) return;
   hold = { v, w, active, source: active ? source : null };
   drive({ t: 'hold', v: +v.toFixed(3), w: +w.toFixed(3) });
