@@ -287,16 +287,6 @@ impl Browser {
             .decode(b64.as_bytes())
             .context("screenshot base64")
     }
-
-    /// Closes a tab.
-    pub fn close(&mut self, tab: &Tab) -> anyhow::Result<()> {
-        self.call(
-            None,
-            "Target.closeTarget",
-            json!({ "targetId": tab.target }),
-        )?;
-        Ok(())
-    }
 }
 
 impl Drop for Browser {

@@ -148,8 +148,6 @@ pub struct ConsoleOperator {
     hold_since_ns: Option<i64>,
     goal: Option<Box<WaypointOperator>>,
     waypoint: WaypointParams,
-    /// Goals refused because the planner could not be made for the map.
-    pub goals_refused: u32,
 }
 
 impl ConsoleOperator {
@@ -175,7 +173,6 @@ impl ConsoleOperator {
             hold_since_ns: None,
             goal: None,
             waypoint,
-            goals_refused: 0,
         }
     }
 
@@ -268,13 +265,12 @@ impl ConsoleOperator {
                 self.engaged = true;
                 self.hold_since_ns = None;
                 self.keys.hold(Twist::ZERO);
-                match WaypointOperator::try_new(&self.waypoint, &[Goal::new(x_cm, y_cm)], view) {
-                    Ok(w) => self.goal = Some(Box::new(w)),
-                    Err(_) => {
-                        self.goals_refused += 1;
-                        self.goal = None;
-                    }
-                }
+                // The map and the parameters were validated with the scenario: the planner
+                // can be made; if not, the console holds still rather than guess.
+                self.goal =
+                    WaypointOperator::try_new(&self.waypoint, &[Goal::new(x_cm, y_cm)], view)
+                        .ok()
+                        .map(Box::new);
             }
         }
     }

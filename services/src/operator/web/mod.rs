@@ -7,7 +7,10 @@
 //! - [`Console`], owned by the T-loop: once per loop iteration it drains at most
 //!   [`INPUTS_PER_ITERATION`] inputs into the [`ConsoleOperator`], and at most every
 //!   [`SNAPSHOT_PERIOD_NS`] (and after each step) it fills an [`OperatorSnapshot`] from the core
-//!   and queues it. It never blocks and allocates nothing per step.
+//!   and queues it. It never blocks and allocates nothing per step (`tests/no_alloc.rs`); what
+//!   allocates happens once per person's action or per run: a clicked goal builds its
+//!   planner when it arrives, and the report copies the run's trace when the run (or the
+//!   demo's scenario) ends.
 //! - [`server`], on threads of its own: HTTP for the page, a WebSocket per tab.
 //!
 //! Crates: the server uses `tungstenite` (synchronous WebSocket framing, with its size limits)
@@ -94,15 +97,6 @@ impl Console {
     /// The address to open (with the token when the bind is not loopback).
     pub fn url(&self) -> String {
         self.server.url()
-    }
-
-    pub fn local_addr(&self) -> SocketAddr {
-        self.server.local_addr()
-    }
-
-    /// The server's counters and control state, for tests and benchmarks.
-    pub fn server(&self) -> &Server {
-        &self.server
     }
 
     /// Once per loop iteration, before the step: expire a stale held command and apply the

@@ -255,10 +255,6 @@ impl Server {
         })
     }
 
-    pub fn local_addr(&self) -> SocketAddr {
-        self.addr
-    }
-
     /// The address to open in a browser (with the token when one is required).
     pub fn url(&self) -> String {
         let host = if self.addr.ip().is_unspecified() {
