@@ -66,17 +66,21 @@ pub enum ServiceKind {
     SupervisorFeed,
     /// The only process with a network socket: the authenticated UDP link to the operator.
     Gateway,
+    /// The passive recorder: every topic into MCAP files, and the read-only live Foxglove
+    /// view (`[record]`).
+    Record,
 }
 
 impl ServiceKind {
     /// Every known service, in the default start order.
-    pub const ALL: [ServiceKind; 6] = [
+    pub const ALL: [ServiceKind; 7] = [
         ServiceKind::PlantSim,
         ServiceKind::Acquisition,
         ServiceKind::CommandFilter,
         ServiceKind::Control,
         ServiceKind::SupervisorFeed,
         ServiceKind::Gateway,
+        ServiceKind::Record,
     ];
 
     /// The name used in the config, on the command line and as the bus node name.
@@ -88,6 +92,7 @@ impl ServiceKind {
             ServiceKind::Control => "control",
             ServiceKind::SupervisorFeed => "supervisor-feed",
             ServiceKind::Gateway => "gateway",
+            ServiceKind::Record => "record",
         }
     }
 
@@ -148,6 +153,9 @@ pub struct StackFile {
     /// `[gateway]`.
     #[serde(default)]
     pub gateway: GatewaySection,
+    /// `[record]`.
+    #[serde(default)]
+    pub record: RecordSection,
     /// `[launch]`.
     #[serde(default)]
     pub launch: LaunchSection,
@@ -165,6 +173,7 @@ impl StackFile {
             control: ControlSection::default(),
             supervisor_feed: SupervisorFeedSection::default(),
             gateway: GatewaySection::default(),
+            record: RecordSection::default(),
             launch: LaunchSection::default(),
         }
     }
@@ -741,6 +750,135 @@ impl GatewaySection {
     }
 }
 
+/// `[record]`: the recorder (`yonder record`, or `record` in `stack.services`): every topic of
+/// the bus into MCAP files (`docs/recording.md`), and optionally the live, read-only Foxglove
+/// WebSocket view of the same channels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
+pub struct RecordSection {
+    /// The recording; relative to this file unless absolute. An existing file is never
+    /// overwritten: the recorder picks `<stem>.1.mcap`, `<stem>.2.mcap`, … instead. Default
+    /// `recordings/stack.mcap`.
+    pub out: PathBuf,
+    /// The topics to record (without the bus prefix: `vision/pose`, `health/control`, …);
+    /// empty = every topic of the stack. Default empty.
+    pub topics: Vec<String>,
+    /// A chunk is closed (compressed, indexed, safe on disk) at this size, KiB. Default 256.
+    pub chunk_kb: u64,
+    /// … or this long after its first message (ms): what a crash can lose at most. Default
+    /// 1000.
+    pub chunk_ms: u64,
+    /// Start a new file when the current one reaches this size (MiB); 0 = never. Default 0.
+    pub rotate_mb: u64,
+    /// Start a new file when the current one spans this long (s); 0 = never. Default 0.
+    pub rotate_s: u64,
+    /// How often the bus is drained (µs). Every topic's subscriber buffer must hold what
+    /// arrives in one period; the default 2000 is far inside the tightest (vision/pose, 4
+    /// samples at 30 Hz). Default 2000.
+    pub poll_us: u64,
+    /// Samples the bus thread can hand to the file thread before it must drop (and count)
+    /// them, when the disk stalls. Default 8192.
+    pub queue: usize,
+    /// Serve the live Foxglove WebSocket view on this address (read-only: it never publishes).
+    /// Keep it on loopback (`127.0.0.1:8765`) and reach it through an SSH tunnel; another
+    /// address exposes the robot's telemetry to that network. Default: none.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub foxglove: Option<String>,
+    /// Most simultaneous Foxglove clients. Default 4.
+    pub foxglove_clients: usize,
+    /// `[record.rt]`.
+    pub rt: RtSettings,
+}
+
+impl Default for RecordSection {
+    fn default() -> Self {
+        Self {
+            out: PathBuf::from("recordings/stack.mcap"),
+            topics: Vec::new(),
+            chunk_kb: 256,
+            chunk_ms: 1000,
+            rotate_mb: 0,
+            rotate_s: 0,
+            poll_us: 2000,
+            queue: 8192,
+            foxglove: None,
+            foxglove_clients: 4,
+            rt: RtSettings::default(),
+        }
+    }
+}
+
+/// Every topic a stack can carry: the fixed ones, `sim/truth` and a health topic per service.
+pub fn known_topics() -> Vec<String> {
+    let mut t: Vec<String> = ipc_types::FIXED_TOPICS
+        .iter()
+        .map(|(n, _)| (*n).to_owned())
+        .collect();
+    t.push(ipc_types::SIM_TRUTH.to_owned());
+    t.extend(
+        ServiceKind::ALL
+            .iter()
+            .map(|k| ipc_types::health_topic(k.name())),
+    );
+    t
+}
+
+impl RecordSection {
+    fn validate(&self, prefix: &str, v: &mut Violations) {
+        if self.out.as_os_str().is_empty() {
+            v.push(
+                join(prefix, "out"),
+                "\"\"",
+                "must name the recording, e.g. \"run.mcap\"",
+            );
+        }
+        let known = known_topics();
+        for (i, t) in self.topics.iter().enumerate() {
+            if !known.contains(t) {
+                v.push(
+                    join(prefix, "topics"),
+                    format!("{t:?}"),
+                    format!("unknown topic: expected one of {}", known.join(", ")),
+                );
+            } else if self.topics[..i].contains(t) {
+                v.push(
+                    join(prefix, "topics"),
+                    format!("{t:?}"),
+                    "listed twice: list each topic once",
+                );
+            }
+        }
+        v.range_int(prefix, "chunk-kb", int(self.chunk_kb), 16, 65_536);
+        v.range_int(prefix, "chunk-ms", int(self.chunk_ms), 10, 60_000);
+        v.range_int(prefix, "rotate-mb", int(self.rotate_mb), 0, 1_000_000);
+        v.range_int(prefix, "rotate-s", int(self.rotate_s), 0, 604_800);
+        v.range_int(prefix, "poll-us", int(self.poll_us), 100, 50_000);
+        v.range_int(prefix, "queue", int(self.queue), 64, 1 << 20);
+        v.range_int(
+            prefix,
+            "foxglove-clients",
+            int(self.foxglove_clients),
+            1,
+            64,
+        );
+        if let Some(a) = &self.foxglove
+            && a.parse::<std::net::SocketAddr>().is_err()
+        {
+            v.push(
+                join(prefix, "foxglove"),
+                format!("{a:?}"),
+                "must be an address:port such as 127.0.0.1:8765",
+            );
+        }
+        self.rt.validate(&join(prefix, "rt"), v);
+    }
+
+    /// The Foxglove address (validated), if configured.
+    pub fn foxglove_addr(&self) -> Option<std::net::SocketAddr> {
+        self.foxglove.as_deref().and_then(|a| a.parse().ok())
+    }
+}
+
 /// `[launch]`: how `yonder launch` supervises the services.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
@@ -957,6 +1095,7 @@ impl StackConfig {
         a.robot_port.path = resolve(&base, &a.robot_port.path);
         a.vision_port.path = resolve(&base, &a.vision_port.path);
         file.gateway.key_file = resolve(&base, &file.gateway.key_file);
+        file.record.out = resolve(&base, &file.record.out);
         file.gateway.session_floor_file = file
             .gateway
             .session_floor_file
@@ -972,6 +1111,7 @@ impl StackConfig {
         file.control.validate("control", &mut v);
         file.supervisor_feed.validate("supervisor-feed", &mut v);
         file.gateway.validate("gateway", &mut v);
+        file.record.validate("record", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
         // The gateway needs its key before it starts.
@@ -1140,6 +1280,11 @@ impl StackConfig {
         &self.file.supervisor_feed
     }
 
+    /// `[record]`.
+    pub fn record(&self) -> &RecordSection {
+        &self.file.record
+    }
+
     /// `[launch]`.
     pub fn launch(&self) -> &LaunchSection {
         &self.file.launch
@@ -1166,6 +1311,7 @@ fn service_rt(f: &StackFile, service: ServiceKind) -> &RtSettings {
         ServiceKind::Control => &f.control.rt,
         ServiceKind::SupervisorFeed => &f.supervisor_feed.rt,
         ServiceKind::Gateway => &f.gateway.rt,
+        ServiceKind::Record => &f.record.rt,
     }
 }
 
@@ -1206,6 +1352,10 @@ fn service_loops(f: &StackFile, service: ServiceKind) -> Vec<(&'static str, i64)
         ServiceKind::Gateway => vec![(
             "gateway.poll-us",
             int(f.gateway.poll_us).saturating_mul(NS_PER_US),
+        )],
+        ServiceKind::Record => vec![(
+            "record.poll-us",
+            int(f.record.poll_us).saturating_mul(NS_PER_US),
         )],
     }
 }

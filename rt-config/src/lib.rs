@@ -15,8 +15,8 @@ pub mod rt;
 pub mod serial;
 
 pub use config::{
-    AcquisitionSection, ConfigError, ConfigFiles, DiskFiles, GatewaySection, ServiceKind,
-    StackConfig, StackFile,
+    AcquisitionSection, ConfigError, ConfigFiles, DiskFiles, GatewaySection, RecordSection,
+    ServiceKind, StackConfig, StackFile,
 };
 
 pub use rt::{

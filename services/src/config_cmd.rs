@@ -1,6 +1,8 @@
 //! `yonder config check FILE`: loads and validates a stack configuration and prints either
 //! the resolved configuration (every default filled in, every path absolute; warnings on
-//! stderr) or every violation, one per line, exiting with status 1.
+//! stderr) or every violation, one per line, exiting with status 1. `yonder config iox2
+//! --config FILE` prints (or writes) the `iceoryx2.toml` of the stack's bus, so that the stock
+//! `iox2` tools see the stack's services.
 //!
 //! This module must never start a service or touch the bus.
 
@@ -17,13 +19,64 @@ pub enum ConfigCommand {
         /// The stack configuration file (e.g. config/sim.toml).
         file: PathBuf,
     },
+    /// Print the iceoryx2 configuration of the stack's bus (root path, prefix) for the stock
+    /// `iox2` tools: write it to `config/iceoryx2.toml` (where `iox2` looks first, relative to
+    /// the working directory) and run `iox2 service list` there.
+    Iox2 {
+        /// The stack configuration file.
+        #[arg(long)]
+        config: PathBuf,
+        /// Write it to this file instead of printing it.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 /// Runs a `yonder config` subcommand.
 pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
     match cmd {
         ConfigCommand::Check { file } => check(file),
+        ConfigCommand::Iox2 { config, out } => iox2(config, out.as_deref()),
     }
+}
+
+/// The `iceoryx2.toml` of `cfg`'s bus: every iceoryx2 setting as the stack's processes use it.
+pub fn iox2_toml(cfg: &StackConfig) -> anyhow::Result<String> {
+    let iceoryx = crate::stack::bus_config(cfg)
+        .iceoryx_config()
+        .map_err(|e| anyhow::anyhow!("{}: {e}", cfg.source().display()))?;
+    let body = toml::to_string_pretty(&iceoryx).map_err(|e| {
+        anyhow::anyhow!(
+            "{}: cannot render iceoryx2's config: {e}",
+            cfg.source().display()
+        )
+    })?;
+    Ok(format!(
+        "# iceoryx2 configuration of Yonder stack {} (from {}): root path {}, prefix {}.\n\
+         # Put it at config/iceoryx2.toml below the directory you run `iox2` in.\n{body}",
+        cfg.name(),
+        cfg.source().display(),
+        cfg.bus_root_path().display(),
+        cfg.bus_prefix()
+    ))
+}
+
+fn iox2(config: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Result<ExitCode> {
+    let cfg = StackConfig::load(config)?;
+    let text = iox2_toml(&cfg)?;
+    match out {
+        None => print!("{text}"),
+        Some(path) => {
+            if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+                std::fs::create_dir_all(dir)
+                    .map_err(|e| anyhow::anyhow!("{}: cannot create it: {e}", dir.display()))?;
+            }
+            std::fs::write(path, &text)
+                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))?;
+            eprintln!("wrote {}", path.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
 }
 
 fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {

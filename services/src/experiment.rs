@@ -1,6 +1,6 @@
 //! `yonder experiment`: runs a scenario through the deterministic simulation under each
-//! requested architecture, prints the metrics table (or JSON), and with `--out` writes the time
-//! series as CSV and the plots as SVG.
+//! requested architecture, prints the metrics table (or JSON), with `--out` writes the time
+//! series as CSV and the plots as SVG, and with `--record` each run as an MCAP recording.
 
 use crate::plot;
 use crate::scenario_io::load_scenario;
@@ -58,6 +58,10 @@ pub struct ExperimentArgs {
     /// Print one JSON object instead of the table.
     #[arg(long)]
     pub json: bool,
+    /// Write each architecture's run as an MCAP recording `DIR/<arch>.mcap`, in the schema of
+    /// the operator's recordings (docs/recording.md).
+    #[arg(long)]
+    pub record: Option<PathBuf>,
 }
 
 /// The JSON document of one experiment.
@@ -112,6 +116,21 @@ pub fn run(args: &ExperimentArgs) -> anyhow::Result<()> {
         writeln!(stdout)?;
     } else {
         write!(stdout, "{}", table(&scenario, &report))?;
+    }
+    if let Some(dir) = &args.record {
+        for (a, t) in &traces {
+            let path = dir.join(format!("{}.mcap", a.name()));
+            crate::recording::site::write_trace(&path, &scenario, *a, seed, t)
+                .with_context(|| format!("experiment --record {}", dir.display()))?;
+        }
+        if !args.json {
+            writeln!(
+                stdout,
+                "\nwrote {} MCAP recording(s) to {}",
+                traces.len(),
+                dir.display()
+            )?;
+        }
     }
     if let Some(dir) = &args.out {
         write_outputs(dir, &scenario, &traces, &report)?;

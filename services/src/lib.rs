@@ -7,7 +7,8 @@
 //! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
-//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]). The checks of the
+//! launch` ([`launch`]), the live monitor `yonder stats` ([`stats`]), and recording, replay and
+//! the live Foxglove view ([`recording`]). The checks of the
 //! fuzz targets and the hostile-input test ([`fuzzing`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
@@ -34,6 +35,7 @@ pub mod link;
 pub mod netem;
 pub mod operator;
 pub mod plot;
+pub mod recording;
 pub mod run;
 pub mod scenario_io;
 pub mod sd_notify;

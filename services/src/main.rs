@@ -36,6 +36,10 @@ enum Command {
     Keygen(services::keygen::KeygenArgs),
     /// The link emulator: a UDP proxy that applies the delay models in each direction.
     Netem(services::netem::NetemArgs),
+    /// Record every topic of a running stack into MCAP files (and serve a live Foxglove view).
+    Record(services::recording::record::RecordArgs),
+    /// Publish a recording's topics onto a bus, in recorded order.
+    Replay(services::recording::replay::ReplayArgs),
     /// Print the version and the message versions this build speaks.
     Version,
 }
@@ -53,6 +57,10 @@ fn main() -> anyhow::Result<ExitCode> {
         Command::Stats(a) => return services::stats::run(&a),
         Command::Keygen(a) => services::keygen::run(&a)?,
         Command::Netem(a) => services::netem::run(&a)?,
+        Command::Record(a) => services::recording::record::run(&a)?,
+        Command::Replay(a) => {
+            services::recording::replay::run(&a)?;
+        }
         Command::Version => {
             println!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {

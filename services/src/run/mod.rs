@@ -36,7 +36,7 @@ impl std::str::FromStr for RunTarget {
 #[derive(Debug, clap::Args)]
 pub struct RunArgs {
     /// What to run: a robot PC service (plant-sim, acquisition, command-filter, control,
-    /// supervisor-feed, gateway) or the operator PC's `operator`.
+    /// supervisor-feed, gateway, record) or the operator PC's `operator`.
     pub service: RunTarget,
     /// The configuration file: the stack's (the same one `yonder launch` was given), or for
     /// `operator` the operator PC's (config/operator.toml).
@@ -63,6 +63,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
         RunTarget::Stack(ServiceKind::Control) => control::run(config),
         RunTarget::Stack(ServiceKind::SupervisorFeed) => supervisor_feed::run(config),
         RunTarget::Stack(ServiceKind::Gateway) => gateway::run(config),
+        RunTarget::Stack(ServiceKind::Record) => {
+            crate::recording::record::run_stack_service(config)
+        }
     }
 }
 
@@ -76,5 +79,6 @@ pub fn counter_names(service: ServiceKind) -> [&'static str; 4] {
         ServiceKind::Control => ["", "", "", ""],
         ServiceKind::SupervisorFeed => supervisor_feed::COUNTERS,
         ServiceKind::Gateway => gateway::COUNTERS,
+        ServiceKind::Record => crate::recording::record::COUNTERS,
     }
 }
