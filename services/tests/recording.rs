@@ -134,6 +134,8 @@ fn recorded_operator_run_reads_back_complete_with_both_readers() {
         .port();
     let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
     let key = generate_key().unwrap();
+    let keep = TempDir::new("recop-files");
+    let path = keep.0.join("run.mcap");
     let services = [
         "plant-sim",
         "command-filter",
@@ -147,7 +149,8 @@ fn recorded_operator_run_reads_back_complete_with_both_readers() {
         Some(&services),
         &format!(
             "[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n\
-             [record]\nout = \"run.mcap\"\nchunk-ms = 500\n"
+             [record]\nout = \"{}\"\nchunk-ms = 500\n",
+            path.display()
         ),
         |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
     );
@@ -162,9 +165,7 @@ fn recorded_operator_run_reads_back_complete_with_both_readers() {
         services::operator::run_with(&OperatorConfig::load(&op).unwrap(), false, &Shutdown::new())
             .unwrap();
     assert!(run.metrics.commands_executed > 10, "{:?}", run.metrics);
-    let dir = stack.dir().to_path_buf();
     let out = stack.stop();
-    let path = dir.join("run.mcap");
     assert!(path.is_file(), "no recording; launcher said:\n{out}");
     let r = read_file(&path).unwrap();
     assert_eq!(
@@ -289,21 +290,11 @@ fn record_child(stack: &Stack, out: &Path, extra: &[&str]) -> Watched {
     )
 }
 
-fn wait_until(what: &str, timeout: Duration, cond: impl Fn() -> bool) {
-    let t0 = Instant::now();
-    while !cond() {
-        assert!(
-            t0.elapsed() < timeout,
-            "{what} did not happen in {timeout:?}"
-        );
-        std::thread::sleep(Duration::from_millis(50));
-    }
-}
-
 #[test]
 fn sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk() {
     let stack = Stack::start("reckill", "[record]\nchunk-ms = 200\n");
-    let path = stack.dir().join("killed.mcap");
+    let keep = TempDir::new("reckill-files");
+    let path = keep.0.join("killed.mcap");
     let rec = record_child(&stack, &path, &[]);
     rec.wait_for_stderr(Duration::from_secs(20), |e| e.contains("record: writing"));
     let mut inject = stack.inject(6.0);
@@ -350,7 +341,8 @@ fn comparable(topic: &str, data: &[u8]) -> serde_json::Value {
 #[test]
 fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
     let stack = Stack::start("recrep", "[record]\nchunk-ms = 200\n");
-    let original = stack.dir().join("original.mcap");
+    let keep = TempDir::new("recrep-files");
+    let original = keep.0.join("original.mcap");
     let mut rec = record_child(&stack, &original, &[]);
     rec.wait_for_stderr(Duration::from_secs(20), |e| e.contains("record: writing"));
     let mut inject = stack.inject(5.0);
@@ -457,45 +449,30 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
             );
         }
     }
-    // Across topics: the replay published in recorded order, so two messages the second
-    // recorder received in different polls are in recorded order.
-    let index_of = |r: &ReadOutcome| -> Vec<(String, u64, u64)> {
-        let mut seen: BTreeMap<&str, u64> = BTreeMap::new();
-        r.messages
-            .iter()
-            .filter(|m| !m.topic.starts_with('/'))
-            .map(|m| {
-                let k = seen.entry(m.topic.as_str()).or_default();
-                *k += 1;
-                (m.topic.clone(), *k - 1, m.log_ns)
-            })
-            .collect()
-    };
-    let mut order_a = index_of(&a);
+    // Across topics: the replay publishes in recorded order, and its publisher stamps each
+    // message when it sends it (the MCAP publish time), so ordered by publish time the replayed
+    // messages are the recorded ones in recorded order. (Receive times cannot show this: a
+    // recorder reads its topics one after the other, so two topics read in one poll can swap.)
+    let mut order_a: Vec<(String, u64, u64)> = Vec::new();
+    let mut seen: BTreeMap<&str, u64> = BTreeMap::new();
+    for m in a.messages.iter().filter(|m| !m.topic.starts_with('/')) {
+        let k = seen.entry(m.topic.as_str()).or_default();
+        order_a.push((m.topic.clone(), *k, m.log_ns));
+        *k += 1;
+    }
     order_a.sort_by_key(|(_, _, log)| *log);
-    let rank: BTreeMap<(String, u64), usize> = order_a
-        .iter()
-        .enumerate()
-        .map(|(i, (t, k, _))| ((t.clone(), *k), i))
-        .collect();
-    let mut replayed_by_seq: Vec<(usize, u64)> = Vec::new();
+    let rank: BTreeMap<(String, u64), usize> =
+        order_a.iter().enumerate().map(|(i, (t, k, _))| ((t.clone(), *k), i)).collect();
+    let mut replayed_by_seq: Vec<(u64, usize)> = Vec::new();
     for m in b.messages.iter().filter(|m| !m.topic.starts_with('/')) {
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
         let k = v["header"]["seq"].as_u64().unwrap();
-        replayed_by_seq.push((rank[&(m.topic.clone(), k)], m.log_ns));
+        assert_eq!(m.publish_ns, v["header"]["publish_ns"].as_u64().unwrap());
+        replayed_by_seq.push((m.publish_ns, rank[&(m.topic.clone(), k)]));
     }
-    let mut inversions = 0;
-    for (i, (ra, la)) in replayed_by_seq.iter().enumerate() {
-        for (rb, lb) in &replayed_by_seq[i + 1..] {
-            if la != lb && (ra < rb) != (la < lb) {
-                inversions += 1;
-            }
-        }
-    }
-    assert_eq!(
-        inversions, 0,
-        "the replay changed the order of {inversions} message pairs"
-    );
+    replayed_by_seq.sort_unstable();
+    let out_of_order = replayed_by_seq.windows(2).filter(|w| w[1].1 <= w[0].1).count();
+    assert_eq!(out_of_order, 0, "the replay changed the recorded order {out_of_order} times");
     assert!(
         replayed_by_seq.len() > 200,
         "only {} messages replayed",
@@ -511,7 +488,8 @@ const REPLAY_PATH_TOLERANCE_CM: f64 = 3.0;
 fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
     let seconds = 12.0;
     let a = Stack::start("recpa", "");
-    let path = a.dir().join("drive.mcap");
+    let keep = TempDir::new("recpa-files");
+    let path = keep.0.join("drive.mcap");
     let mut rec = record_child(&a, &path, &["--topics", "operator/command,sim/truth"]);
     rec.wait_for_stderr(Duration::from_secs(20), |e| e.contains("record: writing"));
     let mut inject = a.inject(seconds);
@@ -566,6 +544,19 @@ fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
     let replayed: Vec<Pose> = truth.finish().iter().map(|(_, p)| *p).collect();
     b.stop();
     let (off, covered) = path_deviation(&recorded_path, &replayed);
+    let worst = recorded_path
+        .iter()
+        .enumerate()
+        .map(|(i, p)| (i, distance_to_polyline(&replayed, p.x, p.y)))
+        .fold((0, 0.0), |a, b| if b.1 > a.1 { b } else { a });
+    println!(
+        "worst recorded point {} of {} at {:?}; replayed {} poses, ends at {:?}",
+        worst.0,
+        recorded_path.len(),
+        recorded_path[worst.0],
+        replayed.len(),
+        replayed.last()
+    );
     println!(
         "replayed path: max {off:.2} cm off the recorded one, recorded covered within {covered:.2} cm"
     );

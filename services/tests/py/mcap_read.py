@@ -1,6 +1,7 @@
 """An independent reader of Yonder recordings for the tests: Python's `mcap` package (not the
 Rust crate the recorder writes with). Reads every message it can, front to back, without
-needing the footer (a SIGKILLed recorder leaves none), and prints one JSON object:
+needing the footer (a SIGKILLed recorder leaves none), in file order (`log_time_order=True`
+would sort, and so read everything before yielding anything), and prints one JSON object:
 
   {"messages": {topic: count}, "schemas": {topic: [schema name, schema encoding,
    message encoding]}, "monotonic": {topic: true|false}, "first_log_ns": {topic: ns},
@@ -21,7 +22,7 @@ def main(path):
     last = {}
     with open(path, "rb") as f:
         try:
-            for schema, channel, message in NonSeekingReader(f).iter_messages():
+            for schema, channel, message in NonSeekingReader(f).iter_messages(log_time_order=False):
                 t = channel.topic
                 out["messages"][t] = out["messages"].get(t, 0) + 1
                 out["schemas"][t] = [schema.name if schema else "",
