@@ -66,7 +66,24 @@ pub const PARTS: &[Part] = &[
         name: "gateway",
         run: gateway_part,
     },
+    Part {
+        name: "record",
+        run: record_part,
+    },
 ];
+
+/// Part 6: the recorder's cost, 30 s per phase (8 s quick).
+fn record_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::record::run(&crate::record::RecordArgs {
+        seconds: None,
+        quick: ctx.quick,
+        policy: PolicyArg::Fifo,
+        priority: 80,
+        cpus: vec![1, 0],
+        yonder: None,
+        out: OutArgs::default(),
+    })
+}
 
 /// Part 1: every transport, mode and payload; 100k round trips per case (10k quick).
 fn ipc_part(ctx: &Ctx) -> anyhow::Result<Report> {

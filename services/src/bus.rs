@@ -685,6 +685,12 @@ impl<T: HasHeader> Pub<T> {
         &self.topic
     }
 
+    /// Subscribers of the topic now, in every process (for tools that wait for an observer).
+    pub fn subscriber_count(&self) -> usize {
+        iceoryx2::service::port_factory::PortFactory::dynamic_config(&self._factory)
+            .number_of_subscribers()
+    }
+
     /// Samples sent since creation.
     pub fn sent(&self) -> u64 {
         self.sent

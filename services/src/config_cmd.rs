@@ -73,7 +73,7 @@ fn iox2(config: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Resu
             }
             std::fs::write(path, &text)
                 .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))?;
-            eprintln!("wrote {}", path.display());
+            tracing::info!("wrote {}", path.display());
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -24,6 +24,13 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 use teleop::Pose;
 
+/// The tests that run stacks take turns: two stacks on two cores already compete with the
+/// machine's other work, and the replayed path is compared with a tolerance.
+fn one_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 /// The reader of `tests/py/mcap_read.py`, or `None` (after saying so) where Python's `mcap` is
 /// missing outside CI. In CI (`CI` set) a missing package fails the test.
 fn python_read(path: &Path) -> Option<serde_json::Value> {
@@ -124,9 +131,10 @@ fn assert_readers_agree(r: &ReadOutcome, py: &serde_json::Value) {
     }
 }
 
-/// The stack with gateway and recorder, driven by the real operator over UDP.
-#[test]
-fn recorded_operator_run_reads_back_complete_with_both_readers() {
+/// The simulated stack with the gateway (and `record` in its services when `with_record`) on
+/// a free loopback port with a fresh key: `plant` goes into `[plant-sim]`, `sections` after
+/// `[gateway]`.
+fn gateway_stack(tag: &str, with_record: bool, plant: &str, sections: &str) -> (Stack, SocketAddr) {
     let port = UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -134,25 +142,30 @@ fn recorded_operator_run_reads_back_complete_with_both_readers() {
         .port();
     let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
     let key = generate_key().unwrap();
+    let mut services = GATEWAY_SERVICES.to_vec();
+    if with_record {
+        services.push("record");
+    }
+    let stack = Stack::start_with(
+        tag,
+        Some(&services),
+        &format!("{plant}[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{sections}"),
+        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+    );
+    (stack, gateway)
+}
+
+/// The stack with gateway and recorder, driven by the real operator over UDP.
+#[test]
+fn recorded_operator_run_reads_back_complete_with_both_readers() {
+    let _turn = one_at_a_time();
     let keep = TempDir::new("recop-files");
     let path = keep.0.join("run.mcap");
-    let services = [
-        "plant-sim",
-        "command-filter",
-        "control",
-        "supervisor-feed",
-        "gateway",
-        "record",
-    ];
-    let stack = Stack::start_with(
+    let (stack, gateway) = gateway_stack(
         "recop",
-        Some(&services),
-        &format!(
-            "[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n\
-             [record]\nout = \"{}\"\nchunk-ms = 500\n",
-            path.display()
-        ),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+        true,
+        "",
+        &format!("[record]\nout = \"{}\"\nchunk-ms = 500\n", path.display()),
     );
     let op = stack.operator_config(
         "operator.toml",
@@ -292,6 +305,7 @@ fn record_child(stack: &Stack, out: &Path, extra: &[&str]) -> Watched {
 
 #[test]
 fn sigkilled_recorder_leaves_a_file_readable_to_its_last_chunk() {
+    let _turn = one_at_a_time();
     let stack = Stack::start("reckill", "[record]\nchunk-ms = 200\n");
     let keep = TempDir::new("reckill-files");
     let path = keep.0.join("killed.mcap");
@@ -340,6 +354,7 @@ fn comparable(topic: &str, data: &[u8]) -> serde_json::Value {
 
 #[test]
 fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
+    let _turn = one_at_a_time();
     let stack = Stack::start("recrep", "[record]\nchunk-ms = 200\n");
     let keep = TempDir::new("recrep-files");
     let original = keep.0.join("original.mcap");
@@ -401,6 +416,8 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
             config.to_str().unwrap(),
             "--speed",
             "1",
+            "--wait-subscribers",
+            "1",
         ],
         Duration::from_secs(60),
     );
@@ -461,8 +478,11 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
         *k += 1;
     }
     order_a.sort_by_key(|(_, _, log)| *log);
-    let rank: BTreeMap<(String, u64), usize> =
-        order_a.iter().enumerate().map(|(i, (t, k, _))| ((t.clone(), *k), i)).collect();
+    let rank: BTreeMap<(String, u64), usize> = order_a
+        .iter()
+        .enumerate()
+        .map(|(i, (t, k, _))| ((t.clone(), *k), i))
+        .collect();
     let mut replayed_by_seq: Vec<(u64, usize)> = Vec::new();
     for m in b.messages.iter().filter(|m| !m.topic.starts_with('/')) {
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
@@ -471,8 +491,14 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
         replayed_by_seq.push((m.publish_ns, rank[&(m.topic.clone(), k)]));
     }
     replayed_by_seq.sort_unstable();
-    let out_of_order = replayed_by_seq.windows(2).filter(|w| w[1].1 <= w[0].1).count();
-    assert_eq!(out_of_order, 0, "the replay changed the recorded order {out_of_order} times");
+    let out_of_order = replayed_by_seq
+        .windows(2)
+        .filter(|w| w[1].1 <= w[0].1)
+        .count();
+    assert_eq!(
+        out_of_order, 0,
+        "the replay changed the recorded order {out_of_order} times"
+    );
     assert!(
         replayed_by_seq.len() > 200,
         "only {} messages replayed",
@@ -481,24 +507,38 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
 }
 
 /// The tolerance of the replayed path: the stack's own path test holds the robot within 3 cm
-/// of the zero-delay prediction; a replay must hold it as close to the recorded path.
+/// of the zero-delay prediction; a replay must hold it as close to the recorded path. Both
+/// plants run without measurement noise, so what differs between the runs is only when each
+/// command arrived relative to the 50 ms ticks (with the camera's ±1 cm noise the two runs
+/// differed by 1.3 to 4.1 cm in four runs here).
 const REPLAY_PATH_TOLERANCE_CM: f64 = 3.0;
+
+/// A plant-sim without measurement noise.
+const NOISELESS: &str = "noise = { pose-cm = 0.0, heading-rad = 0.0, range-cm = 0.0 }\n";
 
 #[test]
 fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
+    let _turn = one_at_a_time();
     let seconds = 12.0;
-    let a = Stack::start("recpa", "");
+    // The recorded run: the real operator through the gateway, whose new session makes the
+    // controller announce the epoch the operator then drives in.
+    let (a, gateway) = gateway_stack("recpa", false, NOISELESS, "");
     let keep = TempDir::new("recpa-files");
     let path = keep.0.join("drive.mcap");
     let mut rec = record_child(&a, &path, &["--topics", "operator/command,sim/truth"]);
     rec.wait_for_stderr(Duration::from_secs(20), |e| e.contains("record: writing"));
-    let mut inject = a.inject(seconds);
-    assert!(
-        inject.wait(Duration::from_secs(90)).success(),
-        "{}",
-        inject.stderr()
+    let op = a.operator_config(
+        "operator.toml",
+        gateway,
+        &repo("scenarios/thesis-sim.toml"),
+        seconds,
+        "",
     );
-    std::thread::sleep(Duration::from_secs(2));
+    let run =
+        services::operator::run_with(&OperatorConfig::load(&op).unwrap(), false, &Shutdown::new())
+            .unwrap();
+    assert!(run.metrics.commands_executed > 20, "{:?}", run.metrics);
+    std::thread::sleep(Duration::from_secs(1));
     rec.signal(libc::SIGINT);
     assert!(
         rec.wait(Duration::from_secs(20)).success(),
@@ -522,7 +562,7 @@ fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
         recorded.counts()
     );
 
-    let b = Stack::start("recpb", "");
+    let b = Stack::start("recpb", NOISELESS);
     let truth = TruthRecorder::start(&b.bus);
     let (status, out, err) = run_yonder(
         &[
@@ -566,7 +606,7 @@ fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
         .distance(*recorded_path.last().unwrap());
     assert!(
         travelled > 30.0,
-        "the recorded robot barely moved ({travelled:.1} cm)"
+        "the recorded robot barely moved ({travelled:.1} cm): the recorded run itself failed"
     );
     assert!(
         off < REPLAY_PATH_TOLERANCE_CM,
@@ -580,6 +620,7 @@ fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
 
 #[test]
 fn replay_refuses_a_bus_with_live_publishers_and_a_damaged_file() {
+    let _turn = one_at_a_time();
     let stack = Stack::start("recref", "");
     // A recording of vision/pose, written here with the library.
     let file = stack.dir().join("poses.mcap");
@@ -709,6 +750,7 @@ fn read_json(ws: &mut tungstenite::WebSocket<std::net::TcpStream>) -> serde_json
 
 #[test]
 fn live_foxglove_view_serves_decodable_poses_and_shrugs_off_bad_clients() {
+    let _turn = one_at_a_time();
     let stack = Stack::start("recfox", "");
     let rec = record_child(
         &stack,
@@ -837,6 +879,7 @@ fn live_foxglove_view_serves_decodable_poses_and_shrugs_off_bad_clients() {
 
 #[test]
 fn config_iox2_describes_the_stacks_bus_for_the_stock_tools() {
+    let _turn = one_at_a_time();
     let stack = Stack::start("reciox", "");
     let dir = stack.dir().join("iox2cwd");
     let file = dir.join("config/iceoryx2.toml");

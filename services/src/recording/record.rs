@@ -78,8 +78,10 @@ pub struct RecordArgs {
     pub rotate_s: Option<u64>,
 }
 
-/// One sample of a recorded topic, by value (the bus loop never allocates per sample).
+/// One sample of a recorded topic, by value: the bus loop never allocates per sample, so the
+/// queue holds the largest message (`HealthV1`, 1480 bytes) in every slot.
 #[derive(Debug, Clone, Copy)]
+#[allow(clippy::large_enum_variant)]
 pub enum Sample {
     Pose(VisionPoseV1),
     Ranges(RobotRangesV1),
@@ -105,7 +107,7 @@ impl Sample {
         }
     }
 
-    fn to_json_bytes(&self) -> Vec<u8> {
+    fn json(&self) -> Vec<u8> {
         match self {
             Sample::Pose(m) => m.to_json_bytes(),
             Sample::Ranges(m) => m.to_json_bytes(),
@@ -362,12 +364,7 @@ fn run_service(mut svc: Service, with_file: bool) -> anyhow::Result<()> {
 
     let file = if with_file {
         let path = free_path(&r.out, r.rotate_mb > 0 || r.rotate_s > 0);
-        tracing::info!(path = %path.display(), topics = topics.len(), "record: writing");
-        eprintln!(
-            "record: writing {} ({} topics)",
-            path.display(),
-            topics.len()
-        );
+        tracing::info!("writing {} ({} topics)", path.display(), topics.len());
         Some(RecordingWriter::new(
             &path,
             writer_settings(&cfg),
@@ -413,12 +410,11 @@ fn run_service(mut svc: Service, with_file: bool) -> anyhow::Result<()> {
                 if let Err(e) = t.try_open(&svc.bus) {
                     // A topic of another type or QoS: named once, counted, and left out.
                     tracing::error!("{e:#}");
-                    eprintln!("record: {e:#}");
                     health.count_error();
                 }
             }
         }
-        drain_all(&mut taps, now, &tx, &counters);
+        drain_all(&mut taps, &tx, &counters);
         let (written, missed, full) = totals(&counters);
         *health.counters_mut() = [written, missed, full, write_errors.load(Ordering::Relaxed)];
         health.set_state(if full > 0 || write_errors.load(Ordering::Relaxed) > 0 {
@@ -438,7 +434,7 @@ fn run_service(mut svc: Service, with_file: bool) -> anyhow::Result<()> {
     }
     svc.stopping();
     // What arrived before the stop is still recorded.
-    drain_all(&mut taps, monotonic_ns(), &tx, &counters);
+    drain_all(&mut taps, &tx, &counters);
     drop(tx);
     let files = match writer.join() {
         Ok(r) => r,
@@ -451,13 +447,7 @@ fn run_service(mut svc: Service, with_file: bool) -> anyhow::Result<()> {
         .filter_map(|t| t.ports())
         .take(HEALTH_MAX_TOPICS)
         .collect();
-    finish(
-        "record",
-        health,
-        monotonic_ns(),
-        &mut [&mut stats],
-        &mut ports,
-    );
+    finish(health, monotonic_ns(), &mut [&mut stats], &mut ports);
     drop(ports);
     print_summary(&topics, &counters, &files);
     match files {
@@ -468,10 +458,9 @@ fn run_service(mut svc: Service, with_file: bool) -> anyhow::Result<()> {
 
 fn bind_live(addr: SocketAddr, clients: usize, name: &str) -> anyhow::Result<Broadcaster> {
     if !addr.ip().is_loopback() {
-        tracing::warn!(%addr, "record: the Foxglove view listens beyond loopback");
-        eprintln!(
-            "record: warning: the Foxglove view listens on {addr}, not loopback: anyone who can \
-             reach it sees the robot's telemetry"
+        tracing::warn!(
+            "the Foxglove view listens on {addr}, not loopback: anyone who can reach it sees \
+             the robot's telemetry"
         );
     }
     let b = Broadcaster::bind(
@@ -483,13 +472,15 @@ fn bind_live(addr: SocketAddr, clients: usize, name: &str) -> anyhow::Result<Bro
         name,
     )
     .with_context(|| format!("record: foxglove = {addr}: cannot listen"))?;
-    eprintln!("record: Foxglove view on ws://{}", b.local_addr());
+    tracing::info!("Foxglove view on ws://{}", b.local_addr());
     Ok(b)
 }
 
-fn drain_all(taps: &mut [Box<dyn Tap>], now: i64, tx: &Sender<Item>, counters: &[TopicCounters]) {
-    let recv_ns = stamp_u64(now);
+/// Drains every tap; each sample's receive time is read right before its tap is drained.
+fn drain_all(taps: &mut [Box<dyn Tap>], tx: &Sender<Item>, counters: &[TopicCounters]) {
     for (i, t) in taps.iter_mut().enumerate() {
+        let now = monotonic_ns();
+        let recv_ns = stamp_u64(now);
         let c = &counters[i];
         let n = t.drain(now, &mut |sample| match tx.try_send(Item {
             topic: i,
@@ -579,7 +570,7 @@ impl FilePlan {
             seq,
             log,
             h.publish_ns,
-            &item.sample.to_json_bytes(),
+            &item.sample.json(),
         )?;
         let t = stamp_i64(log);
         match &item.sample {
@@ -672,8 +663,7 @@ fn file_thread(
     let count = |r: Result<(), super::writer::WriteError>| {
         if let Err(e) = r {
             if write_errors.fetch_add(1, Ordering::Relaxed) == 0 {
-                tracing::error!("{e}");
-                eprintln!("record: {e}");
+                tracing::error!("{e} (counted in write_errors; later failures are not logged)");
             }
             false
         } else {

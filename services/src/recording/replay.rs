@@ -86,10 +86,15 @@ pub struct ReplayArgs {
     /// recorder, `yonder stats`, a Foxglove view) to find the topics.
     #[arg(long, default_value_t = 1000, value_parser = clap::value_parser!(u64).range(0..=60_000))]
     pub lead_ms: u64,
+    /// Before the lead, wait (at most 60 s) until every replayed topic has this many
+    /// subscribers: a recorder or a viewer that must see the first message.
+    #[arg(long, default_value_t = 0)]
+    pub wait_subscribers: usize,
 }
 
-/// One decoded message, ready to publish.
-#[derive(Debug, Clone, Copy)]
+/// One decoded message, ready to publish. A whole recording is decoded before the first
+/// publish, so the rare large message (health) is boxed.
+#[derive(Debug, Clone)]
 enum Decoded {
     Pose(VisionPoseV1),
     Ranges(RobotRangesV1),
@@ -97,7 +102,7 @@ enum Decoded {
     Operator(OperatorCommandV1),
     Filter(FilterCommandV1),
     Feedback(RemoteFeedbackV1),
-    Health(HealthV1),
+    Health(Box<HealthV1>),
     Link(LinkStateV1),
 }
 
@@ -126,7 +131,9 @@ fn decode(m: &ReadMessage) -> anyhow::Result<Option<Decoded>> {
         FILTER_COMMAND => decode_as(m, Decoded::Filter)?,
         REMOTE_FEEDBACK => decode_as(m, Decoded::Feedback)?,
         LINK_STATE => decode_as(m, Decoded::Link)?,
-        h if h.starts_with(HEALTH_PREFIX) && !h.starts_with('/') => decode_as(m, Decoded::Health)?,
+        h if h.starts_with(HEALTH_PREFIX) && !h.starts_with('/') => {
+            decode_as(m, |h: HealthV1| Decoded::Health(Box::new(h)))?
+        }
         _ => return Ok(None),
     }))
 }
@@ -180,6 +187,48 @@ fn send<T: BusJson>(p: &mut Pub<T>, mut m: T, delta_ns: i64) -> bool {
     p.publish(m, origin).is_ok()
 }
 
+impl AnyPub {
+    fn subscribers(&self) -> usize {
+        match self {
+            AnyPub::Pose(p) => p.subscriber_count(),
+            AnyPub::Ranges(p) => p.subscriber_count(),
+            AnyPub::Wheel(p) => p.subscriber_count(),
+            AnyPub::Operator(p) => p.subscriber_count(),
+            AnyPub::Filter(p) => p.subscriber_count(),
+            AnyPub::Feedback(p) => p.subscriber_count(),
+            AnyPub::Health(p) => p.subscriber_count(),
+            AnyPub::Link(p) => p.subscriber_count(),
+        }
+    }
+}
+
+/// Waits until every topic has `n` subscribers; an error naming those without, after 60 s.
+fn wait_for_subscribers(
+    pubs: &[AnyPub],
+    topics: &[String],
+    n: usize,
+    shutdown: &Shutdown,
+) -> anyhow::Result<()> {
+    let deadline = monotonic_ns() + 60_000_000_000;
+    loop {
+        let short: Vec<&str> = pubs
+            .iter()
+            .zip(topics)
+            .filter(|(p, _)| p.subscribers() < n)
+            .map(|(_, t)| t.as_str())
+            .collect();
+        if short.is_empty() || shutdown.is_requested() {
+            return Ok(());
+        }
+        anyhow::ensure!(
+            monotonic_ns() < deadline,
+            "replay: --wait-subscribers {n}: after 60 s these topics have fewer: {}",
+            short.join(", ")
+        );
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+}
+
 /// What a replay did.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ReplaySummary {
@@ -198,8 +247,8 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
     let cfg = StackConfig::load(&args.config)?;
     let read = read_file(&args.file)?;
     if let Some(why) = &read.torn {
-        eprintln!(
-            "replay: {}: the recording ends early ({why}); replaying the {} messages before",
+        tracing::warn!(
+            "{}: the recording ends early ({why}); replaying the {} messages before it",
             args.file.display(),
             read.messages.len()
         );
@@ -260,7 +309,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
         let first = plan
             .iter()
             .find(|(idx, _, _)| *idx == i)
-            .map(|(_, _, d)| *d);
+            .map(|(_, _, d)| d.clone());
         if let Some(d) = first {
             pubs.push(publisher_for(&bus, t, &d)?);
         }
@@ -274,14 +323,17 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
         wheel = Some(bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?);
     }
     let mut live_epoch: Option<u32> = None;
-    eprintln!(
-        "replay: {} messages on {} topic(s) onto bus {} at {}",
+    tracing::info!(
+        "{} messages on {} topic(s) onto bus {} at {}",
         plan.len(),
         topic_names.len(),
         cfg.bus_prefix(),
         cfg.bus_root_path().display()
     );
 
+    if args.wait_subscribers > 0 {
+        wait_for_subscribers(&pubs, &topic_names, args.wait_subscribers, &shutdown)?;
+    }
     let lead_ns = i64::try_from(args.lead_ms).unwrap_or(0) * 1_000_000;
     let start = monotonic_ns() + lead_ns;
     let t0 = plan[0].1;
@@ -313,7 +365,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
             sleep_until_ns(due.min(now + 5_000_000));
         }
         let delta = due - stamp_i64(*log);
-        let ok = match (&mut pubs[*idx], *d) {
+        let ok = match (&mut pubs[*idx], d.clone()) {
             (AnyPub::Pose(p), Decoded::Pose(m)) => send(p, m, delta),
             (AnyPub::Ranges(p), Decoded::Ranges(m)) => send(p, m, delta),
             (AnyPub::Wheel(p), Decoded::Wheel(m)) => send(p, m, delta),
@@ -331,7 +383,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
             }
             (AnyPub::Filter(p), Decoded::Filter(m)) => send(p, m, delta),
             (AnyPub::Feedback(p), Decoded::Feedback(m)) => send(p, m, delta),
-            (AnyPub::Health(p), Decoded::Health(m)) => send(p, m, delta),
+            (AnyPub::Health(p), Decoded::Health(m)) => send(p, *m, delta),
             (AnyPub::Link(p), Decoded::Link(m)) => send(p, m, delta),
             _ => anyhow::bail!(
                 "replay: topic {} changed its type within the file",
