@@ -131,10 +131,9 @@ fn assert_readers_agree(r: &ReadOutcome, py: &serde_json::Value) {
     }
 }
 
-/// The simulated stack with the gateway (and `record` in its services when `with_record`) on
-/// a free loopback port with a fresh key: `plant` goes into `[plant-sim]`, `sections` after
-/// `[gateway]`.
-fn gateway_stack(tag: &str, with_record: bool, plant: &str, sections: &str) -> (Stack, SocketAddr) {
+/// The simulated stack with the gateway and the recorder on a free loopback port with a fresh
+/// key; `record` is the `[record]` section.
+fn gateway_stack_with_recorder(tag: &str, record: &str) -> (Stack, SocketAddr) {
     let port = UdpSocket::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -143,13 +142,11 @@ fn gateway_stack(tag: &str, with_record: bool, plant: &str, sections: &str) -> (
     let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
     let key = generate_key().unwrap();
     let mut services = GATEWAY_SERVICES.to_vec();
-    if with_record {
-        services.push("record");
-    }
+    services.push("record");
     let stack = Stack::start_with(
         tag,
         Some(&services),
-        &format!("{plant}[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{sections}"),
+        &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{record}"),
         |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
     );
     (stack, gateway)
@@ -161,10 +158,8 @@ fn recorded_operator_run_reads_back_complete_with_both_readers() {
     let _turn = one_at_a_time();
     let keep = TempDir::new("recop-files");
     let path = keep.0.join("run.mcap");
-    let (stack, gateway) = gateway_stack(
+    let (stack, gateway) = gateway_stack_with_recorder(
         "recop",
-        true,
-        "",
         &format!("[record]\nout = \"{}\"\nchunk-ms = 500\n", path.display()),
     );
     let op = stack.operator_config(
@@ -506,12 +501,70 @@ fn replay_onto_an_empty_bus_reproduces_the_topic_sequence() {
     );
 }
 
-/// The tolerance of the replayed path: the stack's own path test holds the robot within 3 cm
-/// of the zero-delay prediction; a replay must hold it as close to the recorded path. Both
-/// plants run without measurement noise, so what differs between the runs is only when each
-/// command arrived relative to the 50 ms ticks (with the camera's ±1 cm noise the two runs
-/// differed by 1.3 to 4.1 cm in four runs here).
-const REPLAY_PATH_TOLERANCE_CM: f64 = 3.0;
+/// Makes the controller announce a new epoch now, as a new operator session would: `yonder
+/// inject` learns the epoch from that announcement (`remote/feedback` keeps the last one),
+/// and the controller's start-up announcement may have come before supervisor-feed
+/// subscribed. Waits until the announcement is on `robot/wheel_cmd`.
+fn announce_a_new_epoch(stack: &Stack) {
+    let bus = services::bus::Bus::open("test-session", &stack.bus).unwrap();
+    let mut wheel = bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC).unwrap();
+    let mut commands = bus.publisher_on(OPERATOR_COMMAND_TOPIC).unwrap();
+    let resync = OperatorCommandV1 {
+        kind: CommandKind::Resync as u8,
+        ..Default::default()
+    };
+    commands
+        .publish(resync, services::clock::monotonic_ns())
+        .unwrap();
+    let t0 = Instant::now();
+    loop {
+        let mut seen = false;
+        wheel.drain(services::clock::monotonic_ns(), |w| {
+            seen |= w.flags & WheelCmdV1::RESYNC != 0 && w.resync_reason == 6;
+        });
+        if seen {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "no new epoch announced"
+        );
+        std::thread::sleep(Duration::from_millis(10));
+    }
+}
+
+/// Waits until the simulated robot has not moved for a second (at most 30 s): a loaded
+/// machine may still be executing the last commands when their sender is done.
+fn wait_until_still(truth: &TruthRecorder) {
+    let t0 = Instant::now();
+    loop {
+        let s = truth.samples();
+        if let Some((last_t, last)) = s.last() {
+            let still_since = s
+                .iter()
+                .rev()
+                .take_while(|(_, p)| p.distance(*last) < 0.01)
+                .last()
+                .map_or(*last_t, |(t, _)| *t);
+            if last_t.duration_since(still_since) >= Duration::from_secs(1) {
+                return;
+            }
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the robot never came to rest"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
+
+/// The tolerance of the replayed path: twice the stack's own path bound (`tests/stack.rs` holds
+/// the robot within 3 cm of the zero-delay prediction; each of the two runs may be that far
+/// off, on opposite sides). Both plants run without measurement noise, so what differs between
+/// the runs is when each command arrived relative to the 50 ms ticks and how promptly the
+/// plant and the controller ran: measured here 0.6 to 2.3 cm with the machine's load below
+/// 10, 4.1 and 5.3 cm at a load of 20 with other stacks' real-time processes competing.
+const REPLAY_PATH_TOLERANCE_CM: f64 = 6.0;
 
 /// A plant-sim without measurement noise.
 const NOISELESS: &str = "noise = { pose-cm = 0.0, heading-rad = 0.0, range-cm = 0.0 }\n";
@@ -520,25 +573,22 @@ const NOISELESS: &str = "noise = { pose-cm = 0.0, heading-rad = 0.0, range-cm = 
 fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
     let _turn = one_at_a_time();
     let seconds = 12.0;
-    // The recorded run: the real operator through the gateway, whose new session makes the
-    // controller announce the epoch the operator then drives in.
-    let (a, gateway) = gateway_stack("recpa", false, NOISELESS, "");
+    // The recorded run: `yonder inject` on a noiseless plant.
+    let a = Stack::start("recpa", NOISELESS);
+    announce_a_new_epoch(&a);
     let keep = TempDir::new("recpa-files");
     let path = keep.0.join("drive.mcap");
     let mut rec = record_child(&a, &path, &["--topics", "operator/command,sim/truth"]);
     rec.wait_for_stderr(Duration::from_secs(20), |e| e.contains("record: writing"));
-    let op = a.operator_config(
-        "operator.toml",
-        gateway,
-        &repo("scenarios/thesis-sim.toml"),
-        seconds,
-        "",
+    let truth_a = TruthRecorder::start(&a.bus);
+    let mut inject = a.inject(seconds);
+    assert!(
+        inject.wait(Duration::from_secs(90)).success(),
+        "{}",
+        inject.stderr()
     );
-    let run =
-        services::operator::run_with(&OperatorConfig::load(&op).unwrap(), false, &Shutdown::new())
-            .unwrap();
-    assert!(run.metrics.commands_executed > 20, "{:?}", run.metrics);
-    std::thread::sleep(Duration::from_secs(1));
+    wait_until_still(&truth_a);
+    drop(truth_a);
     rec.signal(libc::SIGINT);
     assert!(
         rec.wait(Duration::from_secs(20)).success(),
@@ -580,7 +630,7 @@ fn replayed_commands_drive_a_fresh_stack_along_the_recorded_path() {
         out.contains("rebased"),
         "commands must be sent in the live controller's epoch: {out}"
     );
-    std::thread::sleep(Duration::from_secs(2));
+    wait_until_still(&truth);
     let replayed: Vec<Pose> = truth.finish().iter().map(|(_, p)| *p).collect();
     b.stop();
     let (off, covered) = path_deviation(&recorded_path, &replayed);
