@@ -1898,6 +1898,44 @@ mod tests {
     }
 
     #[test]
+    fn record_section_is_validated_field_by_field() {
+        let e = error_of(
+            "[record]\nout = \"\"\ntopics = [\"vision/pose\", \"vision/pose\", \"camera/raw\"]\n\
+             chunk-ms = 5\npoll-us = 60000\nqueue = 1\nfoxglove = \"localhost\"\n\
+             foxglove-clients = 0\n",
+        );
+        for want in [
+            "[record] out = \"\": must name the recording",
+            "[record] topics = \"vision/pose\": listed twice",
+            "[record] topics = \"camera/raw\": unknown topic: expected one of vision/pose, ",
+            "[record] chunk-ms = 5: must be between 10 and 60000",
+            "[record] poll-us = 60000: must be between 100 and 50000",
+            "[record] queue = 1: must be between 64 and 1048576",
+            "[record] foxglove = \"localhost\": must be an address:port",
+            "[record] foxglove-clients = 0: must be between 1 and 64",
+        ] {
+            assert!(e.contains(want), "missing {want:?} in:\n{e}");
+        }
+    }
+
+    #[test]
+    fn record_out_resolves_against_the_file_and_record_is_a_service() {
+        let c = parse(&format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\nprefix = \"p\"\n\
+             services = [\"control\", \"record\"]\n[record]\nout = \"rec/run.mcap\"\n\
+             topics = [\"health/record\", \"sim/truth\"]\nfoxglove = \"127.0.0.1:8765\"\n"
+        ))
+        .unwrap();
+        assert_eq!(c.record().out, Path::new("/etc/yonder/rec/run.mcap"));
+        assert!(c.services().contains(&ServiceKind::Record));
+        assert_eq!(c.loop_period_ns(ServiceKind::Record), 2_000_000);
+        assert_eq!(
+            c.record().foxglove_addr(),
+            Some("127.0.0.1:8765".parse().unwrap())
+        );
+    }
+
+    #[test]
     fn gateway_recv_buffer_out_of_range_is_named() {
         let e = error_of("[gateway]\nrecv-buffer-kb = 8\n");
         assert!(

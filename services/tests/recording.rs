@@ -973,6 +973,32 @@ fn config_iox2_describes_the_stacks_bus_for_the_stock_tools() {
                     "iox2 service list:\n{list}"
                 );
             }
+            let pose = stack.bus.service_name("vision/pose");
+            let iox2 = |args: &[&str]| {
+                let o = Command::new("iox2")
+                    .args(args)
+                    .current_dir(&dir)
+                    .output()
+                    .unwrap();
+                assert!(
+                    o.status.success(),
+                    "iox2 {args:?}: {}",
+                    String::from_utf8_lossy(&o.stderr)
+                );
+                String::from_utf8_lossy(&o.stdout).into_owned()
+            };
+            let details = iox2(&["service", "details", &pose]);
+            assert!(details.contains("yonder::v1::VisionPose"), "{details}");
+            let hz = iox2(&["service", "hz", "--timeout", "3", "--format", "JSON", &pose]);
+            // One JSON object per second; the last one covers the longest window.
+            let rate = serde_json::Deserializer::from_str(&hz)
+                .into_iter::<serde_json::Value>()
+                .filter_map(Result::ok)
+                .last()
+                .and_then(|v| v["rate_hz"].as_f64())
+                .unwrap_or_else(|| panic!("iox2 service hz printed {hz}"));
+            println!("iox2 service hz {pose}: {rate:.1} Hz");
+            assert!(rate > 0.0, "{hz}");
         }
         _ => println!(
             "SKIP the iox2 part: iceoryx2-cli is not installed \
