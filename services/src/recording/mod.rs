@@ -110,11 +110,6 @@ impl Outputs {
         self.live.as_ref()
     }
 
-    /// The file, if any.
-    pub fn file(&self) -> Option<&RecordingWriter> {
-        self.file.as_ref()
-    }
-
     /// Finishes the file; returns what was written (empty without a file).
     pub fn finish(self) -> Result<Vec<writer::FileSummary>, WriteError> {
         match self.file {

@@ -697,6 +697,17 @@ fn file_thread(
         }
         count(out.close_chunk_if_due(now));
     }
+    if let Some(live) = out.live() {
+        let c = live.counters();
+        tracing::info!(
+            "Foxglove view: {} client(s) served, {} refused, {} frame(s) dropped for slow \
+             clients, {} bad request(s)",
+            c.clients_served.load(Ordering::Relaxed),
+            c.refused.load(Ordering::Relaxed),
+            c.frames_dropped.load(Ordering::Relaxed),
+            c.bad_requests.load(Ordering::Relaxed)
+        );
+    }
     count(plan.write_stats(&mut out, stamp_u64(monotonic_ns()), topics, counters, true));
     out.finish()
 }

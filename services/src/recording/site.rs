@@ -1,6 +1,6 @@
 //! The operator's site in one schema, for the simulation and for real runs alike: the
 //! virtual robot, the real robot as the operator learns of it, the commands sent, the feedback
-//! received, the supervisor's cells, clock-sync samples and one-way delays. `yonder experiment
+//! received, the supervisor's cells and one-way delays. `yonder experiment
 //! --record DIR` writes each architecture's simulated run with it, so that a simulated and a
 //! real run open side by side with the same topics (`docs/recording.md`).
 //!
@@ -26,7 +26,6 @@ pub struct SiteRecorder {
     command: ChannelId,
     feedback: ChannelId,
     cells: ChannelId,
-    clock: ChannelId,
     delay: ChannelId,
     map: ChannelId,
     real_map: ChannelId,
@@ -43,7 +42,6 @@ impl SiteRecorder {
             command: out.view_channel("/operator/command", views::COMMAND_SENT),
             feedback: out.view_channel("/operator/feedback", views::FEEDBACK_RECEIVED),
             cells: out.view_channel("/supervisor/cells", views::SCENE_UPDATE),
-            clock: out.view_channel("/clock/sync", views::CLOCK_SAMPLE),
             delay: out.view_channel("/link/delay", views::ONE_WAY_DELAY),
             map: out.view_channel("/map", views::SCENE_UPDATE),
             real_map: out.view_channel("/map/real", views::SCENE_UPDATE),
@@ -124,16 +122,6 @@ impl SiteRecorder {
     /// The supervisor's occupied cells now.
     pub fn cells(&mut self, ns: i64, cells: &[(i32, i32)], cell_cm: f64) -> Result<(), WriteError> {
         self.put(self.cells, ns, &views::cells_scene(ns, cells, cell_cm))
-    }
-
-    /// A clock-sync exchange.
-    pub fn clock(
-        &mut self,
-        ns: i64,
-        rtt_ns: i64,
-        offset_ns: Option<i64>,
-    ) -> Result<(), WriteError> {
-        self.put(self.clock, ns, &views::clock_sample(rtt_ns, offset_ns))
     }
 
     /// A packet's one-way delay, logged at its arrival.

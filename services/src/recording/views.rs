@@ -1,7 +1,7 @@
 //! Messages a viewer understands without plugins: the Foxglove well-known schemas
 //! (`foxglove.PoseInFrame`, `foxglove.FrameTransform`, `foxglove.SceneUpdate`) for the robots,
 //! the map and the supervisor's cells, and flat Yonder records for plots (loop timing, link
-//! delays, clock sync). JSON-encoded with their JSON Schemas; `docs/recording.md` lists every
+//! delays). JSON-encoded with their JSON Schemas; `docs/recording.md` lists every
 //! channel.
 //!
 //! Units: the thesis's centimetres become metres here (a 3D viewer's unit), angles stay in
@@ -35,8 +35,6 @@ pub const LOOP_TIMING: &str = "yonder.v1.LoopTiming";
 pub const LINK_DELAYS: &str = "yonder.v1.LinkDelays";
 /// One packet's one-way delay, for plots.
 pub const ONE_WAY_DELAY: &str = "yonder.v1.OneWayDelay";
-/// One clock-sync exchange of the operator, for plots.
-pub const CLOCK_SAMPLE: &str = "yonder.v1.ClockSample";
 /// A command as the operator sent it.
 pub const COMMAND_SENT: &str = "yonder.v1.CommandSent";
 /// A feedback as the operator received it.
@@ -195,11 +193,6 @@ pub fn one_way_delay(direction: &str, index: u32, delay_ns: i64) -> Value {
     json!({"direction": direction, "index": index, "delay_ms": ms(delay_ns as f64)})
 }
 
-/// One clock-sync exchange: round trip and the offset estimate after it (operator − robot).
-pub fn clock_sample(rtt_ns: i64, offset_ns: Option<i64>) -> Value {
-    json!({"rtt_ms": ms(rtt_ns as f64), "offset_ms": offset_ns.map(|o| ms(o as f64))})
-}
-
 /// A command u_r(i) as the operator issued it (issue time on the operator's clock).
 pub fn command_sent(index: u32, epoch: u32, v_cm_s: f64, omega_rad_s: f64, issue_ns: i64) -> Value {
     json!({"index": index, "epoch": epoch, "v_cm_s": v_cm_s, "omega_rad_s": omega_rad_s,
@@ -305,7 +298,6 @@ pub fn schema(name: &str) -> Option<Value> {
             "clock_offset_ms": num, "loss_ppm": int,
         })),
         ONE_WAY_DELAY => object(json!({"direction": string, "index": int, "delay_ms": num})),
-        CLOCK_SAMPLE => object(json!({"rtt_ms": num, "offset_ms": {"type": ["number", "null"]}})),
         COMMAND_SENT => object(json!({"index": int, "epoch": int, "v_cm_s": num,
                                       "omega_rad_s": num, "issue_ns": int})),
         FEEDBACK_RECEIVED => object(json!({
@@ -364,7 +356,6 @@ mod tests {
                 ONE_WAY_DELAY,
                 one_way_delay("remote_to_local", 3, 1_500_000),
             ),
-            (CLOCK_SAMPLE, clock_sample(2_000_000, Some(-5))),
             (COMMAND_SENT, command_sent(1, 0, 10.0, 0.5, 400_000_000)),
             (FEEDBACK_RECEIVED, feedback_received(1, 0, p, None, 9, 0)),
         ];

@@ -180,19 +180,6 @@ impl RecordingWriter {
         ChannelId(self.channels.len() - 1)
     }
 
-    /// The topic of a registered channel.
-    pub fn topic(&self, ch: ChannelId) -> &str {
-        &self.channels[ch.0].topic
-    }
-
-    /// The file the next message goes into.
-    pub fn current_path(&self) -> PathBuf {
-        match &self.file {
-            Some(f) => f.path.clone(),
-            None => self.path_of(self.done.len()),
-        }
-    }
-
     fn path_of(&self, index: usize) -> PathBuf {
         if self.settings.rotate_bytes.is_none() && self.settings.rotate_ns.is_none() {
             return self.base.clone();
