@@ -104,7 +104,8 @@ fn lateness(phases: &[&[i64]], period_ns: i64) -> Vec<Histogram<u64>> {
         .copied()
         .min()
         .unwrap_or(0);
-    let phase_of = |t: i64| (t - reference).rem_euclid(period_ns);
+    // Centred on the reference, so a tick a little earlier than it is not a period late.
+    let phase_of = |t: i64| (t - reference + period_ns / 2).rem_euclid(period_ns) - period_ns / 2;
     let floor = phases
         .iter()
         .flat_map(|p| p.iter())
