@@ -1920,11 +1920,11 @@ mod tests {
 
     #[test]
     fn record_out_resolves_against_the_file_and_record_is_a_service() {
-        let c = parse(&format!(
+        let c = parse(
             "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\nprefix = \"p\"\n\
              services = [\"control\", \"record\"]\n[record]\nout = \"rec/run.mcap\"\n\
-             topics = [\"health/record\", \"sim/truth\"]\nfoxglove = \"127.0.0.1:8765\"\n"
-        ))
+             topics = [\"health/record\", \"sim/truth\"]\nfoxglove = \"127.0.0.1:8765\"\n",
+        )
         .unwrap();
         assert_eq!(c.record().out, Path::new("/etc/yonder/rec/run.mcap"));
         assert!(c.services().contains(&ServiceKind::Record));
