@@ -10,7 +10,7 @@
 //! which is what `yonder replay` publishes; any missing, extra-typed or out-of-range field is
 //! an error naming it, so a damaged recording never reaches the bus as a message.
 //!
-//! Each field is declared once, in [`bus_json!`], with its kind: a number, a fixed string, a
+//! Each field is declared once, in `bus_json!`, with its kind: a number, a fixed string, a
 //! robot-clock stamp (which [`BusJson::shift_stamps`] moves when a recording is replayed at
 //! another time), or a nested record.
 //!
