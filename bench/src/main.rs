@@ -13,6 +13,7 @@ mod hog;
 mod ipc;
 mod lateness;
 mod plot;
+mod record;
 mod report;
 mod run_all;
 mod sim;
@@ -51,6 +52,8 @@ enum Command {
     /// The operator's T-loop with and without the browser console (0 and 5 tabs): issue-time
     /// jitter, the state rate and the page's frame rate in headless Chromium.
     Console(console::ConsoleArgs),
+    /// The recorder's cost: control-loop lateness without and with `yonder record`, its CPU.
+    Record(record::RecordArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
     /// Soak: the whole stack for ten minutes through the link emulator; memory per process,
@@ -113,6 +116,7 @@ fn main() -> anyhow::Result<()> {
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
         Command::Console(a) => write_outputs(&console::run(&a)?, &a.out),
+        Command::Record(a) => write_outputs(&record::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
         Command::Soak(a) => {
             let machine = run_all::machine_info();

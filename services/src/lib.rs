@@ -7,9 +7,10 @@
 //! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
-//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]). The checks of the
-//! fuzz targets and the hostile-input test ([`fuzzing`]); headless Chromium for the browser
-//! console's tests and benchmark ([`browser`]).
+//! launch` ([`launch`]), the live monitor `yonder stats` ([`stats`]), and recording, replay and
+//! the live Foxglove view ([`recording`]). The checks of the fuzz targets and the hostile-input
+//! test ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
+//! ([`browser`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
@@ -37,6 +38,7 @@ pub mod logging;
 pub mod netem;
 pub mod operator;
 pub mod plot;
+pub mod recording;
 pub mod run;
 pub mod scenario_io;
 pub mod sd_notify;
