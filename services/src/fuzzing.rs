@@ -16,18 +16,9 @@
 
 use crate::link::wire::{self, Direction, HEADER_LEN, MAX_BODY_LEN, MAX_DATAGRAM_LEN, TAG_LEN};
 use crate::link::{Keys, LinkReceiver, ReceiverParams};
-use crate::run::acquisition::{pose_message, ranges_message};
 use crate::run::command_filter::FilterCore;
 use crate::run::control::ControlCore;
 use crate::run::gateway::GatewayCore;
-use crate::serial::frame::{
-    DELIMITER, Decoded, FrameDecoder, FrameError, MAX_BODY_LEN as SERIAL_MAX_BODY_LEN,
-    MAX_ENCODED_LEN, WireMessage,
-};
-use crate::serial::robot_link::{
-    HostToRobot, Lm629Scale, Lm629Velocity, RobotStatus, RobotTelemetry, RobotToHost, WheelSetpoint,
-};
-use crate::serial::vision::VisionPose;
 use chacha20poly1305::XNonce;
 use chacha20poly1305::aead::AeadInPlace;
 use rt_config::{ConfigFiles, StackConfig};
@@ -183,142 +174,10 @@ fn datagram_checks(data: &[u8]) -> bool {
 // ------------------------------------------------------------------------ the serial links
 
 /// The serial frame layer and all three protocols on `data` as a received byte stream: the
-/// host's decoders of the robot's telemetry and the vision PC's poses, and the robot's
-/// decoder of the host's setpoints.
-///
-/// Properties, for each protocol: the decoder never panics; fed byte by byte or in chunks it
-/// reports the same frames; every accepted frame re-encodes to exactly the bytes between the
-/// two delimiters it was read from (so it passed its CRC and is canonical), and the one-frame
-/// `decode` agrees with the stream on every segment, accepted or not; the counters add up;
-/// after any garbage, one valid frame is received intact (resynchronisation); an accepted
-/// frame converts to finite physical values the way the services convert it. `Accepted`
-/// when any decoder accepted a frame.
+/// check of the `serial` crate ([`serial::fuzzing::frames`], which the `serial_frames` fuzz
+/// target runs on its own). `Accepted` when any decoder accepted a frame.
 pub fn serial_frames(data: &[u8]) -> Verdict {
-    let scale = Lm629Scale::default();
-    let robot = frame_stream(
-        data,
-        RobotToHost::Telemetry(RobotTelemetry {
-            status: RobotStatus(RobotStatus::MOTORS_ENABLED),
-            ack_seq: 7,
-            encoder_left_counts: -5,
-            encoder_right_counts: 1 << 20,
-            ranges_0p1mm: [4000, 0, 1234, u16::MAX, 1],
-        }),
-        |RobotToHost::Telemetry(t)| {
-            let r = ranges_message(t, 40.0);
-            assert!(
-                r.ranges_cm.iter().all(|x| (0.0..=40.0).contains(x)),
-                "ranges out of 0..=40 cm: {:?}",
-                r.ranges_cm
-            );
-        },
-    );
-    let vision = frame_stream(
-        data,
-        VisionPose {
-            frame: 9,
-            x_0p1mm: -1,
-            y_0p1mm: 15_300,
-            theta_0p1mrad: -31_416,
-            quality: 100,
-            latency_0p1ms: 125,
-        },
-        |p| {
-            let m = pose_message(p, 1_000_000_000_000, 4_340_000);
-            let theta_ok = m.theta_rad.abs() <= std::f64::consts::PI;
-            assert!(
-                m.x_cm.is_finite() && m.y_cm.is_finite() && theta_ok,
-                "pose {m:?}"
-            );
-        },
-    );
-    let host = frame_stream(
-        data,
-        HostToRobot::Setpoint(WheelSetpoint {
-            left: Lm629Velocity(-1),
-            right: Lm629Velocity(0x3FFF_FFFF),
-        }),
-        |m| {
-            if let HostToRobot::Setpoint(s) = m {
-                let w = s.to_wheel_speeds(&scale);
-                assert!(
-                    w.left_cm_s.is_finite() && w.right_cm_s.is_finite(),
-                    "speeds {w:?}"
-                );
-            }
-        },
-    );
-    Verdict::of(robot + vision + host > 0)
-}
-
-type FrameResult<M> = Result<Decoded<M>, FrameError>;
-
-/// The properties of [`serial_frames`] for one protocol; returns the frames accepted.
-fn frame_stream<M: WireMessage + PartialEq + Debug + Copy>(
-    data: &[u8],
-    resync_probe: M,
-    mut convert: impl FnMut(&M),
-) -> usize {
-    let mut dec = FrameDecoder::<M>::new();
-    let mut events: Vec<FrameResult<M>> = Vec::new();
-    let mut segment_start = 0;
-    for (i, &b) in data.iter().enumerate() {
-        let Some(r) = dec.push_byte(b) else {
-            if b == DELIMITER {
-                segment_start = i + 1;
-            }
-            continue;
-        };
-        if b != DELIMITER {
-            assert_eq!(
-                r,
-                Err(FrameError::Oversize),
-                "a frame ended without delimiter"
-            );
-            assert_eq!(i - segment_start, SERIAL_MAX_BODY_LEN, "oversize too early");
-        } else {
-            let segment = &data[segment_start..i];
-            assert_eq!(M::decode(segment), r, "one-frame decode disagrees");
-            if let Ok(f) = &r {
-                let mut out = [0u8; MAX_ENCODED_LEN];
-                let n = f.msg.encode(f.seq, &mut out);
-                assert_eq!(&out[1..n - 1], segment, "accepted frame is not canonical");
-                convert(&f.msg);
-            }
-            segment_start = i + 1;
-        }
-        events.push(r);
-    }
-    let ok = events.iter().filter(|r| r.is_ok()).count();
-    let s = *dec.stats();
-    assert_eq!(s.bytes, data.len() as u64);
-    assert_eq!(s.frames_ok, ok as u64);
-    assert_eq!(s.frames_ok + s.errors(), events.len() as u64);
-
-    // The same stream in chunks of 1..=16 bytes gives the same frames and counters.
-    let chunk = 1 + usize::from(data.first().copied().unwrap_or(0) % 16);
-    let mut chunked = FrameDecoder::<M>::new();
-    let mut again = Vec::with_capacity(events.len());
-    for c in data.chunks(chunk) {
-        chunked.push(c, |r| again.push(r));
-    }
-    assert_eq!(again, events, "chunking of {chunk} changed the frames");
-    assert_eq!(chunked.stats(), dec.stats());
-
-    // Resynchronisation: whatever came before, the next whole frame is received.
-    let mut frame = [0u8; MAX_ENCODED_LEN];
-    let n = resync_probe.encode(0x5A5A, &mut frame);
-    let mut last = None;
-    dec.push(&frame[..n], |r| last = Some(r));
-    assert_eq!(
-        last,
-        Some(Ok(Decoded {
-            seq: 0x5A5A,
-            msg: resync_probe
-        })),
-        "no resync after the input"
-    );
-    ok
+    Verdict::of(serial::fuzzing::frames(data) > 0)
 }
 
 // --------------------------------------------------------------- files named by the input

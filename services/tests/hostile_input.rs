@@ -1,9 +1,9 @@
 //! Hostile input through the checks of the fuzz targets (`services::fuzzing`): for each
-//! target, every committed seed in `fuzz/corpus/<target>/`, then a fixed number of mutations
-//! of them from a seeded mutator (bit flips, byte and chunk insertion, deletion, truncation,
-//! splicing two inputs, repeated chunks, interesting bytes and tokens, line edits), so the
-//! same inputs run every time. No input may panic; the checks assert each parser's properties
-//! and panic when one fails.
+//! target, every committed seed in `fuzz/corpus/<target>/` (`serial/fuzz/corpus/` for the
+//! serial protocols), then a fixed number of mutations of them from a seeded mutator (bit
+//! flips, byte and chunk insertion, deletion, truncation, splicing two inputs, repeated
+//! chunks, interesting bytes and tokens, line edits), so the same inputs run every time. No
+//! input may panic; the checks assert each parser's properties and panic when one fails.
 //!
 //! A failing input is reported with its target and hex, and written to
 //! `$TMPDIR/yonder-hostile-input/<target>-<n>`: copy it into the corpus once fixed. Seeds
@@ -273,9 +273,17 @@ fn line_starts(input: &[u8]) -> Vec<usize> {
     v
 }
 
+/// `fuzz/corpus/<target>/`; the serial protocols' target lives with its crate, in
+/// `serial/fuzz/corpus/`.
 fn corpus_dir(target: &str) -> PathBuf {
+    let fuzz = if target == "serial_frames" {
+        "../serial/fuzz"
+    } else {
+        "../fuzz"
+    };
     Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("../fuzz/corpus")
+        .join(fuzz)
+        .join("corpus")
         .join(target)
 }
 

@@ -5,11 +5,12 @@
 //!
 //! Pure code: no I/O, no clock, no allocation.
 
-use super::frame::{
+use crate::frame::{
     FrameError, MAX_PAYLOAD_LEN, PayloadReader, PayloadWriter, WireMessage, type_byte,
 };
-/// The LM629 velocity unit and its conversion live with the configuration (`[acquisition.scale]`).
-pub use rt_config::serial::{ConversionError, LM629_VELOCITY_MAX, Lm629Scale, Lm629Velocity};
+/// The LM629 velocity unit and its exact conversion from cm/s (`[acquisition.scale]` in the
+/// configuration).
+pub use crate::lm629::{ConversionError, LM629_VELOCITY_MAX, Lm629Scale, Lm629Velocity};
 use serde::Serialize;
 use teleop::kinematics::WheelSpeeds;
 
@@ -236,8 +237,8 @@ impl WireMessage for RobotToHost {
 
 #[cfg(test)]
 mod tests {
-    use super::super::frame::{FrameDecoder, MAX_ENCODED_LEN, encode_frame, hex};
     use super::*;
+    use crate::frame::{FrameDecoder, MAX_ENCODED_LEN, encode_frame, hex};
     use proptest::prelude::*;
 
     fn enc<M: WireMessage>(m: &M, seq: u16) -> String {

@@ -3,7 +3,7 @@
 //!
 //! Pure code: no I/O, no clock, no allocation.
 
-use super::frame::{
+use crate::frame::{
     FrameError, MAX_PAYLOAD_LEN, PayloadReader, PayloadWriter, WireMessage, type_byte,
 };
 use teleop::kinematics::{Pose, wrap_angle};
@@ -154,8 +154,8 @@ impl WireMessage for VisionPose {
 
 #[cfg(test)]
 mod tests {
-    use super::super::frame::{MAX_ENCODED_LEN, encode_frame, hex};
     use super::*;
+    use crate::frame::{MAX_ENCODED_LEN, encode_frame, hex};
     use proptest::prelude::*;
 
     fn sample() -> VisionPose {
