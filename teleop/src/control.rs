@@ -175,6 +175,33 @@ pub struct ControlCounters {
 }
 
 /// The remote robot's command execution. See the module documentation.
+///
+/// ```
+/// use teleop::control::{Available, ControlParams, Controller, ExecutionMode, ResyncReason};
+/// use teleop::path::PathParams;
+/// use teleop::{Pose, RobotParams, Twist};
+///
+/// const TR: i64 = 50_000_000;
+/// let robot = RobotParams::table_4_4();
+/// let mut c = Controller::new(
+///     ExecutionMode::FixedWindow, ControlParams::default(), &robot, &PathParams::default(),
+///     None, 0.4, Pose::default(),
+/// )
+/// .unwrap();
+/// let u = Available { index: 0, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, at_ns: 0 };
+/// assert!(c.command(u));
+/// let clear = [40.0; 5];
+/// // Architecture II runs each command for exactly T = 8 T_r from its emission [R-8].
+/// let moving = (0..12)
+///     .filter(|&s| c.tick(s * TR, Pose::default(), &clear, robot.v_max_cm_s).target.v > 0.0)
+///     .count();
+/// assert_eq!(moving, 8);
+/// // An operator stop drops everything and starts a new epoch at the next tick.
+/// c.stop();
+/// let out = c.tick(12 * TR, Pose::default(), &clear, robot.v_max_cm_s);
+/// assert_eq!((out.resync, out.epoch), (Some(ResyncReason::OperatorStop), 1));
+/// assert!(!c.command(u), "epoch 0 is void");
+/// ```
 #[derive(Debug, Clone)]
 pub struct Controller {
     mode: ExecutionMode,
@@ -193,6 +220,8 @@ pub struct Controller {
     blocked_ticks: u32,
     pending_resync: Option<ResyncReason>,
     counters: ControlCounters,
+    /// The last tick's time: time never goes back.
+    last_tick_ns: i64,
 }
 
 impl Controller {
@@ -226,6 +255,7 @@ impl Controller {
             blocked_ticks: 0,
             pending_resync: None,
             counters: ControlCounters::default(),
+            last_tick_ns: i64::MIN,
         })
     }
 
@@ -262,7 +292,16 @@ impl Controller {
     }
 
     /// A command became available. Returns false when it was not accepted.
+    ///
+    /// Contract (asserted): the twist is finite; the caller refuses one that is not (the
+    /// remote site's control part counts it).
     pub fn command(&mut self, c: Available) -> bool {
+        assert!(
+            c.twist.is_finite(),
+            "command {} with twist {:?}",
+            c.index,
+            c.twist
+        );
         if c.epoch < self.epoch {
             self.counters.stale_epoch += 1;
             return false;
@@ -347,7 +386,38 @@ impl Controller {
     }
 
     /// One control tick at `now_ns` with the measured posture and ranges.
+    ///
+    /// Contract (asserted, in release builds too): `now_ns` never goes back, no range is NaN
+    /// (the caller turns an invalid reading into an obstacle at the sensor), `v_max_cm_s` is
+    /// positive and finite, and the target is finite. A posture that is not finite is an
+    /// operating condition: the path follower stands still.
     pub fn tick(
+        &mut self,
+        now_ns: i64,
+        measured: Pose,
+        ranges: &Ranges,
+        v_max_cm_s: f64,
+    ) -> ControlOutput {
+        assert!(
+            now_ns >= self.last_tick_ns,
+            "controller tick at {now_ns} ns after one at {} ns",
+            self.last_tick_ns
+        );
+        assert!(
+            !ranges.iter().any(|r| r.is_nan()),
+            "range readings {ranges:?} hold NaN"
+        );
+        assert!(
+            v_max_cm_s.is_finite() && v_max_cm_s > 0.0,
+            "v_max = {v_max_cm_s} cm/s"
+        );
+        self.last_tick_ns = now_ns;
+        let out = self.decide(now_ns, measured, ranges, v_max_cm_s);
+        assert!(out.target.is_finite(), "controller target {:?}", out.target);
+        out
+    }
+
+    fn decide(
         &mut self,
         now_ns: i64,
         measured: Pose,
@@ -615,5 +685,31 @@ mod tests {
             assert_eq!(out.target.v, 10.0);
             assert!(out.speed_limited);
         }
+    }
+
+    // The step contract: a bug in the caller stops the program, in release builds too.
+
+    #[test]
+    #[should_panic(expected = "controller tick at")]
+    fn tick_back_in_time_is_a_bug() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        c.tick(TR, Pose::default(), &CLEAR, 30.0);
+    }
+
+    #[test]
+    #[should_panic(expected = "hold NaN")]
+    fn nan_range_reading_is_a_bug_of_the_caller() {
+        let mut c = controller(ExecutionMode::PathFollowing, true);
+        let mut r = CLEAR;
+        r[2] = f64::NAN;
+        c.tick(TR, Pose::default(), &r, 30.0);
+    }
+
+    #[test]
+    #[should_panic(expected = "with twist")]
+    fn non_finite_command_is_a_bug_of_the_caller() {
+        let mut c = controller(ExecutionMode::HoldOnArrival, false);
+        c.command(cmd(0, f64::INFINITY, 0));
     }
 }

@@ -126,6 +126,28 @@ impl<T: Copy + Default> Ring<T> {
 }
 
 /// The posture estimator of spec §5.2.
+///
+/// ```
+/// use teleop::estimator::{EstimatorParams, Feedback, PostureEstimator};
+/// use teleop::{Pose, Twist};
+///
+/// let start = Pose::new(0.0, 0.0, 0.0);
+/// let mut est = PostureEstimator::new(EstimatorParams::default(), start);
+/// let forward = Twist::new(10.0, 0.0); // 4 cm per T = 0.4 s
+/// for _ in 0..3 {
+///     est.estimate(&mut []);
+///     est.push_command(forward);
+/// }
+/// // No feedback yet: dead reckoning, P_e(3) = 12 cm ahead.
+/// assert!((est.estimate(&mut []).x - 12.0).abs() < 1e-9);
+/// est.push_command(forward);
+/// // The robot reports it started command 1 at x = 2 cm instead of 4 cm: the correction
+/// // K_e·(P_r(1) − P_e(1)) = 0.2 · (−2 cm) is re-propagated to the present.
+/// let mut fb = [Feedback { j: 1, pose: Pose::new(2.0, 0.0, 0.0) }];
+/// let pe = est.estimate(&mut fb);
+/// assert!((pe.x - (16.0 - 0.4)).abs() < 1e-9, "{pe:?}");
+/// assert_eq!(est.last_applied(), Some(1));
+/// ```
 #[derive(Debug, Clone)]
 pub struct PostureEstimator {
     params: EstimatorParams,
@@ -144,7 +166,7 @@ pub struct PostureEstimator {
 }
 
 impl PostureEstimator {
-    /// Starts at step 0 with Pe[0] = P0, the common initial posture of both robots.
+    /// Starts at step 0 with Pe\[0\] = P0, the common initial posture of both robots.
     pub fn new(params: EstimatorParams, p0: Pose) -> Self {
         let mut postures = Ring::new(params.posture_history.max(2));
         postures.put(0, p0);
@@ -256,13 +278,15 @@ impl PostureEstimator {
         self.postures.get(i).unwrap_or_default()
     }
 
-    /// Step 5: stores u_r(i) and moves to step i + 1.
+    /// Step 5: stores u_r(i) and moves to step i + 1. The command must be finite (asserted):
+    /// it is what the virtual robot drives.
     pub fn push_command(&mut self, u: Twist) {
         assert!(
             self.estimated,
             "push_command before estimate at step {}",
             self.i
         );
+        assert!(u.is_finite(), "command {u:?} at step {}", self.i);
         self.commands.put(self.i, u);
         self.i += 1;
         self.estimated = false;
@@ -624,5 +648,13 @@ mod tests {
         est.push_command(Twist::new(10.0, 0.0));
         let next = est.estimate(&mut []);
         assert!((next.distance(real.advance(Twist::new(10.0, 0.0), T))) < 1e-12);
+    }
+
+    #[test]
+    #[should_panic(expected = "command")]
+    fn non_finite_command_is_a_bug() {
+        let mut e = PostureEstimator::new(params(0.2), Pose::default());
+        e.estimate(&mut []);
+        e.push_command(Twist::new(0.0, f64::INFINITY));
     }
 }

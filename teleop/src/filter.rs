@@ -354,10 +354,35 @@ impl Atomic for CommandFilterModel {
 }
 
 /// The Command Filter as the remote site uses it: the coupled model under a root simulator.
+///
+/// Contract of every call (asserted, in release builds too): time never goes back, and an
+/// arriving command's twist is finite (the remote site refuses one that is not).
+///
+/// ```
+/// use teleop::filter::{CommandFilter, FilterParams, QueuedCommand};
+/// use teleop::Twist;
+///
+/// const T: i64 = 400_000_000;
+/// let params = FilterParams { generator_period_s: 0.4, queue_capacity: 64 };
+/// let mut filter = CommandFilter::new(params, 0);
+/// let mut out = Vec::new();
+/// // Three commands bunched by the link arrive within 10 ms...
+/// for (index, arrival_ns) in [(0, 1_000_000), (1, 5_000_000), (2, 11_000_000)] {
+///     let c = QueuedCommand { index, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, arrival_ns };
+///     filter.arrive(c, &mut |e| out.push(e));
+/// }
+/// filter.advance_to(5 * T, &mut |e| out.push(e));
+/// // ...and leave exactly T apart again: o_k = max(a_k, o_{k-1}) + T (§7.4).
+/// let emitted: Vec<i64> = out.iter().map(|e| e.emit_ns).collect();
+/// assert_eq!(emitted, [T + 1_000_000, 2 * T + 1_000_000, 3 * T + 1_000_000]);
+/// assert_eq!(filter.backlog(), 0);
+/// ```
 #[derive(Debug, Clone)]
 pub struct CommandFilter {
     sim: RootSimulator<CommandFilterModel>,
     params: FilterParams,
+    /// The latest time handed in.
+    now_ns: i64,
 }
 
 impl CommandFilter {
@@ -365,6 +390,7 @@ impl CommandFilter {
         Self {
             sim: RootSimulator::new(CommandFilterModel::new(&params, start_ns), start_ns),
             params,
+            now_ns: start_ns,
         }
     }
 
@@ -372,13 +398,30 @@ impl CommandFilter {
         &self.params
     }
 
+    fn time_moves_forward(&mut self, now_ns: i64) {
+        assert!(
+            now_ns >= self.now_ns,
+            "command filter at {now_ns} ns after {} ns",
+            self.now_ns
+        );
+        self.now_ns = now_ns;
+    }
+
     /// A command arrives at `arrival_ns` (non-decreasing). Emissions due up to then go to `out`.
     pub fn arrive(&mut self, cmd: QueuedCommand, out: &mut impl FnMut(FilteredCommand)) {
+        self.time_moves_forward(cmd.arrival_ns);
+        assert!(
+            cmd.twist.is_finite(),
+            "command {} with twist {:?}",
+            cmd.index,
+            cmd.twist
+        );
         self.sim.inject(cmd.arrival_ns, cmd, &mut |_, y| out(y));
     }
 
     /// Runs the filter up to `now_ns`, emitting every command due by then.
     pub fn advance_to(&mut self, now_ns: i64, out: &mut impl FnMut(FilteredCommand)) {
+        self.time_moves_forward(now_ns);
         self.sim.advance_to(now_ns, &mut |_, y| out(y));
     }
 
@@ -398,6 +441,7 @@ impl CommandFilter {
 
     /// An operator stop: drops every queued and held command at once (it bypasses the queue).
     pub fn flush(&mut self, now_ns: i64) {
+        self.time_moves_forward(now_ns);
         let params = self.params;
         self.sim
             .reset_with(now_ns, |m| *m = CommandFilterModel::new(&params, now_ns));
@@ -624,5 +668,27 @@ mod tests {
         f.advance_to(s_to_ns(20.0), &mut |c| out.push(c));
         assert_eq!(out.len(), 1);
         assert_eq!(out[0].emit_ns, s_to_ns(11.0) + T_NS);
+    }
+
+    #[test]
+    #[should_panic(expected = "command filter at")]
+    fn advancing_back_in_time_is_a_bug() {
+        let mut f = CommandFilter::new(FilterParams::default(), 0);
+        f.advance_to(s_to_ns(2.0), &mut |_| {});
+        f.advance_to(s_to_ns(1.0), &mut |_| {});
+    }
+
+    #[test]
+    #[should_panic(expected = "with twist")]
+    fn non_finite_command_is_a_bug_of_the_caller() {
+        let mut f = CommandFilter::new(FilterParams::default(), 0);
+        let c = QueuedCommand {
+            index: 0,
+            epoch: 0,
+            twist: Twist::new(f64::NAN, 0.0),
+            issue_ns: 0,
+            arrival_ns: 0,
+        };
+        f.arrive(c, &mut |_| {});
     }
 }

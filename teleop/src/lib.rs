@@ -8,6 +8,13 @@
 //! This crate must never read the clock, touch a file, socket or thread, or log.
 //!
 //! Units: cm, s, rad; event times are `i64` nanoseconds on one clock.
+//!
+//! Each step checks its contract with assertions that stay on in release builds (they are a
+//! few comparisons): time never goes back, inputs that only a bug can make non-finite are
+//! finite, and what goes to the wheels is within v_max and ω_max. Conditions the world can
+//! cause (a lost posture, a NaN from a sensor, a command from the network) are values, counted
+//! where they enter.
+#![forbid(unsafe_code)]
 
 pub mod control;
 pub mod delay;

@@ -69,6 +69,31 @@ pub struct LocalCounters {
 }
 
 /// The local site. See the module documentation.
+///
+/// ```
+/// use teleop::estimator::EstimatorParams;
+/// use teleop::env::Map;
+/// use teleop::local::{FeedbackIn, LocalSite, Outgoing};
+/// use teleop::operator::{ScriptOperator, ScriptSegment};
+/// use teleop::{Pose, Twist};
+///
+/// const T: i64 = 400_000_000;
+/// let map = Map::empty(300.0, 150.0).unwrap();
+/// let start = Pose::new(10.0, 75.0, 0.0);
+/// let mut site = LocalSite::new(EstimatorParams::default(), true, None, map, start).unwrap();
+/// let mut operator = ScriptOperator::new(vec![ScriptSegment { v_cm_s: 10.0, omega_rad_s: 0.0, periods: 5 }]);
+/// let first = site.step(0, &mut operator);
+/// assert_eq!(first.outgoing, Outgoing::Command { index: 0, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0 });
+///
+/// // The robot dropped its path (say, an operator stop) and announces epoch 1 where it stands.
+/// let here = Pose::new(11.0, 75.0, 0.0);
+/// let announcement = FeedbackIn { j: 0, epoch: 1, pose: here, ranges: [40.0; 5], measured_ns: T, resync: true };
+/// site.on_feedback(&announcement, T);
+/// let next = site.step(T, &mut operator);
+/// assert!(next.resynced);
+/// assert_eq!(next.virtual_pose, here);
+/// assert!(matches!(next.outgoing, Outgoing::Command { index: 1, epoch: 1, .. }));
+/// ```
 #[derive(Debug)]
 pub struct LocalSite {
     estimator: PostureEstimator,
@@ -83,6 +108,9 @@ pub struct LocalSite {
     cells_sig: u64,
     done: bool,
     counters: LocalCounters,
+    /// The times of the last step and of the last feedback: neither goes back.
+    last_step_ns: i64,
+    last_feedback_ns: i64,
 }
 
 /// Bound on feedback packets held between two local steps.
@@ -117,6 +145,8 @@ impl LocalSite {
             cells_sig: 0,
             done: false,
             counters: LocalCounters::default(),
+            last_step_ns: i64::MIN,
+            last_feedback_ns: i64::MIN,
         })
     }
 
@@ -150,8 +180,16 @@ impl LocalSite {
         self.done
     }
 
-    /// A feedback packet arrived at `now_ns`. Returns the number of new supervisor hits.
+    /// A feedback packet arrived at `now_ns` (never before the previous one's arrival).
+    /// Returns the number of new supervisor hits. A posture or range that is not finite is an
+    /// operating condition: the estimator and the supervisor count and skip it.
     pub fn on_feedback(&mut self, fb: &FeedbackIn, now_ns: i64) -> usize {
+        assert!(
+            now_ns >= self.last_feedback_ns,
+            "feedback at {now_ns} ns after one at {} ns",
+            self.last_feedback_ns
+        );
+        self.last_feedback_ns = now_ns;
         self.counters.feedback += 1;
         if fb.resync && fb.epoch > self.epoch {
             // The robot dropped its path and restarted it here; what is in the inbox is void.
@@ -187,7 +225,16 @@ impl LocalSite {
 
     /// One local step at `now_ns` (= iT): applies the feedback received since the last step,
     /// places the virtual robot, asks the operator, and returns what to send.
+    ///
+    /// Contract (asserted, in release builds too): `now_ns` never goes back, and the
+    /// operator's command is finite.
     pub fn step(&mut self, now_ns: i64, operator: &mut dyn Operator) -> LocalStep {
+        assert!(
+            now_ns >= self.last_step_ns,
+            "local step at {now_ns} ns after one at {} ns",
+            self.last_step_ns
+        );
+        self.last_step_ns = now_ns;
         let resynced = match self.pending_resync.take() {
             Some(pose) => {
                 self.estimator.resync(pose);
@@ -222,6 +269,7 @@ impl LocalSite {
         };
         let outgoing = match action {
             OperatorAction::Drive(twist) => {
+                assert!(twist.is_finite(), "operator drives {twist:?} at step {i}");
                 self.estimator.push_command(twist);
                 Outgoing::Command {
                     index: i,
@@ -382,5 +430,42 @@ mod tests {
         assert_eq!(s.step(1, &mut op).outgoing, Outgoing::Nothing);
         assert_eq!(s.step(2, &mut op).outgoing, Outgoing::Nothing);
         assert!(s.is_done());
+    }
+
+    #[test]
+    #[should_panic(expected = "local step at")]
+    fn step_back_in_time_is_a_bug() {
+        let mut s = site();
+        let mut op = script();
+        s.step(400_000_000, &mut op);
+        s.step(0, &mut op);
+    }
+
+    /// An operator that asks for a twist that is not finite.
+    struct Broken;
+
+    impl Operator for Broken {
+        fn next_command(&mut self, _: u32, _: Pose, _: &dyn OperatorView) -> OperatorAction {
+            OperatorAction::Drive(Twist::new(f64::NAN, 0.0))
+        }
+    }
+
+    #[test]
+    #[should_panic(expected = "operator drives")]
+    fn non_finite_operator_command_is_a_bug() {
+        site().step(0, &mut Broken);
+    }
+
+    #[test]
+    fn non_finite_feedback_is_counted_not_applied() {
+        let mut s = site();
+        let mut op = script();
+        s.step(0, &mut op);
+        s.step(400_000_000, &mut op);
+        s.on_feedback(&fb(0, 0, Pose::new(f64::NAN, 0.0, 0.0), false), 500_000_000);
+        let st = s.step(800_000_000, &mut op);
+        assert!(st.virtual_pose.is_finite());
+        assert_eq!(st.feedback_applied, 0);
+        assert_eq!(s.estimator().counters().invalid, 1);
     }
 }

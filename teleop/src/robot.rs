@@ -153,9 +153,20 @@ impl RobotLoop {
         Twist::new(v, w)
     }
 
-    /// One T_r step towards `target`; returns the new posture.
+    /// One T_r step towards `target`; returns the new posture. A target that is not finite
+    /// means stop.
+    ///
+    /// Contract (asserted, in release builds too): the executed twist is finite, |v| ≤ v_max
+    /// and |ω| ≤ ω_max.
     pub fn step(&mut self, target: Twist, forward_cap_cm_s: f64) -> Pose {
         self.twist = self.limited(target, forward_cap_cm_s);
+        let (t, p) = (self.twist, &self.params);
+        assert!(
+            t.is_finite() && t.v.abs() <= p.v_max_cm_s && t.omega.abs() <= p.omega_max_rad_s,
+            "robot loop executes {t:?} beyond v_max {} cm/s, ω_max {} rad/s",
+            p.v_max_cm_s,
+            p.omega_max_rad_s
+        );
         self.pose = self.pose.advance(self.twist, self.params.period_s);
         self.pose
     }

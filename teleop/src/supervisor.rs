@@ -251,6 +251,27 @@ type CellMap = HashMap<(i32, i32), i64, BuildHasherDefault<DefaultHasher>>;
 
 /// The Virtual Environment Supervisor (§9.3–9.5): marks obstacles that the real sensors see
 /// but the static virtual map lacks.
+///
+/// Contract (asserted, in release builds too): the local time handed to
+/// [`Self::on_feedback_at`] and [`Self::expire`] never goes back. Postures and readings that
+/// are not finite are operating conditions: they mark nothing.
+///
+/// ```
+/// use teleop::env::{Map, RangeSensorParams};
+/// use teleop::supervisor::{EnvironmentSupervisor, SupervisorParams};
+/// use teleop::Pose;
+///
+/// let virtual_map = Map::empty(300.0, 150.0).unwrap();
+/// let mut sup = EnvironmentSupervisor::new(virtual_map, RangeSensorParams::default(), SupervisorParams::default()).unwrap();
+/// // The centre sensor sees something 20 cm ahead that the operator's map lacks (40 cm: nothing).
+/// let pr = Pose::new(50.0, 75.0, 0.0);
+/// assert_eq!(sup.on_feedback(pr, &[40.0, 40.0, 20.0, 40.0, 40.0], 0), 1);
+/// // Its cell, at R_s + d = 4.5 + 20 cm ahead of the robot's centre, is shown as occupied...
+/// assert!(sup.is_blocked_point(74.5, 75.0, 0));
+/// // ...for the cell life-time t_life after the last hit (4.17).
+/// let t_life_ns = (sup.t_life_s() * 1e9) as i64;
+/// assert!(!sup.is_blocked_point(74.5, 75.0, t_life_ns + 1_000_000));
+/// ```
 #[derive(Debug, Clone)]
 pub struct EnvironmentSupervisor {
     map: Map,
@@ -261,6 +282,8 @@ pub struct EnvironmentSupervisor {
     life: LifeModel,
     last_virtual: Ranges,
     evicted: u64,
+    /// The latest local time handed in.
+    now_ns: i64,
 }
 
 impl EnvironmentSupervisor {
@@ -285,6 +308,7 @@ impl EnvironmentSupervisor {
             life: LifeModel::new(&params),
             params,
             evicted: 0,
+            now_ns: i64::MIN,
         })
     }
 
@@ -336,6 +360,7 @@ impl EnvironmentSupervisor {
         local_now_ns: i64,
         measured_ns: i64,
     ) -> usize {
+        self.time_moves_forward(local_now_ns);
         let t0 = match self.params.life_clock {
             LifeClock::Local => local_now_ns,
             LifeClock::Remote => measured_ns,
@@ -358,6 +383,15 @@ impl EnvironmentSupervisor {
             hits += 1;
         }
         hits
+    }
+
+    fn time_moves_forward(&mut self, now_ns: i64) {
+        assert!(
+            now_ns >= self.now_ns,
+            "supervisor at {now_ns} ns after {} ns",
+            self.now_ns
+        );
+        self.now_ns = now_ns;
     }
 
     /// Hit point of eq. (4.16) for the sensor at array index k (m = k − 2) reading `d_cm` at
@@ -438,6 +472,7 @@ impl EnvironmentSupervisor {
     /// Drops the cells whose life is ≤ L_th. Their own t0 no longer matters: decay is
     /// monotone, so a dead cell can only come back through a new hit, which re-inserts it.
     pub fn expire(&mut self, now_ns: i64) {
+        self.time_moves_forward(now_ns);
         let life = self.life;
         self.cells.retain(|_, &mut t0| life.live(t0, now_ns));
     }
@@ -1101,5 +1136,17 @@ mod tests {
         let a = run();
         assert!(a.len() > 100);
         assert_eq!(a, run());
+    }
+
+    #[test]
+    #[should_panic(expected = "supervisor at")]
+    fn expiring_back_in_time_is_a_bug() {
+        let mut s = sup(room());
+        s.expire(s_to_ns(2.0));
+        s.on_feedback(
+            Pose::new(100.5, 50.5, 0.0),
+            &[D_MAX; N_SENSORS],
+            s_to_ns(1.0),
+        );
     }
 }

@@ -136,6 +136,34 @@ struct StopCache {
 
 /// The Path-Following Controller (§8.6). Holds only bookkeeping; the path and the active
 /// segment live in the [`PathGenerator`].
+///
+/// ```
+/// use teleop::path::{PathFollower, PathGenerator, PathParams};
+/// use teleop::{Pose, RobotLoop, RobotParams, Twist};
+///
+/// let robot = RobotParams::table_4_4();
+/// let params = PathParams::default();
+/// let mut path = PathGenerator::new(&params, &robot, 0.4, Pose::default());
+/// let mut follower = PathFollower::new(&params, &robot);
+/// for k in 0..5 {
+///     path.push(k, Twist::new(20.0, 0.0)).unwrap(); // 5 × 8 cm straight ahead
+/// }
+/// // The real robot starts 2 cm to the left of the path.
+/// let mut plant = RobotLoop::new(robot, Pose::new(0.0, 2.0, 0.0));
+/// let mut started = Vec::new();
+/// for _ in 0..80 {
+///     let out = follower.step(&mut path, plant.pose(), f64::INFINITY);
+///     if let Some(s) = out.started_commands {
+///         started.extend(s.first..=s.last);
+///     }
+///     plant.step(out.target, f64::INFINITY);
+/// }
+/// // Each command started once, in order; the robot came onto the path and stopped at its end.
+/// assert_eq!(started, [0, 1, 2, 3, 4]);
+/// let end = plant.pose();
+/// assert!(end.y.abs() < 0.5 && (end.x - 40.0).abs() < 1.0, "{end:?}");
+/// assert_eq!(plant.twist(), Twist::ZERO);
+/// ```
 #[derive(Debug, Clone)]
 pub struct PathFollower {
     params: PathParams,
@@ -192,7 +220,28 @@ impl PathFollower {
     /// One T_r tick: release pending vertices per [`PathParams::release`], then §8.6 steps
     /// 1–6 and 8 (step 7, the rate limits, is the robot loop's). `forward_cap_cm_s` is U_l of
     /// (4.14) when the obstacle limit is active, `f64::INFINITY` otherwise.
+    ///
+    /// Contract (asserted, in release builds too): the target is finite, |v| ≤ v_max and
+    /// |ω| ≤ ω_max. A posture that is not finite is an operating condition
+    /// ([`FollowMode::InvalidPosture`]).
     pub fn step(
+        &mut self,
+        path: &mut PathGenerator,
+        pr: Pose,
+        forward_cap_cm_s: f64,
+    ) -> FollowerOutput {
+        let out = self.follow(path, pr, forward_cap_cm_s);
+        let t = out.target;
+        assert!(
+            t.is_finite() && t.v.abs() <= self.v_max_cm_s && t.omega.abs() <= self.omega_max_rad_s,
+            "path follower target {t:?} beyond v_max {} cm/s, ω_max {} rad/s",
+            self.v_max_cm_s,
+            self.omega_max_rad_s
+        );
+        out
+    }
+
+    fn follow(
         &mut self,
         path: &mut PathGenerator,
         pr: Pose,

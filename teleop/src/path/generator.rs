@@ -99,6 +99,25 @@ pub enum PathError {
 ///
 /// Vertices carry absolute ids counted from the last reset (the start vertex is id 0, command
 /// j's vertices follow in blocks of M), so dropping traversed vertices renumbers nothing.
+///
+/// ```
+/// use std::f64::consts::FRAC_PI_2;
+/// use teleop::path::{PathGenerator, PathParams};
+/// use teleop::{Pose, RobotParams, Twist};
+///
+/// let robot = RobotParams::table_4_4(); // T_r = 0.05 s
+/// let mut path = PathGenerator::new(&PathParams::default(), &robot, 0.4, Pose::default());
+/// // u_c(0) = 10 cm/s straight for T = 0.4 s: M = T/T_r = 8 vertices, 0.5 cm apart.
+/// path.push(0, Twist::new(10.0, 0.0)).unwrap();
+/// assert_eq!(path.pending_len(), 8);
+/// assert!((path.end_pose().x - 4.0).abs() < 1e-9);
+/// // A quarter turn while driving: the path goes on along the virtual robot's arc.
+/// path.push(1, Twist::new(10.0, FRAC_PI_2 / 0.4)).unwrap();
+/// assert!((path.end_pose().theta - FRAC_PI_2).abs() < 1e-9);
+/// // A command that is not finite is refused whole, the path unchanged.
+/// assert!(path.push(2, Twist::new(f64::NAN, 0.0)).is_err());
+/// assert_eq!(path.pending_len(), 16);
+/// ```
 #[derive(Debug, Clone)]
 pub struct PathGenerator {
     model: GeneratorModel,

@@ -274,6 +274,30 @@ struct PendingEntry {
 }
 
 /// Runs `scenario` under `arch` with `seed`.
+///
+/// ```
+/// use teleop::scenario::Scenario;
+/// use teleop::sim::{self, Architecture, Metrics};
+///
+/// let scenario = r#"
+///     name = "doc"
+///     duration-s = 8.0
+///     drain-s = 4.0
+///     start = { x-cm = 20.0, y-cm = 50.0, theta-deg = 0.0 }
+///     maps = { virtual = "hall.toml" }
+///     operator = { kind = "script", segments = [{ v-cm-s = 10.0, omega-rad-s = 0.0, periods = 20 }] }
+///     [link]
+///     local-to-remote = { model = { kind = "constant", delay-ms = 300.0 } }
+///     remote-to-local = { model = { kind = "constant", delay-ms = 300.0 } }
+/// "#;
+/// let hall = "width-cm = 300.0\nheight-cm = 100.0\n";
+/// let sc = Scenario::from_toml_str("doc.toml", scenario, &mut |_| Ok(hall.to_string())).unwrap();
+/// let trace = sim::run(&sc, Architecture::III, 1);
+/// let m = Metrics::from_trace("III", &trace);
+/// assert_eq!(m.commands_executed, 20);
+/// // The determinism contract: the same scenario, architecture and seed, the same trace.
+/// assert_eq!(trace.hash(), sim::run(&sc, Architecture::III, 1).hash());
+/// ```
 pub fn run(scenario: &Scenario, arch: Architecture, seed: u64) -> Trace {
     Simulation::new(scenario, arch, seed).run()
 }
