@@ -105,8 +105,8 @@ message! {
         pub started_first: u32,
         /// Number of consecutive commands that started at this tick, from `started_first`.
         pub started_count: u32,
-        /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): 1 operator stop, 2 blocked
-        /// path, 3 missing command, 4 stale command, 5 controller start, 6 new operator session.
+        /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): a [`ResyncReason`] code;
+        /// [`WheelCmdV1::resync`] decodes both.
         pub resync_reason: u32,
     }
 }
@@ -126,6 +126,63 @@ impl WheelCmdV1 {
     pub const RESYNC: u32 = 1 << 4;
     /// `active_index` is valid.
     pub const ACTIVE: u32 = 1 << 5;
+
+    /// Why this tick started a new epoch: `None` without [`WheelCmdV1::RESYNC`] or with a
+    /// reason this version does not know.
+    pub const fn resync(&self) -> Option<ResyncReason> {
+        if self.flags & Self::RESYNC == 0 {
+            return None;
+        }
+        ResyncReason::from_code(self.resync_reason)
+    }
+}
+
+/// Why the controller started a new epoch ([`WheelCmdV1::resync_reason`],
+/// [`RemoteFeedbackV1::resync_reason`]). Zero is deliberately not a reason.
+#[repr(u32)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum ResyncReason {
+    /// An operator stop (it bypasses the command queue).
+    OperatorStop = 1,
+    /// The obstacle guard held the robot while path remained, for `blocked-after-s`.
+    Blocked = 2,
+    /// A command index was skipped: the path would continue from the wrong place.
+    MissingCommand = 3,
+    /// A command was older than `max-command-age-s` when it became available.
+    StaleCommand = 4,
+    /// The controller (re)started.
+    Startup = 5,
+    /// A new operator session.
+    NewSession = 6,
+}
+
+impl ResyncReason {
+    pub const ALL: [ResyncReason; 6] = [
+        ResyncReason::OperatorStop,
+        ResyncReason::Blocked,
+        ResyncReason::MissingCommand,
+        ResyncReason::StaleCommand,
+        ResyncReason::Startup,
+        ResyncReason::NewSession,
+    ];
+
+    /// The reason for a wire value, or `None` for an unknown value.
+    pub const fn from_code(code: u32) -> Option<Self> {
+        match code {
+            1 => Some(Self::OperatorStop),
+            2 => Some(Self::Blocked),
+            3 => Some(Self::MissingCommand),
+            4 => Some(Self::StaleCommand),
+            5 => Some(Self::Startup),
+            6 => Some(Self::NewSession),
+            _ => None,
+        }
+    }
+
+    /// The wire value.
+    pub const fn code(self) -> u32 {
+        self as u32
+    }
 }
 
 /// What an [`OperatorCommandV1`] asks for. Zero is deliberately not a kind, so that a zeroed
@@ -256,8 +313,8 @@ message! {
         /// [`RemoteFeedbackV1::BLOCKED`] | [`RemoteFeedbackV1::SAFETY_STOP`] |
         /// [`RemoteFeedbackV1::PATH_DONE`] | [`RemoteFeedbackV1::RESYNC`].
         pub flags: u32,
-        /// With [`RemoteFeedbackV1::RESYNC`]: why the robot started a new epoch, as in
-        /// [`WheelCmdV1::resync_reason`]; 0 otherwise.
+        /// With [`RemoteFeedbackV1::RESYNC`]: why the robot started a new epoch, a
+        /// [`ResyncReason`] code ([`RemoteFeedbackV1::resync`]); 0 otherwise.
         pub resync_reason: u32,
     }
 }
@@ -273,6 +330,15 @@ impl RemoteFeedbackV1 {
     /// The robot started a new epoch at this posture: the operator re-synchronises its
     /// virtual robot here and issues commands in `epoch`.
     pub const RESYNC: u32 = 1 << 3;
+
+    /// Why the robot started a new epoch: `None` without [`RemoteFeedbackV1::RESYNC`] or with
+    /// a reason this version does not know.
+    pub const fn resync(&self) -> Option<ResyncReason> {
+        if self.flags & Self::RESYNC == 0 {
+            return None;
+        }
+        ResyncReason::from_code(self.resync_reason)
+    }
 }
 
 /// Life-cycle state of a service in [`HealthV1::state`]. Zero is not a state.
@@ -699,6 +765,37 @@ mod layout_tests {
             assert_eq!(ServiceState::from_u8(s as u8), Some(s));
         }
         assert_eq!(ServiceState::from_u8(0), None);
+        for (code, r) in (1..).zip(ResyncReason::ALL) {
+            assert_eq!(r.code(), code, "{r:?}: the wire value is pinned");
+            assert_eq!(ResyncReason::from_code(code), Some(r));
+        }
+        assert_eq!(ResyncReason::from_code(0), None);
+        assert_eq!(ResyncReason::from_code(7), None);
+    }
+
+    #[test]
+    fn resync_reason_is_read_only_with_the_resync_flag() {
+        let w = WheelCmdV1 {
+            resync_reason: ResyncReason::Blocked.code(),
+            ..WheelCmdV1::default()
+        };
+        assert_eq!(w.resync(), None, "no flag, no resync");
+        let w = WheelCmdV1 {
+            flags: WheelCmdV1::RESYNC,
+            ..w
+        };
+        assert_eq!(w.resync(), Some(ResyncReason::Blocked));
+        let f = RemoteFeedbackV1 {
+            flags: RemoteFeedbackV1::RESYNC,
+            resync_reason: 99,
+            ..RemoteFeedbackV1::default()
+        };
+        assert_eq!(f.resync(), None, "an unknown reason");
+        let f = RemoteFeedbackV1 {
+            resync_reason: ResyncReason::NewSession.code(),
+            ..f
+        };
+        assert_eq!(f.resync(), Some(ResyncReason::NewSession));
     }
 
     #[test]
