@@ -23,11 +23,9 @@ use services::clock::{PeriodicTimer, monotonic_ns};
 use services::health::{HealthConfig, HealthReporter, LoopStats, new_histogram};
 use services::run::control::ControlCore;
 use std::time::Instant;
-use teleop::control::ControlParams;
-use teleop::path::PathParams;
+use teleop::remote::RemoteParams;
 use teleop::sim::Architecture;
-use teleop::supervisor::ObstacleGuardParams;
-use teleop::{Pose, RobotParams, Twist};
+use teleop::{Pose, Twist};
 
 /// The goal: loop lateness p99.9 at most cyclictest's p99.9 plus this, µs.
 pub const GOAL_LATENESS_MARGIN_US: f64 = 50.0;
@@ -251,16 +249,11 @@ fn control_loop_on(
         command_pub: bus.publisher_on(FILTER_COMMAND_TOPIC)?,
     };
     // The loop's side, as `services::run::control::run` builds it.
-    let mut core = ControlCore::new(
-        Architecture::Final,
-        ControlParams::default(),
-        RobotParams::table_4_4(),
-        &PathParams::default(),
-        ObstacleGuardParams::default(),
-        COMMAND_PERIOD_S,
-        start,
-        200_000_000,
-    )?;
+    let params = RemoteParams {
+        command_period_s: COMMAND_PERIOD_S,
+        ..RemoteParams::thesis(Architecture::Final)
+    };
+    let mut core = ControlCore::new(&params, start)?;
     let mut commands = bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
     let mut poses = bus.subscriber_on(VISION_POSE_TOPIC)?;
     let mut ranges = bus.subscriber_on(ROBOT_RANGES_TOPIC)?;

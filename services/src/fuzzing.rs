@@ -28,8 +28,8 @@ use std::path::Path;
 use std::sync::OnceLock;
 use teleop::control::{Controller, ExecutionMode};
 use teleop::delay::Link;
-use teleop::filter::{CommandFilter, FilterParams};
 use teleop::local::LocalSite;
+use teleop::remote::{RemoteParams, RemoteSite};
 use teleop::scenario::{Scenario, ScenarioError};
 use teleop::sim::{Architecture, ScenarioOperator};
 
@@ -335,17 +335,10 @@ pub fn stack_config(data: &[u8]) -> Verdict {
             "warning does not name the file: {w}"
         );
     }
-    let t = cfg.thesis();
     if let Err(e) = ControlCore::from_config(&cfg) {
         panic!("a valid configuration's controller is refused: {e}");
     }
-    let _ = FilterCore::new(
-        cfg.architecture(),
-        t.command_period_s,
-        t.processing_time_s,
-        t.queue_capacity,
-        0,
-    );
+    let _ = FilterCore::new(&crate::stack::remote_params(&cfg), 0);
     let _ = GatewayCore::new(fuzz_keys().clone(), cfg.gateway(), 0, 1);
     Verdict::Accepted
 }
@@ -384,7 +377,7 @@ const SCENARIO_FILE: &str = "scenarios/fuzz.toml";
 /// same scenario; everything the simulation and the operator build from it succeeds (the
 /// local site with and without the supervisor, the controller in every execution mode with
 /// and without the guard, both links, which deliver no datagram before it was sent, the
-/// Command Filter and the operator), and a short simulation runs. A rejected one says so
+/// remote site of every architecture and the operator), and a short simulation runs. A rejected one says so
 /// with a message that starts with a file and names a line, a key or, for every violation,
 /// its field.
 pub fn scenario(data: &[u8]) -> Verdict {
@@ -459,16 +452,10 @@ fn scenario_builds(sc: &Scenario, pick: usize) {
             }
         }
     }
-    for arch in [Architecture::II, Architecture::Final] {
-        let generator_period_s = match arch {
-            Architecture::II => f.local.period_s,
-            _ => f.remote.filter.processing_time_s,
-        };
-        let params = FilterParams {
-            generator_period_s,
-            queue_capacity: f.remote.filter.queue_capacity,
-        };
-        let _ = CommandFilter::new(params, 0);
+    for arch in Architecture::ALL {
+        if let Err(v) = RemoteSite::new(&RemoteParams::from_scenario(sc, arch), start, 0) {
+            panic!("a valid scenario's remote site ({arch}) is refused:\n{v}");
+        }
     }
     let site = LocalSite::new(estimator, true, None, sc.virtual_map.clone(), start)
         .expect("checked above");

@@ -1,13 +1,16 @@
 //! The validated stack configuration ([`rt_config::StackConfig`]) turned into the services'
-//! own settings: the bus every process of the stack shares and the health reporter's period
-//! and log directory. `rt-config` cannot name these types (services depend on it, not the
-//! other way round), so the bridge lives here, once.
+//! own settings: the bus every process of the stack shares, the health reporter's period and
+//! log directory, and the remote site's policy parameters that `command-filter`, `control`
+//! and `supervisor-feed` each build their part of [`teleop::remote`] from. `rt-config` cannot
+//! name the bus and health types (services depend on it, not the other way round), so the
+//! bridge lives here, once.
 //!
 //! This module must never read files or validate: that is `StackConfig::load`'s job.
 
 use crate::bus::BusConfig;
 use crate::health::HealthConfig;
 use rt_config::StackConfig;
+use teleop::remote::RemoteParams;
 
 /// The stack's bus: `[stack] root-path` and `prefix`.
 pub fn bus_config(cfg: &StackConfig) -> BusConfig {
@@ -22,6 +25,24 @@ pub fn health_config(cfg: &StackConfig) -> HealthConfig {
     HealthConfig {
         period_ns: cfg.health_period_ns(),
         log_dir: cfg.log_dir().map(|p| p.to_path_buf()),
+    }
+}
+
+/// The remote site's parameters: `[thesis]`, the architecture and `[control] pose-timeout-ms`
+/// (validated to 1..=60 000 ms, so the product cannot overflow).
+pub fn remote_params(cfg: &StackConfig) -> RemoteParams {
+    let t = cfg.thesis();
+    let pose_timeout_ms = i64::try_from(cfg.control().pose_timeout_ms).unwrap_or(i64::MAX);
+    RemoteParams {
+        architecture: cfg.architecture(),
+        command_period_s: t.command_period_s,
+        processing_time_s: t.processing_time_s,
+        queue_capacity: t.queue_capacity,
+        control: t.control,
+        robot: t.robot,
+        path: t.path,
+        guard: t.guard,
+        pose_timeout_ns: pose_timeout_ms.saturating_mul(1_000_000),
     }
 }
 

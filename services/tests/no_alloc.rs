@@ -164,23 +164,12 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
 fn control_tick_allocates_nothing() {
     use services::run::control::ControlCore;
     use teleop::Pose;
-    use teleop::control::ControlParams;
-    use teleop::path::PathParams;
+    use teleop::remote::RemoteParams;
     use teleop::sim::Architecture;
-    use teleop::supervisor::ObstacleGuardParams;
 
     for arch in Architecture::ALL {
-        let mut core = ControlCore::new(
-            arch,
-            ControlParams::default(),
-            teleop::RobotParams::table_4_4(),
-            &PathParams::default(),
-            ObstacleGuardParams::default(),
-            0.4,
-            Pose::new(50.0, 50.0, 0.0),
-            200_000_000,
-        )
-        .unwrap();
+        let mut core =
+            ControlCore::new(&RemoteParams::thesis(arch), Pose::new(50.0, 50.0, 0.0)).unwrap();
         let period = 50_000_000i64;
         let run = |from: u64, to: u64, core: &mut ControlCore| {
             let mut moving = 0;

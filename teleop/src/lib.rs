@@ -16,6 +16,7 @@
 //! where they enter.
 #![forbid(unsafe_code)]
 
+pub mod arch;
 pub mod control;
 pub mod delay;
 pub mod devs;
@@ -27,6 +28,7 @@ pub mod local;
 pub mod operator;
 pub mod path;
 pub mod planner;
+pub mod remote;
 pub mod robot;
 pub mod scenario;
 pub mod sim;
@@ -35,6 +37,7 @@ pub mod supervisor;
 pub mod time;
 pub mod validate;
 
+pub use arch::Architecture;
 pub use delay::{Link, LinkSpec};
 pub use kinematics::{Pose, Twist, WheelSpeeds, wrap_angle};
 pub use robot::{RobotLoop, RobotParams};

@@ -136,7 +136,7 @@ impl Default for LocalSection {
 /// The Command Filter settings that do not depend on the architecture.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
-pub struct RemoteFilter {
+pub struct FilterSection {
     /// T_p, the generator time advance of architectures III and final. Architecture II
     /// uses T.
     pub processing_time_s: f64,
@@ -144,7 +144,7 @@ pub struct RemoteFilter {
     pub queue_capacity: usize,
 }
 
-impl Default for RemoteFilter {
+impl Default for FilterSection {
     fn default() -> Self {
         Self {
             processing_time_s: 0.05,
@@ -170,7 +170,7 @@ pub struct NoiseSpec {
 #[serde(rename_all = "kebab-case", deny_unknown_fields, default)]
 pub struct RemoteSection {
     pub robot: RobotParams,
-    pub filter: RemoteFilter,
+    pub filter: FilterSection,
     pub path: PathParams,
     pub guard: ObstacleGuardParams,
     pub control: ControlParams,

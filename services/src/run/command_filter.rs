@@ -4,171 +4,72 @@
 //! everything and is forwarded at once.
 
 use super::common::{Service, finish};
+use super::convert::{filter_message, uplink};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
+use crate::stack::remote_params;
 use ipc_types::*;
 use rt_config::ServiceKind;
 use std::path::Path;
-use teleop::Twist;
-use teleop::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
-use teleop::sim::Architecture;
+use teleop::remote::{RemoteFilter, RemoteParams};
 
 /// What `health/command-filter`'s counters mean.
 pub const COUNTERS: [&str; 4] = ["backlog", "stale_epoch", "publish_errors", ""];
 
-/// The filter without its ports.
+/// The filter without its ports: [`RemoteFilter`] between `operator/command` and
+/// `filter/command`.
 #[derive(Debug)]
 pub struct FilterCore {
-    filter: Option<CommandFilter>,
-    /// The newest epoch seen: commands of older epochs still queued are dropped when it changes.
-    epoch: u32,
-    /// Commands refused because their epoch was older than the newest seen.
-    pub stale: u64,
+    filter: RemoteFilter,
 }
 
 impl FilterCore {
-    /// `generator_period_s`: T for architecture II, T_p for III and final.
-    pub fn new(
-        arch: Architecture,
-        command_period_s: f64,
-        processing_time_s: f64,
-        queue_capacity: usize,
-        now_ns: i64,
-    ) -> Self {
-        let period = match arch {
-            Architecture::Direct | Architecture::I => None,
-            Architecture::II => Some(command_period_s),
-            Architecture::III | Architecture::Final => Some(processing_time_s),
-        };
-        let filter = period.map(|p| {
-            CommandFilter::new(
-                FilterParams {
-                    generator_period_s: p,
-                    queue_capacity,
-                },
-                now_ns,
-            )
-        });
+    /// The filter of `params.architecture`, its clock starting at `now_ns`.
+    pub fn new(params: &RemoteParams, now_ns: i64) -> Self {
         Self {
-            filter,
-            epoch: 0,
-            stale: 0,
+            filter: RemoteFilter::new(params.filter(), now_ns),
         }
     }
 
     pub fn backlog(&self) -> usize {
-        self.filter.as_ref().map_or(0, CommandFilter::backlog)
+        self.filter.backlog()
+    }
+
+    /// Commands refused because their epoch was older than the newest seen.
+    pub fn stale(&self) -> u64 {
+        self.filter.counters().stale_epoch
     }
 
     /// Time of the filter's next internal event.
     pub fn next_event_ns(&self) -> Option<i64> {
-        self.filter.as_ref().and_then(CommandFilter::next_event_ns)
+        self.filter.next_event_ns()
     }
 
-    /// An operator command arrived at `now_ns`; emissions go to `out`.
+    /// An operator command arrived at `now_ns`; emissions go to `out`. An unknown kind never
+    /// reaches the robot.
     pub fn on_command(
         &mut self,
         c: &OperatorCommandV1,
         now_ns: i64,
         out: &mut impl FnMut(FilterCommandV1),
     ) {
-        match c.kind() {
-            Some(CommandKind::Stop) => {
-                if let Some(f) = self.filter.as_mut() {
-                    f.flush(now_ns);
-                }
-                out(FilterCommandV1 {
-                    kind: CommandKind::Stop as u8,
-                    epoch: c.epoch,
-                    index: c.index,
-                    emit_ns: stamp_u64(now_ns),
-                    ..FilterCommandV1::default()
-                });
-            }
-            Some(CommandKind::Command) => {
-                if c.epoch < self.epoch {
-                    self.stale += 1;
-                    return;
-                }
-                if c.epoch > self.epoch {
-                    // The operator re-synchronised: whatever waits from the old epoch is void.
-                    self.epoch = c.epoch;
-                    if let Some(f) = self.filter.as_mut() {
-                        f.flush(now_ns);
-                    }
-                }
-                let q = QueuedCommand {
-                    index: c.index,
-                    epoch: c.epoch,
-                    twist: Twist::new(c.v_cm_s, c.omega_rad_s),
-                    issue_ns: c.issue_ns,
-                    arrival_ns: now_ns,
-                };
-                match self.filter.as_mut() {
-                    Some(f) => f.arrive(q, &mut |e| out(to_message(&e))),
-                    None => out(to_message(&FilteredCommand {
-                        index: q.index,
-                        epoch: q.epoch,
-                        twist: q.twist,
-                        issue_ns: q.issue_ns,
-                        arrival_ns: now_ns,
-                        emit_ns: now_ns,
-                        accept_ns: now_ns,
-                        backlog: 0,
-                    })),
-                }
-            }
-            Some(CommandKind::Resync) => {
-                // A new operator session: nothing queued for the old one may run.
-                if let Some(f) = self.filter.as_mut() {
-                    f.flush(now_ns);
-                }
-                out(FilterCommandV1 {
-                    kind: CommandKind::Resync as u8,
-                    epoch: c.epoch,
-                    emit_ns: stamp_u64(now_ns),
-                    ..FilterCommandV1::default()
-                });
-            }
-            // Unknown kinds never reach the robot.
-            None => {}
+        if let Some(u) = uplink(c) {
+            self.filter
+                .on_uplink(&u, now_ns, &mut |o| out(filter_message(&o)));
         }
     }
 
     /// Runs the filter to `now_ns`.
     pub fn advance(&mut self, now_ns: i64, out: &mut impl FnMut(FilterCommandV1)) {
-        if let Some(f) = self.filter.as_mut() {
-            f.advance_to(now_ns, &mut |e| out(to_message(&e)));
-        }
-    }
-}
-
-fn to_message(e: &FilteredCommand) -> FilterCommandV1 {
-    FilterCommandV1 {
-        emit_ns: stamp_u64(e.emit_ns),
-        issue_ns: e.issue_ns,
-        v_cm_s: e.twist.v,
-        omega_rad_s: e.twist.omega,
-        index: e.index,
-        epoch: e.epoch,
-        backlog: e.backlog,
-        catch_up: u8::from(e.backlog > 0),
-        kind: CommandKind::Command as u8,
-        ..FilterCommandV1::default()
+        self.filter
+            .advance(now_ns, &mut |o| out(filter_message(&o)));
     }
 }
 
 pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut svc = Service::start(ServiceKind::CommandFilter, config)?;
     let cfg = &svc.cfg;
-    let t = cfg.thesis();
-    let mut core = FilterCore::new(
-        cfg.architecture(),
-        t.command_period_s,
-        t.processing_time_s,
-        t.queue_capacity,
-        monotonic_ns(),
-    );
+    let mut core = FilterCore::new(&remote_params(cfg), monotonic_ns());
     let mut input = svc.bus.subscriber_on(OPERATOR_COMMAND_TOPIC)?;
     let mut output = svc.bus.publisher_on(FILTER_COMMAND_TOPIC)?;
     let mut stats = LoopStats::new("command-filter");
@@ -189,7 +90,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         core.advance(now, &mut publish);
         input.drain(now, |c| core.on_command(c, now, &mut publish));
         health.counters_mut()[0] = core.backlog() as u64;
-        health.counters_mut()[1] = core.stale;
+        health.counters_mut()[1] = core.stale();
         health.counters_mut()[2] = errors;
         stats.record_values(0, monotonic_ns() - now, 0);
         let _ = health.tick(
@@ -215,6 +116,15 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use teleop::Architecture;
+
+    fn filter(arch: Architecture, queue_capacity: usize) -> FilterCore {
+        let params = RemoteParams {
+            queue_capacity,
+            ..RemoteParams::thesis(arch)
+        };
+        FilterCore::new(&params, 0)
+    }
 
     fn cmd(index: u32, epoch: u32) -> OperatorCommandV1 {
         OperatorCommandV1 {
@@ -228,7 +138,7 @@ mod tests {
 
     #[test]
     fn architecture_ii_spaces_outputs_t_apart() {
-        let mut f = FilterCore::new(Architecture::II, 0.4, 0.05, 64, 0);
+        let mut f = filter(Architecture::II, 64);
         let mut out = vec![];
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 1_000, &mut |m| out.push(m));
@@ -240,7 +150,7 @@ mod tests {
 
     #[test]
     fn architecture_i_passes_through_on_arrival() {
-        let mut f = FilterCore::new(Architecture::I, 0.4, 0.05, 64, 0);
+        let mut f = filter(Architecture::I, 64);
         let mut out = vec![];
         f.on_command(&cmd(0, 0), 5, &mut |m| out.push(m));
         assert_eq!(out.len(), 1);
@@ -249,7 +159,7 @@ mod tests {
 
     #[test]
     fn stop_flushes_and_is_forwarded_at_once() {
-        let mut f = FilterCore::new(Architecture::II, 0.4, 0.05, 64, 0);
+        let mut f = filter(Architecture::II, 64);
         let mut out = vec![];
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
@@ -267,7 +177,7 @@ mod tests {
     #[test]
     fn a_new_session_flushes_and_is_forwarded_at_once() {
         for stop in [CommandKind::Stop, CommandKind::Resync] {
-            let mut f = FilterCore::new(Architecture::III, 0.4, 0.05, 64, 0);
+            let mut f = filter(Architecture::III, 64);
             let mut out = vec![];
             for k in 0..3 {
                 f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
@@ -291,7 +201,7 @@ mod tests {
 
     #[test]
     fn newer_epoch_flushes_older_backlog_and_older_epoch_is_refused() {
-        let mut f = FilterCore::new(Architecture::II, 0.4, 0.05, 64, 0);
+        let mut f = filter(Architecture::II, 64);
         let mut out = vec![];
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
@@ -303,6 +213,6 @@ mod tests {
             out.iter().map(|m| (m.index, m.epoch)).collect::<Vec<_>>(),
             vec![(10, 1)]
         );
-        assert_eq!(f.stale, 1);
+        assert_eq!(f.stale(), 1);
     }
 }

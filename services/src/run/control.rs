@@ -7,217 +7,65 @@
 //! time, and allocates nothing per tick but the one block iceoryx2 boxes per loan.
 
 use super::common::{Service, finish};
+use super::convert::{control_input, pose_sample, range_sample, wheel_message};
 use crate::clock::{PeriodicTimer, monotonic_ns};
 use crate::health::LoopStats;
+use crate::stack::remote_params;
 use ipc_types::*;
 use rt_config::{ServiceKind, StackConfig};
 use std::path::Path;
-use teleop::control::{Available, ControlParams, Controller, ExecutionMode, ResyncReason};
-use teleop::env::{N_SENSORS, Ranges};
-use teleop::path::PathParams;
-use teleop::sim::Architecture;
-use teleop::supervisor::ObstacleGuardParams;
-use teleop::{Pose, RobotLoop, RobotParams, Twist, WheelSpeeds};
+use teleop::Pose;
+use teleop::control::Controller;
+use teleop::remote::{RemoteControl, RemoteParams};
 
-/// How each architecture executes commands at the robot.
-pub fn execution_mode(arch: Architecture) -> ExecutionMode {
-    match arch {
-        Architecture::Direct | Architecture::I => ExecutionMode::HoldOnArrival,
-        Architecture::II => ExecutionMode::FixedWindow,
-        Architecture::III | Architecture::Final => ExecutionMode::PathFollowing,
-    }
-}
-
-/// The obstacle guard is part of the final architecture only (spec §10.4).
-pub fn guard_for(arch: Architecture, guard: ObstacleGuardParams) -> Option<ObstacleGuardParams> {
-    (arch == Architecture::Final).then_some(guard)
-}
-
-/// Everything one control tick computes, without the ports: testable, and allocation-free.
+/// Everything one control tick computes, without the ports: [`RemoteControl`] between
+/// `filter/command`, `vision/pose`, `robot/ranges` and `robot/wheel_cmd`. Testable, and
+/// allocation-free.
 #[derive(Debug)]
 pub struct ControlCore {
-    controller: Controller,
-    limiter: RobotLoop,
-    robot: RobotParams,
-    pose_timeout_ns: i64,
-    guard: bool,
-    pose: Option<(Pose, u64)>,
-    ranges: Option<(Ranges, u64)>,
-    tick: u64,
+    control: RemoteControl,
 }
 
 impl ControlCore {
-    #[allow(clippy::too_many_arguments)]
-    pub fn new(
-        arch: Architecture,
-        control: ControlParams,
-        robot: RobotParams,
-        path: &PathParams,
-        guard: ObstacleGuardParams,
-        command_period_s: f64,
-        start: Pose,
-        pose_timeout_ns: i64,
-    ) -> anyhow::Result<Self> {
-        let guard = guard_for(arch, guard);
-        let controller = Controller::new(
-            execution_mode(arch),
-            control,
-            &robot,
-            path,
-            guard,
-            command_period_s,
-            start,
-        )
-        .map_err(|v| anyhow::anyhow!("control parameters:\n{v}"))?;
-        Ok(Self {
-            controller,
-            limiter: RobotLoop::new(robot, start),
-            robot,
-            pose_timeout_ns,
-            guard: guard.is_some(),
-            pose: None,
-            ranges: None,
-            tick: 0,
-        })
+    /// The controller of `params.architecture`, its path starting at `start`.
+    pub fn new(params: &RemoteParams, start: Pose) -> anyhow::Result<Self> {
+        let control = RemoteControl::new(params, start)
+            .map_err(|v| anyhow::anyhow!("control parameters:\n{v}"))?;
+        Ok(Self { control })
     }
 
     /// The controller a stack configuration describes: what `yonder run control` runs.
     pub fn from_config(cfg: &StackConfig) -> anyhow::Result<Self> {
-        let t = cfg.thesis();
-        let pose_timeout_ns = i64::try_from(cfg.control().pose_timeout_ms)
-            .ok()
-            .and_then(|ms| ms.checked_mul(1_000_000))
-            .ok_or_else(|| anyhow::anyhow!("control.pose-timeout-ms does not fit in ns"))?;
-        Self::new(
-            cfg.architecture(),
-            t.control,
-            t.robot,
-            &t.path,
-            t.guard,
-            t.command_period_s,
-            cfg.plant_sim().start.pose(),
-            pose_timeout_ns,
-        )
+        Self::new(&remote_params(cfg), cfg.plant_sim().start.pose())
     }
 
     pub fn controller(&self) -> &Controller {
-        &self.controller
+        self.control.controller()
     }
 
     /// See [`Controller::start_unsynchronised`].
     pub fn start_unsynchronised(&mut self, epoch: u32) {
-        self.controller.start_unsynchronised(epoch);
+        self.control.start_unsynchronised(epoch);
     }
 
-    /// A Command Filter output (or a stop it forwarded).
+    /// A Command Filter output (or a stop it forwarded). An unknown kind never moves the robot.
     pub fn on_filter_command(&mut self, c: &FilterCommandV1) {
-        match CommandKind::from_u8(c.kind) {
-            Some(CommandKind::Stop) => self.controller.stop(),
-            Some(CommandKind::Resync) => self.controller.new_session(),
-            Some(CommandKind::Command) => {
-                self.controller.command(Available {
-                    index: c.index,
-                    epoch: c.epoch,
-                    twist: Twist::new(c.v_cm_s, c.omega_rad_s),
-                    issue_ns: c.issue_ns,
-                    at_ns: stamp_i64(c.emit_ns),
-                });
-            }
-            // An unknown kind never moves the robot.
-            None => {}
+        if let Some(input) = control_input(c) {
+            self.control.on_input(&input);
         }
     }
 
     pub fn on_pose(&mut self, p: &VisionPoseV1) {
-        let pose = Pose::new(p.x_cm, p.y_cm, p.theta_rad);
-        if p.quality > 0 && pose.is_finite() {
-            self.pose = Some((pose, p.capture_ns));
-        }
+        self.control.on_pose(&pose_sample(p));
     }
 
     pub fn on_ranges(&mut self, r: &RobotRangesV1) {
-        let mut ranges = r.ranges_cm;
-        for (i, x) in ranges.iter_mut().enumerate() {
-            // An invalid reading counts as an obstacle at the sensor: never drive into doubt.
-            if r.status & RobotRangesV1::invalid_bit(i) != 0 || !x.is_finite() {
-                *x = 0.0;
-            }
-        }
-        self.ranges = Some((ranges, r.header.origin_ns));
+        self.control.on_ranges(&range_sample(r));
     }
 
     /// One tick at `now_ns`: the wheel command to publish.
     pub fn tick(&mut self, now_ns: i64) -> WheelCmdV1 {
-        self.tick += 1;
-        let fresh = |stamp: u64| now_ns - stamp_i64(stamp) <= self.pose_timeout_ns;
-        let mut cmd = WheelCmdV1 {
-            tick: self.tick,
-            epoch: self.controller.epoch(),
-            forward_cap_cm_s: f64::INFINITY,
-            ..WheelCmdV1::default()
-        };
-        let Some((pose, pose_stamp)) = self.pose.filter(|(_, s)| fresh(*s)) else {
-            // No usable pose: hold the robot, leave the path untouched.
-            self.limiter.halt();
-            cmd.flags = WheelCmdV1::NO_POSE | WheelCmdV1::STOP;
-            return cmd;
-        };
-        let ranges = match self.ranges.filter(|(_, s)| fresh(*s)) {
-            Some((r, _)) => r,
-            // Without fresh ranges the guard must assume the worst; without a guard they are unused.
-            None => [if self.guard { 0.0 } else { 40.0 }; N_SENSORS],
-        };
-        let out = self
-            .controller
-            .tick(now_ns, pose, &ranges, self.robot.v_max_cm_s);
-        let twist = if out.resync.is_some() {
-            self.limiter.halt();
-            Twist::ZERO
-        } else {
-            self.limiter.step(out.target, out.forward_cap_cm_s);
-            self.limiter.twist()
-        };
-        let wheels = WheelSpeeds::from_twist(twist, self.robot.wheel_separation_cm);
-        cmd.v_cm_s = twist.v;
-        cmd.omega_rad_s = twist.omega;
-        cmd.left_cm_s = wheels.left_cm_s;
-        cmd.right_cm_s = wheels.right_cm_s;
-        cmd.pose_origin_ns = pose_stamp;
-        cmd.pose_x_cm = pose.x;
-        cmd.pose_y_cm = pose.y;
-        cmd.pose_theta_rad = pose.theta;
-        cmd.forward_cap_cm_s = out.forward_cap_cm_s;
-        cmd.epoch = out.epoch;
-        let started = out.started.as_slice();
-        if let Some(&first) = started.first() {
-            cmd.started_first = first;
-            cmd.started_count = started.len() as u32;
-        }
-        if let Some(k) = out.active {
-            cmd.active_index = k;
-            cmd.flags |= WheelCmdV1::ACTIVE;
-        }
-        if out.safety_stop {
-            cmd.flags |= WheelCmdV1::SAFETY_STOP;
-        }
-        if out.speed_limited {
-            cmd.flags |= WheelCmdV1::SPEED_LIMITED;
-        }
-        if twist == Twist::ZERO {
-            cmd.flags |= WheelCmdV1::STOP;
-        }
-        if let Some(reason) = out.resync {
-            cmd.flags |= WheelCmdV1::RESYNC;
-            cmd.resync_reason = match reason {
-                ResyncReason::OperatorStop => 1,
-                ResyncReason::Blocked => 2,
-                ResyncReason::MissingCommand => 3,
-                ResyncReason::StaleCommand => 4,
-                ResyncReason::Startup => 5,
-                ResyncReason::NewSession => 6,
-            };
-        }
-        cmd
+        wheel_message(&self.control.tick(now_ns))
     }
 }
 
@@ -301,19 +149,10 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use teleop::Architecture;
 
     fn core(arch: Architecture) -> ControlCore {
-        ControlCore::new(
-            arch,
-            ControlParams::default(),
-            RobotParams::table_4_4(),
-            &PathParams::default(),
-            ObstacleGuardParams::default(),
-            0.4,
-            Pose::default(),
-            200_000_000,
-        )
-        .unwrap()
+        ControlCore::new(&RemoteParams::thesis(arch), Pose::default()).unwrap()
     }
 
     fn pose(x: f64, t: i64) -> VisionPoseV1 {
@@ -384,6 +223,7 @@ mod tests {
         let cmd = c.tick(10_000_000);
         assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 1));
+        assert_eq!(cmd.resync(), Some(ResyncReason::OperatorStop));
     }
 
     #[test]
@@ -400,6 +240,7 @@ mod tests {
         let cmd = c.tick(60_000_000);
         assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 6));
+        assert_eq!(cmd.resync(), Some(ResyncReason::NewSession));
         assert_eq!(cmd.flags & WheelCmdV1::STOP, WheelCmdV1::STOP, "{cmd:?}");
     }
 }

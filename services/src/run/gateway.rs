@@ -23,6 +23,7 @@ use ipc_types::*;
 use rt_config::{GatewaySection, ServiceKind};
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
+use teleop::remote::EpochGate;
 
 /// What `health/gateway`'s counters mean.
 pub const COUNTERS: [&str; 4] = ["rx_accepted", "rx_dropped", "send_failures", "unexpected"];
@@ -59,17 +60,14 @@ pub struct GatewayCore {
     clock: ClockSync,
     peer: Option<SocketAddr>,
     last_rx_ns: Option<i64>,
-    /// The controller's latest epoch announcement (a re-synchronising feedback). A new operator
-    /// session, or a command of an older epoch, gets it again: an operator that missed it (it
-    /// started later, or the datagram was lost) would otherwise send commands the robot must
-    /// refuse.
-    announcement: Option<RemoteFeedbackV1>,
+    /// The remote site's epoch gate ([`EpochGate`]) over the controller's announcements (the
+    /// re-synchronising feedback as published). A new operator session, or a command of an
+    /// older epoch, gets the announcement again: an operator that missed it (it started later,
+    /// or the datagram was lost) would otherwise send commands the robot must refuse.
+    gate: EpochGate<RemoteFeedbackV1>,
     /// A new operator session began (its low 32 bits) and `operator/command` has not been
     /// told yet.
     session_started: Option<u32>,
-    /// When the announcement is due again (`i64::MAX`: not requested).
-    next_announcement_ns: i64,
-    last_announced_ns: i64,
     link_timeout_ns: i64,
     ping_period_ns: i64,
     next_ping_ns: i64,
@@ -94,10 +92,8 @@ impl GatewayCore {
             clock: ClockSync::new(cfg.clock),
             peer: None,
             last_rx_ns: None,
-            announcement: None,
+            gate: EpochGate::new(),
             session_started: None,
-            next_announcement_ns: i64::MAX,
-            last_announced_ns: i64::MIN / 2,
             link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
             ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
             next_ping_ns: 0,
@@ -158,7 +154,7 @@ impl GatewayCore {
             // A restarted operator: its clock relation is new, it must learn the epoch, and
             // the robot starts a fresh one if the old session drove it.
             self.clock.reset();
-            self.request_announcement(now_ns);
+            self.gate.request(now_ns);
             self.session_started = Some((rx.header.session & 0xffff_ffff) as u32);
         }
         // Replies go where authentic traffic comes from (the operator may change address).
@@ -166,9 +162,9 @@ impl GatewayCore {
         self.last_rx_ns = Some(now_ns);
         let session = (rx.header.session & 0xffff_ffff) as u32;
         match rx.msg {
-            Message::Command(c) if self.announcement.is_some_and(|a| c.epoch < a.epoch) => {
-                // The robot refuses commands of an older epoch; tell the operator the current one.
-                self.request_announcement(now_ns);
+            Message::Command(c) if !self.gate.admit(c.epoch, now_ns) => {
+                // The robot refuses commands of an older epoch; the operator is told the
+                // current one.
                 Inbound::Accepted
             }
             Message::Command(c) => {
@@ -229,7 +225,7 @@ impl GatewayCore {
         let session = self.session_started.take()?;
         Some(OperatorCommandV1 {
             kind: CommandKind::Resync as u8,
-            epoch: self.announcement.map_or(0, |a| a.epoch),
+            epoch: self.gate.epoch().unwrap_or(0),
             session,
             arrival_ns: stamp_u64(now_ns),
             issue_ns: now_ns,
@@ -245,29 +241,17 @@ impl GatewayCore {
         out: &mut [u8],
         notice: &mut [u8],
     ) -> (Option<usize>, Option<usize>) {
-        if f.flags & RemoteFeedbackV1::RESYNC != 0
-            && self.announcement.is_none_or(|a| f.epoch >= a.epoch)
-        {
-            self.announcement = Some(*f);
+        if f.flags & RemoteFeedbackV1::RESYNC != 0 {
+            self.gate.on_announcement(f.epoch, *f);
         }
         self.send_feedback(f, now_ns, out, notice, true)
     }
 
-    fn request_announcement(&mut self, now_ns: i64) {
-        if self.next_announcement_ns == i64::MAX {
-            // At most every 250 ms, however many stale commands arrive.
-            self.next_announcement_ns = now_ns.max(self.last_announced_ns + 250_000_000);
-        }
-    }
-
-    /// The epoch announcement again, when an operator needs it.
+    /// The epoch announcement again, when an operator needs it (at most every
+    /// [`EpochGate::REPEAT_INTERVAL_NS`], however many stale commands arrive).
     pub fn announce(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        let a = self.announcement?;
-        if self.peer.is_none() || now_ns < self.next_announcement_ns {
-            return None;
-        }
-        self.next_announcement_ns = i64::MAX;
-        self.last_announced_ns = now_ns;
+        self.peer?;
+        let a = self.gate.take_due(now_ns)?;
         let mut no_notice = [0u8; 0];
         self.send_feedback(&a, now_ns, out, &mut no_notice, false).0
     }
@@ -308,15 +292,12 @@ impl GatewayCore {
             flags,
         });
         let fb = self.seal(&msg, now_ns, out);
-        let reason = match (
-            with_notice && f.flags & RemoteFeedbackV1::RESYNC != 0,
-            f.resync_reason,
-        ) {
-            (true, 1) => Some(NoticeReason::StopExecuted),
-            (true, 2) => Some(NoticeReason::Blocked),
-            (true, 3) => Some(NoticeReason::MissingCommand),
-            (true, 4) => Some(NoticeReason::StaleCommand),
-            _ => None,
+        let reason = match f.resync().filter(|_| with_notice) {
+            Some(ResyncReason::OperatorStop) => Some(NoticeReason::StopExecuted),
+            Some(ResyncReason::Blocked) => Some(NoticeReason::Blocked),
+            Some(ResyncReason::MissingCommand) => Some(NoticeReason::MissingCommand),
+            Some(ResyncReason::StaleCommand) => Some(NoticeReason::StaleCommand),
+            Some(ResyncReason::Startup | ResyncReason::NewSession) | None => None,
         };
         let n = reason.and_then(|reason| {
             let msg = Message::Notice(wire::Notice {

@@ -1,11 +1,15 @@
 //! `yonder run <service> --config FILE`: the robot PC's processes. Each is a thin shell: read
 //! inputs from iceoryx2, call a `teleop` step, publish outputs, record latency and loop timing,
-//! publish health, and shut down cleanly on SIGINT/SIGTERM.
+//! publish health, and shut down cleanly on SIGINT/SIGTERM. The remote site's services run
+//! the parts of `teleop::remote::RemoteSite` and only convert messages ([`convert`]).
 
 pub mod acquisition;
 pub mod command_filter;
 pub mod common;
 pub mod control;
+pub mod convert;
+#[cfg(test)]
+mod equivalence;
 pub mod gateway;
 pub mod gateway_socket;
 pub mod plant_sim;

@@ -3,70 +3,35 @@
 //! re-synchronising feedback whenever the controller starts a new epoch.
 
 use super::common::{Service, finish};
+use super::convert::{feedback_message, tick_report};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
 use ipc_types::*;
 use rt_config::ServiceKind;
 use std::path::Path;
+use teleop::remote::RemoteFeed;
 
 /// What `health/supervisor-feed`'s counters mean.
 pub const COUNTERS: [&str; 4] = ["publish_errors", "", "", ""];
 
-/// The feedback assembler without its ports.
+/// The feedback assembler without its ports: [`RemoteFeed`] between `robot/wheel_cmd`,
+/// `robot/ranges` and `remote/feedback`.
 #[derive(Debug, Default)]
 pub struct FeedCore {
-    ranges: [f64; RANGE_SENSORS],
-    ranges_valid: bool,
-    last_started: u32,
+    feed: RemoteFeed,
 }
 
 impl FeedCore {
+    /// The latest range reading, as measured (invalid readings included: the operator's map
+    /// gets them as the acquisition reported them).
     pub fn on_ranges(&mut self, r: &RobotRangesV1) {
-        self.ranges = r.ranges_cm;
-        self.ranges_valid = true;
+        self.feed.on_ranges(&r.ranges_cm);
     }
 
     /// The feedback a wheel command calls for.
     pub fn on_wheel_cmd(&mut self, w: &WheelCmdV1, out: &mut impl FnMut(RemoteFeedbackV1)) {
-        let base = RemoteFeedbackV1 {
-            pose_ns: w.pose_origin_ns,
-            x_cm: w.pose_x_cm,
-            y_cm: w.pose_y_cm,
-            theta_rad: w.pose_theta_rad,
-            // Without a reading, report "nothing seen" so no cell is invented.
-            ranges_cm: if self.ranges_valid {
-                self.ranges
-            } else {
-                [40.0; RANGE_SENSORS]
-            },
-            epoch: w.epoch,
-            ..RemoteFeedbackV1::default()
-        };
-        let mut flags = 0;
-        if w.flags & WheelCmdV1::SAFETY_STOP != 0 {
-            flags |= RemoteFeedbackV1::SAFETY_STOP;
-        }
-        for k in 0..w.started_count {
-            let j = w.started_first.wrapping_add(k);
-            self.last_started = j;
-            out(RemoteFeedbackV1 {
-                index: j,
-                flags,
-                ..base
-            });
-        }
-        if w.flags & WheelCmdV1::RESYNC != 0 {
-            let mut f = flags | RemoteFeedbackV1::RESYNC;
-            if w.resync_reason == 2 {
-                f |= RemoteFeedbackV1::BLOCKED;
-            }
-            out(RemoteFeedbackV1 {
-                index: self.last_started,
-                flags: f,
-                resync_reason: w.resync_reason,
-                ..base
-            });
-        }
+        self.feed
+            .on_tick(&tick_report(w), &mut |f| out(feedback_message(&f)));
     }
 }
 

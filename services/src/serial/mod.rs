@@ -3,8 +3,8 @@
 //! code runs in every test ([`sim_devices`]).
 //!
 //! The protocols they speak are the `serial` crate's: pure code, no I/O, no clock, no
-//! allocation, fuzzed on its own. Its modules are re-exported here so that the device code
-//! reads `serial::frame` like the protocol's own.
+//! allocation, fuzzed on its own. Its modules and line-budget constants are re-exported here,
+//! beside the port parameters, so that the device code finds everything under one path.
 
 pub mod port;
 pub mod sim_devices;

@@ -1,29 +1,39 @@
 //! Deterministic simulation of the whole architecture (spec §10, §15): the operator and the
-//! local simulator, the link in each direction, and the remote site (Command Filter, Path
-//! Generator, Path Follower, obstacle guard and plant at T_r) on one virtual clock.
+//! local site ([`LocalSite`]), the link in each direction, and the remote site
+//! ([`RemoteSite`]: epoch gate, Command Filter, Path Generator, Path Follower, obstacle guard,
+//! feed) with the plant at T_r, on one virtual clock.
 //!
-//! The components are the same structs the services run. Every random draw comes from the
-//! scenario's seed, so the same scenario, architecture and seed give a bit-identical
-//! [`Trace`] (its [`Trace::hash`] is the determinism contract).
+//! The two sites are the structs the operator and the robot PC's services run, so the
+//! simulation has the stack's epoch policy too: a lost epoch announcement is repeated when the
+//! operator's next stale command reaches the robot, as the gateway does. Every random draw
+//! comes from the scenario's seed, so the same scenario, architecture and seed give a
+//! bit-identical [`Trace`] (its [`Trace::hash`] is the determinism contract).
 //!
 //! Order of events that fall on the same nanosecond: the local tick (which sends), arrivals at
-//! the remote site, Command Filter emissions, the remote tick (which sends feedback), arrivals
-//! at the local site. With zero delay, command i therefore starts at the remote tick at iT and
-//! its feedback is applied at local step i + 1.
+//! the remote site, Command Filter emissions, the remote tick (which sends feedback), repeated
+//! epoch announcements, arrivals at the local site. With zero delay, command i therefore starts
+//! at the remote tick at iT and its feedback is applied at local step i + 1.
 
 pub mod metrics;
 pub mod trace;
 
+/// The architectures live in [`crate::arch`]; the simulation runs each of them.
+pub use crate::arch::{Architecture, UnknownArchitecture};
 pub use metrics::Metrics;
-pub use trace::{CommandRecord, LocalRecord, PacketRecord, TickRecord, Trace};
+pub use trace::{
+    AnnouncementRecord, CommandRecord, LocalRecord, PacketRecord, StaleRecord, TickRecord, Trace,
+};
 
-use crate::control::{Available, Controller, ExecutionMode};
 use crate::delay::{LOCAL_TO_REMOTE_STREAM, Link, REMOTE_TO_LOCAL_STREAM, stream_seed};
 use crate::env::{Ranges, scan};
-use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand};
+use crate::filter::FilteredCommand;
 use crate::kinematics::{Pose, Twist};
 use crate::local::{FeedbackIn, LocalSite, Outgoing};
 use crate::operator::{Operator, OperatorAction, OperatorView, ScriptOperator, WaypointOperator};
+use crate::remote::{
+    FeedbackKind, PoseSample, RangeSample, RemoteEvent, RemoteFeedback, RemoteParams, RemoteSite,
+    Uplink,
+};
 use crate::robot::RobotLoop;
 use crate::scenario::{OperatorSpec, Scenario, SineSpec};
 use crate::time::s_to_ns;
@@ -31,84 +41,6 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use std::cmp::Reverse;
 use std::collections::BinaryHeap;
-use std::fmt;
-use std::str::FromStr;
-
-/// The architectures of spec §1.3 / §10, plus `direct` as the baseline without estimator.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
-pub enum Architecture {
-    /// No estimator: the virtual robot dead-reckons the commands; the robot applies each command
-    /// on arrival and holds it.
-    Direct,
-    /// Posture Estimator at the local site; commands applied on arrival (§10.1).
-    I,
-    /// Plus the Command Filter with ta = T; each command runs for exactly T (§10.2, [R-8]).
-    II,
-    /// Filter with ta = T_p, Path Generator and uni-vector Path Follower (§10.3).
-    III,
-    /// Plus the Virtual Environment Supervisor, range feedback and the obstacle guard (§10.4).
-    Final,
-}
-
-impl Architecture {
-    pub const ALL: [Architecture; 5] = [
-        Architecture::Direct,
-        Architecture::I,
-        Architecture::II,
-        Architecture::III,
-        Architecture::Final,
-    ];
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Architecture::Direct => "direct",
-            Architecture::I => "I",
-            Architecture::II => "II",
-            Architecture::III => "III",
-            Architecture::Final => "final",
-        }
-    }
-
-    fn uses_estimator(self) -> bool {
-        self != Architecture::Direct
-    }
-
-    fn uses_filter(self) -> bool {
-        matches!(
-            self,
-            Architecture::II | Architecture::III | Architecture::Final
-        )
-    }
-
-    fn uses_path_follower(self) -> bool {
-        matches!(self, Architecture::III | Architecture::Final)
-    }
-}
-
-impl fmt::Display for Architecture {
-    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        f.write_str(self.name())
-    }
-}
-
-/// An architecture name that is not one of `direct`, `I`, `II`, `III`, `final`.
-#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
-#[error("unknown architecture `{0}`: expected one of direct, I, II, III, final")]
-pub struct UnknownArchitecture(pub String);
-
-impl FromStr for Architecture {
-    type Err = UnknownArchitecture;
-    fn from_str(s: &str) -> Result<Self, Self::Err> {
-        match s.to_ascii_lowercase().as_str() {
-            "direct" | "0" => Ok(Architecture::Direct),
-            "i" | "1" => Ok(Architecture::I),
-            "ii" | "2" => Ok(Architecture::II),
-            "iii" | "3" => Ok(Architecture::III),
-            "final" | "iv" | "4" => Ok(Architecture::Final),
-            _ => Err(UnknownArchitecture(s.to_string())),
-        }
-    }
-}
 
 /// The path follower's options of spec §8.6 as scenario variants, thesis law first, so that an
 /// experiment can show the effect of each on the same delays.
@@ -142,30 +74,6 @@ pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> 
             }),
         ),
     ]
-}
-
-/// What travels from the local site to the remote site.
-#[derive(Debug, Clone, Copy, PartialEq)]
-enum Uplink {
-    Command {
-        k: u32,
-        epoch: u32,
-        twist: Twist,
-        issue_ns: i64,
-    },
-    Stop,
-}
-
-/// What travels back: the feedback of spec §1.2 (j, P_r(j), d_r(j)), with the link epoch.
-#[derive(Debug, Clone, Copy, PartialEq)]
-struct Downlink {
-    j: u32,
-    epoch: u32,
-    pose: Pose,
-    ranges: Ranges,
-    measured_ns: i64,
-    /// The remote site started a new epoch at this posture: re-synchronise.
-    resync: bool,
 }
 
 /// Packets in flight, ordered by arrival time then by send order (deterministic ties).
@@ -319,11 +227,12 @@ struct Simulation<'a> {
     uplink: Link,
     downlink: Link,
     to_remote: InFlight<Uplink>,
-    to_local: InFlight<Downlink>,
+    to_local: InFlight<RemoteFeedback>,
     // Remote site.
     robot: RobotLoop,
-    filter: CommandFilter,
-    controller: Controller,
+    remote: RemoteSite,
+    /// What the remote site did in the current call, handled in order right after it.
+    events: Vec<RemoteEvent>,
     next_remote_ns: i64,
     pending_entries: Vec<PendingEntry>,
     last_true: Option<(i64, Pose)>,
@@ -344,8 +253,9 @@ impl<'a> Simulation<'a> {
         let remote_period_ns = s_to_ns(f.remote.robot.period_s);
         let mut est_params = f.local.estimator;
         est_params.period_s = f.local.period_s;
-        let supervisor =
-            (arch == Architecture::Final).then_some((f.local.supervisor, f.remote.sensors));
+        let supervisor = arch
+            .uses_supervisor()
+            .then_some((f.local.supervisor, f.remote.sensors));
         let local = LocalSite::new(
             est_params,
             arch.uses_estimator(),
@@ -356,30 +266,8 @@ impl<'a> Simulation<'a> {
         .expect("scenario validated the local parameters");
         let view = local.view(0);
         let operator = ScenarioOperator::new(sc, &view);
-        let generator_period_s = match arch {
-            Architecture::III | Architecture::Final => f.remote.filter.processing_time_s,
-            _ => f.local.period_s,
-        };
-        let filter_params = FilterParams {
-            generator_period_s,
-            queue_capacity: f.remote.filter.queue_capacity,
-        };
-        let mode = match arch {
-            Architecture::Direct | Architecture::I => ExecutionMode::HoldOnArrival,
-            Architecture::II => ExecutionMode::FixedWindow,
-            Architecture::III | Architecture::Final => ExecutionMode::PathFollowing,
-        };
-        let guard = (arch == Architecture::Final).then_some(f.remote.guard);
-        let controller = Controller::new(
-            mode,
-            f.remote.control,
-            &f.remote.robot,
-            &f.remote.path,
-            guard,
-            f.local.period_s,
-            start,
-        )
-        .expect("scenario validated the remote parameters");
+        let remote = RemoteSite::new(&RemoteParams::from_scenario(sc, arch), start, 0)
+            .expect("scenario validated the remote parameters");
         let goals = f.operator.goal_points();
         let end_issue_ns = s_to_ns(f.duration_s);
         Simulation {
@@ -405,8 +293,8 @@ impl<'a> Simulation<'a> {
             to_remote: InFlight::new(),
             to_local: InFlight::new(),
             robot: RobotLoop::new(f.remote.robot, start),
-            filter: CommandFilter::new(filter_params, 0),
-            controller,
+            remote,
+            events: Vec::with_capacity(64),
             next_remote_ns: 0,
             pending_entries: Vec::with_capacity(64),
             last_true: None,
@@ -435,12 +323,16 @@ impl<'a> Simulation<'a> {
                 Some(self.next_remote_ns),
                 self.to_remote.next_ns(),
                 self.to_local.next_ns(),
-                self.filter.next_event_ns(),
+                self.remote.next_event_ns(),
             ]
             .into_iter()
             .flatten()
             .min()
             .expect("the remote tick is always scheduled");
+            assert!(
+                next >= self.t_ns,
+                "the virtual clock went back to {next} ns"
+            );
             if next > self.hard_end_ns || (self.operator_done && self.finished()) {
                 break;
             }
@@ -452,15 +344,16 @@ impl<'a> Simulation<'a> {
             while let Some(p) = self.to_remote.pop_due(next) {
                 self.remote_receive(p);
             }
-            let mut out = Vec::new();
-            self.filter.advance_to(next, &mut |c| out.push(c));
-            for c in out {
-                self.remote_emit(c);
-            }
+            let events = &mut self.events;
+            self.remote.advance(next, &mut |e| events.push(e));
+            self.handle_remote_events();
             if self.next_remote_ns == next {
                 self.remote_tick();
                 self.next_remote_ns += self.remote_period_ns;
             }
+            let events = &mut self.events;
+            self.remote.announce(next, &mut |e| events.push(e));
+            self.handle_remote_events();
             while let Some(fb) = self.to_local.pop_due(next) {
                 self.local_receive(fb);
             }
@@ -478,7 +371,7 @@ impl<'a> Simulation<'a> {
         let in_flight = self.to_remote.next_ns().is_some() || self.to_local.next_ns().is_some();
         let twist = self.robot.twist();
         let still = twist.v.abs() < 1e-6 && twist.omega.abs() < 1e-6;
-        resolved && !in_flight && still && self.filter.backlog() == 0 && self.controller.idle()
+        resolved && !in_flight && still && self.remote.idle()
     }
 
     // ----- local site ---------------------------------------------------------------------
@@ -525,7 +418,7 @@ impl<'a> Simulation<'a> {
                     self.to_remote.push(
                         a,
                         Uplink::Command {
-                            k: index,
+                            index,
                             epoch,
                             twist,
                             issue_ns,
@@ -533,28 +426,29 @@ impl<'a> Simulation<'a> {
                     );
                 }
             }
-            Outgoing::Stop { .. } => {
+            Outgoing::Stop { index, epoch } => {
                 if let Some(a) = self.uplink.send(now) {
-                    self.to_remote.push(a, Uplink::Stop);
+                    self.to_remote.push(a, Uplink::Stop { index, epoch });
                 }
             }
             Outgoing::Nothing => self.operator_done = true,
         }
     }
 
-    fn local_receive(&mut self, fb: Downlink) {
+    fn local_receive(&mut self, fb: RemoteFeedback) {
+        // One clock for both sites: the capture stamp is local time as it is.
         let input = FeedbackIn {
             j: fb.j,
             epoch: fb.epoch,
             pose: fb.pose,
             ranges: fb.ranges,
-            measured_ns: fb.measured_ns,
-            resync: fb.resync,
+            measured_ns: fb.pose_ns,
+            resync: fb.resync.is_some(),
         };
         if self.local.on_feedback(&input, self.t_ns) > 0
             && let Some(s) = self.local.supervisor()
         {
-            let (now, measured) = (self.t_ns, fb.measured_ns);
+            let (now, measured) = (self.t_ns, fb.pose_ns);
             let seen = &mut self.cells_seen;
             let hit = &mut self.trace.cells_hit;
             s.for_each_cell(|p, q, t0| {
@@ -575,61 +469,50 @@ impl<'a> Simulation<'a> {
 
     fn remote_receive(&mut self, p: Uplink) {
         let now = self.t_ns;
-        match p {
-            Uplink::Command {
-                k,
-                epoch,
-                twist,
-                issue_ns,
-            } => {
-                if let Some(rec) = self.command_mut(k) {
-                    rec.arrival_ns = Some(now);
-                }
-                if self.arch.uses_filter() {
-                    let mut out = Vec::new();
-                    let q = QueuedCommand {
-                        index: k,
-                        epoch,
-                        twist,
-                        issue_ns,
-                        arrival_ns: now,
-                    };
-                    self.filter.arrive(q, &mut |c| out.push(c));
-                    for c in out {
-                        self.remote_emit(c);
-                    }
-                } else {
-                    self.controller.command(Available {
-                        index: k,
-                        epoch,
-                        twist,
-                        issue_ns,
-                        at_ns: now,
-                    });
-                }
-            }
-            Uplink::Stop => {
-                self.filter.flush(now);
-                self.controller.stop();
-            }
+        if let Uplink::Command { index, .. } = p
+            && let Some(rec) = self.command_mut(index)
+        {
+            rec.arrival_ns = Some(now);
         }
+        let events = &mut self.events;
+        self.remote.receive(&p, now, &mut |e| events.push(e));
+        self.handle_remote_events();
     }
 
-    fn remote_emit(&mut self, c: FilteredCommand) {
+    /// What the remote site did, in order: releases to record, feedback to send.
+    fn handle_remote_events(&mut self) {
+        // Taken out so that handling can borrow the simulation; put back to keep its capacity.
+        let mut events = std::mem::take(&mut self.events);
+        for e in events.drain(..) {
+            match e {
+                RemoteEvent::Released {
+                    command,
+                    accepted,
+                    path_start,
+                } => self.remote_released(&command, accepted, path_start),
+                RemoteEvent::Feedback(f, kind) => self.send_feedback(&f, kind),
+                RemoteEvent::StaleRefused {
+                    index,
+                    epoch,
+                    announced_epoch,
+                } => self.trace.stale_refused.push(StaleRecord {
+                    index,
+                    epoch,
+                    announced_epoch,
+                    at_ns: self.t_ns,
+                }),
+            }
+        }
+        self.events = events;
+    }
+
+    fn remote_released(&mut self, c: &FilteredCommand, accepted: bool, vertex: Pose) {
         if let Some(rec) = self.command_mut(c.index) {
             rec.emit_ns = Some(c.emit_ns);
         }
-        let vertex = self.controller.path_end();
-        let tr = self.remote_period_ns as f64 * 1e-9;
-        let direction = self.entry_direction(vertex, c.twist, tr);
-        let available = Available {
-            index: c.index,
-            epoch: c.epoch,
-            twist: c.twist,
-            issue_ns: c.issue_ns,
-            at_ns: c.emit_ns,
-        };
-        if self.controller.command(available) && self.arch.uses_path_follower() {
+        if accepted && self.arch.uses_path_follower() {
+            let tr = self.remote_period_ns as f64 * 1e-9;
+            let direction = self.entry_direction(vertex, c.twist, tr);
             self.pending_entries.push(PendingEntry {
                 k: c.index,
                 vertex,
@@ -695,26 +578,24 @@ impl<'a> Simulation<'a> {
         r
     }
 
-    fn send_feedback(&mut self, j: u32, epoch: u32, pose: Pose, ranges: Ranges, resync: bool) {
+    fn send_feedback(&mut self, f: &RemoteFeedback, kind: FeedbackKind) {
         let now = self.t_ns;
         let arrival = self.downlink.send(now);
         self.trace.remote_to_local.push(PacketRecord {
-            index: j,
+            index: f.j,
             send_ns: now,
             arrival_ns: arrival,
         });
+        if kind != FeedbackKind::Started {
+            self.trace.announcements.push(AnnouncementRecord {
+                epoch: f.epoch,
+                repeat: kind == FeedbackKind::Repeat,
+                send_ns: now,
+                arrival_ns: arrival,
+            });
+        }
         if let Some(a) = arrival {
-            self.to_local.push(
-                a,
-                Downlink {
-                    j,
-                    epoch,
-                    pose,
-                    ranges,
-                    measured_ns: now,
-                    resync,
-                },
-            );
+            self.to_local.push(a, *f);
         }
     }
 
@@ -732,11 +613,23 @@ impl<'a> Simulation<'a> {
         let truth = self.robot.pose();
         let measured = self.measured_pose(truth);
         let ranges = self.measured_ranges(truth);
-        let v_max = self.robot.params().v_max_cm_s;
-        let out = self.controller.tick(now, measured, &ranges, v_max);
-        for &k in out.started.as_slice() {
-            self.send_feedback(k, out.epoch, measured, ranges, false);
-            if !self.arch.uses_path_follower() {
+        // Every tick measures both, stamped now: the remote site's freshness rules never hold
+        // the robot here.
+        self.remote.on_pose(&PoseSample {
+            pose: measured,
+            quality: 100,
+            stamp_ns: now,
+        });
+        self.remote.on_ranges(&RangeSample {
+            ranges,
+            invalid: 0,
+            stamp_ns: now,
+        });
+        let events = &mut self.events;
+        let tick = self.remote.tick(now, &mut |e| events.push(e));
+        let out = tick.output.expect("a fresh posture at every tick");
+        if !self.arch.uses_path_follower() {
+            for &k in out.started.as_slice() {
                 self.record_start(k, now, truth);
             }
         }
@@ -744,11 +637,9 @@ impl<'a> Simulation<'a> {
             self.detect_entries(now, truth, out.started.last());
         }
         if out.resync.is_some() {
-            self.filter.flush(now);
             self.pending_entries.clear();
-            let j = self.trace.commands.last().map_or(0, |c| c.k);
-            self.send_feedback(j, out.epoch, measured, ranges, true);
         }
+        self.handle_remote_events();
         let (target, cap, active, lateral) = (
             out.target,
             out.forward_cap_cm_s,
@@ -784,7 +675,7 @@ impl<'a> Simulation<'a> {
             target,
             executed: self.robot.twist(),
             active,
-            backlog: self.filter.backlog() as u32,
+            backlog: self.remote.backlog() as u32,
             min_range_cm: ranges.iter().copied().fold(f64::INFINITY, f64::min),
             forward_cap_cm_s: cap,
             lateral_error_cm: lateral,
@@ -845,7 +736,9 @@ impl<'a> Simulation<'a> {
     fn finish(mut self) -> Trace {
         self.trace.goals_reached = self.next_goal_real as u32;
         self.trace.goals_reached_virtual = self.operator.goals_reached();
-        self.trace.refused = self.filter.refused();
+        self.trace.refused = self.remote.filter.refused();
+        self.trace.epoch_local = self.local.epoch();
+        self.trace.epoch_remote = self.remote.control.controller().epoch();
         if let Some(s) = self.local.supervisor() {
             let mut fin = Vec::new();
             s.for_each_occupied(self.t_ns, |p, q| fin.push((p, q)));

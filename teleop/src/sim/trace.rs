@@ -72,6 +72,30 @@ pub struct PacketRecord {
     pub arrival_ns: Option<i64>,
 }
 
+/// One epoch announcement of the remote site (a re-synchronising feedback) on the link.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct AnnouncementRecord {
+    /// The epoch the robot started.
+    pub epoch: u32,
+    /// Sent again for an operator still in an older epoch (not when the epoch started).
+    pub repeat: bool,
+    pub send_ns: i64,
+    /// None: lost.
+    pub arrival_ns: Option<i64>,
+}
+
+/// A command the robot refused because its epoch was older than the one it had announced.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct StaleRecord {
+    /// The command index and the epoch it was issued in.
+    pub index: u32,
+    pub epoch: u32,
+    /// The epoch the robot had announced.
+    pub announced_epoch: u32,
+    /// When it arrived at the robot.
+    pub at_ns: i64,
+}
+
 /// Everything one run produced.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct Trace {
@@ -98,6 +122,13 @@ pub struct Trace {
     pub min_clearance_cm: f64,
     /// Commands the Command Filter refused (full queue).
     pub refused: u64,
+    /// Every epoch announcement the robot sent, in order (also in `remote_to_local`).
+    pub announcements: Vec<AnnouncementRecord>,
+    /// Commands the robot refused because their epoch was older than the one it announced.
+    pub stale_refused: Vec<StaleRecord>,
+    /// The operator's epoch and the robot's at the end of the run.
+    pub epoch_local: u32,
+    pub epoch_remote: u32,
     /// Remote period T_r and local period T, for consumers of the record.
     pub remote_period_ns: i64,
     pub local_period_ns: i64,
@@ -151,6 +182,20 @@ impl Trace {
         h.u64(self.goals_reached_virtual as u64);
         h.u64(self.resyncs as u64);
         h.u64(self.collisions as u64);
+        for a in &self.announcements {
+            h.u64(u64::from(a.epoch));
+            h.u64(u64::from(a.repeat));
+            h.i64(a.send_ns);
+            h.opt_i64(a.arrival_ns);
+        }
+        for s in &self.stale_refused {
+            h.u64(u64::from(s.index));
+            h.u64(u64::from(s.epoch));
+            h.u64(u64::from(s.announced_epoch));
+            h.i64(s.at_ns);
+        }
+        h.u64(u64::from(self.epoch_local));
+        h.u64(u64::from(self.epoch_remote));
         h.0
     }
 }
