@@ -174,13 +174,13 @@ fn assert_exactly_once_or_reported(wheels: &[(Instant, WheelCmdV1)]) -> usize {
         }
         assert!(eb > ea, "epoch {eb} after {ea}");
         epochs += 1;
-        let reasons: Vec<u32> = wheels
+        let reasons: Vec<ResyncReason> = wheels
             .iter()
-            .filter(|(_, w)| w.epoch > ea && w.epoch <= eb && w.flags & WheelCmdV1::RESYNC != 0)
-            .map(|(_, w)| w.resync_reason)
+            .filter(|(_, w)| w.epoch > ea && w.epoch <= eb)
+            .filter_map(|(_, w)| w.resync())
             .collect();
         assert!(
-            reasons.iter().any(|r| *r != 0),
+            !reasons.is_empty(),
             "epoch {ea} → {eb} without a reason (commands {a} → {b})"
         );
     }
@@ -670,7 +670,10 @@ fn operator_clock_jumps_forward_and_backward_estimates_recover_no_command_twice_
     let robot_resyncs = wheels
         .iter()
         // Not the controller's own start, nor the operator's session start (it knows).
-        .filter(|(_, w)| w.flags & WheelCmdV1::RESYNC != 0 && !matches!(w.resync_reason, 5 | 6))
+        .filter(|(_, w)| {
+            w.resync()
+                .is_some_and(|r| !matches!(r, ResyncReason::Startup | ResyncReason::NewSession))
+        })
         .map(|(_, w)| w.epoch)
         .collect::<std::collections::BTreeSet<_>>()
         .len();

@@ -108,9 +108,6 @@ pub struct LocalSite {
     cells_sig: u64,
     done: bool,
     counters: LocalCounters,
-    /// The times of the last step and of the last feedback: neither goes back.
-    last_step_ns: i64,
-    last_feedback_ns: i64,
 }
 
 /// Bound on feedback packets held between two local steps.
@@ -145,8 +142,6 @@ impl LocalSite {
             cells_sig: 0,
             done: false,
             counters: LocalCounters::default(),
-            last_step_ns: i64::MIN,
-            last_feedback_ns: i64::MIN,
         })
     }
 
@@ -180,16 +175,10 @@ impl LocalSite {
         self.done
     }
 
-    /// A feedback packet arrived at `now_ns` (never before the previous one's arrival).
-    /// Returns the number of new supervisor hits. A posture or range that is not finite is an
-    /// operating condition: the estimator and the supervisor count and skip it.
+    /// A feedback packet arrived at `now_ns`. Returns the number of new supervisor hits. A
+    /// posture or range that is not finite is an operating condition: the estimator and the
+    /// supervisor count and skip it.
     pub fn on_feedback(&mut self, fb: &FeedbackIn, now_ns: i64) -> usize {
-        assert!(
-            now_ns >= self.last_feedback_ns,
-            "feedback at {now_ns} ns after one at {} ns",
-            self.last_feedback_ns
-        );
-        self.last_feedback_ns = now_ns;
         self.counters.feedback += 1;
         if fb.resync && fb.epoch > self.epoch {
             // The robot dropped its path and restarted it here; what is in the inbox is void.
@@ -226,15 +215,11 @@ impl LocalSite {
     /// One local step at `now_ns` (= iT): applies the feedback received since the last step,
     /// places the virtual robot, asks the operator, and returns what to send.
     ///
-    /// Contract (asserted, in release builds too): `now_ns` never goes back, and the
-    /// operator's command is finite.
+    /// Contract (asserted, in release builds too): the operator's command is finite. Time is
+    /// the operator PC's and may step: the operator follows jumps of its clock, and a step is
+    /// dated at its schedule while feedback is dated when it arrives, so neither is required
+    /// to move forward.
     pub fn step(&mut self, now_ns: i64, operator: &mut dyn Operator) -> LocalStep {
-        assert!(
-            now_ns >= self.last_step_ns,
-            "local step at {now_ns} ns after one at {} ns",
-            self.last_step_ns
-        );
-        self.last_step_ns = now_ns;
         let resynced = match self.pending_resync.take() {
             Some(pose) => {
                 self.estimator.resync(pose);
@@ -430,15 +415,6 @@ mod tests {
         assert_eq!(s.step(1, &mut op).outgoing, Outgoing::Nothing);
         assert_eq!(s.step(2, &mut op).outgoing, Outgoing::Nothing);
         assert!(s.is_done());
-    }
-
-    #[test]
-    #[should_panic(expected = "local step at")]
-    fn step_back_in_time_is_a_bug() {
-        let mut s = site();
-        let mut op = script();
-        s.step(400_000_000, &mut op);
-        s.step(0, &mut op);
     }
 
     /// An operator that asks for a twist that is not finite.

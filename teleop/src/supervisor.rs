@@ -252,9 +252,8 @@ type CellMap = HashMap<(i32, i32), i64, BuildHasherDefault<DefaultHasher>>;
 /// The Virtual Environment Supervisor (§9.3–9.5): marks obstacles that the real sensors see
 /// but the static virtual map lacks.
 ///
-/// Contract (asserted, in release builds too): the local time handed to
-/// [`Self::on_feedback_at`] and [`Self::expire`] never goes back. Postures and readings that
-/// are not finite are operating conditions: they mark nothing.
+/// Postures and readings that are not finite are operating conditions: they mark nothing. The
+/// local time may step (the operator's clock can jump); a cell's t0 never moves back.
 ///
 /// ```
 /// use teleop::env::{Map, RangeSensorParams};
@@ -282,8 +281,6 @@ pub struct EnvironmentSupervisor {
     life: LifeModel,
     last_virtual: Ranges,
     evicted: u64,
-    /// The latest local time handed in.
-    now_ns: i64,
 }
 
 impl EnvironmentSupervisor {
@@ -308,7 +305,6 @@ impl EnvironmentSupervisor {
             life: LifeModel::new(&params),
             params,
             evicted: 0,
-            now_ns: i64::MIN,
         })
     }
 
@@ -360,7 +356,6 @@ impl EnvironmentSupervisor {
         local_now_ns: i64,
         measured_ns: i64,
     ) -> usize {
-        self.time_moves_forward(local_now_ns);
         let t0 = match self.params.life_clock {
             LifeClock::Local => local_now_ns,
             LifeClock::Remote => measured_ns,
@@ -383,15 +378,6 @@ impl EnvironmentSupervisor {
             hits += 1;
         }
         hits
-    }
-
-    fn time_moves_forward(&mut self, now_ns: i64) {
-        assert!(
-            now_ns >= self.now_ns,
-            "supervisor at {now_ns} ns after {} ns",
-            self.now_ns
-        );
-        self.now_ns = now_ns;
     }
 
     /// Hit point of eq. (4.16) for the sensor at array index k (m = k − 2) reading `d_cm` at
@@ -472,7 +458,6 @@ impl EnvironmentSupervisor {
     /// Drops the cells whose life is ≤ L_th. Their own t0 no longer matters: decay is
     /// monotone, so a dead cell can only come back through a new hit, which re-inserts it.
     pub fn expire(&mut self, now_ns: i64) {
-        self.time_moves_forward(now_ns);
         let life = self.life;
         self.cells.retain(|_, &mut t0| life.live(t0, now_ns));
     }
@@ -1136,17 +1121,5 @@ mod tests {
         let a = run();
         assert!(a.len() > 100);
         assert_eq!(a, run());
-    }
-
-    #[test]
-    #[should_panic(expected = "supervisor at")]
-    fn expiring_back_in_time_is_a_bug() {
-        let mut s = sup(room());
-        s.expire(s_to_ns(2.0));
-        s.on_feedback(
-            Pose::new(100.5, 50.5, 0.0),
-            &[D_MAX; N_SENSORS],
-            s_to_ns(1.0),
-        );
     }
 }
