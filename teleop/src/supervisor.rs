@@ -251,6 +251,26 @@ type CellMap = HashMap<(i32, i32), i64, BuildHasherDefault<DefaultHasher>>;
 
 /// The Virtual Environment Supervisor (§9.3–9.5): marks obstacles that the real sensors see
 /// but the static virtual map lacks.
+///
+/// Postures and readings that are not finite are operating conditions: they mark nothing. The
+/// local time may step (the operator's clock can jump); a cell's t0 never moves back.
+///
+/// ```
+/// use teleop::env::{Map, RangeSensorParams};
+/// use teleop::supervisor::{EnvironmentSupervisor, SupervisorParams};
+/// use teleop::Pose;
+///
+/// let virtual_map = Map::empty(300.0, 150.0).unwrap();
+/// let mut sup = EnvironmentSupervisor::new(virtual_map, RangeSensorParams::default(), SupervisorParams::default()).unwrap();
+/// // The centre sensor sees something 20 cm ahead that the operator's map lacks (40 cm: nothing).
+/// let pr = Pose::new(50.0, 75.0, 0.0);
+/// assert_eq!(sup.on_feedback(pr, &[40.0, 40.0, 20.0, 40.0, 40.0], 0), 1);
+/// // Its cell, at R_s + d = 4.5 + 20 cm ahead of the robot's centre, is shown as occupied...
+/// assert!(sup.is_blocked_point(74.5, 75.0, 0));
+/// // ...for the cell life-time t_life after the last hit (4.17).
+/// let t_life_ns = (sup.t_life_s() * 1e9) as i64;
+/// assert!(!sup.is_blocked_point(74.5, 75.0, t_life_ns + 1_000_000));
+/// ```
 #[derive(Debug, Clone)]
 pub struct EnvironmentSupervisor {
     map: Map,
