@@ -133,7 +133,7 @@ pub struct ControlPartCounters {
 /// assert!(control.on_input(&ControlInput::Command(u)));
 /// // No posture measured yet: the robot is held.
 /// assert_eq!(control.tick(50_000_000).pose, None);
-/// control.on_pose(PoseSample { pose: Pose::default(), quality: 100, stamp_ns: 90_000_000 });
+/// control.on_pose(&PoseSample { pose: Pose::default(), quality: 100, stamp_ns: 90_000_000 });
 /// let tick = control.tick(100_000_000);
 /// assert_eq!(tick.report().started_first, 0);
 /// assert_eq!(tick.report().started_count, 1);
