@@ -64,7 +64,9 @@ pub struct RateLimitParams {
     pub handshake_burst: f64,
     /// Handshakes per second one address that proved itself with a cookie may have processed.
     pub cookie_handshake_rate_per_s: f64,
-    /// Cookie replies per second at most (each is smaller than the handshake it answers).
+    /// Cookie replies per second at most (each is smaller than the handshake it answers, so
+    /// they amplify nothing; the bound keeps the cost of sending them bounded). An operator's
+    /// handshake competes with a flood of handshakes above this rate for the replies.
     pub cookie_reply_rate_per_s: f64,
     /// Addresses tracked at once for the per-address handshake buckets; when full, the least
     /// recently seen is forgotten.
@@ -79,7 +81,7 @@ impl Default for RateLimitParams {
             handshake_rate_per_s: 50.0,
             handshake_burst: 20.0,
             cookie_handshake_rate_per_s: 5.0,
-            cookie_reply_rate_per_s: 1000.0,
+            cookie_reply_rate_per_s: 10_000.0,
             max_peers: 64,
         }
     }

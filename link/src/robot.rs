@@ -8,18 +8,25 @@
 //!    the replay window, the tag, the fields; only then the session's own rate limit. A
 //!    datagram that has not authenticated never charges an authenticated session's budget.
 //! 3. An initiation: its mac1 (made for this robot's key, or dropped unanswered); a repeat of
-//!    an initiation already answered gets the same answer (at most [`MAX_PENDING_ADDRS`]
-//!    addresses), at no cost; otherwise it needs a token of the handshake budget, or, when the
+//!    an initiation already answered at the same address gets the same answer, at no cost;
+//!    otherwise (a new one, or a copy from another address, at most [`MAX_PENDING_ADDRS`]
+//!    addresses) it needs a token of the handshake budget, or, when the
 //!    budget is empty (under load), a mac2 that proves its sender's address with a cookie, or
 //!    it is answered with a cookie reply instead. Then the Noise message, the allow list
 //!    (unknown key: an authenticated refusal), the operator's timestamp (not newer than its
 //!    last: a replay, unanswered).
 //!
 //! A handshake is only confirmed, and its session only used to reply, once the operator's
-//! first transport datagram under the new keys authenticates, from one of the addresses the
-//! initiation came from: that address is the session's, and replies go nowhere else. A change
-//! of address needs a new handshake. A replayed initiation can therefore never displace a live
-//! session, and a captured session is worthless: its keys died with it.
+//! first transport datagram under the new keys authenticates, from the address that the
+//! initiation came from and the response went to: that address is the session's, and replies
+//! go nowhere else. A copy of the initiation from another address gets a response of its own
+//! (other keys, another index), which only the holder of the operator's ephemeral key could
+//! use, and only from that other address; so a copy of the confirming datagram raced from
+//! there is refused, and the operator's own confirms its own response. A change of address
+//! needs a new handshake. A replayed initiation can never displace a live session, and a
+//! captured session is worthless: its keys died with it. (An attacker on the path that races
+//! copies from more than [`MAX_PENDING_ADDRS`] addresses at every handshake can keep the
+//! operator out, as one that drops its datagrams can; it can never drive or read anything.)
 //!
 //! Pure: times and randomness come from the caller or `snow`'s generator; nothing reads a
 //! clock; the transport path allocates nothing.
@@ -42,9 +49,10 @@ use std::net::SocketAddr;
 /// Operators an allow list may name.
 pub const MAX_OPERATORS: usize = 64;
 /// Answered, unconfirmed handshakes kept per operator.
-pub const MAX_PENDING: usize = 2;
-/// Addresses one initiation is answered at (a copy of it raced from another address must not
-/// keep the real one from being answered).
+pub const MAX_PENDING: usize = 8;
+/// Addresses one initiation is answered at, each with a response (keys, index) of its own:
+/// a copy raced from another address must not keep the real one from being answered, and the
+/// copy's answer is of no use to anyone but the operator at that other address.
 pub const MAX_PENDING_ADDRS: usize = 4;
 /// How long an answered handshake waits for the operator's first datagram.
 pub const PENDING_LIFETIME_NS: i64 = 10_000_000_000;
@@ -73,7 +81,9 @@ struct Pending {
     /// The initiation's mac1: identifies its exact bytes.
     init_id: [u8; MAC_LEN],
     payload: InitPayload,
-    addrs: [Option<SocketAddr>; MAX_PENDING_ADDRS],
+    /// Where the initiation came from and the response went: the only address that may
+    /// confirm it.
+    addr: SocketAddr,
     response: [u8; RESPONSE_LEN],
 }
 
@@ -240,7 +250,7 @@ impl RobotLink {
                         last_timestamp_ns: 0,
                         current: None,
                         previous: None,
-                        pending: [None, None],
+                        pending: Default::default(),
                         connected_since_ns: None,
                         last_rx_ns: None,
                         bucket: TokenBucket::new(r.rate_per_s, r.burst),
@@ -421,7 +431,7 @@ impl RobotLink {
                 return RobotEvent::Dropped(DropReason::UnknownSession);
             };
             let q = p.pending[slot].as_mut().expect("found above");
-            if !q.addrs.contains(&Some(from)) {
+            if q.addr != from {
                 return RobotEvent::Dropped(DropReason::WrongAddress);
             }
             let d = match q.session.open(bytes, header, now_ns) {
@@ -513,21 +523,21 @@ impl RobotLink {
         let init_id: [u8; MAC_LEN] = bytes[INIT_LEN - 2 * MAC_LEN..INIT_LEN - MAC_LEN]
             .try_into()
             .map_err(|_| DropReason::BadLength)?;
-        // A repeat of an initiation already answered: the same answer, no public-key work.
-        for p in &mut self.peers {
-            for q in p.pending.iter_mut().flatten() {
-                if q.init_id == init_id {
-                    if !q.addrs.contains(&Some(from)) {
-                        let Some(free) = q.addrs.iter_mut().find(|a| a.is_none()) else {
-                            return Err(DropReason::RateLimited);
-                        };
-                        *free = Some(from);
-                    }
+        // A repeat of an initiation already answered at this address: the same answer, no
+        // public-key work. A copy from another address is answered on its own (below).
+        let mut copies = 0;
+        for q in self.peers.iter().flat_map(|p| p.pending.iter().flatten()) {
+            if q.init_id == init_id {
+                if q.addr == from {
                     out[..RESPONSE_LEN].copy_from_slice(&q.response);
                     self.responses += 1;
                     return Ok(RobotEvent::Reply(RESPONSE_LEN));
                 }
+                copies += 1;
             }
+        }
+        if copies >= MAX_PENDING_ADDRS {
+            return Err(DropReason::RateLimited);
         }
         if self.responder.cookie_secret_due(now_ns) {
             let secret = self.random();
@@ -571,8 +581,10 @@ impl RobotLink {
         };
         let ts = read.payload.timestamp_ns;
         let p = &self.peers[pi];
+        // Newer than the last confirmed; and than every other answered initiation, unless it is
+        // a copy of one of them (same bytes, same timestamp).
         let newest_pending = p.pending.iter().flatten().map(|q| q.payload.timestamp_ns).max();
-        if ts <= p.last_timestamp_ns || newest_pending.is_some_and(|n| ts <= n) {
+        if ts <= p.last_timestamp_ns || (copies == 0 && newest_pending.is_some_and(|n| ts <= n)) {
             return Err(DropReason::ReplayedHandshake);
         }
         let payload = read.payload;
@@ -589,17 +601,16 @@ impl RobotLink {
             now_ns,
             self.params.session.reject_after_ns(),
         );
-        let mut addrs = [None; MAX_PENDING_ADDRS];
-        addrs[0] = Some(from);
         let pending = Pending {
             session,
             init_id,
             payload,
-            addrs,
+            addr: from,
             response: *response,
         };
         let p = &mut self.peers[pi];
-        // Room for it: a free slot, else the oldest answered handshake goes.
+        // Room for it: a free slot, else the oldest initiation's answers go (never this one's:
+        // it has fewer than MAX_PENDING answers).
         let slot = p
             .pending
             .iter()
@@ -608,6 +619,7 @@ impl RobotLink {
                 p.pending
                     .iter()
                     .enumerate()
+                    .filter(|(_, q)| q.as_ref().is_some_and(|q| q.init_id != init_id))
                     .min_by_key(|(_, q)| q.as_ref().map_or(0, |q| q.payload.timestamp_ns))
                     .map_or(0, |(i, _)| i)
             });

@@ -41,8 +41,9 @@ pub const TRANSPORT_HEADER_LEN: usize = 32;
 pub const MAX_DATAGRAM_LEN: usize = 512;
 /// The largest body that fits in [`MAX_DATAGRAM_LEN`].
 pub const MAX_BODY_LEN: usize = MAX_DATAGRAM_LEN - TRANSPORT_HEADER_LEN - TAG_LEN;
-/// The shortest datagram of any type: the cookie reply.
-pub const MIN_DATAGRAM_LEN: usize = COOKIE_REPLY_LEN;
+/// The shortest datagram of any type: a transport datagram carrying a ping.
+pub const MIN_DATAGRAM_LEN: usize = TRANSPORT_HEADER_LEN + Ping::LEN + TAG_LEN;
+const _: () = assert!(MIN_DATAGRAM_LEN <= COOKIE_REPLY_LEN);
 
 /// Length of a handshake initiation (bytes).
 pub const INIT_LEN: usize = 152;
