@@ -27,7 +27,6 @@ use ipc_types::*;
 use services::bus::Bus;
 use services::clock::monotonic_ns;
 use services::health::new_histogram;
-use services::link::keys::generate_key;
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
 use std::collections::HashMap;
@@ -80,13 +79,13 @@ pub struct WheelObs {
     pub tick_ns: i64,
     /// Capture stamp of the pose the tick used; 0 if none.
     pub pose_origin_ns: i64,
-    pub epoch: u32,
+    pub epoch: u64,
     pub started_first: u32,
     pub started_count: u32,
 }
 
 impl WheelObs {
-    pub fn of(w: &WheelCmdV1) -> Self {
+    pub fn of(w: &WheelCmdV2) -> Self {
         Self {
             publish_ns: stamp_i64(w.header.publish_ns),
             tick_ns: stamp_i64(w.header.origin_ns),
@@ -101,7 +100,7 @@ impl WheelObs {
 /// A command (epoch, index) and a time stamp of it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct CommandObs {
-    pub epoch: u32,
+    pub epoch: u64,
     pub index: u32,
     pub at_ns: i64,
 }
@@ -140,7 +139,7 @@ pub struct Starts {
 /// Matches every command of `commands` to the first wheel command that started it.
 /// `wheels` in publish order.
 pub fn command_starts(commands: &[CommandObs], wheels: &[WheelObs]) -> Starts {
-    let mut first_start: HashMap<(u32, u32), i64> = HashMap::new();
+    let mut first_start: HashMap<(u64, u32), i64> = HashMap::new();
     for w in wheels {
         for k in 0..w.started_count {
             first_start
@@ -169,7 +168,7 @@ pub fn command_starts(commands: &[CommandObs], wheels: &[WheelObs]) -> Starts {
 
 /// For each command of `later` the time since the same (epoch, index) in `earlier`, ns.
 pub fn hop_latencies(earlier: &[CommandObs], later: &[CommandObs]) -> Vec<i64> {
-    let at: HashMap<(u32, u32), i64> = earlier
+    let at: HashMap<(u64, u32), i64> = earlier
         .iter()
         .map(|c| ((c.epoch, c.index), c.at_ns))
         .collect();
@@ -240,7 +239,7 @@ pub fn stack_sections_for(p: &Placement, plant: &PlantSpec, gateway_port: u16) -
          [supervisor-feed.rt]\ncpu-affinity = [{other_cpu}]\n\n\
          [control.rt]\npolicy = \"{policy}\"\npriority = {}\ncpu-affinity = [{control_cpu}]\n\
          lock-memory = true\ncpu-dma-latency-us = 0\nrequire = false\n\n\
-         [gateway]\nlisten = \"127.0.0.1:{gateway_port}\"\nkey-file = \"link.key\"\n\n\
+         [gateway]\nlisten = \"127.0.0.1:{gateway_port}\"\nkey-file = \"robot.key\"\n@OPERATORS@\n\n\
          [gateway.rt]\ncpu-affinity = [{other_cpu}]\n",
         plant.map.display(),
         plant.start_x_cm,
@@ -250,12 +249,18 @@ pub fn stack_sections_for(p: &Placement, plant: &PlantSpec, gateway_port: u16) -
     )
 }
 
-/// The operator's configuration: straight to the gateway, no link emulator.
-pub fn operator_text(arch: Architecture, gateway_port: u16, seconds: f64) -> String {
+/// The operator's configuration: straight to the gateway, no link emulator, with the
+/// stack's `operator.key` and the robot's public key.
+pub fn operator_text(
+    arch: Architecture,
+    gateway_port: u16,
+    seconds: f64,
+    robot: &services::link::PublicKey,
+) -> String {
     format!(
         "[operator]\ngateway = \"127.0.0.1:{gateway_port}\"\nbind = \"127.0.0.1:0\"\n\
-         key-file = \"link.key\"\nscenario = \"{}\"\narchitecture = \"{}\"\nduration-s = {seconds}\n\
-         drain-s = 1.0\nstatus = false\n",
+         key-file = \"operator.key\"\nrobot-public-key = \"{robot}\"\nscenario = \"{}\"\n\
+         architecture = \"{}\"\nduration-s = {seconds}\ndrain-s = 1.0\nstatus = false\n",
         repo_path("scenarios/thesis-sim.toml").display(),
         arch.name()
     )
@@ -296,13 +301,16 @@ fn run_stack(
         .to_vec(),
         architecture: arch.name().to_string(),
         health_period_ms: 1000,
-        key: Some(generate_key()?),
+        keys: true,
         sections: stack_sections(args, port),
     };
     tracing::info!("e2e {arch}: starting the stack");
     let mut stack = BenchStack::start(yonder, &spec)?;
     let op_path = stack.dir.join("operator.toml");
-    std::fs::write(&op_path, operator_text(arch, port, seconds))
+    let robot = stack
+        .robot_public
+        .context("the e2e stack was made with keys")?;
+    std::fs::write(&op_path, operator_text(arch, port, seconds, &robot))
         .with_context(|| format!("writing {}", op_path.display()))?;
     let op_cfg = OperatorConfig::load(&op_path)?;
     let mut rec = Recording::default();
@@ -611,7 +619,7 @@ impl CaseNames {
 mod tests {
     use super::*;
 
-    fn wheel(tick_ms: i64, pose_ms: i64, epoch: u32, first: u32, count: u32) -> WheelObs {
+    fn wheel(tick_ms: i64, pose_ms: i64, epoch: u64, first: u32, count: u32) -> WheelObs {
         WheelObs {
             publish_ns: tick_ms * 1_000_000 + 20_000,
             tick_ns: tick_ms * 1_000_000,
@@ -622,7 +630,7 @@ mod tests {
         }
     }
 
-    fn cmd(epoch: u32, index: u32, at_ms: i64) -> CommandObs {
+    fn cmd(epoch: u64, index: u32, at_ms: i64) -> CommandObs {
         CommandObs {
             epoch,
             index,
@@ -725,22 +733,22 @@ mod tests {
             .to_vec(),
             architecture: "final".into(),
             health_period_ms: 1000,
-            key: None,
+            keys: false,
             sections: stack_sections(&args, 7799),
         };
         let bus = services::bus::BusConfig {
             root_path: dir.join("iox"),
             prefix: "ybt".into(),
         };
-        let text = crate::stack::config_text(&spec, &dir, &bus);
+        let keys = services::keygen::LocalKeys::create(&dir).unwrap();
+        let text = crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
         let path = dir.join("stack.toml");
-        services::link::keys::write_key_file(&dir.join("link.key"), &[9u8; 32], false).unwrap();
         let cfg =
             rt_config::StackConfig::parse(&path, &text).unwrap_or_else(|e| panic!("{e}\n{text}"));
         assert_eq!(cfg.control().rt.priority, 80);
         assert_eq!(cfg.control().rt.cpu_affinity, vec![1]);
         assert_eq!(cfg.gateway().listen, "127.0.0.1:7799");
-        let op = operator_text(Architecture::Final, 7799, 12.0);
+        let op = operator_text(Architecture::Final, 7799, 12.0, &keys.robot_public);
         let op_path = dir.join("operator.toml");
         std::fs::write(&op_path, &op).unwrap();
         let o = OperatorConfig::load(&op_path).unwrap_or_else(|e| panic!("{e:#}\n{op}"));

@@ -2,18 +2,25 @@
 //! takes without loss.
 //!
 //! * Round trip over loopback UDP to (a) a raw UDP echo and (b) an echo that is the gateway's
-//!   own core (`services::run::gateway::GatewayCore::on_datagram`: rate limit, decode,
-//!   XChaCha20-Poly1305 open, session and replay checks; a `Ping` answered with a sealed
+//!   own core (`services::run::gateway::GatewayCore::on_datagram`: session lookup, address
+//!   check, replay window, ChaCha20-Poly1305 open, decode; a `Ping` answered with a sealed
 //!   `Pong`), each a separate process pinned to its own CPU, interleaved in rounds, busy-poll
-//!   and blocking. The ping side seals every datagram before the clock starts and verifies
-//!   the echo after it stops, so (b) − (a) is the gateway's work for one datagram in and one
-//!   reply out.
+//!   and blocking. The ping side hand-shakes with the echo first (Noise IKpsk2), seals every
+//!   datagram before the clock starts and verifies the echo after it stops, so (b) − (a) is
+//!   the gateway's work for one datagram in and one reply out.
 //! * The core alone in this process, per datagram (a command; a ping answered with a pong):
 //!   the ceiling of its rate on one CPU.
+//! * The handshake in this process: the robot's side of one (mac1, Noise message 1 read,
+//!   message 2 written), and a whole one (both sides); their rate ceilings.
+//! * The per-datagram path this version replaced, beside the new one in the same run: the
+//!   version-1 receive path (its structural checks, XChaCha20-Poly1305 open under the
+//!   pre-shared key, the replay window) against the version-2 session's (structural checks,
+//!   replay window, ChaCha20-Poly1305 open, body decode). The version-1 code itself is gone;
+//!   this re-creates its AEAD and checks from the same crates.
 //! * The highest sustained rate with no loss: authenticated commands at increasing rates from
 //!   one sender to a real `yonder` gateway process (a stack running only the gateway), counted
-//!   by the gateway's own counters on `health/gateway`. Its per-peer rate limit (100/s by
-//!   default) would cap one sender, so the stack raises every limit; the configured default is
+//!   by the gateway's own counters on `health/gateway`. Its per-session rate limit (100/s by
+//!   default) would cap one sender, so the stack raises it; the configured default is
 //!   reported beside the result.
 
 use crate::ipc::{EchoChild, Mode, Patience, PolicyArg, announce_ready};
@@ -24,13 +31,14 @@ use hdrhistogram::Histogram;
 use ipc_types::{HEALTH_QOS, HealthV1, health_topic};
 use rt_config::GatewaySection;
 use rt_config::RtSettings;
-use rt_config::link::{RateLimitParams, ReceiverParams};
+use rt_config::link::{LinkParams, RateLimitParams};
 use services::bus::Bus;
 use services::clock::{monotonic_ns, sleep_until_ns};
 use services::health::new_histogram;
-use services::link::keys::{Keys, generate_key, load_key_file, write_key_file};
-use services::link::wire::{self, Direction, Message};
-use services::link::{LinkReceiver, LinkSender, new_session_id, unix_ms_now};
+use services::keygen::LocalKeys;
+use services::link::keys::{PublicKey, SecretKey, load_secret_key};
+use services::link::wire::{self, Message};
+use services::link::{OperatorEvent, OperatorLink};
 use services::run::gateway::{GatewayCore, Inbound};
 use std::io::ErrorKind;
 use std::net::{SocketAddr, UdpSocket};
@@ -144,20 +152,52 @@ impl GatewayArgs {
     }
 }
 
-/// The gateway's configuration with every rate limit out of the way.
-pub fn unlimited_section() -> GatewaySection {
+/// The gateway's configuration allowing `operator`, with every rate limit out of the way.
+pub fn unlimited_section(operator: &PublicKey) -> GatewaySection {
     GatewaySection {
-        link: ReceiverParams {
+        link: LinkParams {
             rate_limit: RateLimitParams {
                 rate_per_s: UNLIMITED,
                 burst: UNLIMITED,
-                global_rate_per_s: UNLIMITED,
-                global_burst: UNLIMITED,
+                handshake_rate_per_s: UNLIMITED,
+                handshake_burst: UNLIMITED,
                 ..RateLimitParams::default()
             },
-            ..ReceiverParams::default()
+            ..LinkParams::default()
         },
+        operators: vec![rt_config::config::AllowedOperator {
+            name: "bench".into(),
+            public_key: operator.to_hex(),
+        }],
         ..GatewaySection::default()
+    }
+}
+
+/// The operator's end for `keys`, talking to the robot of `keys`.
+fn operator_link(keys: &LocalKeys) -> anyhow::Result<OperatorLink> {
+    OperatorLink::new(
+        load_secret_key(&keys.operator_key)?,
+        keys.robot_public,
+        None,
+        LinkParams::default(),
+        1_000_000_000,
+    )
+    .context("the operating system's random source")
+}
+
+/// Hand-shakes `op` with `core` in this process (as if over a link of no delay).
+fn handshake_in_process(op: &mut OperatorLink, core: &mut GatewayCore) -> anyhow::Result<()> {
+    let from: SocketAddr = ([127, 0, 0, 1], 40_000).into();
+    let mut init = [0u8; wire::INIT_LEN];
+    let mut out = [0u8; 2048];
+    let now = monotonic_ns();
+    op.poll(now, 1, &mut init)?;
+    let Inbound::Reply { len, .. } = core.on_datagram(&init, from, now, &mut out) else {
+        bail!("the gateway core did not answer the handshake");
+    };
+    match op.receive(&out[..len], now) {
+        OperatorEvent::Established { .. } => Ok(()),
+        e => bail!("the handshake failed: {e:?}"),
     }
 }
 
@@ -168,9 +208,12 @@ pub struct EchoArgs {
     pub kind: EchoKind,
     #[arg(long, value_enum)]
     pub mode: Mode,
-    /// The link key file (the gateway echo's key).
+    /// The robot's private key file (the gateway echo's key).
     #[arg(long)]
     pub key: PathBuf,
+    /// The public key of the operator the gateway echo allows.
+    #[arg(long)]
+    pub operator: String,
     #[arg(long)]
     pub cpu: Option<usize>,
     #[arg(long, value_enum, default_value = "other")]
@@ -220,9 +263,13 @@ pub fn run_echo(a: &EchoArgs) -> anyhow::Result<()> {
         require: false,
     };
     let rt = rt_config::apply(&settings).context("gateway echo: real-time settings")?;
-    let keys = load_key_file(&a.key)?;
-    let session = new_session_id().map_err(|e| anyhow::anyhow!("drawing a session id: {e}"))?;
-    let mut core = GatewayCore::new(keys, &unlimited_section(), 0, session);
+    let operator = PublicKey::parse(&a.operator).context("--operator")?;
+    let mut core = GatewayCore::new(
+        load_secret_key(&a.key)?,
+        None,
+        &unlimited_section(&operator),
+        0,
+    )?;
     let s = UdpSocket::bind("127.0.0.1:0").context("binding UDP 127.0.0.1:0")?;
     set_mode(&s, a.mode, ECHO_IDLE_TIMEOUT)?;
     announce_ready(&s.local_addr()?.to_string(), &rt.to_string());
@@ -239,33 +286,30 @@ pub fn run_echo(a: &EchoArgs) -> anyhow::Result<()> {
             EchoKind::Udp => {
                 s.send_to(bytes, from).context("sending the echo")?;
             }
-            EchoKind::Gateway => {
-                match core.on_datagram(bytes, from, monotonic_ns(), unix_ms_now(), &mut out) {
-                    Inbound::Reply(len) => {
-                        s.send_to(&out[..len], from).context("sending the pong")?;
-                    }
-                    _ => not_answered += 1,
+            EchoKind::Gateway => match core.on_datagram(bytes, from, monotonic_ns(), &mut out) {
+                Inbound::Reply { len, to } => {
+                    s.send_to(&out[..len], to).context("sending the reply")?;
                 }
-            }
+                // The handshake's confirming ping is answered too; nothing else is sent.
+                _ => not_answered += 1,
+            },
         }
     }
     if not_answered > 0 {
         bail!(
             "gateway echo: {not_answered} datagrams were not answered ({})",
-            core.receiver().counters()
+            core.link().counters()
         );
     }
     Ok(())
 }
 
-/// `count` datagrams sealed by one sender in a new session, each `len` bytes, back to back.
+/// `count` datagrams sealed by `tx` in its session, each `len` bytes, back to back.
 fn seal_all(
-    keys: &Keys,
+    tx: &mut OperatorLink,
     count: u64,
     msg: impl Fn(u64) -> Message,
 ) -> anyhow::Result<(Vec<u8>, usize)> {
-    let session = new_session_id().map_err(|e| anyhow::anyhow!("drawing a session id: {e}"))?;
-    let mut tx = LinkSender::new(keys.clone(), Direction::LocalToRemote, session);
     let mut one = [0u8; wire::MAX_DATAGRAM_LEN];
     let len = tx
         .seal(&msg(0), monotonic_ns(), &mut one)
@@ -293,6 +337,7 @@ fn ping(k: u64) -> Message {
 fn command(k: u64) -> Message {
     Message::Command(wire::Command {
         index: (k % u64::from(u32::MAX)) as u32,
+        after_stop: 0,
         epoch: 0,
         v_cm_s: 10.0,
         omega_rad_s: 0.1,
@@ -305,8 +350,7 @@ fn ping_round(
     args: &GatewayArgs,
     kind: EchoKind,
     mode: Mode,
-    key_file: &Path,
-    keys: &Keys,
+    keys: &LocalKeys,
     warmup: u64,
     n: u64,
 ) -> anyhow::Result<(Histogram<u64>, [String; 2])> {
@@ -319,7 +363,9 @@ fn ping_round(
         "--mode".into(),
         mode.name().into(),
         "--key".into(),
-        key_file.display().to_string(),
+        keys.robot_key.display().to_string(),
+        "--operator".into(),
+        keys.operator_public.to_hex(),
         "--policy".into(),
         echo_rt.policy.to_string(),
         "--priority".into(),
@@ -337,15 +383,32 @@ fn ping_round(
         .with_context(|| format!("the echo's address {:?}", child.info))?;
     s.connect(peer)?;
     set_mode(&s, mode, timeout)?;
-    let (datagrams, len) = seal_all(keys, warmup + n, ping)?;
-    let mut pongs = LinkReceiver::new(
-        keys.clone(),
-        Direction::RemoteToLocal,
-        unlimited_section().link,
-        0,
-    );
-    let mut h = new_histogram();
     let mut buf = [0u8; 2048];
+    // The raw echo needs no session; the gateway echo hand-shakes first, untimed.
+    let mut op = operator_link(keys)?;
+    if kind == EchoKind::Gateway {
+        let mut init = [0u8; wire::INIT_LEN];
+        op.poll(monotonic_ns(), 1, &mut init)?;
+        s.send(&init).context("sending the handshake")?;
+        let (m, _) = recv(&s, mode, &mut buf, timeout).context("the handshake's answer")?;
+        if !matches!(
+            op.receive(&buf[..m], monotonic_ns()),
+            OperatorEvent::Established { .. }
+        ) {
+            bail!("the gateway echo did not complete the handshake");
+        }
+    } else {
+        // A session with a core in this process, only to seal the raw echo's datagrams.
+        let mut local = GatewayCore::new(
+            load_secret_key(&keys.robot_key)?,
+            None,
+            &unlimited_section(&keys.operator_public),
+            0,
+        )?;
+        handshake_in_process(&mut op, &mut local)?;
+    }
+    let (datagrams, len) = seal_all(&mut op, warmup + n, ping)?;
+    let mut h = new_histogram();
     for (k, d) in datagrams.chunks_exact(len).enumerate() {
         let t0 = monotonic_ns();
         s.send(d).context("sending")?;
@@ -360,12 +423,12 @@ fn ping_round(
         match kind {
             EchoKind::Udp if reply != d => bail!("round trip {k}: the echo changed the datagram"),
             EchoKind::Udp => {}
-            EchoKind::Gateway => match pongs.receive(reply, peer, t1, unix_ms_now()) {
-                Ok(rx) => match rx.msg {
+            EchoKind::Gateway => match op.receive(reply, t1) {
+                OperatorEvent::Message(d) => match d.msg {
                     Message::Pong(p) if p.t1_ns == k as i64 => {}
                     other => bail!("round trip {k}: expected the pong of ping {k}, got {other:?}"),
                 },
-                Err(reason) => bail!("round trip {k}: the pong was dropped: {reason}"),
+                e => bail!("round trip {k}: the pong was not accepted: {e:?}"),
             },
         }
     }
@@ -375,23 +438,176 @@ fn ping_round(
     Ok((h, [ping_rt.to_string(), echo_report]))
 }
 
-/// The core alone, per datagram: `count` datagrams of `msg`, each timed around
-/// `on_datagram`, ns.
-fn core_case(keys: &Keys, count: u64, msg: fn(u64) -> Message) -> anyhow::Result<Histogram<u64>> {
-    let session = new_session_id().map_err(|e| anyhow::anyhow!("drawing a session id: {e}"))?;
-    let mut core = GatewayCore::new(keys.clone(), &unlimited_section(), 0, session);
-    let (datagrams, len) = seal_all(keys, count, msg)?;
+/// The core alone, per datagram: `count` datagrams of `msg` in a session hand-shaken in
+/// this process, each timed around `on_datagram`, ns.
+fn core_case(
+    keys: &LocalKeys,
+    count: u64,
+    msg: fn(u64) -> Message,
+) -> anyhow::Result<Histogram<u64>> {
+    let mut core = GatewayCore::new(
+        load_secret_key(&keys.robot_key)?,
+        None,
+        &unlimited_section(&keys.operator_public),
+        0,
+    )?;
+    let mut op = operator_link(keys)?;
+    handshake_in_process(&mut op, &mut core)?;
+    let (datagrams, len) = seal_all(&mut op, count, msg)?;
     let from: SocketAddr = ([127, 0, 0, 1], 40_000).into();
-    let unix_ms = unix_ms_now();
     let mut out = [0u8; 2048];
     let mut h = new_histogram();
     for (k, d) in datagrams.chunks_exact(len).enumerate() {
         let t0 = monotonic_ns();
-        let r = core.on_datagram(d, from, t0, unix_ms, &mut out);
+        let r = core.on_datagram(d, from, t0, &mut out);
         let t1 = monotonic_ns();
         h.saturating_record(u64::try_from(t1 - t0).unwrap_or(0));
-        if !matches!(r, Inbound::Publish(_) | Inbound::Reply(_)) {
+        // The first datagram confirms the session (and the gateway asks for a new epoch).
+        if !matches!(r, Inbound::Publish(_) | Inbound::Reply { .. } | Inbound::Accepted) {
             bail!("datagram {k}: the core answered {r:?}");
+        }
+        let _ = core.take_session_start(t1);
+    }
+    Ok(h)
+}
+
+/// Handshakes in this process, `count` of each, ns: the robot's side of one (what an
+/// initiation costs the gateway), and a whole one (the operator's initiation, the robot's
+/// response, the operator reading it).
+fn handshake_cases(keys: &LocalKeys, count: u64) -> anyhow::Result<[Histogram<u64>; 2]> {
+    let robot = load_secret_key(&keys.robot_key)?;
+    let operator: SecretKey = load_secret_key(&keys.operator_key)?;
+    let allow = [services::link::OperatorEntry {
+        name: "bench".into(),
+        public_key: keys.operator_public,
+    }];
+    let params = unlimited_section(&keys.operator_public).link;
+    let mut robot_side = new_histogram();
+    let mut whole = new_histogram();
+    let from: SocketAddr = ([127, 0, 0, 1], 40_000).into();
+    let mut out = [0u8; 2048];
+    let mut init = [0u8; wire::INIT_LEN];
+    for k in 0..count {
+        // A fresh robot end each time: nothing cached from the last handshake.
+        let mut link = services::link::RobotLink::new(robot.clone(), None, &allow, params)?;
+        let mut op = OperatorLink::new(
+            operator.clone(),
+            keys.robot_public,
+            None,
+            LinkParams::default(),
+            1_000_000_000,
+        )
+        .context("random source")?;
+        let t0 = monotonic_ns();
+        op.poll(t0, 1 + k, &mut init)?;
+        let t1 = monotonic_ns();
+        let r = link.receive(&init, from, t1, &mut out);
+        let t2 = monotonic_ns();
+        let services::link::RobotEvent::Reply(len) = r else {
+            bail!("handshake {k}: the robot answered {r:?}");
+        };
+        let e = op.receive(&out[..len], t2);
+        let t3 = monotonic_ns();
+        if !matches!(e, OperatorEvent::Established { .. }) {
+            bail!("handshake {k}: {e:?}");
+        }
+        robot_side.saturating_record(u64::try_from(t2 - t1).unwrap_or(0));
+        whole.saturating_record(u64::try_from(t3 - t0).unwrap_or(0));
+    }
+    Ok([robot_side, whole])
+}
+
+/// The version-1 receive path this version replaced, re-created from the same crates: the
+/// 32-byte header's structural checks, XChaCha20-Poly1305 open under the pre-shared key with
+/// the header as associated data and the nonce (direction, session, sequence number), the
+/// replay window. `count` command datagrams (80 bytes, as version 1's), each timed, ns.
+fn v1_path_case(count: u64) -> anyhow::Result<Histogram<u64>> {
+    use chacha20poly1305::{AeadInOut, KeyInit, Tag, XChaCha20Poly1305, XNonce};
+    const HEADER: usize = 32;
+    const BODY: usize = 32;
+    let key = chacha20poly1305::Key::from([7u8; 32]);
+    let cipher = XChaCha20Poly1305::new(&key);
+    let session: u64 = 0x0198_6E1D_D400_BEEF;
+    let nonce = |seq: u64| {
+        let mut n = [0u8; 24];
+        n[0] = 1;
+        n[8..16].copy_from_slice(&session.to_le_bytes());
+        n[16..24].copy_from_slice(&seq.to_le_bytes());
+        n
+    };
+    let mut datagrams = Vec::with_capacity(usize::try_from(count)? * 80);
+    for seq in 0..count {
+        let mut d = [0u8; HEADER + BODY + 16];
+        d[0..2].copy_from_slice(b"YL");
+        d[2] = 1;
+        d[3] = 1;
+        d[4] = 1;
+        d[8..16].copy_from_slice(&session.to_le_bytes());
+        d[16..24].copy_from_slice(&seq.to_le_bytes());
+        d[HEADER..HEADER + BODY].copy_from_slice(&[0x11; BODY]);
+        let (h, rest) = d.split_at_mut(HEADER);
+        let tag = cipher
+            .encrypt_inout_detached(&XNonce::from(nonce(seq)), h, (&mut rest[..BODY]).into())
+            .map_err(|_| anyhow::anyhow!("sealing"))?;
+        rest[BODY..].copy_from_slice(&tag);
+        datagrams.extend_from_slice(&d);
+    }
+    let mut window = services::link::replay::ReplayWindow::new();
+    let mut h = new_histogram();
+    for (k, d) in datagrams.chunks_exact(HEADER + BODY + 16).enumerate() {
+        let t0 = monotonic_ns();
+        let ok = d[0..2] == *b"YL"
+            && d[2] == 1
+            && d[3] == 1
+            && d[4] == 1
+            && d[5..8] == [0, 0, 0]
+            && d.len() == HEADER + BODY + 16;
+        let seq = u64::from_le_bytes(d[16..24].try_into()?);
+        let mut body = [0u8; BODY];
+        body.copy_from_slice(&d[HEADER..HEADER + BODY]);
+        let tag: [u8; 16] = d[HEADER + BODY..].try_into()?;
+        let opened = cipher
+            .decrypt_inout_detached(
+                &XNonce::from(nonce(seq)),
+                &d[..HEADER],
+                (&mut body[..]).into(),
+                &Tag::from(tag),
+            )
+            .is_ok();
+        let fresh = window.accept(seq).is_ok();
+        let t1 = monotonic_ns();
+        h.saturating_record(u64::try_from(t1 - t0).unwrap_or(0));
+        if !(ok && opened && fresh && body == [0x11; BODY]) {
+            bail!("version-1 datagram {k} was refused");
+        }
+    }
+    Ok(h)
+}
+
+/// The version-2 session's receive path alone (what replaced [`v1_path_case`]): structural
+/// checks, replay window, ChaCha20-Poly1305 open, body decode. `count` commands, ns.
+fn v2_path_case(count: u64) -> anyhow::Result<Histogram<u64>> {
+    use services::link::session::Session;
+    use services::link::wire::Direction;
+    let keys = services::link::fuzz::fuzz_transport_keys();
+    let mut tx = Session::new(&keys, Direction::LocalToRemote, 1, 2, 0, i64::MAX);
+    let mut rx = Session::new(&keys, Direction::RemoteToLocal, 2, 1, 0, i64::MAX);
+    let mut one = [0u8; wire::MAX_DATAGRAM_LEN];
+    let len = wire::MessageType::Command.datagram_len();
+    let mut datagrams = Vec::with_capacity(usize::try_from(count)? * len);
+    for k in 0..count {
+        let n = tx.seal(&command(k), 0, 0, &mut one)?;
+        datagrams.extend_from_slice(&one[..n]);
+    }
+    let mut h = new_histogram();
+    for (k, d) in datagrams.chunks_exact(len).enumerate() {
+        let t0 = monotonic_ns();
+        let r = wire::peek_transport(d, Direction::LocalToRemote)
+            .and_then(|hd| rx.open(d, hd, 0));
+        let t1 = monotonic_ns();
+        h.saturating_record(u64::try_from(t1 - t0).unwrap_or(0));
+        if r.is_err() {
+            bail!("version-2 datagram {k} was refused: {r:?}");
         }
     }
     Ok(h)
@@ -495,25 +711,24 @@ fn gateway_counters(
 /// Offers each rate for `step_s` from one sender on CPU `cpus[0]` to a gateway process on
 /// `cpus[1]`.
 fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
-    let key = generate_key()?;
-    let keys = Keys::from_bytes(&key);
     let port = free_udp_port()?;
     let spec = StackSpec {
         tag: "gw".into(),
         services: vec!["gateway".into()],
         architecture: "final".into(),
         health_period_ms: 100,
-        key: Some(key),
+        keys: true,
         sections: format!(
-            "[gateway]\nlisten = \"127.0.0.1:{port}\"\nkey-file = \"link.key\"\n\n\
-             [gateway.link.rate-limit]\nrate-per-s = {UNLIMITED:.1}\nburst = {UNLIMITED:.1}\n\
-             global-rate-per-s = {UNLIMITED:.1}\nglobal-burst = {UNLIMITED:.1}\n\n\
+            "[gateway]\nlisten = \"127.0.0.1:{port}\"\nkey-file = \"robot.key\"\n@OPERATORS@\n\n\
+             [gateway.link.rate-limit]\nrate-per-s = {UNLIMITED:.1}\nburst = {UNLIMITED:.1}\n\n\
              [gateway.rt]\ncpu-affinity = [{}]\n",
             args.cpus[1]
         ),
     };
     tracing::info!("gateway: starting a gateway process for the rate sweep");
     let mut stack = BenchStack::start(yonder, &spec)?;
+    let robot = stack.robot_public.context("the sweep's stack was made with keys")?;
+    let op_secret = load_secret_key(&stack.dir.join("operator.key"))?;
     let bus_cfg = stack.bus.clone();
     let rates = args.rates.clone();
     let step_s = args.step_s();
@@ -528,10 +743,25 @@ fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
         let mut health = bus.subscriber::<HealthV1>(&health_topic("gateway"), HEALTH_QOS)?;
         let s = UdpSocket::bind("127.0.0.1:0").context("binding UDP 127.0.0.1:0")?;
         s.connect(("127.0.0.1", port))?;
+        s.set_read_timeout(Some(Duration::from_secs(2)))?;
+        let mut tx = OperatorLink::new(
+            op_secret,
+            robot,
+            None,
+            LinkParams::default(),
+            60_000_000_000,
+        )
+        .context("random source")?;
+        let mut init = [0u8; wire::INIT_LEN];
+        tx.poll(monotonic_ns(), 1, &mut init)?;
+        s.send(&init).context("sending the handshake")?;
+        let mut buf = [0u8; 2048];
+        let n = s.recv(&mut buf).context("the gateway's answer to the handshake")?;
+        if !matches!(tx.receive(&buf[..n], monotonic_ns()), OperatorEvent::Established { .. }) {
+            bail!("the gateway did not complete the handshake");
+        }
         let mut steps = Vec::new();
         let mut before = gateway_counters(&mut health, monotonic_ns())?;
-        let session = new_session_id().map_err(|e| anyhow::anyhow!("session id: {e}"))?;
-        let mut tx = LinkSender::new(keys, Direction::LocalToRemote, session);
         let mut next_index = 0u64;
         for rate in rates {
             let count = ((rate as f64) * step_s).round().max(1.0) as u64;
@@ -658,10 +888,7 @@ fn measure_all(
     rounds: u64,
     warmup: u64,
 ) -> anyhow::Result<()> {
-    let key = generate_key()?;
-    let key_file = dir.join("link.key");
-    write_key_file(&key_file, &key, false)?;
-    let keys = Keys::from_bytes(&key);
+    let keys = LocalKeys::create(dir)?;
     let mut rt_noted = false;
     for &mode in &args.modes {
         let kinds = [EchoKind::Udp, EchoKind::Gateway];
@@ -680,7 +907,7 @@ fn measure_all(
                 let kind = *kind;
                 // A thread per round: its policy and affinity die with it.
                 let r = std::thread::scope(|sc| {
-                    sc.spawn(|| ping_round(args, kind, mode, &key_file, &keys, warmup, n))
+                    sc.spawn(|| ping_round(args, kind, mode, &keys, warmup, n))
                         .join()
                 });
                 match r {
@@ -744,20 +971,27 @@ fn measure_all(
             series,
         });
     }
-    // The core alone, on the ping side's CPU and policy.
+    // The core alone, the handshakes, and the old path beside the new, on the ping side's
+    // CPU and policy.
+    let handshakes = (iterations / 100).clamp(100, 2000);
     let core = std::thread::scope(|sc| {
-        sc.spawn(|| -> anyhow::Result<[Histogram<u64>; 2]> {
+        sc.spawn(|| -> anyhow::Result<[Histogram<u64>; 6]> {
             let _rt = rt_config::apply(&args.rt(args.cpus[0]))?;
+            let [robot_side, whole] = handshake_cases(&keys, handshakes)?;
             Ok([
                 core_case(&keys, iterations, command)?,
                 core_case(&keys, iterations, ping)?,
+                v1_path_case(iterations)?,
+                v2_path_case(iterations)?,
+                robot_side,
+                whole,
             ])
         })
         .join()
     })
     .map_err(|_| anyhow::anyhow!("the core thread panicked"))?;
     match core {
-        Ok([c, p]) => {
+        Ok([c, p, v1, v2, hs_robot, hs_whole]) => {
             let mut series = Vec::new();
             for (name, label, h) in [
                 (
@@ -769,6 +1003,26 @@ fn measure_all(
                     "core on_datagram ping → pong",
                     "ping answered with a sealed pong",
                     &p,
+                ),
+                (
+                    "v1 receive path (replaced)",
+                    "version 1: checks, XChaCha20-Poly1305 open, replay window",
+                    &v1,
+                ),
+                (
+                    "v2 session receive path",
+                    "version 2: checks, replay window, ChaCha20-Poly1305 open, decode",
+                    &v2,
+                ),
+                (
+                    "handshake, robot side",
+                    "one initiation answered: mac1, Noise message 1 read, message 2 written",
+                    &hs_robot,
+                ),
+                (
+                    "handshake, both sides",
+                    "initiation written, answered, response read",
+                    &hs_whole,
                 ),
             ] {
                 let case = Case::from_histogram(name, label, "µs", h, 1000.0);
@@ -785,6 +1039,23 @@ fn measure_all(
                 });
                 report.cases.push(case);
             }
+            report.notes.push(format!(
+                "per-datagram receive path, version 2 − version 1 (same run, same CPU): p50 {} \
+                 µs, p99 {} µs; in-process ceilings {:.0} /s (v1) and {:.0} /s (v2)",
+                signed((v2.value_at_quantile(0.5) as f64 - v1.value_at_quantile(0.5) as f64) / 1000.0),
+                signed((v2.value_at_quantile(0.99) as f64 - v1.value_at_quantile(0.99) as f64) / 1000.0),
+                1e9 / v1.mean().max(1.0),
+                1e9 / v2.mean().max(1.0)
+            ));
+            report.notes.push(format!(
+                "{handshakes} handshakes in process: the robot's side p50 {:.0} µs (at most {:.0} \
+                 handshakes/s on one CPU, what the handshake budget of {} /s protects), a whole \
+                 handshake p50 {:.0} µs",
+                hs_robot.value_at_quantile(0.5) as f64 / 1000.0,
+                1e9 / hs_robot.mean().max(1.0),
+                num(RateLimitParams::default().handshake_rate_per_s),
+                hs_whole.value_at_quantile(0.5) as f64 / 1000.0
+            ));
             report.plots.push(PlotSpec {
                 file: "gateway-core.svg".into(),
                 title: "GatewayCore::on_datagram per datagram, in process".into(),
@@ -836,22 +1107,22 @@ fn measure_all(
     }
     report.notes.extend([
         format!(
-            "configured rate limit (rt_config::link::RateLimitParams default, [gateway.link.\
-             rate-limit]): {} datagrams/s per sender address (burst {}), {} /s from all senders \
-             (burst {}), {} addresses tracked; a single operator is cut above {} /s, far above \
-             its real traffic (a command every 0.4 s, pings and pongs a few per second); every \
-             measurement here raises all four to 1e9 to measure the gateway itself",
+            "configured rate limits (rt_config::link::RateLimitParams default, [gateway.link.\
+             rate-limit]): {} authenticated datagrams/s per session (burst {}), {} handshakes/s \
+             processed before cookies are required (burst {}); a single operator is cut above \
+             {} /s, far above its real traffic (a command every 0.4 s, pings and pongs a few \
+             per second); every measurement here raises them to 1e9 to measure the gateway \
+             itself",
             num(limits.rate_per_s),
             num(limits.burst),
-            num(limits.global_rate_per_s),
-            num(limits.global_burst),
-            limits.max_peers,
+            num(limits.handshake_rate_per_s),
+            num(limits.handshake_burst),
             num(limits.rate_per_s)
         ),
-        "round trip: the ping side sends a datagram sealed before the clock started and stops \
-         the clock when the reply is in; the raw echo returns the 56-byte ping unchanged, the \
-         gateway core answers a 72-byte sealed pong; (b) − (a) = open + checks + seal on the \
-         echo side"
+        "round trip: the ping side hand-shakes first (untimed), then sends a datagram sealed \
+         before the clock started and stops the clock when the reply is in; the raw echo \
+         returns the 56-byte ping unchanged, the gateway core answers a 72-byte sealed pong; \
+         (b) − (a) = open + checks + seal on the echo side"
             .into(),
         "the gateway process of the sweep reads its socket every [gateway] poll-us = 500 µs, \
          at most 256 datagrams per poll, and publishes each command on operator/command (no \
@@ -918,15 +1189,31 @@ mod tests {
 
     #[test]
     fn core_accepts_sealed_commands_and_answers_pings_with_unlimited_rates() {
-        let keys = Keys::from_bytes(&[7u8; 32]);
+        let dir = std::env::temp_dir().join(format!("yonder-bench-gw-test-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let keys = LocalKeys::create(&dir).unwrap();
         // 300 datagrams from one address at one instant: the default limiter (burst 100)
         // would refuse most of them.
         let c = core_case(&keys, 300, command).unwrap();
         assert_eq!(c.len(), 300);
         let p = core_case(&keys, 300, ping).unwrap();
         assert_eq!(p.len(), 300);
-        let (d, len) = seal_all(&keys, 3, ping).unwrap();
+        assert_eq!(v1_path_case(50).unwrap().len(), 50);
+        assert_eq!(v2_path_case(50).unwrap().len(), 50);
+        let [r, w] = handshake_cases(&keys, 3).unwrap();
+        assert_eq!((r.len(), w.len()), (3, 3));
+        let mut op = operator_link(&keys).unwrap();
+        let mut core = GatewayCore::new(
+            load_secret_key(&keys.robot_key).unwrap(),
+            None,
+            &unlimited_section(&keys.operator_public),
+            0,
+        )
+        .unwrap();
+        handshake_in_process(&mut op, &mut core).unwrap();
+        let (d, len) = seal_all(&mut op, 3, ping).unwrap();
         assert_eq!(len, wire::MessageType::Ping.datagram_len());
         assert_eq!(d.len(), 3 * len);
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -174,11 +174,11 @@ struct Plant {
     index: u32,
     pose_pub: Pub<VisionPoseV1>,
     ranges_pub: Pub<RobotRangesV1>,
-    command_pub: Pub<FilterCommandV1>,
+    command_pub: Pub<FilterCommandV2>,
 }
 
 impl Plant {
-    fn answer(&mut self, cmd: &WheelCmdV1, now_ns: i64) -> Result<(), services::PublishError> {
+    fn answer(&mut self, cmd: &WheelCmdV2, now_ns: i64) -> Result<(), services::PublishError> {
         let dt_s = (now_ns - self.last_ns).max(0) as f64 * 1e-9;
         self.last_ns = now_ns;
         self.pose = self
@@ -204,7 +204,7 @@ impl Plant {
             self.next_command_ns = now_ns + (COMMAND_PERIOD_S * 1e9) as i64;
             // Straight, left, straight, right: the path generator and follower both work.
             let omega = [0.0, 0.5, 0.0, -0.5][self.index as usize % 4];
-            let c = FilterCommandV1 {
+            let c = FilterCommandV2 {
                 emit_ns: stamp_u64(now_ns),
                 issue_ns: now_ns,
                 v_cm_s: 20.0,
@@ -212,7 +212,7 @@ impl Plant {
                 index: self.index,
                 epoch: cmd.epoch,
                 kind: CommandKind::Command as u8,
-                ..FilterCommandV1::default()
+                ..FilterCommandV2::default()
             };
             self.index += 1;
             self.command_pub.publish(c, now_ns)?;
@@ -269,7 +269,7 @@ fn control_loop_on(
     let mut stats = LoopStats::new("control");
     let mut health = HealthReporter::new(&bus, HealthConfig::default(), monotonic_ns())?;
     let mut publish_errors = 0u64;
-    plant.answer(&WheelCmdV1::default(), monotonic_ns())?;
+    plant.answer(&WheelCmdV2::default(), monotonic_ns())?;
     let mut timer = PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
     for k in 0..WARMUP_TICKS + ticks {
         let tick = timer.wait();

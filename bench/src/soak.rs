@@ -42,7 +42,6 @@ use ipc_types::*;
 use serde_json::Value;
 use services::bus::Bus;
 use services::clock::monotonic_ns;
-use services::link::keys::generate_key;
 use services::netem::{DirectionStats, Netem, NetemConfig, Outage, OutageDirection};
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
@@ -287,7 +286,7 @@ pub fn steal_rows(samples: &[Sample], ticks_per_s: f64) -> Vec<StealRow> {
 /// An issued command: its epoch, index and issue time (CLOCK_MONOTONIC ns).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Issued {
-    pub epoch: u32,
+    pub epoch: u64,
     pub index: u32,
     pub issue_ns: i64,
 }
@@ -299,8 +298,8 @@ pub struct Issued {
 /// rest, which the link lost. Returns (refused as stale, lost).
 pub fn missing_commands(
     issued: &[Issued],
-    delivered: &HashSet<(u32, u32)>,
-    announcements: &[(u32, i64)],
+    delivered: &HashSet<(u64, u32)>,
+    announcements: &[(u64, i64)],
 ) -> (u64, u64) {
     let mut stale = 0;
     let mut lost = 0;
@@ -499,7 +498,7 @@ pub fn lost_beyond(lost: u64, emulator_drops: u64, other_losses: u64) -> u64 {
 }
 
 /// `(epoch, index)` of every command a wheel command started.
-pub fn started_commands(first: u32, count: u32, epoch: u32, out: &mut HashSet<(u32, u32)>) {
+pub fn started_commands(first: u32, count: u32, epoch: u64, out: &mut HashSet<(u64, u32)>) {
     for k in 0..count {
         out.insert((epoch, first.wrapping_add(k)));
     }
@@ -508,7 +507,7 @@ pub fn started_commands(first: u32, count: u32, epoch: u32, out: &mut HashSet<(u
 /// One `remote/feedback` sample as the recorder saw it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct FeedbackObs {
-    pub epoch: u32,
+    pub epoch: u64,
     pub index: u32,
     pub resync: bool,
     pub publish_ns: i64,
@@ -702,11 +701,11 @@ fn sleep_probe(period_ns: i64, rt: &rt_config::RtSettings, stop: &AtomicBool) ->
 struct Recording {
     feedback: Vec<FeedbackObs>,
     /// `(epoch, index)` of every command the gateway published.
-    delivered: HashSet<(u32, u32)>,
+    delivered: HashSet<(u64, u32)>,
     command_samples: u64,
     stops: u64,
     /// `(epoch, index)` of every command the control loop started.
-    executed: HashSet<(u32, u32)>,
+    executed: HashSet<(u64, u32)>,
     wheel_samples: u64,
     /// Samples the recorder's own subscribers missed (feedback, commands, wheel).
     missed: [u64; 3],
@@ -737,10 +736,11 @@ fn operator_text(
     arch: Architecture,
     seconds: f64,
     drain_s: f64,
+    robot: &services::link::PublicKey,
 ) -> String {
     format!(
-        "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\n\
-         scenario = \"{}\"\narchitecture = \"{}\"\nduration-s = {seconds:?}\ndrain-s = {drain_s:?}\n\
+        "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\n\
+         robot-public-key = \"{robot}\"\nscenario = \"{}\"\narchitecture = \"{}\"\nduration-s = {seconds:?}\ndrain-s = {drain_s:?}\n\
          status = false\n",
         scenario.display(),
         arch.name()
@@ -780,7 +780,7 @@ fn run_soak(
         services: SERVICES.map(String::from).to_vec(),
         architecture: arch.name().to_string(),
         health_period_ms: 1000,
-        key: Some(generate_key()?),
+        keys: true,
         sections: stack_sections_for(&placement, &plant, port),
     };
     tracing::info!("soak: starting the stack");
@@ -810,6 +810,9 @@ fn run_soak(
             arch,
             args.seconds,
             args.settle_s + READ_AFTER_CUT_S,
+            &stack
+                .robot_public
+                .context("the soak stack was made with keys")?,
         ),
     )
     .with_context(|| format!("writing {}", op_path.display()))?;
@@ -866,7 +869,7 @@ fn run_soak(
             rec.feedback.push(FeedbackObs {
                 epoch: s.epoch,
                 index: s.index,
-                resync: s.flags & RemoteFeedbackV1::RESYNC != 0,
+                resync: s.flags & RemoteFeedbackV2::RESYNC != 0,
                 publish_ns: stamp_i64(s.header.publish_ns),
             })
         });
@@ -1197,7 +1200,7 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
             issue_ns: c.issue_ns,
         })
         .collect();
-    let announcements: Vec<(u32, i64)> = run
+    let announcements: Vec<(u64, i64)> = run
         .rec
         .feedback
         .iter()
@@ -1863,7 +1866,7 @@ mod tests {
 
     #[test]
     fn missing_commands_issued_after_a_newer_epoch_are_refused_not_lost() {
-        let c = |epoch: u32, index: u32, issue_ns: i64| Issued {
+        let c = |epoch: u64, index: u32, issue_ns: i64| Issued {
             epoch,
             index,
             issue_ns,
@@ -1878,13 +1881,13 @@ mod tests {
             c(8, 4, 150), // delivered
             c(8, 5, 190), // lost
         ];
-        let delivered: HashSet<(u32, u32)> = [(7, 1), (8, 4)].into_iter().collect();
+        let delivered: HashSet<(u64, u32)> = [(7, 1), (8, 4)].into_iter().collect();
         assert_eq!(
             missing_commands(&issued, &delivered, &announcements),
             (2, 2)
         );
         assert_eq!(missing_commands(&issued, &delivered, &[]), (0, 4));
-        let all: HashSet<(u32, u32)> = issued.iter().map(|c| (c.epoch, c.index)).collect();
+        let all: HashSet<(u64, u32)> = issued.iter().map(|c| (c.epoch, c.index)).collect();
         assert_eq!(missing_commands(&issued, &all, &announcements), (0, 0));
     }
 
@@ -1938,15 +1941,15 @@ mod tests {
             services: SERVICES.map(String::from).to_vec(),
             architecture: "final".into(),
             health_period_ms: 1000,
-            key: None,
+            keys: false,
             sections: stack_sections_for(&placement, &plant, 7788),
         };
         let bus = services::bus::BusConfig {
             root_path: dir.join("iox"),
             prefix: "ybt".into(),
         };
-        let text = crate::stack::config_text(&spec, &dir, &bus);
-        services::link::keys::write_key_file(&dir.join("link.key"), &[7u8; 32], false).unwrap();
+        let keys = services::keygen::LocalKeys::create(&dir).unwrap();
+        let text = crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
         let cfg = rt_config::StackConfig::parse(&dir.join("stack.toml"), &text)
             .unwrap_or_else(|e| panic!("{e}\n{text}"));
         assert_eq!(cfg.control().rt.cpu_affinity, vec![1]);
@@ -1957,6 +1960,7 @@ mod tests {
             Architecture::Final,
             600.0,
             8.0,
+            &keys.robot_public,
         );
         let op_path = dir.join("operator.toml");
         std::fs::write(&op_path, &op).unwrap();

@@ -14,7 +14,8 @@ use hdrhistogram::serialization::interval_log::{IntervalLogIterator, LogEntry};
 use ipc_types::{HEALTH_QOS, HealthV1, ServiceState, health_topic};
 use services::bus::{Bus, BusConfig};
 use services::clock::monotonic_ns;
-use services::link::keys::{KEY_LEN, write_key_file};
+use services::keygen::LocalKeys;
+use services::link::PublicKey;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -74,8 +75,9 @@ pub struct StackSpec {
     pub architecture: String,
     /// `[stack] health-period-ms`.
     pub health_period_ms: u64,
-    /// Written to `link.key` in the stack's directory (mode 0600) when set.
-    pub key: Option<[u8; KEY_LEN]>,
+    /// Make key pairs for the robot and one operator in the stack's directory (`robot.key`,
+    /// `operator.key`); `@OPERATORS@` in `sections` becomes `[gateway] operators` allowing it.
+    pub keys: bool,
     /// TOML appended after `[stack]` (the services' sections).
     pub sections: String,
 }
@@ -97,11 +99,25 @@ pub fn config_text(spec: &StackSpec, dir: &Path, bus: &BusConfig) -> String {
     )
 }
 
+/// `text` with `@OPERATORS@` replaced by `[gateway] operators` allowing the operator of
+/// `keys` (as `bench`).
+pub fn with_operator(text: &str, keys: &LocalKeys) -> String {
+    text.replace(
+        "@OPERATORS@",
+        &format!(
+            "operators = [{{ name = \"bench\", public-key = \"{}\" }}]",
+            keys.operator_public
+        ),
+    )
+}
+
 /// One running stack. Its directory (config, key, logs, iceoryx2 root) is removed on drop.
 #[derive(Debug)]
 pub struct BenchStack {
     pub dir: PathBuf,
     pub bus: BusConfig,
+    /// The robot's public key, when the spec asked for keys.
+    pub robot_public: Option<PublicKey>,
     services: Vec<String>,
     launcher: Option<Child>,
     launcher_log: PathBuf,
@@ -132,14 +148,17 @@ impl BenchStack {
             dir: dir.clone(),
             bus: bus.clone(),
             services: spec.services.clone(),
+            robot_public: None,
             launcher: None,
             launcher_log: launcher_log.clone(),
         };
-        if let Some(key) = &spec.key {
-            write_key_file(&dir.join("link.key"), key, false)?;
+        let mut text = config_text(spec, &dir, &bus);
+        if spec.keys {
+            let keys = LocalKeys::create(&dir)?;
+            text = with_operator(&text, &keys);
+            me.robot_public = Some(keys.robot_public);
         }
-        std::fs::write(&config, config_text(spec, &dir, &bus))
-            .with_context(|| format!("writing {}", config.display()))?;
+        std::fs::write(&config, text).with_context(|| format!("writing {}", config.display()))?;
         let log = std::fs::File::create(&launcher_log)
             .with_context(|| format!("creating {}", launcher_log.display()))?;
         let child = Command::new(yonder)
@@ -506,7 +525,7 @@ mod tests {
             services: vec!["plant-sim".into(), "gateway".into()],
             architecture: "final".into(),
             health_period_ms: 100,
-            key: None,
+            keys: false,
             sections: "[gateway]\nlisten = \"127.0.0.1:1\"\n".into(),
         };
         let bus = BusConfig {

@@ -70,8 +70,8 @@ message! {
     /// `robot/wheel_cmd`: the control loop's output to the plant.
     #[repr(C)]
     #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-    #[type_name("yonder::v1::WheelCmd")]
-    pub struct WheelCmdV1 {
+    #[type_name("yonder::v2::WheelCmd")]
+    pub struct WheelCmdV2 {
         /// Common header; `origin_ns` = the control tick's start.
         pub header: Header,
         /// Linear velocity, cm/s.
@@ -94,25 +94,29 @@ message! {
         pub pose_theta_rad: f64,
         /// Forward speed cap of the obstacle guard, cm/s (`f64::INFINITY` when inactive).
         pub forward_cap_cm_s: f64,
-        /// [`WheelCmdV1::STOP`] | [`WheelCmdV1::SAFETY_STOP`] | [`WheelCmdV1::SPEED_LIMITED`]
-        /// | [`WheelCmdV1::NO_POSE`] | [`WheelCmdV1::RESYNC`] | [`WheelCmdV1::ACTIVE`].
+        /// The link epoch the controller executes (64 bits: never wraps).
+        pub epoch: u64,
+        /// [`WheelCmdV2::STOP`] | [`WheelCmdV2::SAFETY_STOP`] | [`WheelCmdV2::SPEED_LIMITED`]
+        /// | [`WheelCmdV2::NO_POSE`] | [`WheelCmdV2::RESYNC`] | [`WheelCmdV2::ACTIVE`]
+        /// | [`WheelCmdV2::STOP_LATCHED`].
         pub flags: u32,
-        /// The link epoch the controller executes.
-        pub epoch: u32,
-        /// The command being executed (valid with [`WheelCmdV1::ACTIVE`]).
+        /// The command being executed (valid with [`WheelCmdV2::ACTIVE`]).
         pub active_index: u32,
         /// First command that started at this tick (valid when `started_count > 0`).
         pub started_first: u32,
         /// Number of consecutive commands that started at this tick, from `started_first`.
         pub started_count: u32,
-        /// Why a new epoch started (with [`WheelCmdV1::RESYNC`]): 1 operator stop, 2 blocked
-        /// path, 3 missing command, 4 stale command, 5 controller start, 6 new operator session.
+        /// Why a new epoch started (with [`WheelCmdV2::RESYNC`]): 1 operator stop, 2 blocked
+        /// path, 3 missing command, 4 stale command, 5 controller start, 6 new operator session,
+        /// 7 link silence (`[control] on-link-silence`).
         pub resync_reason: u32,
+        /// The newest operator stop (its id) executed in this operator run; 0: none.
+        pub stop_ack: u32,
     }
 }
-has_header!(WheelCmdV1, "yonder::v1::WheelCmd");
+has_header!(WheelCmdV2, "yonder::v2::WheelCmd");
 
-impl WheelCmdV1 {
+impl WheelCmdV2 {
     /// The robot is commanded to stand still (path done, operator stop, no path).
     pub const STOP: u32 = 1 << 0;
     /// Stopped by the environment supervisor (obstacle).
@@ -126,9 +130,11 @@ impl WheelCmdV1 {
     pub const RESYNC: u32 = 1 << 4;
     /// `active_index` is valid.
     pub const ACTIVE: u32 = 1 << 5;
+    /// An operator stop holds the robot until a command issued after it arrives.
+    pub const STOP_LATCHED: u32 = 1 << 6;
 }
 
-/// What an [`OperatorCommandV1`] asks for. Zero is deliberately not a kind, so that a zeroed
+/// What an [`OperatorCommandV2`] asks for. Zero is deliberately not a kind, so that a zeroed
 /// sample is rejected.
 #[repr(u8)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -159,8 +165,8 @@ message! {
     /// `operator/command`: a command u_r(i) as it arrived from the operator.
     #[repr(C)]
     #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-    #[type_name("yonder::v1::OperatorCommand")]
-    pub struct OperatorCommandV1 {
+    #[type_name("yonder::v2::OperatorCommand")]
+    pub struct OperatorCommandV2 {
         /// Common header; `origin_ns` = `arrival_ns`.
         pub header: Header,
         /// Send stamp on the operator PC's clock, ns.
@@ -173,23 +179,28 @@ message! {
         pub v_cm_s: f64,
         /// Angular velocity, rad/s.
         pub omega_rad_s: f64,
-        /// Operator session id (changes when the operator restarts).
+        /// Epoch: incremented by every resync (64 bits: never wraps).
+        pub epoch: u64,
+        /// Operator run (changes when the operator restarts, not when it rekeys).
         pub session: u32,
-        /// Epoch: incremented by every resync.
-        pub epoch: u32,
         /// Command index i within the epoch.
         pub index: u32,
-        /// [`OperatorCommandV1::CLOCK_UNSYNCED`].
+        /// [`OperatorCommandV2::CLOCK_UNSYNCED`].
         pub flags: u32,
+        /// A stop: its id (1, 2, … per operator run; a resend repeats it).
+        pub stop_id: u32,
+        /// A command: the newest stop the operator issued before it (0: none), which the
+        /// command releases.
+        pub after_stop: u32,
         /// [`CommandKind`] as `u8`.
         pub kind: u8,
         /// Always zero.
-        pub _pad: [u8; 7],
+        pub _pad: [u8; 3],
     }
 }
-has_header!(OperatorCommandV1, "yonder::v1::OperatorCommand");
+has_header!(OperatorCommandV2, "yonder::v2::OperatorCommand");
 
-impl OperatorCommandV1 {
+impl OperatorCommandV2 {
     /// `issue_ns` was estimated without a valid clock-offset estimate.
     pub const CLOCK_UNSYNCED: u32 = 1 << 0;
 
@@ -203,8 +214,8 @@ message! {
     /// `filter/command`: the command filter's output u_c(k).
     #[repr(C)]
     #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-    #[type_name("yonder::v1::FilterCommand")]
-    pub struct FilterCommandV1 {
+    #[type_name("yonder::v2::FilterCommand")]
+    pub struct FilterCommandV2 {
         /// Common header; `origin_ns` = `emit_ns`.
         pub header: Header,
         /// When the filter emitted the command (o_k), robot ns.
@@ -215,28 +226,32 @@ message! {
         pub v_cm_s: f64,
         /// Angular velocity, rad/s.
         pub omega_rad_s: f64,
+        /// Epoch of the command.
+        pub epoch: u64,
         /// Command index.
         pub index: u32,
-        /// Epoch of the command.
-        pub epoch: u32,
         /// Commands waiting in the filter's queue after this one.
         pub backlog: u32,
+        /// As [`OperatorCommandV2::stop_id`].
+        pub stop_id: u32,
+        /// As [`OperatorCommandV2::after_stop`].
+        pub after_stop: u32,
         /// 1 when emitted at the catch-up period T_p instead of T, else 0.
         pub catch_up: u8,
         /// [`CommandKind`] as u8: a command, or a stop forwarded at once.
         pub kind: u8,
         /// Always zero.
-        pub _pad: [u8; 2],
+        pub _pad: [u8; 6],
     }
 }
-has_header!(FilterCommandV1, "yonder::v1::FilterCommand");
+has_header!(FilterCommandV2, "yonder::v2::FilterCommand");
 
 message! {
     /// `remote/feedback`: j, P_r(j) and d_r(j), published when command j starts.
     #[repr(C)]
     #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-    #[type_name("yonder::v1::RemoteFeedback")]
-    pub struct RemoteFeedbackV1 {
+    #[type_name("yonder::v2::RemoteFeedback")]
+    pub struct RemoteFeedbackV2 {
         /// Common header; `origin_ns` = `pose_ns`.
         pub header: Header,
         /// Capture stamp of the pose, robot ns.
@@ -249,21 +264,23 @@ message! {
         pub theta_rad: f64,
         /// Ranges d_r(j), cm, sensor m = −2..=2 in order.
         pub ranges_cm: [f64; RANGE_SENSORS],
+        /// Epoch of command j.
+        pub epoch: u64,
         /// Command index j.
         pub index: u32,
-        /// Epoch of command j.
-        pub epoch: u32,
-        /// [`RemoteFeedbackV1::BLOCKED`] | [`RemoteFeedbackV1::SAFETY_STOP`] |
-        /// [`RemoteFeedbackV1::PATH_DONE`] | [`RemoteFeedbackV1::RESYNC`].
+        /// [`RemoteFeedbackV2::BLOCKED`] | [`RemoteFeedbackV2::SAFETY_STOP`] |
+        /// [`RemoteFeedbackV2::PATH_DONE`] | [`RemoteFeedbackV2::RESYNC`].
         pub flags: u32,
-        /// With [`RemoteFeedbackV1::RESYNC`]: why the robot started a new epoch, as in
-        /// [`WheelCmdV1::resync_reason`]; 0 otherwise.
+        /// With [`RemoteFeedbackV2::RESYNC`]: why the robot started a new epoch, as in
+        /// [`WheelCmdV2::resync_reason`]; 0 otherwise.
         pub resync_reason: u32,
+        /// As [`WheelCmdV2::stop_ack`].
+        pub stop_ack: u32,
     }
 }
-has_header!(RemoteFeedbackV1, "yonder::v1::RemoteFeedback");
+has_header!(RemoteFeedbackV2, "yonder::v2::RemoteFeedback");
 
-impl RemoteFeedbackV1 {
+impl RemoteFeedbackV2 {
     /// The path ahead is blocked by an obstacle.
     pub const BLOCKED: u32 = 1 << 0;
     /// The robot is stopped by the environment supervisor.
@@ -273,6 +290,8 @@ impl RemoteFeedbackV1 {
     /// The robot started a new epoch at this posture: the operator re-synchronises its
     /// virtual robot here and issues commands in `epoch`.
     pub const RESYNC: u32 = 1 << 3;
+    /// An operator stop holds the robot ([`WheelCmdV2::STOP_LATCHED`]).
+    pub const STOP_LATCHED: u32 = 1 << 4;
 }
 
 /// Life-cycle state of a service in [`HealthV1::state`]. Zero is not a state.
@@ -476,35 +495,61 @@ impl HealthV1 {
     }
 }
 
-/// Reasons for dropping a datagram, as indices into [`LinkStateV1::dropped`].
-pub mod drop_reason {
-    /// Authentication failed.
-    pub const UNAUTHENTICATED: usize = 0;
-    /// Could not be parsed.
-    pub const MALFORMED: usize = 1;
-    /// Outside the replay window or seen before.
-    pub const REPLAYED: usize = 2;
-    /// Larger than the maximum datagram.
-    pub const OVERSIZED: usize = 3;
-    /// Older than the configured maximum age.
-    pub const TOO_OLD: usize = 4;
-    /// Unknown protocol version.
-    pub const WRONG_VERSION: usize = 5;
-    /// A bounded queue was full.
-    pub const QUEUE_FULL: usize = 6;
-    /// Anything else.
-    pub const OTHER: usize = 7;
-    /// Number of reasons.
-    pub const COUNT: usize = 8;
+/// Slots of [`LinkStateV2::dropped`]: one per drop reason of the link, by its code
+/// (`link::DropReason`, whose names `yonder stats` shows).
+pub const LINK_DROP_REASONS: usize = 22;
+/// Operators [`LinkStateV2::peers`] can show.
+pub const LINK_MAX_PEERS: usize = 4;
+
+message! {
+    /// One operator connected to the gateway, in [`LinkStateV2::peers`].
+    #[repr(C)]
+    #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
+    #[type_name("yonder::v2::LinkPeer")]
+    pub struct LinkPeerV2 {
+        /// Its name on the robot's allow list, NUL-padded UTF-8.
+        pub name: [u8; 32],
+        /// Its address: IPv6, or IPv4-mapped (`::ffff:a.b.c.d`).
+        pub addr_ip: [u8; 16],
+        /// Robot `CLOCK_MONOTONIC` ns since which its run has been connected.
+        pub connected_since_ns: u64,
+        /// Robot `CLOCK_MONOTONIC` ns of its last authentic datagram.
+        pub last_rx_ns: u64,
+        /// Authentic datagrams accepted from it.
+        pub accepted: u64,
+        /// The best clock-sync round trip with it, ns (0: none yet).
+        pub rtt_ns: u64,
+        /// The first 8 bytes of its public key's fingerprint.
+        pub fingerprint: [u8; 8],
+        /// Its address's port.
+        pub addr_port: u16,
+        /// 1 when it drives the robot, else 0.
+        pub driving: u8,
+        /// Always zero.
+        pub _pad: [u8; 5],
+    }
+}
+
+impl LinkPeerV2 {
+    /// Sets the name; returns `false` if it had to be cut to 32 bytes.
+    pub fn set_name(&mut self, name: &str) -> bool {
+        write_fixed_str(&mut self.name, name)
+    }
+
+    /// The name.
+    pub fn name(&self) -> &str {
+        read_fixed_str(&self.name)
+    }
 }
 
 message! {
     /// `link/state`: the gateway's view of the internet link. "local" is the operator PC,
-    /// "remote" is the robot PC.
+    /// "remote" is the robot PC. The figures are those of the operator who drives (or the
+    /// last who did); `peers` lists everyone connected.
     #[repr(C)]
     #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, ZeroCopySend)]
-    #[type_name("yonder::v1::LinkState")]
-    pub struct LinkStateV1 {
+    #[type_name("yonder::v2::LinkState")]
+    pub struct LinkStateV2 {
         /// Common header; `origin_ns` = when the estimate was last updated.
         pub header: Header,
         /// Round-trip time p50 over the recent window, ns.
@@ -517,21 +562,31 @@ message! {
         pub one_way_local_to_remote_ns: i64,
         /// One-way delay estimate robot → operator, ns.
         pub one_way_remote_to_local_ns: i64,
-        /// Robot `CLOCK_MONOTONIC` ns of the last valid datagram; 0 if none.
+        /// Robot `CLOCK_MONOTONIC` ns of the last authentic datagram of the driver; 0 if none.
         pub last_rx_ns: u64,
         /// Datagrams that arrived out of order since start.
         pub reordered: u64,
-        /// Dropped datagrams per reason ([`drop_reason`]) since start.
-        pub dropped: [u64; drop_reason::COUNT],
+        /// Dropped datagrams per reason (`link::DropReason` code) since start, every sender.
+        pub dropped: [u64; LINK_DROP_REASONS],
+        /// Datagrams the kernel dropped at the socket (its receive buffer was full).
+        pub queue_full: u64,
+        /// Handshakes completed since start (rekeys included).
+        pub handshakes: u64,
+        /// Cookie replies sent since start (the gateway was under load).
+        pub cookie_replies: u64,
+        /// The operators connected, `peer_count` of them.
+        pub peers: [LinkPeerV2; LINK_MAX_PEERS],
         /// Loss over the recent window, parts per million.
         pub loss_ppm: u32,
-        /// 1 when the link is up, else 0.
+        /// 1 when the driver's link is up, else 0.
         pub up: u8,
+        /// Valid entries of `peers`.
+        pub peer_count: u8,
         /// Always zero.
-        pub _pad: [u8; 3],
+        pub _pad: [u8; 2],
     }
 }
-has_header!(LinkStateV1, "yonder::v1::LinkState");
+has_header!(LinkStateV2, "yonder::v2::LinkState");
 
 #[cfg(test)]
 mod layout_tests {
@@ -573,35 +628,37 @@ mod layout_tests {
 
     #[test]
     fn wheel_cmd_layout_is_pinned() {
-        assert_layout!(WheelCmdV1, size = 128, align = 8, {
+        assert_layout!(WheelCmdV2, size = 136, align = 8, {
             header: 0, v_cm_s: 24, omega_rad_s: 32, left_cm_s: 40, right_cm_s: 48,
             pose_origin_ns: 56, tick: 64, pose_x_cm: 72, pose_y_cm: 80, pose_theta_rad: 88,
-            forward_cap_cm_s: 96, flags: 104, epoch: 108, active_index: 112, started_first: 116,
-            started_count: 120, resync_reason: 124,
+            forward_cap_cm_s: 96, epoch: 104, flags: 112, active_index: 116, started_first: 120,
+            started_count: 124, resync_reason: 128, stop_ack: 132,
         });
     }
 
     #[test]
     fn operator_command_layout_is_pinned() {
-        assert_layout!(OperatorCommandV1, size = 88, align = 8, {
+        assert_layout!(OperatorCommandV2, size = 96, align = 8, {
             header: 0, operator_send_ns: 24, arrival_ns: 32, issue_ns: 40, v_cm_s: 48,
-            omega_rad_s: 56, session: 64, epoch: 68, index: 72, flags: 76, kind: 80, _pad: 81,
+            omega_rad_s: 56, epoch: 64, session: 72, index: 76, flags: 80, stop_id: 84,
+            after_stop: 88, kind: 92, _pad: 93,
         });
     }
 
     #[test]
     fn filter_command_layout_is_pinned() {
-        assert_layout!(FilterCommandV1, size = 72, align = 8, {
-            header: 0, emit_ns: 24, issue_ns: 32, v_cm_s: 40, omega_rad_s: 48, index: 56,
-            epoch: 60, backlog: 64, catch_up: 68, kind: 69, _pad: 70,
+        assert_layout!(FilterCommandV2, size = 88, align = 8, {
+            header: 0, emit_ns: 24, issue_ns: 32, v_cm_s: 40, omega_rad_s: 48, epoch: 56,
+            index: 64, backlog: 68, stop_id: 72, after_stop: 76, catch_up: 80, kind: 81,
+            _pad: 82,
         });
     }
 
     #[test]
     fn remote_feedback_layout_is_pinned() {
-        assert_layout!(RemoteFeedbackV1, size = 112, align = 8, {
+        assert_layout!(RemoteFeedbackV2, size = 120, align = 8, {
             header: 0, pose_ns: 24, x_cm: 32, y_cm: 40, theta_rad: 48, ranges_cm: 56,
-            index: 96, epoch: 100, flags: 104, resync_reason: 108,
+            epoch: 96, index: 104, flags: 108, resync_reason: 112, stop_ack: 116,
         });
     }
 
@@ -635,10 +692,19 @@ mod layout_tests {
 
     #[test]
     fn link_state_layout_is_pinned() {
-        assert_layout!(LinkStateV1, size = 152, align = 8, {
+        assert_layout!(LinkStateV2, size = 672, align = 8, {
             header: 0, rtt_p50_ns: 24, rtt_last_ns: 32, clock_offset_ns: 40,
             one_way_local_to_remote_ns: 48, one_way_remote_to_local_ns: 56, last_rx_ns: 64,
-            reordered: 72, dropped: 80, loss_ppm: 144, up: 148, _pad: 149,
+            reordered: 72, dropped: 80, queue_full: 256, handshakes: 264, cookie_replies: 272,
+            peers: 280, loss_ppm: 664, up: 668, peer_count: 669, _pad: 670,
+        });
+    }
+
+    #[test]
+    fn link_peer_layout_is_pinned() {
+        assert_layout!(LinkPeerV2, size = 96, align = 8, {
+            name: 0, addr_ip: 32, connected_since_ns: 48, last_rx_ns: 56, accepted: 64,
+            rtt_ns: 72, fingerprint: 80, addr_port: 88, driving: 90, _pad: 91,
         });
     }
 
@@ -651,13 +717,14 @@ mod layout_tests {
     fn check_versioned<T: HasHeader>(rust_name_suffix: &str) -> &'static str {
         let name = iceoryx_name::<T>();
         assert_eq!(name, T::TYPE_NAME, "TYPE_NAME and #[type_name] differ");
-        assert!(
-            name.starts_with("yonder::v1::"),
-            "{name} carries no version"
-        );
+        // The Rust name's version is the iceoryx2 name's: `FooV2` is `yonder::v2::Foo`.
         let rust = core::any::type_name::<T>();
         assert!(rust.ends_with(rust_name_suffix), "{rust}");
-        assert!(rust.ends_with("V1"), "{rust} carries no version");
+        let (base, version) = rust_name_suffix
+            .rsplit_once('V')
+            .unwrap_or_else(|| panic!("{rust} carries no version"));
+        assert!(version.parse::<u32>().is_ok(), "{rust} carries no version");
+        assert_eq!(name, format!("yonder::v{version}::{base}"), "{rust}");
         name
     }
 
@@ -666,12 +733,12 @@ mod layout_tests {
         let names = [
             check_versioned::<VisionPoseV1>("VisionPoseV1"),
             check_versioned::<RobotRangesV1>("RobotRangesV1"),
-            check_versioned::<WheelCmdV1>("WheelCmdV1"),
-            check_versioned::<OperatorCommandV1>("OperatorCommandV1"),
-            check_versioned::<FilterCommandV1>("FilterCommandV1"),
-            check_versioned::<RemoteFeedbackV1>("RemoteFeedbackV1"),
+            check_versioned::<WheelCmdV2>("WheelCmdV2"),
+            check_versioned::<OperatorCommandV2>("OperatorCommandV2"),
+            check_versioned::<FilterCommandV2>("FilterCommandV2"),
+            check_versioned::<RemoteFeedbackV2>("RemoteFeedbackV2"),
             check_versioned::<HealthV1>("HealthV1"),
-            check_versioned::<LinkStateV1>("LinkStateV1"),
+            check_versioned::<LinkStateV2>("LinkStateV2"),
         ];
         for (i, a) in names.iter().enumerate() {
             for b in &names[i + 1..] {
@@ -689,7 +756,7 @@ mod layout_tests {
             assert_eq!(CommandKind::from_u8(k as u8), Some(k));
         }
         assert_eq!(CommandKind::from_u8(0), None);
-        assert_eq!(OperatorCommandV1::default().kind(), None);
+        assert_eq!(OperatorCommandV2::default().kind(), None);
         for s in [
             ServiceState::Starting,
             ServiceState::Running,

@@ -151,21 +151,21 @@ pub const VISION_POSE_TOPIC: TopicSpec<VisionPoseV1> = TopicSpec::new(VISION_POS
 pub const ROBOT_RANGES_TOPIC: TopicSpec<RobotRangesV1> =
     TopicSpec::new(ROBOT_RANGES, ROBOT_RANGES_QOS);
 /// `robot/wheel_cmd` with its type and QoS.
-pub const ROBOT_WHEEL_CMD_TOPIC: TopicSpec<WheelCmdV1> =
+pub const ROBOT_WHEEL_CMD_TOPIC: TopicSpec<WheelCmdV2> =
     TopicSpec::new(ROBOT_WHEEL_CMD, ROBOT_WHEEL_CMD_QOS);
 /// `operator/command` with its type and QoS.
-pub const OPERATOR_COMMAND_TOPIC: TopicSpec<OperatorCommandV1> =
+pub const OPERATOR_COMMAND_TOPIC: TopicSpec<OperatorCommandV2> =
     TopicSpec::new(OPERATOR_COMMAND, OPERATOR_COMMAND_QOS);
 /// `filter/command` with its type and QoS.
-pub const FILTER_COMMAND_TOPIC: TopicSpec<FilterCommandV1> =
+pub const FILTER_COMMAND_TOPIC: TopicSpec<FilterCommandV2> =
     TopicSpec::new(FILTER_COMMAND, FILTER_COMMAND_QOS);
 /// `remote/feedback` with its type and QoS.
-pub const REMOTE_FEEDBACK_TOPIC: TopicSpec<RemoteFeedbackV1> =
+pub const REMOTE_FEEDBACK_TOPIC: TopicSpec<RemoteFeedbackV2> =
     TopicSpec::new(REMOTE_FEEDBACK, REMOTE_FEEDBACK_QOS);
 /// `sim/truth` with its type and QoS: the simulated plant's true posture, at the vision rate.
 pub const SIM_TRUTH_TOPIC: TopicSpec<VisionPoseV1> = TopicSpec::new(SIM_TRUTH, VISION_POSE_QOS);
 /// `link/state` with its type and QoS.
-pub const LINK_STATE_TOPIC: TopicSpec<LinkStateV1> = TopicSpec::new(LINK_STATE, LINK_STATE_QOS);
+pub const LINK_STATE_TOPIC: TopicSpec<LinkStateV2> = TopicSpec::new(LINK_STATE, LINK_STATE_QOS);
 
 /// Every fixed topic with its QoS (the health topics are per service: [`health_topic`]).
 pub const FIXED_TOPICS: [(&str, Qos); 7] = [

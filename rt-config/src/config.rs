@@ -12,6 +12,7 @@
 //! and looking whether the key file exists ([`ConfigFiles`], which tests replace):
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
+use crate::link::Validate as _;
 use crate::rt::{RtSettings, SchedPolicy};
 use crate::serial::{Lm629Scale, NoiseParams, PortParams};
 use serde::{Deserialize, Serialize};
@@ -584,8 +585,35 @@ pub struct ControlSection {
     /// No fresh `vision/pose` for this long: hold the robot (ms). Default 200, an own choice:
     /// six camera frames.
     pub pose_timeout_ms: u64,
+    /// What the robot does when nothing comes from the operator: `"finish-path"` (default,
+    /// the thesis's behaviour: it finishes the path it has and stops) or
+    /// `{ stop-after-ms = N }` (it stops after N ms of silence). Shown to the operator.
+    pub on_link_silence: OnLinkSilence,
     /// `[control.rt]`.
     pub rt: RtSettings,
+}
+
+/// `[control] on-link-silence`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnLinkSilence {
+    /// Finish the path received, then stop (Δs → 0).
+    #[default]
+    FinishPath,
+    /// Stop after this many ms without a datagram from the operator.
+    StopAfterMs(u64),
+}
+
+impl OnLinkSilence {
+    /// The controller's policy.
+    pub fn policy(self) -> teleop::control::LinkSilence {
+        match self {
+            OnLinkSilence::FinishPath => teleop::control::LinkSilence::FinishPath,
+            OnLinkSilence::StopAfterMs(ms) => teleop::control::LinkSilence::StopAfter {
+                after_ns: int(ms).saturating_mul(NS_PER_MS),
+            },
+        }
+    }
 }
 
 impl Default for ControlSection {
@@ -593,6 +621,7 @@ impl Default for ControlSection {
         Self {
             period_ms: 50,
             pose_timeout_ms: 200,
+            on_link_silence: OnLinkSilence::FinishPath,
             rt: RtSettings::default(),
         }
     }
@@ -608,6 +637,17 @@ impl ControlSection {
             1,
             60_000,
         );
+        if let OnLinkSilence::StopAfterMs(ms) = self.on_link_silence {
+            // The gateway reports the link at most every 100 ms: a shorter silence cannot be
+            // told from the reporting delay.
+            v.range_int(
+                &join(prefix, "on-link-silence"),
+                "stop-after-ms",
+                int(ms),
+                200,
+                600_000,
+            );
+        }
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -644,8 +684,16 @@ impl SupervisorFeedSection {
 pub struct GatewaySection {
     /// UDP address to listen on. Default `0.0.0.0:7700`.
     pub listen: String,
-    /// The link's pre-shared key (`yonder keygen`), relative to this file. Default `link.key`.
+    /// The robot's private key (`yonder keygen --out robot.key`, mode 0600), relative to this
+    /// file. Default `robot.key`. Its public key goes into each operator's config.
     pub key_file: PathBuf,
+    /// An optional pre-shared key (`yonder keygen --psk --out link.psk`), a second secret every
+    /// operator must hold too; relative to this file.
+    pub psk_file: Option<PathBuf>,
+    /// The operators allowed to connect, by name and public key (`yonder keygen` prints the
+    /// line to paste). Removing one revokes it: its session ends and its next handshake is
+    /// refused (the gateway re-reads this list when the file changes).
+    pub operators: Vec<AllowedOperator>,
     /// No authenticated datagram from the operator for this long: the link is down (ms).
     /// Default 1000. The robot then finishes the path it has and stops.
     pub link_timeout_ms: u64,
@@ -661,11 +709,13 @@ pub struct GatewaySection {
     /// overflows, instead of the kernel default's 2 ms. Above `net.core.rmem_max` it needs
     /// CAP_NET_ADMIN; without, the gateway warns and runs with what it got.
     pub recv_buffer_kb: u64,
-    /// Where the lowest operator session still accepted is kept across restarts, so that a
-    /// restarted gateway refuses captures of older sessions. Optional, relative to this file.
+    /// Where the newest handshake time of each operator is kept across restarts, so that a
+    /// restarted gateway refuses replays of handshakes it answered before (they can never
+    /// complete a session: new keys every handshake; this only saves the work). Optional,
+    /// relative to this file.
     pub session_floor_file: Option<PathBuf>,
-    /// `[gateway.link]`: session policy and rate limits.
-    pub link: crate::link::ReceiverParams,
+    /// `[gateway.link]`: session lifetimes and rate limits.
+    pub link: crate::link::LinkParams,
     /// `[gateway.clock]`: the four-stamp clock filter.
     pub clock: crate::link::ClockSyncParams,
     /// `[gateway.rt]`.
@@ -676,22 +726,95 @@ impl Default for GatewaySection {
     fn default() -> Self {
         Self {
             listen: "0.0.0.0:7700".to_owned(),
-            key_file: PathBuf::from("link.key"),
+            key_file: PathBuf::from("robot.key"),
+            psk_file: None,
+            operators: Vec::new(),
             link_timeout_ms: 1000,
             ping_period_ms: 500,
             summary_period_ms: 1000,
             poll_us: 500,
             recv_buffer_kb: 16384,
             session_floor_file: None,
-            link: crate::link::ReceiverParams::default(),
+            link: crate::link::LinkParams::default(),
             clock: crate::link::ClockSyncParams::default(),
             rt: RtSettings::default(),
         }
     }
 }
 
+/// One line of `[gateway] operators`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct AllowedOperator {
+    /// Shown in `yonder stats` and the gateway's log: 1 to 32 letters, digits, `.`, `_`, `-`.
+    pub name: String,
+    /// Its public key: 64 hex digits (`yonder keygen` prints it).
+    pub public_key: String,
+}
+
 impl GatewaySection {
+    /// The allow list, parsed (the config is valid, so every key parses).
+    pub fn allowed_operators(&self) -> Vec<link::OperatorEntry> {
+        self.operators
+            .iter()
+            .filter_map(|o| {
+                Some(link::OperatorEntry {
+                    name: o.name.clone(),
+                    public_key: link::PublicKey::parse(&o.public_key).ok()?,
+                })
+            })
+            .collect()
+    }
+
+    fn validate_operators(&self, prefix: &str, v: &mut Violations) {
+        if self.operators.len() > link::robot::MAX_OPERATORS {
+            v.push(
+                join(prefix, "operators"),
+                format!("{} entries", self.operators.len()),
+                format!("at most {} operators", link::robot::MAX_OPERATORS),
+            );
+        }
+        let mut keys = Vec::new();
+        for (i, o) in self.operators.iter().enumerate() {
+            let at = format!("{prefix}.operators[{i}]");
+            let name_ok = !o.name.is_empty()
+                && o.name.len() <= 32
+                && o
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+            if !name_ok {
+                v.push(
+                    join(&at, "name"),
+                    format!("{:?}", o.name),
+                    "must be 1 to 32 letters, digits, '.', '_' or '-'",
+                );
+            } else if self.operators[..i].iter().any(|p| p.name == o.name) {
+                v.push(
+                    join(&at, "name"),
+                    format!("{:?}", o.name),
+                    "is used twice; every operator needs a name of its own",
+                );
+            }
+            match link::PublicKey::parse(&o.public_key) {
+                Ok(k) if keys.contains(&k) => v.push(
+                    join(&at, "public-key"),
+                    format!("{:?}", o.public_key),
+                    "is listed twice; every operator needs a key pair of its own",
+                ),
+                Ok(k) => keys.push(k),
+                // The key is public: echoing it is fine.
+                Err(e) => v.push(
+                    join(&at, "public-key"),
+                    format!("{:?}", o.public_key),
+                    format!("{e}: paste the public key `yonder keygen` printed on that operator's PC"),
+                ),
+            }
+        }
+    }
+
     fn validate(&self, prefix: &str, v: &mut Violations) {
+        self.validate_operators(prefix, v);
         if self.listen.parse::<std::net::SocketAddr>().is_err() {
             v.push(
                 join(prefix, "listen"),
@@ -957,6 +1080,7 @@ impl StackConfig {
         a.robot_port.path = resolve(&base, &a.robot_port.path);
         a.vision_port.path = resolve(&base, &a.vision_port.path);
         file.gateway.key_file = resolve(&base, &file.gateway.key_file);
+        file.gateway.psk_file = file.gateway.psk_file.as_deref().map(|p| resolve(&base, p));
         file.gateway.session_floor_file = file
             .gateway
             .session_floor_file
@@ -974,14 +1098,39 @@ impl StackConfig {
         file.gateway.validate("gateway", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
-        // The gateway needs its key before it starts.
-        if services.contains(&ServiceKind::Gateway) && !files.is_file(&file.gateway.key_file) {
-            let key = file.gateway.key_file.display();
-            v.push(
-                "gateway.key-file",
-                format!("{:?}", key.to_string()),
-                format!("does not exist: create it with `yonder keygen --out {key}`"),
-            );
+        // The gateway needs its key and someone to let in before it starts. (Whether the key
+        // files are readable, private and well-formed is the gateway's own loader's check,
+        // which `yonder config check` runs too.)
+        if services.contains(&ServiceKind::Gateway) {
+            let g = &file.gateway;
+            if !files.is_file(&g.key_file) {
+                let key = g.key_file.display();
+                v.push(
+                    "gateway.key-file",
+                    format!("{:?}", key.to_string()),
+                    format!(
+                        "does not exist: create the robot's key pair with `yonder keygen --out {key}`"
+                    ),
+                );
+            }
+            if let Some(psk) = &g.psk_file
+                && !files.is_file(psk)
+            {
+                let psk = psk.display();
+                v.push(
+                    "gateway.psk-file",
+                    format!("{:?}", psk.to_string()),
+                    format!("does not exist: create it with `yonder keygen --psk --out {psk}`"),
+                );
+            }
+            if g.operators.is_empty() {
+                v.push(
+                    "gateway.operators",
+                    "[]",
+                    "lists no operator, so nobody could drive: run `yonder keygen --out \
+                     operator.key` on the operator's PC and add the line it prints",
+                );
+            }
         }
         let map = load_map(&file, &services, &mut v, files);
         let warnings = cross_warnings(&file, &services);
@@ -1745,6 +1894,89 @@ mod tests {
                 == "/etc/yonder/test.toml: [control] period-ms = 0: must be between 1 and 1000"),
             "{e}"
         );
+    }
+
+    const KEY_A: &str = "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a";
+    const KEY_B: &str = "de9edb7d7b7dc1b4d35b61c2ece435373f8343c85b78674dadfc7e146f882b4f";
+
+    #[test]
+    fn gateway_operators_are_checked_line_by_line() {
+        let e = error_of(&format!(
+            "[gateway]\noperators = [\n  {{ name = \"alice\", public-key = \"{KEY_A}\" }},\n  \
+             {{ name = \"alice\", public-key = \"{KEY_B}\" }},\n  \
+             {{ name = \"bob smith\", public-key = \"{KEY_A}\" }},\n  \
+             {{ name = \"carol\", public-key = \"abc\" }},\n]\n"
+        ));
+        for expect in [
+            "[gateway.operators[1]] name = \"alice\": is used twice",
+            "[gateway.operators[2]] name = \"bob smith\": must be 1 to 32 letters",
+            "[gateway.operators[2]] public-key",
+            "is listed twice",
+            "[gateway.operators[3]] public-key = \"abc\": holds 3 characters",
+        ] {
+            assert!(e.contains(expect), "{expect}\n{e}");
+        }
+        let ok = parse(&format!(
+            "{MINIMAL}[gateway]\noperators = [{{ name = \"alice\", public-key = \"{KEY_A}\" }}]\n"
+        ))
+        .unwrap();
+        let list = ok.gateway().allowed_operators();
+        assert_eq!(list.len(), 1);
+        assert_eq!(list[0].public_key.to_hex(), KEY_A);
+    }
+
+    #[test]
+    fn a_gateway_in_the_stack_needs_its_key_and_an_operator() {
+        // MINIMAL has no gateway: the section alone passes there.
+        assert!(
+            parse(&format!(
+                "{MINIMAL}[gateway]\nkey-file = \"/nonexistent/robot.key\"\npsk-file = \"/nonexistent/link.psk\"\n"
+            ))
+            .is_ok()
+        );
+        let with = parse(&format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\nprefix = \"cfgtest\"\n\
+             services = [\"command-filter\", \"control\", \"gateway\"]\n\
+             [gateway]\nkey-file = \"/nonexistent/robot.key\"\npsk-file = \"/nonexistent/link.psk\"\n"
+        ))
+        .unwrap_err()
+        .to_string();
+        for expect in [
+            "[gateway] key-file = \"/nonexistent/robot.key\": does not exist: create the robot's key pair with `yonder keygen --out /nonexistent/robot.key`",
+            "[gateway] psk-file = \"/nonexistent/link.psk\": does not exist",
+            "[gateway] operators = []: lists no operator",
+        ] {
+            assert!(with.contains(expect), "{expect}\n{with}");
+        }
+    }
+
+    #[test]
+    fn on_link_silence_is_finish_path_or_stop_after_ms() {
+        let c = parse(MINIMAL).unwrap();
+        assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
+        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"))
+            .unwrap();
+        assert_eq!(c.control().on_link_silence, OnLinkSilence::StopAfterMs(1500));
+        assert_eq!(
+            c.control().on_link_silence.policy(),
+            teleop::control::LinkSilence::StopAfter {
+                after_ns: 1_500_000_000
+            }
+        );
+        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = \"finish-path\"\n")).unwrap();
+        assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
+        let e = error_of("[control]\non-link-silence = { stop-after-ms = 50 }\n");
+        assert!(
+            e.contains("[control.on-link-silence] stop-after-ms = 50: must be between 200 and 600000"),
+            "{e}"
+        );
+        let e = error_of("[control]\non-link-silence = \"stop\"\n");
+        assert!(e.contains("on-link-silence"), "{e}");
+        // The resolved config prints and parses back.
+        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"))
+            .unwrap();
+        let again = parse(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(again.control().on_link_silence, OnLinkSilence::StopAfterMs(1500));
     }
 
     #[test]

@@ -1038,7 +1038,7 @@ mod tests {
         let mut p = bus.publisher_on(OPERATOR_COMMAND_TOPIC).unwrap();
         let mut s = bus.subscriber_on(OPERATOR_COMMAND_TOPIC).unwrap();
         for i in 0..64 {
-            let c = OperatorCommandV1 {
+            let c = OperatorCommandV2 {
                 index: i,
                 kind: CommandKind::Command as u8,
                 ..Default::default()
@@ -1060,7 +1060,7 @@ mod tests {
         pose_pub.publish(pose(41), monotonic_ns()).unwrap();
         pose_pub.publish(pose(42), monotonic_ns()).unwrap();
         cmd_pub
-            .publish(WheelCmdV1::default(), monotonic_ns())
+            .publish(WheelCmdV2::default(), monotonic_ns())
             .unwrap();
         let mut pose_sub = bus.subscriber_on(VISION_POSE_TOPIC).unwrap();
         let mut cmd_sub = bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC).unwrap();

@@ -1,6 +1,9 @@
 //! `yonder config check FILE`: loads and validates a stack configuration and prints either
 //! the resolved configuration (every default filled in, every path absolute; warnings on
-//! stderr) or every violation, one per line, exiting with status 1.
+//! stderr) or every violation, one per line, exiting with status 1. With the gateway among the
+//! services it also loads the robot's key files exactly as the gateway does. An operator's
+//! configuration (a file with an `[operator]` table) is checked the way the operator loads
+//! it: the file, its keys and its scenario.
 //!
 //! This module must never start a service or touch the bus.
 
@@ -12,9 +15,11 @@ use std::process::ExitCode;
 /// `yonder config …`.
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {
-    /// Validate a stack configuration; print it resolved, or every error (exit status 1).
+    /// Validate a stack or operator configuration as the services load it; print it
+    /// resolved, or every error (exit status 1).
     Check {
-        /// The stack configuration file (e.g. config/sim.toml).
+        /// The stack configuration file (e.g. config/sim.toml) or an operator's
+        /// (config/operator.toml).
         file: PathBuf,
     },
 }
@@ -26,8 +31,59 @@ pub fn run(cmd: &ConfigCommand) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// Whether `file` is an operator's configuration (its top-level table is `[operator]`).
+fn is_operator_config(file: &std::path::Path) -> bool {
+    crate::link::keys::read_regular_file(file, crate::operator::config::CONFIG_MAX_LEN)
+        .ok()
+        .and_then(|(bytes, _)| String::from_utf8(bytes).ok())
+        .and_then(|text| text.parse::<toml::Table>().ok())
+        .is_some_and(|t| t.contains_key("operator") && !t.contains_key("stack"))
+}
+
+fn check_operator(file: &std::path::Path) -> anyhow::Result<ExitCode> {
+    use crate::operator::config::OperatorConfig;
+    let checked = OperatorConfig::load(file).and_then(|cfg| {
+        let (secret, _) = cfg.load_keys()?;
+        crate::scenario_io::load_scenario(&cfg.section.scenario)?;
+        Ok((cfg, secret.public()))
+    });
+    match checked {
+        Ok((cfg, public)) => {
+            println!(
+                "# {}: valid operator configuration. This operator's public key is {public} \
+                 (fingerprint {}); it expects the robot key with fingerprint {}.",
+                file.display(),
+                public.fingerprint(),
+                cfg.robot_key.fingerprint()
+            );
+            print!(
+                "{}",
+                toml::to_string_pretty(&crate::operator::config::OperatorFile {
+                    operator: cfg.section
+                })?
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("{e:#}");
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
+
 fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
-    match StackConfig::load(file) {
+    if is_operator_config(file) {
+        return check_operator(file);
+    }
+    let loaded = StackConfig::load(file).map_err(anyhow::Error::from).and_then(|cfg| {
+        // The gateway's own loader: readable, private, well-formed key files.
+        if cfg.services().contains(&rt_config::ServiceKind::Gateway) {
+            crate::run::gateway::load_keys(cfg.gateway())
+                .map_err(|e| anyhow::anyhow!("{}: {e:#}", file.display()))?;
+        }
+        Ok(cfg)
+    });
+    match loaded {
         Ok(cfg) => {
             for w in cfg.rendered_warnings() {
                 eprintln!("{w}");

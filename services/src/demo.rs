@@ -5,7 +5,7 @@
 //! simulation of the same scenario, with the per-topic latency percentiles of the stack.
 
 use crate::experiment::ArchSelection;
-use crate::link::keys::{generate_key, write_key_file};
+use crate::keygen::LocalKeys;
 use crate::netem::{Netem, NetemConfig};
 use crate::operator::config::{Input, OperatorConfig, OperatorSection};
 use crate::operator::{OperatorRun, print_report, write_report};
@@ -87,6 +87,7 @@ fn stack_file(
     arch: Architecture,
     gateway: SocketAddr,
     tag: &str,
+    keys: &LocalKeys,
 ) -> anyhow::Result<StackFile> {
     let f = &scenario.file;
     let mut stack = StackSection::new(
@@ -127,7 +128,8 @@ fn stack_file(
         ..PlantSimSection::default()
     };
     file.gateway.listen = gateway.to_string();
-    file.gateway.key_file = dir.join("link.key");
+    file.gateway.key_file = keys.robot_key.clone();
+    file.gateway.operators = vec![keys.allowed("demo")];
     Ok(file)
 }
 
@@ -216,10 +218,9 @@ fn run_one(
 ) -> anyhow::Result<DemoResult> {
     let dir = work.join(arch.name());
     std::fs::create_dir_all(&dir)?;
-    let key = dir.join("link.key");
-    write_key_file(&key, &generate_key()?, true)?;
+    let keys = LocalKeys::create(&dir).context("demo: making the robot's and the operator's keys")?;
     let gateway: SocketAddr = format!("127.0.0.1:{}", free_udp_port()?).parse()?;
-    let file = stack_file(&dir, scenario, arch, gateway, arch.name())?;
+    let file = stack_file(&dir, scenario, arch, gateway, arch.name(), &keys)?;
     let config = dir.join("stack.toml");
     std::fs::write(&config, toml::to_string_pretty(&file)?)?;
     // Refuse early, with the stack's own message, if the generated config is not valid.
@@ -265,7 +266,9 @@ fn run_one(
     let section = OperatorSection {
         gateway: front.to_string(),
         bind: "127.0.0.1:0".into(),
-        key_file: key.clone(),
+        key_file: keys.operator_key.clone(),
+        robot_public_key: keys.robot_public.to_hex(),
+        psk_file: None,
         scenario: args.scenario.canonicalize()?,
         architecture: arch.name().into(),
         input: Input::Scenario,
@@ -383,6 +386,10 @@ fn print_result(r: &DemoResult) {
         notices: Vec::new(),
         pings: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
+        stop_sends: Vec::new(),
+        stop_acks: Vec::new(),
+        initiations: 0,
+        sessions: 0,
         clock: Default::default(),
         schedule_jumps: 0,
         rx: Default::default(),

@@ -14,8 +14,6 @@
 //! main document, each started by a line `#@file NAME` (a TOML comment, so the seed files stay
 //! valid TOML); a name is looked up by its last path component. Never used by a service.
 
-use crate::link::wire::{self, Direction, HEADER_LEN, MAX_BODY_LEN, MAX_DATAGRAM_LEN, TAG_LEN};
-use crate::link::{Keys, LinkReceiver, ReceiverParams};
 use crate::run::acquisition::{pose_message, ranges_message};
 use crate::run::command_filter::FilterCore;
 use crate::run::control::ControlCore;
@@ -28,13 +26,9 @@ use crate::serial::robot_link::{
     HostToRobot, Lm629Scale, Lm629Velocity, RobotStatus, RobotTelemetry, RobotToHost, WheelSetpoint,
 };
 use crate::serial::vision::VisionPose;
-use chacha20poly1305::XNonce;
-use chacha20poly1305::aead::AeadInPlace;
 use rt_config::{ConfigFiles, StackConfig};
 use std::fmt::Debug;
-use std::net::{Ipv4Addr, SocketAddr};
 use std::path::Path;
-use std::sync::OnceLock;
 use teleop::control::{Controller, ExecutionMode};
 use teleop::delay::Link;
 use teleop::filter::{CommandFilter, FilterParams};
@@ -63,121 +57,15 @@ impl Verdict {
 
 // ------------------------------------------------------------------------- the link
 
-/// The key of the fuzz targets: the golden key of the wire tests (bytes 0x00..=0x1f), so the
-/// golden datagrams in `fuzz/corpus/decode/` are authentic.
-pub fn fuzz_keys() -> &'static Keys {
-    static KEYS: OnceLock<Keys> = OnceLock::new();
-    KEYS.get_or_init(|| {
-        let mut k = [0u8; 32];
-        for (i, b) in k.iter_mut().enumerate() {
-            *b = i as u8;
-        }
-        Keys::from_bytes(&k)
-    })
-}
-
-/// The link's receive path on `data`, twice:
-///
-/// 1. `data` as a datagram off the socket. An attacker without the key cannot get past the
-///    tag, so this mostly exercises the structural checks.
-/// 2. `data` as the plaintext of a datagram (header, then body, cut or zero-padded to its
-///    type's length), sealed with [`fuzz_keys`]: this reaches the body decoder with any
-///    content, as a buggy or compromised peer would.
-///
-/// Properties, in both directions: `peek_header` and `decode` never panic and agree on the
-/// header; a datagram that decodes re-encodes to exactly its bytes (canonical: no two byte
-/// strings carry the same message); a fresh [`LinkReceiver`] accepts exactly what `decode`
-/// accepts, for the same reason otherwise, and never accepts the same bytes twice.
-/// `Accepted` when either form decoded.
+/// The link's transport datagrams: `link::fuzz::transport` (the target `decode`).
 pub fn wire_datagram(data: &[u8]) -> Verdict {
-    let raw = datagram_checks(data);
-    let mut sealed = [0u8; MAX_DATAGRAM_LEN];
-    let sealed_ok =
-        seal_plaintext(data, &mut sealed).is_some_and(|n| datagram_checks(&sealed[..n]));
-    Verdict::of(raw || sealed_ok)
+    Verdict::of(crate::link::fuzz::transport(data))
 }
 
-/// Seals `plain` (header, body) into `out` with [`fuzz_keys`]; `None` if the header is too
-/// short or names no direction (such a datagram is refused before the tag anyway).
-fn seal_plaintext(plain: &[u8], out: &mut [u8; MAX_DATAGRAM_LEN]) -> Option<usize> {
-    let header = plain.get(..HEADER_LEN)?;
-    let direction = Direction::from_code(header[4])?;
-    let body_len = wire::MessageType::from_code(header[3])
-        .map_or(plain.len() - HEADER_LEN, |k| k.body_len())
-        .min(MAX_BODY_LEN);
-    let given = &plain[HEADER_LEN..];
-    let (head, rest) = out.split_at_mut(HEADER_LEN);
-    head.copy_from_slice(header);
-    let (body, rest) = rest.split_at_mut(body_len);
-    let n = given.len().min(body_len);
-    body[..n].copy_from_slice(&given[..n]);
-    body[n..].fill(0);
-    let session = u64::from_le_bytes(header[8..16].try_into().ok()?);
-    let seq = u64::from_le_bytes(header[16..24].try_into().ok()?);
-    let nonce = wire::nonce(direction, session, seq);
-    let tag = fuzz_keys()
-        .cipher
-        .encrypt_in_place_detached(XNonce::from_slice(&nonce), head, body)
-        .ok()?;
-    rest[..TAG_LEN].copy_from_slice(&tag);
-    Some(HEADER_LEN + body_len + TAG_LEN)
-}
-
-/// The properties of [`wire_datagram`] on one datagram; whether it decoded in a direction.
-fn datagram_checks(data: &[u8]) -> bool {
-    let keys = fuzz_keys();
-    let mut decoded = false;
-    for dir in [Direction::LocalToRemote, Direction::RemoteToLocal] {
-        let peeked = wire::peek_header(data, dir);
-        let result = wire::decode(data, keys, dir);
-        if let Ok(d) = &result {
-            decoded = true;
-            assert_eq!(peeked, Ok(d.header), "peek_header disagrees with decode");
-            let mut out = [0u8; MAX_DATAGRAM_LEN];
-            let n = wire::encode(
-                &d.msg,
-                keys,
-                d.header.direction,
-                d.header.session,
-                d.header.seq,
-                d.header.stamp_ns,
-                &mut out,
-            )
-            .expect("a decoded message re-encodes");
-            assert_eq!(&out[..n], data, "decoded datagram is not canonical");
-        } else if let Err(reason) = peeked {
-            assert_eq!(
-                result.as_ref().err(),
-                Some(&reason),
-                "decode skipped a check"
-            );
-        }
-        // The stateful path, at the wall-clock time the session id claims, so that the
-        // session-age rules let an authentic first datagram through.
-        let mut rx = LinkReceiver::new(keys.clone(), dir, ReceiverParams::default(), 0);
-        let from = SocketAddr::from((Ipv4Addr::LOCALHOST, 9));
-        let session = data
-            .get(8..16)
-            .and_then(|s| s.try_into().ok())
-            .map_or(0, u64::from_le_bytes);
-        let now_ms = crate::link::replay::session_start_unix_ms(session);
-        let first = rx.receive(data, from, 0, now_ms);
-        match (&result, &first) {
-            (Ok(d), Ok(r)) => {
-                assert_eq!((d.header, d.msg), (r.header, r.msg), "receiver changed it")
-            }
-            (Err(a), Err(b)) => assert_eq!(a, b, "receiver dropped for another reason"),
-            _ => panic!("decode gave {result:?}, the receiver {first:?}"),
-        }
-        let second = rx.receive(data, from, 1, now_ms);
-        assert!(
-            second.is_err(),
-            "the same datagram was accepted twice: {second:?}"
-        );
-        let c = rx.counters();
-        assert_eq!(c.accepted, u64::from(first.is_ok()), "counted {c:?}");
-    }
-    decoded
+/// The link's handshake datagrams at both ends: `link::fuzz::handshake` (the target
+/// `handshake`).
+pub fn handshake_datagram(data: &[u8]) -> Verdict {
+    Verdict::of(crate::link::fuzz::handshake(data))
 }
 
 // ------------------------------------------------------------------------ the serial links
@@ -425,7 +313,7 @@ const CONFIG_PATH: &str = "/yonder/config/fuzz.toml";
 
 /// `yonder config check` on `data` (lossy UTF-8) as the file `/yonder/config/fuzz.toml`, its
 /// map and key file served from memory (see the module header; a key file only needs to be
-/// there, the gateway is built with [`fuzz_keys`]).
+/// there, the gateway is built with the fuzz robot's key).
 ///
 /// Properties: never panics. A configuration that validates prints (`to_toml`) and that text
 /// validates again to the same values and warnings; what the services build from it at
@@ -487,7 +375,9 @@ pub fn stack_config(data: &[u8]) -> Verdict {
         t.queue_capacity,
         0,
     );
-    let _ = GatewayCore::new(fuzz_keys().clone(), cfg.gateway(), 0, 1);
+    if let Err(e) = GatewayCore::new(crate::link::fuzz::fuzz_key(0x40), None, cfg.gateway(), 0) {
+        panic!("a valid configuration's gateway is refused: {e:#}");
+    }
     Verdict::Accepted
 }
 

@@ -104,8 +104,8 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
         .unwrap_or(0)
         & 0xffff_ffff) as u32;
     // Messages held by the local link models, keyed by (release time, order of sending).
-    let mut up_queue: BTreeMap<(i64, u64), OperatorCommandV1> = BTreeMap::new();
-    let mut down_queue: BTreeMap<(i64, u64), RemoteFeedbackV1> = BTreeMap::new();
+    let mut up_queue: BTreeMap<(i64, u64), OperatorCommandV2> = BTreeMap::new();
+    let mut down_queue: BTreeMap<(i64, u64), RemoteFeedbackV2> = BTreeMap::new();
     let mut seq = 0u64;
     let mut summary = InjectSummary::default();
     let mut next_step = start;
@@ -138,10 +138,11 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 &FeedbackIn {
                     j: fb.index,
                     epoch: fb.epoch,
+                    stop_ack: fb.stop_ack,
                     pose,
                     ranges: fb.ranges_cm,
                     measured_ns: stamp_i64(fb.pose_ns),
-                    resync: fb.flags & RemoteFeedbackV1::RESYNC != 0,
+                    resync: fb.flags & RemoteFeedbackV2::RESYNC != 0,
                 },
                 now,
             );
@@ -151,7 +152,7 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 break;
             }
             let c = entry.remove();
-            let msg = OperatorCommandV1 {
+            let msg = OperatorCommandV2 {
                 arrival_ns: stamp_u64(now),
                 ..c
             };
@@ -169,34 +170,41 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
                 Outgoing::Command {
                     index,
                     epoch,
+                    after_stop,
                     twist,
                     issue_ns,
                 } => {
                     summary.commands += 1;
-                    Some(OperatorCommandV1 {
+                    Some(OperatorCommandV2 {
                         kind: CommandKind::Command as u8,
                         index,
                         epoch,
+                        after_stop,
                         session,
                         v_cm_s: twist.v,
                         omega_rad_s: twist.omega,
                         issue_ns,
                         operator_send_ns: stamp_u64(issue_ns),
-                        ..OperatorCommandV1::default()
+                        ..OperatorCommandV2::default()
                     })
                 }
-                Outgoing::Stop { index, epoch } => {
+                Outgoing::Stop {
+                    index,
+                    epoch,
+                    stop_id,
+                } => {
                     summary.stops += 1;
-                    Some(OperatorCommandV1 {
+                    Some(OperatorCommandV2 {
                         kind: CommandKind::Stop as u8,
                         index,
                         epoch,
+                        stop_id,
                         session,
                         issue_ns: next_step,
-                        ..OperatorCommandV1::default()
+                        ..OperatorCommandV2::default()
                     })
                 }
-                Outgoing::Nothing => None,
+                Outgoing::Hold | Outgoing::Nothing => None,
             };
             if let Some(m) = msg {
                 let arrival = match links.as_mut() {

@@ -30,7 +30,6 @@ pub mod health;
 pub mod inject;
 pub mod keygen;
 pub mod launch;
-pub mod link;
 pub mod logging;
 pub mod netem;
 pub mod operator;
@@ -42,6 +41,11 @@ pub mod serial;
 pub mod shutdown;
 pub mod stack;
 pub mod stats;
+#[cfg(test)]
+pub(crate) mod test_support;
+
+/// The internet link's protocol (the `link` crate), under the name the services always used.
+pub use ::link;
 
 pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
 pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};

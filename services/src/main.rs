@@ -91,11 +91,11 @@ fn message_versions() -> [&'static str; 8] {
     [
         VisionPoseV1::TYPE_NAME,
         RobotRangesV1::TYPE_NAME,
-        WheelCmdV1::TYPE_NAME,
-        OperatorCommandV1::TYPE_NAME,
-        FilterCommandV1::TYPE_NAME,
-        RemoteFeedbackV1::TYPE_NAME,
+        WheelCmdV2::TYPE_NAME,
+        OperatorCommandV2::TYPE_NAME,
+        FilterCommandV2::TYPE_NAME,
+        RemoteFeedbackV2::TYPE_NAME,
         HealthV1::TYPE_NAME,
-        LinkStateV1::TYPE_NAME,
+        LinkStateV2::TYPE_NAME,
     ]
 }

@@ -1028,7 +1028,7 @@ mod tests {
     /// the median scheduling offset, so it tests the shape; it needs a model without atoms
     /// (a clip makes a point mass that any offset turns into a large D).
     fn distribution_case(spec: LinkSpec, spacing_ns: i64, seed: u64, ks: bool) {
-        let _cpu = crate::link::CPU_HEAVY_TEST.lock();
+        let _cpu = crate::test_support::CPU_HEAVY_TEST.lock();
         let delivery = spec.delivery;
         let rig = Rig::start(spec.clone(), LinkSpec::ideal(), seed, |_| {});
         let n = 2000;
@@ -1118,7 +1118,7 @@ mod tests {
     /// Loss 0.2: about a fifth of the datagrams are missing, exactly the ones the twin loses.
     #[test]
     fn netem_loss_drops_the_twin_models_datagrams() {
-        let _cpu = crate::link::CPU_HEAVY_TEST.lock();
+        let _cpu = crate::test_support::CPU_HEAVY_TEST.lock();
         let spec = LinkSpec {
             model: DelayModelSpec::Constant { delay_ms: 2.0 },
             loss: 0.2,

@@ -21,7 +21,7 @@ use crate::shutdown::Shutdown;
 use anyhow::Context;
 use iceoryx2::prelude::*;
 use ipc_types::{
-    HEALTH_QOS, HealthV1, LINK_STATE_TOPIC, LinkStateV1, ROLE_PUBLISHER, ROLE_SUBSCRIBER,
+    HEALTH_QOS, HealthV1, LINK_STATE_TOPIC, LinkStateV2, ROLE_PUBLISHER, ROLE_SUBSCRIBER,
     ServiceState, health_topic, stamp_i64,
 };
 use rt_config::{ServiceKind, StackConfig};
@@ -147,24 +147,83 @@ pub struct LinkRow {
     pub loss_ppm: u32,
     /// Datagrams out of order since start.
     pub reordered: u64,
-    /// Datagrams dropped since start (all reasons).
+    /// Datagrams dropped since start (all reasons, the kernel's included).
     pub dropped: u64,
-    /// The same by reason: forged or wrong key, malformed, replayed or an old session,
-    /// oversized, too old, wrong protocol version, queue full, other (rate limited).
-    pub dropped_by_reason: DroppedByReason,
+    /// The same by reason: every `link::DropReason` by its name (`auth-failed`,
+    /// `unknown-session`, `wrong-address`, `bad-mac1`, `under-load`, …, zeros included), and
+    /// `queue-full` for what the kernel dropped at the socket. A flood shows here.
+    pub dropped_by_reason: std::collections::BTreeMap<String, u64>,
+    /// Handshakes completed (rekeys included).
+    pub handshakes: u64,
+    /// Cookie replies sent (the gateway was under load).
+    pub cookie_replies: u64,
+    /// The operators connected: who, from where, since when, and who drives.
+    pub operators: Vec<OperatorRow>,
 }
 
-/// [`LinkRow::dropped`] by reason (`ipc_types::drop_reason`).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
-pub struct DroppedByReason {
-    pub unauthenticated: u64,
-    pub malformed: u64,
-    pub replayed: u64,
-    pub oversized: u64,
-    pub too_old: u64,
-    pub wrong_version: u64,
-    pub queue_full: u64,
-    pub other: u64,
+/// One connected operator.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OperatorRow {
+    /// Its name on `[gateway] operators`.
+    pub name: String,
+    /// The address its session is bound to.
+    pub address: String,
+    /// Its public key's fingerprint.
+    pub fingerprint: String,
+    /// How long its run has been connected (s).
+    pub connected_s: f64,
+    /// Since its last authentic datagram (s).
+    pub last_heard_s: f64,
+    /// It drives the robot.
+    pub driving: bool,
+    /// Authentic datagrams accepted from it.
+    pub accepted: u64,
+    /// Best clock-sync round trip (ns; 0: none yet).
+    pub rtt_ns: u64,
+}
+
+fn link_row(l: &LinkStateV2, now_ns: i64) -> LinkRow {
+    let mut by_reason = std::collections::BTreeMap::new();
+    for (i, n) in l.dropped.iter().enumerate() {
+        if let Some(r) = crate::link::DropReason::from_index(i) {
+            by_reason.insert(r.name().to_owned(), *n);
+        }
+    }
+    by_reason.insert("queue-full".to_owned(), l.queue_full);
+    let since = |t: u64| (now_ns.saturating_sub(stamp_i64(t))).max(0) as f64 / 1e9;
+    let operators = l.peers[..usize::from(l.peer_count).min(ipc_types::LINK_MAX_PEERS)]
+        .iter()
+        .map(|p| {
+            let ip = std::net::Ipv6Addr::from(p.addr_ip);
+            let ip = match ip.to_ipv4_mapped() {
+                Some(v4) => std::net::IpAddr::V4(v4),
+                None => std::net::IpAddr::V6(ip),
+            };
+            OperatorRow {
+                name: p.name().to_owned(),
+                address: std::net::SocketAddr::new(ip, p.addr_port).to_string(),
+                fingerprint: crate::link::keys::to_hex(&p.fingerprint),
+                connected_s: since(p.connected_since_ns),
+                last_heard_s: since(p.last_rx_ns),
+                driving: p.driving != 0,
+                accepted: p.accepted,
+                rtt_ns: p.rtt_ns,
+            }
+        })
+        .collect();
+    LinkRow {
+        up: l.up != 0,
+        rtt_ns_p50: l.rtt_p50_ns,
+        rtt_ns_last: l.rtt_last_ns,
+        clock_offset_ns: l.clock_offset_ns,
+        loss_ppm: l.loss_ppm,
+        reordered: l.reordered,
+        dropped: l.dropped.iter().sum::<u64>() + l.queue_full,
+        dropped_by_reason: by_reason,
+        handshakes: l.handshakes,
+        cookie_replies: l.cookie_replies,
+        operators,
+    }
 }
 
 /// Everything `yonder stats` shows.
@@ -198,7 +257,7 @@ fn state_name(h: &HealthV1) -> &'static str {
 pub fn build_report(
     configured: &[&str],
     latest: &[Option<HealthV1>],
-    link: Option<&LinkStateV1>,
+    link: Option<&LinkStateV2>,
     now_ns: i64,
     stale_after_ns: i64,
 ) -> StatsReport {
@@ -208,28 +267,7 @@ pub fn build_report(
         loops: Vec::new(),
         services: Vec::new(),
         missing: Vec::new(),
-        link: link.map(|l| LinkRow {
-            up: l.up != 0,
-            rtt_ns_p50: l.rtt_p50_ns,
-            rtt_ns_last: l.rtt_last_ns,
-            clock_offset_ns: l.clock_offset_ns,
-            loss_ppm: l.loss_ppm,
-            reordered: l.reordered,
-            dropped: l.dropped.iter().sum(),
-            dropped_by_reason: {
-                use ipc_types::drop_reason as d;
-                DroppedByReason {
-                    unauthenticated: l.dropped[d::UNAUTHENTICATED],
-                    malformed: l.dropped[d::MALFORMED],
-                    replayed: l.dropped[d::REPLAYED],
-                    oversized: l.dropped[d::OVERSIZED],
-                    too_old: l.dropped[d::TOO_OLD],
-                    wrong_version: l.dropped[d::WRONG_VERSION],
-                    queue_full: l.dropped[d::QUEUE_FULL],
-                    other: l.dropped[d::OTHER],
-                }
-            },
-        }),
+        link: link.map(|l| link_row(l, now_ns)),
     };
     for (name, h) in configured.iter().zip(latest) {
         let Some(h) = h else {
@@ -463,15 +501,63 @@ pub fn render_table(r: &StatsReport) -> String {
     if let Some(l) = &r.link {
         out.push_str(&format!(
             "\nlink {}: rtt p50 {}, last {}, clock offset {} ns, loss {} ppm, reordered {}, \
-             dropped {}\n",
+             dropped {}, handshakes {}, cookie replies {}\n",
             if l.up { "up" } else { "DOWN" },
             human_ns(l.rtt_ns_p50),
             human_ns(l.rtt_ns_last),
             l.clock_offset_ns,
             l.loss_ppm,
             l.reordered,
-            l.dropped
+            l.dropped,
+            l.handshakes,
+            l.cookie_replies
         ));
+        let flood: Vec<String> = l
+            .dropped_by_reason
+            .iter()
+            .filter(|(_, n)| **n > 0)
+            .map(|(r, n)| format!("{r} {n}"))
+            .collect();
+        if !flood.is_empty() {
+            out.push_str(&format!("dropped by reason: {}\n", flood.join(", ")));
+        }
+        if l.operators.is_empty() {
+            out.push_str("no operator connected\n");
+        } else {
+            let rows: Vec<Vec<String>> = l
+                .operators
+                .iter()
+                .map(|o| {
+                    vec![
+                        o.name.clone(),
+                        if o.driving { "drives" } else { "-" }.to_owned(),
+                        o.address.clone(),
+                        format!("{:.1} s", o.connected_s),
+                        format!("{:.1} s ago", o.last_heard_s),
+                        if o.rtt_ns > 0 {
+                            human_ns(o.rtt_ns)
+                        } else {
+                            "-".into()
+                        },
+                        o.fingerprint.clone(),
+                    ]
+                })
+                .collect();
+            table(
+                &mut out,
+                &[
+                    "OPERATOR",
+                    "DRIVES",
+                    "ADDRESS",
+                    "CONNECTED",
+                    "HEARD",
+                    "RTT",
+                    "FINGERPRINT",
+                ],
+                &rows,
+                3,
+            );
+        }
     }
     out
 }
@@ -489,8 +575,8 @@ struct Observer {
     names: Vec<String>,
     health: Vec<Option<Sub<HealthV1>>>,
     latest: Vec<Option<HealthV1>>,
-    link_sub: Option<Sub<LinkStateV1>>,
-    link: Option<LinkStateV1>,
+    link_sub: Option<Sub<LinkStateV2>>,
+    link: Option<LinkStateV2>,
 }
 
 impl Observer {
@@ -735,25 +821,46 @@ mod tests {
 
     #[test]
     fn link_state_is_summarised() {
-        let mut l = LinkStateV1 {
+        let mut l = LinkStateV2 {
             rtt_p50_ns: 80_000_000,
             rtt_last_ns: 90_000_000,
             clock_offset_ns: -5,
             loss_ppm: 1200,
             reordered: 4,
             up: 1,
-            ..LinkStateV1::default()
+            ..LinkStateV2::default()
         };
-        l.dropped[0] = 2;
-        l.dropped[3] = 5;
-        let r = build_report(&[], &[], Some(&l), 0, 1);
+        l.dropped[crate::link::DropReason::AuthFailed.index()] = 2;
+        l.dropped[crate::link::DropReason::UnknownSession.index()] = 5;
+        l.queue_full = 1;
+        l.peer_count = 1;
+        l.peers[0].set_name("alice");
+        l.peers[0].addr_ip = std::net::Ipv4Addr::new(192, 0, 2, 7).to_ipv6_mapped().octets();
+        l.peers[0].addr_port = 40_000;
+        l.peers[0].connected_since_ns = 1_000_000_000;
+        l.peers[0].last_rx_ns = 9_500_000_000;
+        l.peers[0].driving = 1;
+        let r = build_report(&[], &[], Some(&l), 10_000_000_000, 1);
         let link = r.link.clone().unwrap();
         assert!(link.up);
         assert_eq!(
             (link.dropped, link.loss_ppm, link.clock_offset_ns),
-            (7, 1200, -5)
+            (8, 1200, -5)
         );
-        assert!(render_table(&r).contains("link up: rtt p50 80.00 ms, last 90.00 ms"));
+        assert_eq!(link.dropped_by_reason["auth-failed"], 2);
+        assert_eq!(link.dropped_by_reason["unknown-session"], 5);
+        assert_eq!(link.dropped_by_reason["queue-full"], 1);
+        assert_eq!(link.dropped_by_reason["replayed"], 0);
+        let o = &link.operators[0];
+        assert_eq!((o.name.as_str(), o.address.as_str(), o.driving), ("alice", "192.0.2.7:40000", true));
+        assert_eq!((o.connected_s, o.last_heard_s), (9.0, 0.5));
+        let t = render_table(&r);
+        assert!(t.contains("link up: rtt p50 80.00 ms, last 90.00 ms"), "{t}");
+        assert!(
+            t.contains("dropped by reason: auth-failed 2, queue-full 1, unknown-session 5"),
+            "{t}"
+        );
+        assert!(t.lines().any(|l| l.starts_with("alice") && l.contains("drives") && l.contains("192.0.2.7:40000")), "{t}");
     }
 
     #[test]

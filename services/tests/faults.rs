@@ -121,7 +121,7 @@ fn truth_at(truth: &[(Instant, VisionPoseV1)], t: Instant) -> Pose {
 
 /// Every wheel command within the speed limits, and every measured speed too.
 fn assert_within_limits(
-    wheels: &[(Instant, WheelCmdV1)],
+    wheels: &[(Instant, WheelCmdV2)],
     truth: &[(Instant, VisionPoseV1)],
 ) -> (f64, f64) {
     for (_, w) in wheels {
@@ -143,7 +143,7 @@ fn assert_within_limits(
 }
 
 /// Command indices that started on the robot, with the tick that started them.
-fn started(wheels: &[(Instant, WheelCmdV1)]) -> Vec<(u32, Instant, u32)> {
+fn started(wheels: &[(Instant, WheelCmdV2)]) -> Vec<(u32, Instant, u64)> {
     let mut out = Vec::new();
     for (t, w) in wheels {
         for k in w.started_first..w.started_first + w.started_count {
@@ -156,7 +156,7 @@ fn started(wheels: &[(Instant, WheelCmdV1)]) -> Vec<(u32, Instant, u32)> {
 /// No command started twice, none skipped silently: within an epoch the started indices run
 /// on without a gap; a new epoch (a new session's indices may start over) only for a reason
 /// the robot recorded. Returns how many epochs began with commands skipped or restarted.
-fn assert_exactly_once_or_reported(wheels: &[(Instant, WheelCmdV1)]) -> usize {
+fn assert_exactly_once_or_reported(wheels: &[(Instant, WheelCmdV2)]) -> usize {
     let s = started(wheels);
     let mut seen = std::collections::BTreeSet::new();
     for (k, _, e) in &s {
@@ -176,7 +176,7 @@ fn assert_exactly_once_or_reported(wheels: &[(Instant, WheelCmdV1)]) -> usize {
         epochs += 1;
         let reasons: Vec<u32> = wheels
             .iter()
-            .filter(|(_, w)| w.epoch > ea && w.epoch <= eb && w.flags & WheelCmdV1::RESYNC != 0)
+            .filter(|(_, w)| w.epoch > ea && w.epoch <= eb && w.flags & WheelCmdV2::RESYNC != 0)
             .map(|(_, w)| w.resync_reason)
             .collect();
         assert!(
@@ -189,7 +189,7 @@ fn assert_exactly_once_or_reported(wheels: &[(Instant, WheelCmdV1)]) -> usize {
 
 /// With `FAULTS_DEBUG` set: the robot's wheel commands and posture every 0.25 s, and
 /// everything the stack printed.
-fn debug_dump(stack: &Stack, wheels: &[(Instant, WheelCmdV1)], truth: &[(Instant, VisionPoseV1)]) {
+fn debug_dump(stack: &Stack, wheels: &[(Instant, WheelCmdV2)], truth: &[(Instant, VisionPoseV1)]) {
     if std::env::var_os("FAULTS_DEBUG").is_none() || wheels.is_empty() {
         return;
     }
@@ -670,7 +670,7 @@ fn operator_clock_jumps_forward_and_backward_estimates_recover_no_command_twice_
     let robot_resyncs = wheels
         .iter()
         // Not the controller's own start, nor the operator's session start (it knows).
-        .filter(|(_, w)| w.flags & WheelCmdV1::RESYNC != 0 && !matches!(w.resync_reason, 5 | 6))
+        .filter(|(_, w)| w.flags & WheelCmdV2::RESYNC != 0 && !matches!(w.resync_reason, 5 | 6))
         .map(|(_, w)| w.epoch)
         .collect::<std::collections::BTreeSet<_>>()
         .len();

@@ -1,9 +1,10 @@
 //! A flood of junk at the gateway while the operator drives `thesis-sim` through it: about
 //! 100 000 datagrams per second for 15 s, from 256 sockets on 16 loopback addresses (random
-//! bytes of every length, and well-formed headers sealed with the wrong key). The operator's
-//! commands still run, its clock-sync round trips stay within their range before the flood,
-//! every junk datagram the gateway read is counted as dropped (by reason), the kernel's own
-//! drops are counted too, and the gateway's memory stays flat.
+//! bytes of every length, well-formed transport datagrams sealed with keys of no session, and
+//! handshakes made for another robot's key). The operator's commands still run, its
+//! clock-sync round trips stay within their range before the flood, every junk datagram the
+//! gateway read is counted as dropped (by reason) without any of them reaching the
+//! cryptography, the kernel's own drops are counted too, and the gateway's memory stays flat.
 
 #![allow(clippy::unwrap_used)]
 
@@ -14,9 +15,11 @@ use common::stack::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use services::clock::monotonic_ns;
-use services::link::keys::Keys;
+use services::link::fuzz::fuzz_key;
+use services::link::handshake::{InitPayload, Initiator};
+use services::link::handshake::TransportKeys;
+use services::link::session::Session;
 use services::link::wire::{self, Direction, Message};
-use services::link::{LinkSender, session_id, unix_ms_now};
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
 use std::net::UdpSocket;
@@ -59,8 +62,10 @@ const RTT_MARGIN_MS: f64 = 5.0;
 const RSS_GROWTH_KB: u64 = 256;
 
 /// `n` junk datagrams: half random bytes of random length (0–600: too short, bad magic, too
-/// long), half well-formed headers of every operator message type with a body and tag sealed
-/// under a key the gateway does not hold (they reach the tag check unless rate-limited).
+/// long), the rest well-formed transport datagrams of every operator message kind sealed
+/// under keys of no session at the gateway (random session indices), and handshakes made for
+/// another robot's key. None of them should cost the gateway a decryption or a public-key
+/// operation.
 fn junk(n: usize, rng: &mut Pcg64Mcg) -> Vec<Vec<u8>> {
     let mut out = Vec::with_capacity(n);
     let mut buf = [0u8; wire::MAX_DATAGRAM_LEN];
@@ -68,13 +73,34 @@ fn junk(n: usize, rng: &mut Pcg64Mcg) -> Vec<Vec<u8>> {
         if i % 2 == 0 {
             let len = rng.random_range(0..=600);
             out.push((0..len).map(|_| rng.random::<u8>()).collect());
+        } else if i % 10 == 1 {
+            let mut init = [0u8; wire::INIT_LEN];
+            let payload = InitPayload {
+                timestamp_ns: rng.random(),
+                run_id: rng.random(),
+            };
+            Initiator::start(
+                &fuzz_key(rng.random()),
+                &fuzz_key(0x55).public(),
+                None,
+                payload,
+                rng.random(),
+                None,
+                None,
+                &mut init,
+            )
+            .unwrap();
+            out.push(init.to_vec());
         } else {
-            let key: [u8; 32] = rng.random();
-            let session = session_id(unix_ms_now(), rng.random());
-            let mut tx = LinkSender::new(Keys::from_bytes(&key), Direction::LocalToRemote, session);
+            let keys = TransportKeys {
+                local_to_remote: rng.random(),
+                remote_to_local: rng.random(),
+            };
+            let mut tx = Session::new(&keys, Direction::LocalToRemote, 1, rng.random(), 0, i64::MAX);
             let msg = match i % 6 {
                 1 => Message::Command(wire::Command {
                     index: rng.random_range(0..1000),
+                    after_stop: 0,
                     epoch: rng.random_range(0..4),
                     v_cm_s: 30.0,
                     omega_rad_s: 0.0,
@@ -83,9 +109,12 @@ fn junk(n: usize, rng: &mut Pcg64Mcg) -> Vec<Vec<u8>> {
                 3 => Message::Ping(wire::Ping {
                     t1_ns: rng.random_range(0..i64::MAX),
                 }),
-                _ => Message::Stop(wire::Stop { epoch: 0 }),
+                _ => Message::Stop(wire::Stop {
+                    epoch: 0,
+                    stop_id: 1,
+                }),
             };
-            let n = tx.seal(&msg, 0, &mut buf).unwrap();
+            let n = tx.seal(&msg, 0, 0, &mut buf).unwrap();
             out.push(buf[..n].to_vec());
         }
     }
@@ -203,27 +232,16 @@ fn kernel_drops(port: u16) -> u64 {
 }
 
 /// The gateway's counters, its resident memory and the link's drops by reason.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 struct Snapshot {
     accepted: u64,
     dropped: u64,
     rss_kb: u64,
-    by_reason: [u64; 8],
+    by_reason: std::collections::BTreeMap<String, u64>,
     /// The gateway's CPU time so far (user + system, s).
     cpu_s: f64,
     at: Instant,
 }
-
-const REASONS: [&str; 8] = [
-    "unauthenticated",
-    "malformed",
-    "replayed",
-    "oversized",
-    "too_old",
-    "wrong_version",
-    "queue_full",
-    "other",
-];
 
 fn snapshot(stack: &Stack) -> Snapshot {
     let s = stack.stats();
@@ -242,7 +260,12 @@ fn snapshot(stack: &Stack) -> Snapshot {
         accepted: g["counters"]["rx_accepted"].as_u64().unwrap(),
         dropped: g["counters"]["rx_dropped"].as_u64().unwrap(),
         rss_kb: g["rss_kb"].as_u64().unwrap(),
-        by_reason: REASONS.map(|r| d[r].as_u64().unwrap()),
+        by_reason: d
+            .as_object()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_u64().unwrap()))
+            .collect(),
     }
 }
 
@@ -330,15 +353,16 @@ fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
         sent.iter().map(|s| s.failed).sum::<u64>(),
         sent.iter().map(|s| s.cpu_s).sum::<f64>()
     );
-    let d = |i: usize| after.by_reason[i] - before.by_reason[i];
+    let d = |r: &str| after.by_reason[r] - before.by_reason[r];
     println!(
         "gateway: accepted +{}, dropped +{} ({}); rss {} KiB before, {} KiB 2 s in, {} KiB after",
         after.accepted - before.accepted,
         after.dropped - before.dropped,
-        REASONS
-            .iter()
-            .enumerate()
-            .map(|(i, r)| format!("{r} +{}", d(i)))
+        after
+            .by_reason
+            .keys()
+            .filter(|r| d(r) > 0)
+            .map(|r| format!("{r} +{}", d(r)))
             .collect::<Vec<_>>()
             .join(", "),
         before.rss_kb,
@@ -434,19 +458,26 @@ fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
         "the gateway dropped {dropped} of {junk_sent} junk datagrams ({kdrops} dropped by the kernel)"
     );
     // The gateway counted the kernel's drops (SO_RXQ_OVFL) as queue_full.
-    assert_eq!(d(6), kdrops, "queue_full against /proc/net/udp's drops");
-    // By reason: the rate limiter refused most before any cryptography; the bad tags that got
-    // past it failed authentication, bounded by the global bucket (1000/s, burst 500).
-    let by_reason: u64 = (0..8).filter(|i| *i != 6).map(d).sum();
+    assert_eq!(d("queue-full"), kdrops, "queue_full against /proc/net/udp's drops");
+    // By reason: every kind of junk was refused before any cryptography (no session has its
+    // index, no handshake its mac1), so the flood cost no decryption and no public-key work.
+    let by_reason: u64 = after
+        .by_reason
+        .keys()
+        .filter(|r| *r != "queue-full")
+        .map(|r| d(r))
+        .sum();
     assert_eq!(
         by_reason, dropped,
         "link/state's reasons add up to rx_dropped"
     );
-    assert!(d(7) * 2 >= dropped, "rate-limited {} of {dropped}", d(7));
+    for costly in ["auth-failed", "handshake-failed", "unknown-peer", "rate-limited"] {
+        assert_eq!(d(costly), 0, "{costly}: {:?}", after.by_reason);
+    }
     assert!(
-        d(0) > 0 && d(0) as f64 <= 1000.0 * (FLOOD_S + 3.0) + 500.0,
-        "authentication failures {}",
-        d(0)
+        d("unknown-session") > 0 && d("bad-mac1") > 0,
+        "{:?}",
+        after.by_reason
     );
     // Memory stays flat.
     assert!(

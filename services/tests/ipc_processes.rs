@@ -131,11 +131,11 @@ fn control(cfg: &BusConfig) -> i32 {
     while !shutdown.is_requested() && monotonic_ns() < give_up {
         let tick = timer.wait();
         pose_sub.drain(tick.woke_ns, |p| {
-            let cmd = WheelCmdV1 {
+            let cmd = WheelCmdV2 {
                 v_cm_s: p.x_cm,
                 pose_origin_ns: p.header.origin_ns,
                 tick: p.frame,
-                ..WheelCmdV1::default()
+                ..WheelCmdV2::default()
             };
             if cmd_pub.publish(cmd, monotonic_ns()).is_ok() {
                 echoed += 1;

@@ -1,15 +1,17 @@
 //! Hostile datagrams at a running gateway: each kind is dropped and counted by reason, nothing
-//! reaches `operator/command`, and the robot does not move; a captured datagram replayed later
-//! is rejected.
+//! of them reaches `operator/command`, and the robot does not move; a datagram of the session
+//! replayed later is rejected.
 
 #![allow(clippy::unwrap_used)]
 
 mod common;
 
 use common::stack::*;
-use services::link::keys::Keys;
-use services::link::wire::{self, Direction, Message};
-use services::link::{LinkSender, session_id, unix_ms_now};
+use ipc_types::{CommandKind, OPERATOR_COMMAND_TOPIC};
+use services::link::Message;
+use services::link::fuzz::fuzz_key;
+use services::link::keys::write_secret_file;
+use services::link::wire::{self, Command};
 use std::net::UdpSocket;
 use std::time::Duration;
 
@@ -17,23 +19,30 @@ use std::time::Duration;
 fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     let (stack, keys, gateway) = Stack::start_with_gateway("sec", "");
     let truth = TruthRecorder::start(&stack.bus);
-    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
-    let now_session = session_id(unix_ms_now(), 7);
-    let mut sender = LinkSender::new(keys.clone(), Direction::LocalToRemote, now_session);
-    let mut buf = [0u8; 512];
-    // A genuine motion command, full speed ahead, of an epoch the robot does not run: the
-    // gateway must not publish it.
-    let cmd = Message::Command(wire::Command {
+    let commands = Recorder::start(&stack.bus, OPERATOR_COMMAND_TOPIC);
+    let robot = stack.robot_public_key();
+    // A genuine session, and in it a genuine motion command, full speed ahead, of an epoch
+    // the robot does not run: the gateway must not publish it.
+    let mut op = LinkClient::new(&keys.operator_key, robot, gateway);
+    op.connect();
+    // The robot's announcement of its epoch for the session: from here on the gateway knows
+    // that epoch 0 is stale.
+    op.await_resync();
+    let cmd = Message::Command(Command {
         index: 0,
+        after_stop: 0,
         epoch: 0,
         v_cm_s: 30.0,
         omega_rad_s: 0.0,
         issue_ns: 0,
     });
-    let n = sender.seal(&cmd, 1, &mut buf).unwrap();
-    let genuine = buf[..n].to_vec();
+    let genuine = op.seal(&cmd);
+    let copy = op.seal(&cmd);
+    let mut tampered = op.seal(&cmd);
+    tampered[40] ^= 1;
+    let sock = UdpSocket::bind("127.0.0.1:0").unwrap();
     let send = |b: &[u8]| {
-        sock.send_to(b, gateway).unwrap();
+        op.send(b);
         std::thread::sleep(Duration::from_millis(5));
     };
     send(&genuine);
@@ -42,60 +51,57 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     // Truncated and oversized.
     send(&genuine[..20]);
     send(&[0x59u8; 600]);
-    // Tampered ciphertext and tampered header.
-    let mut t = genuine.clone();
-    t[40] ^= 1;
-    send(&t);
+    // Tampered ciphertext (of a datagram not yet seen: one already accepted is a replay
+    // whatever else changed), and the header's session index changed.
+    send(&tampered);
     let mut h = genuine.clone();
-    h[20] ^= 1;
+    h[5] ^= 1;
     send(&h);
-    // Sealed with another key.
-    let mut other = LinkSender::new(
-        Keys::from_bytes(&[9u8; 32]),
-        Direction::LocalToRemote,
-        now_session + 1,
+    // Garbage, and a version-1 datagram.
+    send(b"this is not a yonder datagram at all, just text, long enough to look like one");
+    let mut v1 = genuine.clone();
+    v1[2] = 1;
+    send(&v1);
+    // The genuine command from another address (a copy raced by someone else).
+    sock.send_to(&copy, gateway).unwrap();
+    // A handshake made for another robot's key, and one by an operator not on the list.
+    let dir = stack.dir();
+    write_secret_file(&dir.join("stranger.key"), &fuzz_key(0x99), false).unwrap();
+    let mut other_robot = LinkClient::new(&dir.join("stranger.key"), fuzz_key(0x55).public(), gateway);
+    let mut init = [0u8; wire::INIT_LEN];
+    other_robot.link.poll(0, 1, &mut init).unwrap();
+    other_robot.send(&init);
+    let mut stranger = LinkClient::new(&dir.join("stranger.key"), robot, gateway);
+    stranger.link.poll(0, 1, &mut init).unwrap();
+    stranger.send(&init);
+    let answers = stranger.drain(Duration::from_millis(500));
+    assert!(
+        answers.contains(&services::link::OperatorEvent::Refused),
+        "{answers:?}"
     );
-    let n = other.seal(&cmd, 2, &mut buf).unwrap();
-    send(&buf[..n]);
-    // Garbage.
-    send(b"this is not a yonder datagram at all, just text");
-    // An old session: a newer one is followed first, then the older one is refused.
-    let mut newer = LinkSender::new(keys.clone(), Direction::LocalToRemote, now_session + 1000);
-    let n = newer
-        .seal(&Message::Ping(wire::Ping { t1_ns: 5 }), 3, &mut buf)
-        .unwrap();
-    send(&buf[..n]);
-    let n = sender
-        .seal(&Message::Ping(wire::Ping { t1_ns: 6 }), 4, &mut buf)
-        .unwrap();
-    send(&buf[..n]);
     std::thread::sleep(Duration::from_millis(1500));
     let stats = stack.stats();
     let link = &stats["link"];
     let d = &link["dropped_by_reason"];
-    assert_eq!(
-        d["replayed"].as_u64().unwrap(),
-        2,
-        "replay and old session: {link}"
-    );
+    let n = |r: &str| d[r].as_u64().unwrap_or_else(|| panic!("no {r} in {link}"));
+    assert_eq!(n("replayed"), 1, "{link}");
+    assert_eq!(n("too-short"), 1, "{link}");
+    assert_eq!(n("too-long"), 1, "{link}");
+    assert_eq!(n("auth-failed"), 1, "tampered: {link}");
+    assert_eq!(n("unknown-session"), 1, "index changed: {link}");
+    assert_eq!(n("bad-magic"), 1, "garbage: {link}");
+    assert_eq!(n("bad-version"), 1, "{link}");
+    assert_eq!(n("wrong-address"), 1, "{link}");
+    assert_eq!(n("bad-mac1"), 1, "another robot's key: {link}");
+    assert_eq!(n("unknown-peer"), 1, "a key not on the list: {link}");
+    // Nothing of them reached the command topic: only the session's start (a resync).
+    let published = commands.finish();
     assert!(
-        d["malformed"].as_u64().unwrap() >= 2,
-        "truncated, garbage: {link}"
+        published
+            .iter()
+            .all(|(_, c)| c.kind() == Some(CommandKind::Resync)),
+        "{published:?}"
     );
-    assert_eq!(d["oversized"].as_u64().unwrap(), 1, "{link}");
-    assert_eq!(
-        d["unauthenticated"].as_u64().unwrap(),
-        3,
-        "tampered ×2 and wrong key: {link}"
-    );
-    // Nothing reached the command topic.
-    let filter = stats["topics"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .find(|t| t["name"] == "operator/command" && t["service"] == "command-filter")
-        .unwrap();
-    assert_eq!(filter["rate_hz"].as_f64().unwrap(), 0.0, "{filter}");
     let samples = truth.finish();
     let first = samples.first().unwrap().1;
     let moved = samples

@@ -115,7 +115,7 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
                 ..VisionPoseV1::default()
             };
             pose_pub.publish(pose, now).unwrap();
-            cmd_pub.publish(OperatorCommandV1::default(), now).unwrap();
+            cmd_pub.publish(OperatorCommandV2::default(), now).unwrap();
             let got = pose_sub.latest(monotonic_ns()).unwrap();
             assert_eq!(got.frame, k);
             assert_eq!(cmd_sub.drain(monotonic_ns(), |_| {}), 1);
@@ -188,14 +188,14 @@ fn control_tick_allocates_nothing() {
                 let now = s as i64 * period;
                 if s.is_multiple_of(8) {
                     let k = (s / 8) as u32;
-                    let c = FilterCommandV1 {
+                    let c = FilterCommandV2 {
                         index: k,
                         v_cm_s: 15.0,
                         omega_rad_s: if k.is_multiple_of(3) { 0.5 } else { 0.0 },
                         emit_ns: stamp_u64(now),
                         issue_ns: now,
                         kind: CommandKind::Command as u8,
-                        ..FilterCommandV1::default()
+                        ..FilterCommandV2::default()
                     };
                     core.on_filter_command(&c);
                 }

@@ -6,10 +6,21 @@
 //! It reads no clock: every call gets `now_ns`.
 //!
 //! Epochs: the remote site owns the epoch. Whenever the path the robot holds can no longer be
-//! trusted (an operator stop, a path blocked by an obstacle, a missing or stale command) the
-//! controller drops everything, restarts the path at the robot's posture, increments the epoch
-//! and asks for a re-synchronising feedback. Commands of older epochs are never executed; the
-//! operator adopts the new epoch and re-synchronises its virtual robot to the reported posture.
+//! trusted (an operator stop, a path blocked by an obstacle, a missing or stale command, link
+//! silence under `stop-after`) the controller drops everything, restarts the path at the
+//! robot's posture, increments the epoch and asks for a re-synchronising feedback. Commands of
+//! older epochs are never executed; the operator adopts the new epoch and re-synchronises its
+//! virtual robot to the reported posture. Epochs are 64 bits and only ever grow.
+//!
+//! The stop that always arrives: an operator stop halts the robot at the next tick and is
+//! latched: no command runs until one arrives that the operator issued after that stop
+//! ([`Available::after_stop`]), i.e. until the operator drives again explicitly. The operator
+//! numbers its stops and resends one until the robot acknowledges it
+//! ([`ControlOutput::stop_ack`]); a resent stop the robot has already executed changes nothing.
+//!
+//! Link silence ([`LinkSilence`]): by default the robot finishes the path it received and
+//! stops (Δs → 0, the thesis's behaviour); with `StopAfter` it stops once nothing has been
+//! heard from the operator for that long.
 
 use crate::env::Ranges;
 use crate::kinematics::{Pose, Twist};
@@ -52,6 +63,18 @@ pub enum ResyncReason {
     /// gateway): its virtual robot must start from where the real one is now, not from where
     /// the epoch began. Our choice; the thesis has one session.
     NewSession,
+    /// Nothing was heard from the operator for the `stop-after` time of [`LinkSilence`].
+    LinkSilence,
+}
+
+/// What the robot does when the link falls silent (`[control] on-link-silence`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum LinkSilence {
+    /// Finish the path received, then stop (Δs → 0): the thesis's behaviour.
+    #[default]
+    FinishPath,
+    /// Stop (a new epoch at the robot's posture) once nothing has been heard for this long.
+    StopAfter { after_ns: i64 },
 }
 
 /// Controller parameters.
@@ -96,7 +119,10 @@ impl ControlParams {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Available {
     pub index: u32,
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The newest operator stop the operator issued before this command (0: none): a command
+    /// issued after the latched stop releases it.
+    pub after_stop: u32,
     pub twist: Twist,
     /// The operator's issue time on this site's clock (for the age rule).
     pub issue_ns: i64,
@@ -154,7 +180,12 @@ pub struct ControlOutput {
     /// Set when this tick started a new epoch: send a re-synchronising feedback with the
     /// robot's posture and the new epoch.
     pub resync: Option<ResyncReason>,
-    pub epoch: u32,
+    pub epoch: u64,
+    /// An operator stop holds the robot.
+    pub stop_latched: bool,
+    /// The newest operator stop executed in this operator session (0: none): the
+    /// acknowledgement the operator waits for.
+    pub stop_ack: u32,
     /// The guard's hard stop is active.
     pub safety_stop: bool,
     /// The guard's speed limit U_l is active.
@@ -170,6 +201,12 @@ pub struct ControlCounters {
     pub gaps: u64,
     pub blocked: u64,
     pub stops: u64,
+    /// Stops resent by the operator that had already been executed.
+    pub repeated_stops: u64,
+    /// Commands refused because a stop was latched and they were issued before it.
+    pub held_by_stop: u64,
+    /// Times the robot stopped for link silence.
+    pub silence_stops: u64,
     pub path_full: u64,
     pub out_of_order: u64,
 }
@@ -183,7 +220,15 @@ pub struct Controller {
     command_period_ns: i64,
     tracker: PathTracker,
     guard: Option<ObstacleGuard>,
-    epoch: u32,
+    epoch: u64,
+    /// The newest stop executed in this operator session, and whether it still holds.
+    stop_ack: u32,
+    stop_latched: bool,
+    silence: LinkSilence,
+    /// When the operator was last heard (`None`: not yet).
+    heard_ns: Option<i64>,
+    /// The silence rule fired for the current silence.
+    silence_stopped: bool,
     /// Last index accepted in this epoch.
     last_index: Option<u32>,
     /// Commands available but not yet started (hold-on-arrival and fixed window).
@@ -220,6 +265,11 @@ impl Controller {
             tracker: PathTracker::new(path, robot, command_period_s, start),
             guard,
             epoch: 0,
+            stop_ack: 0,
+            stop_latched: false,
+            silence: LinkSilence::FinishPath,
+            heard_ns: None,
+            silence_stopped: false,
             last_index: None,
             waiting: VecDeque::with_capacity(1024),
             current: None,
@@ -233,8 +283,36 @@ impl Controller {
         self.mode
     }
 
-    pub fn epoch(&self) -> u32 {
+    pub fn epoch(&self) -> u64 {
         self.epoch
+    }
+
+    /// The policy for link silence (default [`LinkSilence::FinishPath`]).
+    pub fn set_link_silence(&mut self, policy: LinkSilence) {
+        self.silence = policy;
+    }
+
+    pub fn link_silence(&self) -> LinkSilence {
+        self.silence
+    }
+
+    /// The operator was heard at `at_ns` (an authentic datagram of any kind reached the
+    /// robot): the silence rule counts from the latest.
+    pub fn heard(&mut self, at_ns: i64) {
+        if self.heard_ns.is_none_or(|t| at_ns > t) {
+            self.heard_ns = Some(at_ns);
+            self.silence_stopped = false;
+        }
+    }
+
+    /// Whether an operator stop holds the robot.
+    pub fn stop_latched(&self) -> bool {
+        self.stop_latched
+    }
+
+    /// The newest operator stop executed in this operator session.
+    pub fn stop_ack(&self) -> u32 {
+        self.stop_ack
     }
 
     pub fn counters(&self) -> ControlCounters {
@@ -271,6 +349,15 @@ impl Controller {
             // Only this site starts epochs; a newer one is a protocol error of the peer.
             self.counters.stale_epoch += 1;
             return false;
+        }
+        if self.stop_latched {
+            if c.after_stop < self.stop_ack {
+                // Issued before the operator's stop: the stop holds.
+                self.counters.held_by_stop += 1;
+                return false;
+            }
+            // The operator drives again, explicitly, after the stop.
+            self.stop_latched = false;
         }
         if let Some(last) = self.last_index
             && c.index <= last
@@ -312,23 +399,42 @@ impl Controller {
 
     /// Starts counting epochs at `epoch` and announces a new epoch at the first tick, at the
     /// measured posture. A restarted control process uses this with an epoch taken from the
-    /// monotonic clock, so that its epochs are newer than any its predecessor issued.
-    pub fn start_unsynchronised(&mut self, epoch: u32) {
+    /// monotonic clock in ms (64 bits), so that its epochs are newer than any its predecessor
+    /// issued: that one started earlier and started at most one epoch per tick, and a tick is
+    /// at least 1 ms.
+    pub fn start_unsynchronised(&mut self, epoch: u64) {
+        assert!(epoch >= self.epoch, "epochs never go back");
         self.epoch = epoch;
         self.request_resync(ResyncReason::Startup);
     }
 
-    /// An operator stop: halt at once and start a new epoch at the next tick.
-    pub fn stop(&mut self) {
+    /// Operator stop `stop_id` (1, 2, … per operator session; 0 for an unnumbered stop, which
+    /// always executes): halt at the next tick, start a new epoch, and hold the robot until a
+    /// command issued after this stop arrives. A stop already executed (a resend) changes
+    /// nothing.
+    pub fn stop(&mut self, stop_id: u32) {
+        if stop_id != 0 && stop_id <= self.stop_ack {
+            self.counters.repeated_stops += 1;
+            return;
+        }
         self.counters.stops += 1;
+        // An unnumbered stop (another operator's, or a tool's) leaves the driver's numbering.
+        if stop_id != 0 {
+            self.stop_ack = stop_id;
+        }
+        self.stop_latched = true;
         self.request_resync(ResyncReason::OperatorStop);
     }
 
     /// A new operator session began: start a new epoch at the next tick, announced at the
     /// posture measured then. The new operator learns the epoch from that announcement, which
     /// every service is up to relay (an earlier one may have been published before the relay
-    /// subscribed), and nothing of an earlier session's epoch can run for it.
+    /// subscribed), and nothing of an earlier session's epoch can run for it. Its stops are
+    /// numbered afresh; a stop latched by the previous session is released (the new session
+    /// starts from the robot at rest, and drives from its own first command).
     pub fn new_session(&mut self) {
+        self.stop_ack = 0;
+        self.stop_latched = false;
         self.request_resync(ResyncReason::NewSession);
     }
 
@@ -343,7 +449,8 @@ impl Controller {
         self.current = None;
         self.last_index = None;
         self.blocked_ticks = 0;
-        self.epoch = self.epoch.wrapping_add(1);
+        // 2⁶⁴ epochs cannot be started (one per tick at most); the assert documents it.
+        self.epoch = self.epoch.checked_add(1).expect("epochs exhausted");
     }
 
     /// One control tick at `now_ns` with the measured posture and ranges.
@@ -369,9 +476,20 @@ impl Controller {
             lateral_error_cm: 0.0,
             resync: None,
             epoch: self.epoch,
+            stop_latched: self.stop_latched,
+            stop_ack: self.stop_ack,
             safety_stop,
             speed_limited,
         };
+        if let LinkSilence::StopAfter { after_ns } = self.silence
+            && let Some(heard) = self.heard_ns
+            && !self.silence_stopped
+            && now_ns.saturating_sub(heard) >= after_ns
+        {
+            self.silence_stopped = true;
+            self.counters.silence_stops += 1;
+            self.request_resync(ResyncReason::LinkSilence);
+        }
         if let Some(reason) = self.pending_resync.take() {
             self.resync(measured);
             out.resync = Some(reason);
@@ -437,6 +555,12 @@ impl Controller {
         if safety_stop {
             out.target.v = out.target.v.min(0.0);
         }
+        if self.stop_latched {
+            // Nothing can be queued while a stop holds (commands are refused), but the
+            // assertion keeps the invariant where it matters: a latched stop never moves.
+            assert!(out.started.is_empty(), "a command started under a latched stop");
+            out.target = Twist::ZERO;
+        }
         out
     }
 }
@@ -467,6 +591,7 @@ mod tests {
         Available {
             index,
             epoch: 0,
+            after_stop: 0,
             twist: Twist::new(v, 0.0),
             issue_ns: index as i64 * T,
             at_ns,
@@ -504,13 +629,14 @@ mod tests {
         let mut c = controller(ExecutionMode::PathFollowing, false);
         assert!(c.command(cmd(0, 10.0, 0)));
         assert!(!c.command(cmd(0, 10.0, 0)));
-        c.stop();
+        c.stop(1);
         let out = c.tick(TR, Pose::new(1.0, 2.0, 0.0), &CLEAR, 30.0);
         assert_eq!(out.resync, Some(ResyncReason::OperatorStop));
         assert_eq!(out.epoch, 1);
         assert!(!c.command(cmd(1, 10.0, 2 * TR)), "epoch 0 after the stop");
         let mut fresh = cmd(5, 10.0, 2 * TR);
         fresh.epoch = 1;
+        fresh.after_stop = 1;
         assert!(c.command(fresh), "a new epoch starts with any index");
         assert_eq!(c.counters().stale_epoch, 1);
     }
@@ -543,6 +669,7 @@ mod tests {
         assert!(!c.command(Available {
             index: 0,
             epoch: 0,
+            after_stop: 0,
             twist: Twist::new(10.0, 0.0),
             issue_ns: 0,
             at_ns: 2 * 1_000_000_000
@@ -603,6 +730,108 @@ mod tests {
         assert_eq!((out.resync, out.epoch), (Some(ResyncReason::NewSession), 1));
         assert_eq!(c.path_end(), here);
         assert!(!c.command(cmd(1, 10.0, 0)), "the old epoch is void");
+    }
+
+    #[test]
+    fn a_stop_is_latched_until_a_command_issued_after_it_and_a_resend_changes_nothing() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        assert!(c.command(cmd(0, 20.0, 0)));
+        c.tick(TR, Pose::default(), &CLEAR, 30.0);
+        c.stop(1);
+        let out = c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!((out.resync, out.epoch), (Some(ResyncReason::OperatorStop), 1));
+        assert!(out.stop_latched);
+        assert_eq!(out.stop_ack, 1);
+        assert_eq!(out.target, Twist::ZERO);
+        // The resend of stop 1 arrives later: no new epoch, still acknowledged.
+        c.stop(1);
+        let out = c.tick(3 * TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!((out.resync, out.epoch, out.stop_ack), (None, 1, 1));
+        assert_eq!(c.counters().repeated_stops, 1);
+        // A command of the new epoch issued before the stop (after_stop 0) does not move it.
+        let mut before = cmd(1, 20.0, 4 * TR);
+        before.epoch = 1;
+        assert!(!c.command(before));
+        assert_eq!(c.counters().held_by_stop, 1);
+        for k in 4..10 {
+            let out = c.tick(k * TR, Pose::default(), &CLEAR, 30.0);
+            assert_eq!(out.target, Twist::ZERO, "tick {k}");
+            assert!(out.stop_latched);
+        }
+        // The operator drives again: a command issued after stop 1.
+        let mut after = cmd(2, 20.0, 10 * TR);
+        after.epoch = 1;
+        after.after_stop = 1;
+        assert!(c.command(after));
+        assert!(!c.stop_latched());
+        let out = c.tick(11 * TR, Pose::default(), &CLEAR, 30.0);
+        assert!(out.target.v > 0.0);
+        // Stop 2 is new.
+        c.stop(2);
+        assert_eq!(c.tick(12 * TR, Pose::default(), &CLEAR, 30.0).epoch, 2);
+    }
+
+    #[test]
+    fn a_new_session_numbers_stops_afresh_and_releases_the_latch() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.stop(5);
+        c.tick(TR, Pose::default(), &CLEAR, 30.0);
+        c.new_session();
+        let out = c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(out.resync, Some(ResyncReason::NewSession));
+        assert!(!out.stop_latched);
+        c.stop(1);
+        assert_eq!(
+            c.tick(3 * TR, Pose::default(), &CLEAR, 30.0).resync,
+            Some(ResyncReason::OperatorStop),
+            "the new session's stop 1 is not the old session's"
+        );
+    }
+
+    #[test]
+    fn link_silence_finishes_the_path_by_default_or_stops_after_the_configured_time() {
+        for (policy, expect_stop) in [
+            (LinkSilence::FinishPath, None),
+            (LinkSilence::StopAfter { after_ns: 10 * TR }, Some(11)),
+        ] {
+            let mut c = controller(ExecutionMode::PathFollowing, false);
+            c.set_link_silence(policy);
+            for k in 0..20 {
+                c.command(cmd(k, 20.0, 0));
+            }
+            c.heard(TR);
+            let mut stopped_at = None;
+            for k in 1..40 {
+                let out = c.tick(k * TR, Pose::default(), &CLEAR, 30.0);
+                if out.resync == Some(ResyncReason::LinkSilence) {
+                    assert!(stopped_at.is_none(), "once per silence");
+                    stopped_at = Some(k);
+                }
+            }
+            assert_eq!(stopped_at, expect_stop, "{policy:?}");
+        }
+        // Heard again: the rule is re-armed.
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.set_link_silence(LinkSilence::StopAfter { after_ns: 2 * TR });
+        c.heard(0);
+        c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        c.heard(3 * TR);
+        assert_eq!(c.tick(4 * TR, Pose::default(), &CLEAR, 30.0).resync, None);
+        assert_eq!(
+            c.tick(5 * TR, Pose::default(), &CLEAR, 30.0).resync,
+            Some(ResyncReason::LinkSilence)
+        );
+        assert_eq!(c.counters().silence_stops, 2);
+    }
+
+    #[test]
+    fn epochs_are_64_bits_and_cross_the_old_32_bit_boundary() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        c.start_unsynchronised(u64::from(u32::MAX));
+        assert_eq!(c.tick(TR, Pose::default(), &CLEAR, 30.0).epoch, 1 << 32);
+        let mut next = cmd(0, 10.0, 2 * TR);
+        next.epoch = 1 << 32;
+        assert!(c.command(next));
     }
 
     #[test]

@@ -17,7 +17,9 @@ pub struct QueuedCommand {
     /// The operator's command index i.
     pub index: u32,
     /// The link epoch the command was issued in (carried through unchanged).
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The operator stop it was issued after (carried through unchanged).
+    pub after_stop: u32,
     pub twist: Twist,
     /// The operator's issue time on this site's clock (carried through unchanged).
     pub issue_ns: i64,
@@ -29,7 +31,8 @@ pub struct QueuedCommand {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilteredCommand {
     pub index: u32,
-    pub epoch: u32,
+    pub epoch: u64,
+    pub after_stop: u32,
     pub twist: Twist,
     pub issue_ns: i64,
     pub arrival_ns: i64,
@@ -311,6 +314,7 @@ impl Atomic for CommandFilterModel {
                     .map(|(c, accept_ns)| FilteredCommand {
                         index: c.index,
                         epoch: c.epoch,
+                        after_stop: c.after_stop,
                         twist: c.twist,
                         issue_ns: c.issue_ns,
                         arrival_ns: c.arrival_ns,
@@ -424,6 +428,7 @@ mod tests {
                 QueuedCommand {
                     index: k as u32,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::new(k as f64, 0.0),
                     issue_ns: 0,
                     arrival_ns: a,
@@ -575,6 +580,7 @@ mod tests {
                 QueuedCommand {
                     index: k,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::ZERO,
                     issue_ns: 0,
                     arrival_ns: 0,
@@ -600,6 +606,7 @@ mod tests {
                 QueuedCommand {
                     index: k,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::ZERO,
                     issue_ns: 0,
                     arrival_ns: 10,
@@ -615,6 +622,7 @@ mod tests {
             QueuedCommand {
                 index: 9,
                 epoch: 0,
+                after_stop: 0,
                 twist: Twist::ZERO,
                 issue_ns: 0,
                 arrival_ns: s_to_ns(11.0),

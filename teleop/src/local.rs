@@ -5,6 +5,12 @@
 //! The same [`LocalSite`] runs in the deterministic simulation, behind `yonder inject` and in
 //! the `operator` process. It reads no clock and does no I/O: feedback is handed in as it
 //! arrives, and each step returns what to send.
+//!
+//! The stop that always arrives ([`StopState`]): an operator stop gets the next stop id and is
+//! resent every resend period ([`LocalSite::stop_due`]) until the robot acknowledges it; the
+//! robot holds it until the operator drives again explicitly, which the first non-zero
+//! command after the stop does (it carries the stop's id, `after_stop`). Until then the local
+//! site sends nothing for a standing operator ([`Outgoing::Hold`]).
 
 use crate::delay::stream_seed;
 use crate::env::{Map, RangeSensorParams, Ranges};
@@ -18,7 +24,9 @@ use crate::validate::Violations;
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeedbackIn {
     pub j: u32,
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The newest stop the robot has executed in this session (0: none).
+    pub stop_ack: u32,
     pub pose: Pose,
     pub ranges: Ranges,
     /// When the robot measured it, on this site's clock (for [`crate::supervisor::LifeClock::Remote`]).
@@ -33,15 +41,40 @@ pub enum Outgoing {
     /// u_r(i), to be driven for one period T.
     Command {
         index: u32,
-        epoch: u32,
+        epoch: u64,
+        /// The newest stop issued before it (0: none): the robot's latch releases for it.
+        after_stop: u32,
         twist: Twist,
         issue_ns: i64,
     },
-    /// An operator stop (bypasses the robot's command queue).
-    Stop { index: u32, epoch: u32 },
+    /// An operator stop (bypasses the robot's command queue), new or resent.
+    Stop {
+        index: u32,
+        epoch: u64,
+        stop_id: u32,
+    },
+    /// Nothing this period: the operator stands still after a stop (the robot holds it).
+    Hold,
     /// Nothing: the operator has finished.
     Nothing,
 }
+
+/// Where the operator's last stop stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum StopState {
+    /// No stop outstanding: the operator drives (or never stopped).
+    #[default]
+    Driving,
+    /// Stop `stop_id` was first sent at `since_ns` and the robot has not acknowledged it yet:
+    /// it is resent every resend period.
+    Pending { stop_id: u32, since_ns: i64 },
+    /// The robot acknowledged stop `stop_id`: it holds the robot until the operator drives.
+    Acknowledged { stop_id: u32 },
+}
+
+/// How often an unacknowledged stop is resent by default (ns): the operator's default ping
+/// period.
+pub const STOP_RESEND_NS: i64 = 500_000_000;
 
 /// One local step's result.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -75,7 +108,12 @@ pub struct LocalSite {
     use_estimator: bool,
     supervisor: Option<EnvironmentSupervisor>,
     virtual_map: Map,
-    epoch: u32,
+    epoch: u64,
+    stop: StopState,
+    /// The last stop id issued (stops are numbered 1, 2, …).
+    last_stop_id: u32,
+    stop_sent_ns: i64,
+    stop_resend_ns: i64,
     pending_resync: Option<Pose>,
     inbox: Vec<Feedback>,
     i: u32,
@@ -110,6 +148,10 @@ impl LocalSite {
             supervisor,
             virtual_map,
             epoch: 0,
+            stop: StopState::Driving,
+            last_stop_id: 0,
+            stop_sent_ns: 0,
+            stop_resend_ns: STOP_RESEND_NS,
             pending_resync: None,
             inbox: Vec::with_capacity(INBOX_CAPACITY),
             i: 0,
@@ -133,8 +175,69 @@ impl LocalSite {
     }
 
     /// The link epoch commands are issued in.
-    pub fn epoch(&self) -> u32 {
+    pub fn epoch(&self) -> u64 {
         self.epoch
+    }
+
+    /// Resend an unacknowledged stop this often (ns; default [`STOP_RESEND_NS`]).
+    pub fn set_stop_resend_ns(&mut self, ns: i64) {
+        assert!(ns > 0, "stop resend period {ns} ns");
+        self.stop_resend_ns = ns;
+    }
+
+    /// Where the operator's last stop stands.
+    pub fn stop_state(&self) -> StopState {
+        self.stop
+    }
+
+    /// The robot says it has executed stops up to `stop_ack` (in feedback or its health
+    /// summary).
+    pub fn on_stop_ack(&mut self, stop_ack: u32) {
+        if let StopState::Pending { stop_id, .. } = self.stop
+            && stop_ack >= stop_id
+        {
+            self.stop = StopState::Acknowledged { stop_id };
+        }
+    }
+
+    /// An operator stop now, between steps (a key or a button pressed): the stop to send, or
+    /// `None` when a stop is already outstanding (it stands, and is resent until
+    /// acknowledged).
+    pub fn stop(&mut self, now_ns: i64) -> Option<Outgoing> {
+        if self.stop != StopState::Driving {
+            return None;
+        }
+        Some(self.new_stop(self.i, now_ns))
+    }
+
+    fn new_stop(&mut self, index: u32, now_ns: i64) -> Outgoing {
+        self.last_stop_id += 1;
+        self.stop = StopState::Pending {
+            stop_id: self.last_stop_id,
+            since_ns: now_ns,
+        };
+        self.stop_sent_ns = now_ns;
+        Outgoing::Stop {
+            index,
+            epoch: self.epoch,
+            stop_id: self.last_stop_id,
+        }
+    }
+
+    /// The pending stop again, when its resend is due at `now_ns` (call it every loop).
+    pub fn stop_due(&mut self, now_ns: i64) -> Option<Outgoing> {
+        let StopState::Pending { stop_id, .. } = self.stop else {
+            return None;
+        };
+        if now_ns.saturating_sub(self.stop_sent_ns) < self.stop_resend_ns {
+            return None;
+        }
+        self.stop_sent_ns = now_ns;
+        Some(Outgoing::Stop {
+            index: self.i,
+            epoch: self.epoch,
+            stop_id,
+        })
     }
 
     pub fn counters(&self) -> LocalCounters {
@@ -153,6 +256,7 @@ impl LocalSite {
     /// A feedback packet arrived at `now_ns`. Returns the number of new supervisor hits.
     pub fn on_feedback(&mut self, fb: &FeedbackIn, now_ns: i64) -> usize {
         self.counters.feedback += 1;
+        self.on_stop_ack(fb.stop_ack);
         if fb.resync && fb.epoch > self.epoch {
             // The robot dropped its path and restarted it here; what is in the inbox is void.
             self.epoch = fb.epoch;
@@ -220,22 +324,34 @@ impl LocalSite {
         } else {
             operator.next_command(i, pe, &self.view(now_ns))
         };
+        let stopped = self.stop != StopState::Driving;
         let outgoing = match action {
+            OperatorAction::Drive(twist) if stopped && twist == Twist::ZERO => {
+                // Standing still after a stop: the robot holds it; nothing to send.
+                self.estimator.push_command(Twist::ZERO);
+                Outgoing::Hold
+            }
             OperatorAction::Drive(twist) => {
+                // Driving again after a stop releases it at the robot.
+                self.stop = StopState::Driving;
                 self.estimator.push_command(twist);
                 Outgoing::Command {
                     index: i,
                     epoch: self.epoch,
+                    after_stop: self.last_stop_id,
                     twist,
                     issue_ns: now_ns,
                 }
             }
+            OperatorAction::Stop if stopped => {
+                // Already stopped: the outstanding stop stands (and is resent until it is
+                // acknowledged); a second one would only start another epoch.
+                self.estimator.push_command(Twist::ZERO);
+                Outgoing::Hold
+            }
             OperatorAction::Stop => {
                 self.estimator.push_command(Twist::ZERO);
-                Outgoing::Stop {
-                    index: i,
-                    epoch: self.epoch,
-                }
+                self.new_stop(i, now_ns)
             }
             OperatorAction::Done => {
                 self.estimator.push_command(Twist::ZERO);
@@ -320,10 +436,11 @@ mod tests {
         }])
     }
 
-    fn fb(j: u32, epoch: u32, pose: Pose, resync: bool) -> FeedbackIn {
+    fn fb(j: u32, epoch: u64, pose: Pose, resync: bool) -> FeedbackIn {
         FeedbackIn {
             j,
             epoch,
+            stop_ack: 0,
             pose,
             ranges: [40.0; N_SENSORS],
             measured_ns: 0,
@@ -342,6 +459,7 @@ mod tests {
                 Outgoing::Command {
                     index: i,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::new(10.0, 0.0),
                     issue_ns: i as i64 * 400_000_000
                 }
@@ -365,6 +483,54 @@ mod tests {
         assert_eq!(st.virtual_pose, real);
         assert!(matches!(st.outgoing, Outgoing::Command { epoch: 1, .. }));
         assert_eq!(s.counters().stale_epoch, 1);
+    }
+
+    /// An operator that stops, stands still, then drives: the stop is resent until the robot
+    /// acknowledges it, standing still sends nothing, and the first command after it carries
+    /// the stop's id.
+    #[test]
+    fn a_stop_is_resent_until_acknowledged_and_driving_again_releases_it() {
+        struct Person(u32);
+        impl Operator for Person {
+            fn next_command(&mut self, i: u32, _: Pose, _: &dyn OperatorView) -> OperatorAction {
+                self.0 = i;
+                match i {
+                    0 => OperatorAction::Drive(Twist::new(10.0, 0.0)),
+                    1 | 3 => OperatorAction::Stop,
+                    2 | 4 | 5 => OperatorAction::Drive(Twist::ZERO),
+                    _ => OperatorAction::Drive(Twist::new(5.0, 0.0)),
+                }
+            }
+        }
+        const T: i64 = 400_000_000;
+        let mut s = site();
+        let mut op = Person(0);
+        assert!(matches!(s.step(0, &mut op).outgoing, Outgoing::Command { after_stop: 0, .. }));
+        assert_eq!(
+            s.step(T, &mut op).outgoing,
+            Outgoing::Stop { index: 1, epoch: 0, stop_id: 1 }
+        );
+        assert_eq!(s.stop_state(), StopState::Pending { stop_id: 1, since_ns: T });
+        assert_eq!(s.stop_due(T + STOP_RESEND_NS - 1), None);
+        assert!(matches!(
+            s.stop_due(T + STOP_RESEND_NS),
+            Some(Outgoing::Stop { stop_id: 1, .. })
+        ));
+        assert_eq!(s.step(2 * T, &mut op).outgoing, Outgoing::Hold);
+        assert_eq!(s.step(3 * T, &mut op).outgoing, Outgoing::Hold, "a second stop stands");
+        // The robot's resync feedback acknowledges it.
+        let mut ack = fb(1, 1, Pose::new(10.0, 10.0, 0.0), true);
+        ack.stop_ack = 1;
+        s.on_feedback(&ack, 3 * T);
+        assert_eq!(s.stop_state(), StopState::Acknowledged { stop_id: 1 });
+        assert_eq!(s.stop_due(10 * T), None, "acknowledged: no more resends");
+        assert_eq!(s.step(4 * T, &mut op).outgoing, Outgoing::Hold);
+        assert_eq!(s.step(5 * T, &mut op).outgoing, Outgoing::Hold);
+        assert!(matches!(
+            s.step(6 * T, &mut op).outgoing,
+            Outgoing::Command { epoch: 1, after_stop: 1, .. }
+        ));
+        assert_eq!(s.stop_state(), StopState::Driving);
     }
 
     #[test]

@@ -1,9 +1,14 @@
-//! The operator PC's configuration file (`config/operator.toml`): where the gateway is, the
-//! link key, the scenario that names the maps, the operator and the local site's parameters,
-//! and how to drive (the scenario's operator, or the keyboard).
+//! The operator PC's configuration file (`config/operator.toml`): where the gateway is, this
+//! operator's key and the robot's public key, the scenario that names the maps, the operator
+//! and the local site's parameters, and how to drive (the scenario's operator, or the
+//! keyboard).
+//!
+//! [`OperatorConfig::load`] and [`OperatorConfig::load_keys`] are what the operator runs and
+//! what `yonder config check` runs: "valid" means the operator will accept it.
 
+use crate::link::keys::{self, Psk, PublicKey, SecretKey, read_regular_file};
 use anyhow::Context;
-use rt_config::link::{ClockSyncParams, ReceiverParams};
+use rt_config::link::{ClockSyncParams, LinkParams, Validate as _};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
@@ -29,8 +34,15 @@ pub struct OperatorSection {
     /// Local address to send from (default any address, any port).
     #[serde(default = "default_bind")]
     pub bind: String,
-    /// The link's pre-shared key, the same file as the robot PC's (`yonder keygen`).
+    /// This operator's private key (`yonder keygen --out operator.key`, mode 0600). Its public
+    /// key must be on the robot's `[gateway] operators` list.
     pub key_file: PathBuf,
+    /// The robot's public key (64 hex digits; `yonder keygen` printed it on the robot PC): the
+    /// operator talks to nothing else.
+    pub robot_public_key: String,
+    /// The optional pre-shared key, the same as the robot's `[gateway] psk-file`.
+    #[serde(default)]
+    pub psk_file: Option<PathBuf>,
     /// The scenario: maps, operator, local-site parameters, run length.
     pub scenario: PathBuf,
     /// The architecture the robot PC runs (it decides the estimator and the supervisor here).
@@ -47,7 +59,8 @@ pub struct OperatorSection {
     /// Clock-sync pings to the gateway (ms).
     #[serde(default = "default_ping")]
     pub ping_period_ms: u64,
-    /// No datagram from the gateway for this long: the link is shown down (ms).
+    /// No datagram from the gateway for this long: the link is shown down, a new handshake
+    /// starts, and before the first session the operator says what is wrong (ms).
     #[serde(default = "default_timeout")]
     pub link_timeout_ms: u64,
     /// Print the live status line on stderr.
@@ -57,7 +70,7 @@ pub struct OperatorSection {
     #[serde(default)]
     pub out_dir: Option<PathBuf>,
     #[serde(default)]
-    pub link: ReceiverParams,
+    pub link: LinkParams,
     #[serde(default)]
     pub clock: ClockSyncParams,
 }
@@ -98,13 +111,36 @@ pub struct OperatorConfig {
     pub gateway: SocketAddr,
     pub bind: SocketAddr,
     pub architecture: Architecture,
+    pub robot_key: PublicKey,
 }
+
+/// The largest operator config read (bytes).
+pub const CONFIG_MAX_LEN: u64 = 1 << 20;
 
 impl OperatorConfig {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read the operator config", path.display()))?;
+        let (bytes, _) = read_regular_file(path, CONFIG_MAX_LEN)
+            .context("reading the operator config")?;
+        let text = String::from_utf8(bytes)
+            .map_err(|e| anyhow::anyhow!("{}: not UTF-8 text ({e})", path.display()))?;
         Self::parse(path, &text)
+    }
+
+    /// This operator's private key and the pre-shared key, with the checks of the key files
+    /// (regular file, size, mode 0600, 64 hex digits).
+    pub fn load_keys(&self) -> anyhow::Result<(SecretKey, Option<Psk>)> {
+        let s = &self.section;
+        let secret = keys::load_secret_key(&s.key_file)
+            .with_context(|| format!("[operator] key-file = {}", s.key_file.display()))?;
+        let psk = s
+            .psk_file
+            .as_deref()
+            .map(|p| {
+                keys::load_psk(p)
+                    .with_context(|| format!("[operator] psk-file = {}", p.display()))
+            })
+            .transpose()?;
+        Ok((secret, psk))
     }
 
     pub fn parse(path: &Path, text: &str) -> anyhow::Result<Self> {
@@ -113,17 +149,25 @@ impl OperatorConfig {
         let mut s = file.operator;
         let base = path.parent().unwrap_or(Path::new("."));
         s.key_file = base.join(&s.key_file);
+        s.psk_file = s.psk_file.map(|p| base.join(p));
         s.scenario = base.join(&s.scenario);
         s.out_dir = s.out_dir.map(|d| base.join(d));
         let mut v = Violations::new();
         let p = "operator";
         let gateway = s.gateway.parse::<SocketAddr>();
-        if gateway.is_err() {
-            v.push(
+        match &gateway {
+            Err(_) => v.push(
                 join(p, "gateway"),
                 format!("{:?}", s.gateway),
                 "must be an address:port such as 192.0.2.10:7700",
-            );
+            ),
+            Ok(g) if g.port() == 0 || g.ip().is_unspecified() => v.push(
+                join(p, "gateway"),
+                format!("{:?}", s.gateway),
+                "must name the robot's gateway: a real address and the port of its \
+                 [gateway] listen (0 is no port, 0.0.0.0 and :: are no address)",
+            ),
+            Ok(_) => {}
         }
         let bind = s.bind.parse::<SocketAddr>();
         if bind.is_err() {
@@ -131,6 +175,30 @@ impl OperatorConfig {
                 join(p, "bind"),
                 format!("{:?}", s.bind),
                 "must be an address:port such as 0.0.0.0:0",
+            );
+        }
+        if let (Ok(g), Ok(b)) = (&gateway, &bind)
+            && g.is_ipv4() != b.is_ipv4()
+        {
+            v.push(
+                join(p, "bind"),
+                format!("{:?}", s.bind),
+                format!(
+                    "is an IPv{} address but the gateway {} is IPv{}: a socket of one family \
+                     cannot reach the other; use bind = {:?}",
+                    if b.is_ipv4() { 4 } else { 6 },
+                    g,
+                    if g.is_ipv4() { 4 } else { 6 },
+                    if g.is_ipv4() { "0.0.0.0:0" } else { "[::]:0" }
+                ),
+            );
+        }
+        let robot_key = PublicKey::parse(&s.robot_public_key);
+        if let Err(e) = &robot_key {
+            v.push(
+                join(p, "robot-public-key"),
+                format!("{:?}", s.robot_public_key),
+                format!("{e}: paste the public key `yonder keygen` printed on the robot PC"),
             );
         }
         let architecture = s.architecture.parse::<Architecture>();
@@ -161,12 +229,13 @@ impl OperatorConfig {
         );
         s.link.validate(&join(p, "link"), &mut v);
         s.clock.validate(&join(p, "clock"), &mut v);
-        match (gateway, bind, architecture) {
-            (Ok(gateway), Ok(bind), Ok(architecture)) if v.is_empty() => Ok(Self {
+        match (gateway, bind, architecture, robot_key) {
+            (Ok(gateway), Ok(bind), Ok(architecture), Ok(robot_key)) if v.is_empty() => Ok(Self {
                 section: s,
                 gateway,
                 bind,
                 architecture,
+                robot_key,
             }),
             _ => Err(anyhow::anyhow!("{}:\n{v}", path.display())),
         }
@@ -189,7 +258,7 @@ mod tests {
     fn bad_values_name_the_field_and_the_rule() {
         let e = OperatorConfig::parse(
             Path::new("op.toml"),
-            "[operator]\ngateway = \"nowhere\"\nkey-file = \"k\"\nscenario = \"s.toml\"\narchitecture = \"IV+\"\ndrain-s = -1.0\n",
+            "[operator]\ngateway = \"nowhere\"\nkey-file = \"k\"\nrobot-public-key = \"00\"\nscenario = \"s.toml\"\narchitecture = \"IV+\"\ndrain-s = -1.0\n",
         )
         .unwrap_err()
         .to_string();
@@ -203,9 +272,54 @@ mod tests {
             e.contains("operator.drain-s = -1: must be between 0 and 600"),
             "{e}"
         );
+        assert!(
+            e.contains("operator.robot-public-key = \"00\": holds 2 characters"),
+            "{e}"
+        );
         let e = OperatorConfig::parse(Path::new("op.toml"), "[operator]\ngatway = \"x\"\n")
             .unwrap_err()
             .to_string();
         assert!(e.contains("gatway"), "{e}");
+    }
+
+    const KEY: &str = "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a";
+
+    fn with(gateway: &str, bind: &str) -> String {
+        match OperatorConfig::parse(
+            Path::new("op.toml"),
+            &format!(
+                "[operator]\ngateway = \"{gateway}\"\nbind = \"{bind}\"\nkey-file = \"k\"\n\
+                 robot-public-key = \"{KEY}\"\nscenario = \"s.toml\"\n"
+            ),
+        ) {
+            Ok(_) => String::new(),
+            Err(e) => e.to_string(),
+        }
+    }
+
+    /// Finding 5 of issue 12, the part a config can say before anything is sent: port 0, no
+    /// address, and an IPv6 gateway with an IPv4 bind are refused with what to do.
+    #[test]
+    fn a_gateway_the_operator_cannot_reach_is_refused_at_load() {
+        assert_eq!(with("192.0.2.10:7700", "0.0.0.0:0"), "");
+        assert_eq!(with("[2001:db8::1]:7700", "[::]:0"), "");
+        let e = with("127.0.0.1:0", "0.0.0.0:0");
+        assert!(e.contains("operator.gateway = \"127.0.0.1:0\": must name the robot's gateway"), "{e}");
+        let e = with("0.0.0.0:7700", "0.0.0.0:0");
+        assert!(e.contains("operator.gateway"), "{e}");
+        let e = with("[::1]:7700", "0.0.0.0:0");
+        assert!(
+            e.contains("operator.bind = \"0.0.0.0:0\": is an IPv4 address but the gateway [::1]:7700 is IPv6"),
+            "{e}"
+        );
+        assert!(e.contains("bind = \"[::]:0\""), "{e}");
+    }
+
+    #[test]
+    fn the_config_file_itself_must_be_a_regular_file() {
+        let e = OperatorConfig::load(Path::new("/dev/zero")).unwrap_err();
+        assert!(format!("{e:#}").contains("character device"), "{e:#}");
+        let e = OperatorConfig::load(Path::new("/")).unwrap_err();
+        assert!(format!("{e:#}").contains("is a directory"), "{e:#}");
     }
 }

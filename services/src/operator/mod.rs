@@ -4,16 +4,23 @@
 //! delayed feedback as it arrives, builds the supervisor's obstacle cells, keeps the clocks in
 //! sync with four-stamp pings, shows a live status line, and at the end writes a run report with
 //! the same metrics as `yonder experiment`.
+//!
+//! The link: it hand-shakes with the robot (the operator's end of `link`: the robot's public
+//! key from the config, this operator's key pair) before it issues anything, and says what is
+//! wrong within `link-timeout-ms` if no session comes up: no answer, refused (unknown key),
+//! answers that do not authenticate, a send error. With no session ever established it exits
+//! with an error. An operator stop (the scenario's, or the space bar at once) is resent every
+//! ping period until the robot acknowledges it; the status line shows it.
 
 pub mod config;
 pub mod keyboard;
 
 use crate::clock::MonotonicClock;
 use crate::link::clocksync::ClockSample;
-use crate::link::wire::{self, Direction, Message, NoticeReason};
+use crate::link::keys::{Psk, SecretKey};
+use crate::link::wire::{self, Drive, INIT_LEN, Message, NoticeReason};
 use crate::link::{
-    ClockSync, ClockSyncCounters, Keys, LinkReceiver, LinkSender, RxCounters, load_key_file,
-    new_session_id, unix_ms_now,
+    ClockSync, ClockSyncCounters, OperatorEvent, OperatorLink, Phase, RxCounters,
 };
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
@@ -24,7 +31,7 @@ use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
 use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
-use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing};
+use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing, StopState};
 use teleop::operator::{Operator, OperatorAction, OperatorView};
 use teleop::scenario::Scenario;
 use teleop::sim::{
@@ -46,6 +53,8 @@ pub struct OperatorArgs {
 pub enum Driver {
     Scenario(ScenarioOperator),
     Keyboard(KeyboardOperator),
+    /// Any other operator (tests, tools).
+    Other(Box<dyn Operator + Send>),
 }
 
 impl std::fmt::Debug for Driver {
@@ -53,6 +62,7 @@ impl std::fmt::Debug for Driver {
         f.write_str(match self {
             Driver::Scenario(_) => "Driver::Scenario",
             Driver::Keyboard(_) => "Driver::Keyboard",
+            Driver::Other(_) => "Driver::Other",
         })
     }
 }
@@ -62,6 +72,7 @@ impl Operator for Driver {
         match self {
             Driver::Scenario(o) => o.next_command(i, pe, view),
             Driver::Keyboard(k) => k.next_command(i, pe, view),
+            Driver::Other(o) => o.next_command(i, pe, view),
         }
     }
 }
@@ -87,15 +98,25 @@ pub struct PingRecord {
 }
 
 /// The live state the status line shows.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Status {
     pub link_up: bool,
+    /// Where the link's handshake stands.
+    pub phase: Phase,
+    /// Where the operator's last stop stands: driving, pending (resent until acknowledged),
+    /// acknowledged by the robot.
+    pub stop: StopState,
+    /// Who drives the robot, from its health summary (`None` before the first).
+    pub drive: Option<Drive>,
+    /// The robot's `[control] on-link-silence` (ms after which it stops; 0: it finishes its
+    /// path), from its health summary.
+    pub silence_stop_ms: Option<u32>,
     pub rtt_ns: Option<i64>,
     pub offset_ns: Option<i64>,
     pub last_issued: Option<u32>,
     pub last_feedback: Option<u32>,
     pub path_error_cm: Option<f64>,
-    pub epoch: u32,
+    pub epoch: u64,
     pub resyncs: u64,
     pub notices: u64,
     pub last_notice: Option<NoticeReason>,
@@ -103,13 +124,55 @@ pub struct Status {
     pub loop_overruns: u32,
 }
 
+impl Default for Status {
+    fn default() -> Self {
+        Status {
+            link_up: false,
+            phase: Phase::Connecting,
+            stop: StopState::Driving,
+            drive: None,
+            silence_stop_ms: None,
+            rtt_ns: None,
+            offset_ns: None,
+            last_issued: None,
+            last_feedback: None,
+            path_error_cm: None,
+            epoch: 0,
+            resyncs: 0,
+            notices: 0,
+            last_notice: None,
+            robot_rtt_us: None,
+            loop_overruns: 0,
+        }
+    }
+}
+
+/// What is wrong with a link that never came up, as the operator tells the person.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkProblem {
+    /// Sending to the gateway failed (the OS error, e.g. connection refused: nothing listens).
+    SendFailed(String),
+    /// The robot refused this operator's key.
+    Refused,
+    /// Answers came that did not authenticate as the robot's key with this pre-shared key.
+    BadAnswers(u64),
+    /// No answer at all to this many handshakes.
+    NoAnswer(u64),
+}
+
+/// One datagram that carried an operator stop (a first send or a resend).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StopRecord {
+    pub stop_id: u32,
+    pub sent_ns: i64,
+}
+
 /// The local site and its link, without the socket.
 #[derive(Debug)]
 pub struct OperatorCore {
     pub local: LocalSite,
     pub driver: Driver,
-    sender: LinkSender,
-    receiver: LinkReceiver,
+    link: OperatorLink,
     clock: ClockSync,
     gateway: SocketAddr,
     /// Datagrams from any other address, ignored.
@@ -118,10 +181,17 @@ pub struct OperatorCore {
     link_timeout_ns: i64,
     ping_period_ns: i64,
     next_ping_ns: i64,
+    /// Datagrams that could not be sent for want of a session.
+    pub unsent: u64,
+    /// The first send error, if sending failed.
+    pub send_error: Option<String>,
+    /// Every datagram that carried a stop, and when each stop was acknowledged.
+    pub stop_sends: Vec<StopRecord>,
+    pub stop_acks: Vec<(u32, i64)>,
     /// What the report needs.
     pub commands: Vec<CommandRecord>,
     /// The epoch each of `commands` was issued in (the record itself has none).
-    pub command_epochs: Vec<u32>,
+    pub command_epochs: Vec<u64>,
     pub feedback: Vec<FeedbackRecord>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
@@ -140,8 +210,7 @@ impl OperatorCore {
     pub fn new(
         cfg: &OperatorConfig,
         scenario: &Scenario,
-        keys: Keys,
-        session: u64,
+        (secret, psk): (SecretKey, Option<Psk>),
         driver: Option<Driver>,
     ) -> anyhow::Result<Self> {
         let f = &scenario.file;
@@ -163,18 +232,27 @@ impl OperatorCore {
             None => Driver::Scenario(ScenarioOperator::new(scenario, &local.view(0))),
         };
         let s = &cfg.section;
+        let link_timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
+        let ping_period_ns = i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000;
+        let mut local = local;
+        local.set_stop_resend_ns(ping_period_ns);
+        let link = OperatorLink::new(secret, cfg.robot_key, psk, s.link, link_timeout_ns)
+            .ok_or_else(|| anyhow::anyhow!("operator: the operating system's random source failed"))?;
         Ok(Self {
             local,
             driver,
-            sender: LinkSender::new(keys.clone(), Direction::LocalToRemote, session),
-            receiver: LinkReceiver::new(keys, Direction::RemoteToLocal, s.link, 0),
+            link,
             clock: ClockSync::new(s.clock),
             gateway: cfg.gateway,
             foreign: 0,
             last_rx_ns: None,
-            link_timeout_ns: i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000,
-            ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
+            link_timeout_ns,
+            ping_period_ns,
             next_ping_ns: 0,
+            unsent: 0,
+            send_error: None,
+            stop_sends: Vec::with_capacity(64),
+            stop_acks: Vec::with_capacity(64),
             commands: Vec::with_capacity(4096),
             command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
@@ -192,12 +270,128 @@ impl OperatorCore {
         &self.clock
     }
 
-    pub fn receiver(&self) -> &LinkReceiver {
-        &self.receiver
+    /// The operator's end of the link.
+    pub fn link(&self) -> &OperatorLink {
+        &self.link
     }
 
     fn seal(&mut self, msg: &Message, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        self.sender.seal(msg, now_ns, out).ok()
+        match self.link.seal(msg, now_ns, out) {
+            Ok(n) => Some(n),
+            Err(_) => {
+                self.unsent += 1;
+                None
+            }
+        }
+    }
+
+    /// A handshake initiation to send now, if one is due (first, retry, rekey, after silence);
+    /// `unix_ns` is the wall clock.
+    pub fn handshake(
+        &mut self,
+        now_ns: i64,
+        unix_ns: u64,
+        out: &mut [u8; INIT_LEN],
+    ) -> anyhow::Result<bool> {
+        Ok(self.link.poll(now_ns, unix_ns, out)?)
+    }
+
+    /// A send to the gateway failed with `e`: remembered for the diagnosis.
+    pub fn send_failed(&mut self, e: &std::io::Error) {
+        if self.send_error.is_none() {
+            self.send_error = Some(e.to_string());
+        }
+    }
+
+    /// What is wrong, if no session was ever established `since_ns` ago and the link timeout
+    /// has passed: the first thing the operator tells the person.
+    pub fn problem(&self, since_ns: i64, now_ns: i64) -> Option<LinkProblem> {
+        if self.link.ever_established() {
+            return None;
+        }
+        if self.link.phase() == Phase::Refused {
+            return Some(LinkProblem::Refused);
+        }
+        if now_ns - since_ns < self.link_timeout_ns {
+            return None;
+        }
+        if let Some(e) = &self.send_error {
+            return Some(LinkProblem::SendFailed(e.clone()));
+        }
+        if self.link.bad_answers > 0 {
+            return Some(LinkProblem::BadAnswers(self.link.bad_answers));
+        }
+        Some(LinkProblem::NoAnswer(self.link.initiations))
+    }
+
+    /// The message for `p`, with what to do.
+    pub fn explain(&self, p: &LinkProblem, timeout_ms: u64) -> String {
+        let robot = self.link.robot_key();
+        let fp = robot.fingerprint();
+        match p {
+            LinkProblem::SendFailed(e) => format!(
+                "cannot reach the gateway at {}: {e}. Is the robot's gateway running there \
+                 ([gateway] listen), and is this address right?",
+                self.gateway
+            ),
+            LinkProblem::Refused => format!(
+                "the robot at {} refused this operator's key: add it to the robot's \
+                 [gateway] operators (`yonder keygen --check` on this PC prints the line)",
+                self.gateway
+            ),
+            LinkProblem::BadAnswers(n) => format!(
+                "{n} answer(s) from {} did not authenticate as the robot with public key \
+                 fingerprint {fp}: psk-file must be the robot's pre-shared key (or absent if \
+                 the robot has none), and robot-public-key the robot's key",
+                self.gateway
+            ),
+            LinkProblem::NoAnswer(n) => format!(
+                "no answer from the gateway at {} within {timeout_ms} ms ({n} handshake(s) \
+                 sent). Check that the robot's gateway runs and listens there ([gateway] \
+                 listen), that UDP reaches it, and that robot-public-key is the robot's: the \
+                 gateway answers only handshakes made for its key, and this operator expects \
+                 the robot key with fingerprint {fp}",
+                self.gateway
+            ),
+        }
+    }
+
+    /// An operator stop now (a key, a button): the datagram to send, if a stop was not
+    /// already outstanding.
+    pub fn stop_now(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let o = self.local.stop(now_ns)?;
+        self.send_outgoing(o, now_ns, out)
+    }
+
+    /// The outstanding stop again, when its resend is due (every ping period, until the
+    /// robot acknowledges it).
+    pub fn stop_due(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let o = self.local.stop_due(now_ns)?;
+        self.send_outgoing(o, now_ns, out)
+    }
+
+    fn send_outgoing(&mut self, o: Outgoing, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let Outgoing::Stop { epoch, stop_id, .. } = o else {
+            return None;
+        };
+        self.stop_sends.push(StopRecord {
+            stop_id,
+            sent_ns: now_ns,
+        });
+        self.status.stop = self.local.stop_state();
+        self.seal(&Message::Stop(wire::Stop { epoch, stop_id }), now_ns, out)
+    }
+
+    fn note_stop_ack(&mut self, ack: u32, now_ns: i64) {
+        let before = self.local.stop_state();
+        self.local.on_stop_ack(ack);
+        let after = self.local.stop_state();
+        if before != after
+            && let StopState::Acknowledged { stop_id } = after
+        {
+            self.stop_acks.push((stop_id, now_ns));
+        }
+        self.status.stop = after;
     }
 
     /// One local step at `now_ns`: the datagram to send, if any.
@@ -217,6 +411,7 @@ impl OperatorCore {
             Outgoing::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -235,22 +430,31 @@ impl OperatorCore {
                 self.status.last_issued = Some(index);
                 Some(Message::Command(wire::Command {
                     index,
+                    after_stop,
                     epoch,
                     v_cm_s: twist.v,
                     omega_rad_s: twist.omega,
                     issue_ns,
                 }))
             }
-            Outgoing::Stop { epoch, .. } => Some(Message::Stop(wire::Stop { epoch })),
-            Outgoing::Nothing => None,
+            o @ Outgoing::Stop { .. } => {
+                let n = self.send_outgoing(o, now_ns, out);
+                self.status.epoch = self.local.epoch();
+                return (step, n);
+            }
+            Outgoing::Hold | Outgoing::Nothing => None,
         };
         self.status.epoch = self.local.epoch();
+        self.status.stop = self.local.stop_state();
         let n = msg.and_then(|m| self.seal(&m, now_ns, out));
         (step, n)
     }
 
-    /// A ping, when due.
+    /// A ping, when due (and a session is up).
     pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        if !self.link.can_send(now_ns) {
+            return None;
+        }
         // Further away than a period: the clock jumped back; ping now rather than after the
         // jump's length.
         if now_ns < self.next_ping_ns && self.next_ping_ns - now_ns <= self.ping_period_ns {
@@ -278,22 +482,48 @@ impl OperatorCore {
             self.foreign += 1;
             return None;
         }
-        let rx = self
-            .receiver
-            .receive(bytes, from, now_ns, unix_ms_now())
-            .ok()?;
-        if rx.new_session {
-            self.clock.reset();
-        }
+        let decoded = match self.link.receive(bytes, now_ns) {
+            OperatorEvent::Message(d) => d,
+            OperatorEvent::Established { first } => {
+                if first {
+                    tracing::info!(
+                        "session with the robot at {} established (robot key fingerprint {})",
+                        self.gateway,
+                        self.link.robot_key().fingerprint()
+                    );
+                }
+                self.status.phase = Phase::Established;
+                // The first datagram of the session confirms it at the robot: a ping, which
+                // also starts the clock sync at once.
+                self.next_ping_ns = now_ns;
+                return self.ping(now_ns, out);
+            }
+            OperatorEvent::Refused => {
+                self.status.phase = Phase::Refused;
+                tracing::error!(
+                    "the robot at {} refused this operator's key: it is not on its [gateway] \
+                     operators",
+                    self.gateway
+                );
+                return None;
+            }
+            OperatorEvent::Cookie => {
+                tracing::debug!("the gateway is under load: hand-shaking again with its cookie");
+                return None;
+            }
+            OperatorEvent::Dropped(_) => return None,
+        };
         self.last_rx_ns = Some(now_ns);
-        match rx.msg {
+        match decoded.msg {
             Message::Feedback(f) => {
                 let pose = Pose::new(f.x_cm, f.y_cm, f.theta_rad);
                 let measured_local = self.clock.remote_to_local_ns(f.pose_ns);
+                self.note_stop_ack(f.stop_ack, now_ns);
                 self.local.on_feedback(
                     &FeedbackIn {
                         j: f.j,
                         epoch: f.epoch,
+                        stop_ack: f.stop_ack,
                         pose,
                         ranges: f.ranges_cm,
                         measured_ns: measured_local.unwrap_or(now_ns),
@@ -340,6 +570,9 @@ impl OperatorCore {
                 self.status.robot_rtt_us =
                     (h.link_rtt_us != wire::NO_DATA_US).then_some(h.link_rtt_us);
                 self.status.loop_overruns = h.loop_overruns;
+                self.status.drive = Some(h.drive);
+                self.status.silence_stop_ms = Some(h.silence_stop_ms);
+                self.note_stop_ack(h.stop_ack, now_ns);
                 self.health = Some(h);
                 None
             }
@@ -355,9 +588,12 @@ impl OperatorCore {
 
     /// Refreshes the link part of the status.
     pub fn update_status(&mut self, now_ns: i64) {
-        self.status.link_up = self
-            .last_rx_ns
-            .is_some_and(|t| now_ns - t <= self.link_timeout_ns);
+        self.status.phase = self.link.phase();
+        self.status.stop = self.local.stop_state();
+        self.status.link_up = self.link.can_send(now_ns)
+            && self
+                .last_rx_ns
+                .is_some_and(|t| now_ns - t <= self.link_timeout_ns);
         self.status.rtt_ns = self.clock.rtt_ns();
         self.status.offset_ns = self.clock.offset_ns();
     }
@@ -432,9 +668,30 @@ pub fn status_line(s: &Status) -> String {
         (Some(i), None) => (i + 1).to_string(),
         _ => "0".into(),
     };
+    let stop = match s.stop {
+        StopState::Driving => String::new(),
+        StopState::Pending { .. } => " | STOPPING, not yet acknowledged".into(),
+        StopState::Acknowledged { .. } => " | STOPPED, acknowledged".into(),
+    };
+    let drive = match s.drive {
+        Some(Drive::Other) => " | another operator drives",
+        Some(Drive::Nobody) => " | nobody drives",
+        _ => "",
+    };
+    let silence = match s.silence_stop_ms {
+        Some(0) => " | on silence: finish path".to_string(),
+        Some(ms) => format!(" | on silence: stop after {ms} ms"),
+        None => String::new(),
+    };
+    let link = match (s.phase, s.link_up) {
+        (Phase::Refused, _) => "REFUSED",
+        (Phase::Connecting, _) => "CONNECTING",
+        (Phase::Established, true) => "up  ",
+        (Phase::Established, false) => "DOWN",
+    };
     format!(
-        "link {} rtt {} ms offset {} ms | cmd {} backlog {} | err {} cm | epoch {} resyncs {} | notices {}{}",
-        if s.link_up { "up  " } else { "DOWN" },
+        "link {} rtt {} ms offset {} ms | cmd {} backlog {} | err {} cm | epoch {} resyncs {} | notices {}{}{stop}{drive}{silence}",
+        link,
         ms(s.rtt_ns),
         ms(s.offset_ns),
         s.last_issued.map_or("-".into(), |i| i.to_string()),
@@ -457,6 +714,13 @@ pub struct OperatorRun {
     /// Every clock-sync ping with its round trip: the link's latency as the operator saw it.
     pub pings: Vec<PingRecord>,
     pub dropped_datagrams: u64,
+    /// Every datagram that carried a stop (first sends and resends), and when each stop was
+    /// acknowledged by the robot.
+    pub stop_sends: Vec<StopRecord>,
+    pub stop_acks: Vec<(u32, i64)>,
+    /// Handshakes sent and sessions established (rekeys included).
+    pub initiations: u64,
+    pub sessions: u64,
     /// The clock synchronisation's counters at the end (steps = clock jumps detected).
     pub clock: ClockSyncCounters,
     /// Times the issue schedule was re-anchored because the operator's clock jumped.
@@ -467,7 +731,7 @@ pub struct OperatorRun {
     /// Datagrams from any other address, ignored.
     pub foreign: u64,
     /// The epoch each command of `trace.commands` was issued in, in the same order.
-    pub command_epochs: Vec<u32>,
+    pub command_epochs: Vec<u64>,
     /// Round-trip time of every clock-sync exchange (ns).
     pub clock_rtt: Histogram<u64>,
     /// The clock-sync estimate at the end: best round trip of its window and offset (ns).
@@ -502,14 +766,8 @@ pub fn run_with_clock(
     shutdown: &Shutdown,
     clock: &dyn Clock,
 ) -> anyhow::Result<OperatorRun> {
-    let monotonic_ns = || clock.now_ns();
-    let s = &cfg.section;
-    let scenario = load_scenario(&s.scenario)?;
-    let keys = load_key_file(&s.key_file)
-        .with_context(|| format!("operator: key-file = {}", s.key_file.display()))?;
-    let session =
-        new_session_id().map_err(|e| anyhow::anyhow!("operator: drawing a session id: {e}"))?;
-    let keyboard = keyboard || s.input == Input::Keyboard;
+    let scenario = load_scenario(&cfg.section.scenario)?;
+    let keyboard = keyboard || cfg.section.input == Input::Keyboard;
     let robot = scenario.file.remote.robot;
     let driver = keyboard.then(|| {
         Driver::Keyboard(KeyboardOperator::new(
@@ -517,27 +775,120 @@ pub fn run_with_clock(
             robot.omega_max_rad_s,
         ))
     });
-    let mut core = OperatorCore::new(cfg, &scenario, keys, session, driver)?;
+    run_driven(cfg, &scenario, driver, shutdown, clock)
+}
+
+/// [`run_with_clock`] with `driver` deciding instead of the scenario's operator.
+pub fn run_with_driver(
+    cfg: &OperatorConfig,
+    driver: Driver,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+) -> anyhow::Result<OperatorRun> {
+    let scenario = load_scenario(&cfg.section.scenario)?;
+    run_driven(cfg, &scenario, Some(driver), shutdown, clock)
+}
+
+/// The wall clock in Unix ns (0 before 1970): the handshake's timestamp.
+pub fn unix_ns_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+fn run_driven(
+    cfg: &OperatorConfig,
+    scenario: &Scenario,
+    driver: Option<Driver>,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+) -> anyhow::Result<OperatorRun> {
+    let monotonic_ns = || clock.now_ns();
+    let s = &cfg.section;
+    let keys = cfg.load_keys()?;
+    let own_fingerprint = keys.0.public().fingerprint();
+    let keyboard = matches!(driver, Some(Driver::Keyboard(_)));
+    let mut core = OperatorCore::new(cfg, scenario, keys, driver)?;
     let socket =
         UdpSocket::bind(cfg.bind).with_context(|| format!("operator: binding {}", cfg.bind))?;
+    // Connected: the kernel passes only the gateway's datagrams, and reports what ICMP says
+    // about the gateway's address (nothing listens there) as send errors.
+    socket
+        .connect(cfg.gateway)
+        .with_context(|| format!("operator: cannot address the gateway {} from {}", cfg.gateway, cfg.bind))?;
     socket.set_nonblocking(true)?;
+    tracing::info!(
+        "hand-shaking with the robot at {}, expecting its key with fingerprint {}; this \
+         operator's key has fingerprint {own_fingerprint}",
+        cfg.gateway,
+        cfg.robot_key.fingerprint()
+    );
     let mut terminal = if keyboard {
         Some(RawTerminal::enter().context("operator: keyboard driving needs a terminal on stdin")?)
     } else {
         None
     };
     let mut parser = KeyParser::default();
+    let mut buf = [0u8; 2048];
+    let mut out = [0u8; 2048];
+    let mut init = [0u8; INIT_LEN];
+    let send = |core: &mut OperatorCore, bytes: &[u8]| {
+        if let Err(e) = socket.send(bytes) {
+            core.send_failed(&e);
+        }
+    };
+    let run_ns = s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+
+    // No command is issued before the robot answered: the schedule starts with the session.
+    let connect_start = monotonic_ns();
+    let mut told = false;
+    loop {
+        let now = monotonic_ns();
+        if shutdown.is_requested() {
+            anyhow::bail!("operator: stopped before a session with the robot was established");
+        }
+        if let (Some(t), Driver::Keyboard(k)) = (terminal.as_mut(), &mut core.driver) {
+            t.poll(&mut parser, |key| k.press(key));
+        }
+        if core.handshake(now, unix_ns_now(), &mut init)? {
+            send(&mut core, &init);
+        }
+        while let Ok(n) = socket.recv(&mut buf) {
+            if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), &mut out) {
+                send(&mut core, &out[..len]);
+            }
+        }
+        if core.link().ever_established() {
+            break;
+        }
+        if let Some(p) = core.problem(connect_start, now) {
+            let message = core.explain(&p, s.link_timeout_ms);
+            if p == LinkProblem::Refused {
+                anyhow::bail!("operator: {message}");
+            }
+            if now - connect_start >= run_ns {
+                anyhow::bail!(
+                    "operator: no session with the robot was ever established in {:.1} s: {message}",
+                    run_ns as f64 * 1e-9
+                );
+            }
+            if !told {
+                told = true;
+                tracing::error!("{message}; still trying");
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+
     if keyboard {
         eprintln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
     }
     let period_ns = s_to_ns(scenario.file.local.period_s);
     let start = monotonic_ns();
-    let mut end_issue = start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+    let mut end_issue = start + run_ns;
     let mut next_step = start;
     let mut done_at: Option<i64> = None;
     let mut next_status = start;
-    let mut buf = [0u8; 2048];
-    let mut out = [0u8; 2048];
     let mut last_issue = start;
     let mut schedule_jumps = 0u32;
     // SAFETY: isatty only inspects the descriptor.
@@ -547,16 +898,30 @@ pub fn run_with_clock(
         if shutdown.is_requested() {
             break;
         }
+        let mut space = false;
         if let (Some(t), Driver::Keyboard(k)) = (terminal.as_mut(), &mut core.driver) {
-            t.poll(&mut parser, |key| k.press(key));
+            t.poll(&mut parser, |key| {
+                space |= key == keyboard::Key::Space;
+                k.press(key);
+            });
         }
-        while let Ok((n, from)) = socket.recv_from(&mut buf) {
-            if let Some(len) = core.on_datagram(&buf[..n], from, monotonic_ns(), &mut out) {
-                let _ = socket.send_to(&out[..len], cfg.gateway);
+        if space && let Some(len) = core.stop_now(now, &mut out) {
+            // At once, not at the next period.
+            send(&mut core, &out[..len]);
+        }
+        while let Ok(n) = socket.recv(&mut buf) {
+            if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), &mut out) {
+                send(&mut core, &out[..len]);
             }
         }
+        if core.handshake(now, unix_ns_now(), &mut init)? {
+            send(&mut core, &init);
+        }
+        if let Some(len) = core.stop_due(now, &mut out) {
+            send(&mut core, &out[..len]);
+        }
         if let Some(len) = core.ping(now, &mut out) {
-            let _ = socket.send_to(&out[..len], cfg.gateway);
+            send(&mut core, &out[..len]);
         }
         let off_schedule =
             now < next_step - period_ns || now > next_step + SCHEDULE_JUMP_PERIODS * period_ns;
@@ -578,7 +943,7 @@ pub fn run_with_clock(
         if issuing && now >= next_step {
             let (step, n) = core.step(next_step, &mut out);
             if let Some(len) = n {
-                let _ = socket.send_to(&out[..len], cfg.gateway);
+                send(&mut core, &out[..len]);
                 last_issue = next_step;
             }
             if step.outgoing == Outgoing::Nothing {
@@ -622,17 +987,22 @@ pub fn run_with_clock(
             eprintln!("operator: {}", status_line(&core.status));
         }
     }
-    let trace = core.trace(&scenario);
+    let trace = core.trace(scenario);
     let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
+    let rx = core.link().counters();
     Ok(OperatorRun {
         metrics,
         trace,
         notices: core.notices.iter().map(|(_, n)| *n).collect(),
         pings: core.pings.clone(),
-        dropped_datagrams: core.receiver().counters().dropped_total(),
+        dropped_datagrams: rx.dropped_total(),
+        stop_sends: core.stop_sends.clone(),
+        stop_acks: core.stop_acks.clone(),
+        initiations: core.link().initiations,
+        sessions: core.link().sessions,
         clock: core.clock().counters(),
         schedule_jumps,
-        rx: core.receiver().counters(),
+        rx,
         foreign: core.foreign,
         clock_rtt_best_ns: core.clock().rtt_ns(),
         clock_offset_ns: core.clock().offset_ns(),

@@ -380,13 +380,13 @@ impl Downlink {
     }
 
     /// A new wheel command at `now_ns`: its setpoint, or Stop.
-    pub fn on_wheel_cmd(&mut self, c: &WheelCmdV1, now_ns: i64) -> HostToRobot {
+    pub fn on_wheel_cmd(&mut self, c: &WheelCmdV2, now_ns: i64) -> HostToRobot {
         self.last_cmd_ns = Some(now_ns);
         let speeds = WheelSpeeds {
             left_cm_s: c.left_cm_s,
             right_cm_s: c.right_cm_s,
         };
-        let msg = if c.flags & WheelCmdV1::STOP != 0 {
+        let msg = if c.flags & WheelCmdV2::STOP != 0 {
             HostToRobot::Stop
         } else {
             match WheelSetpoint::from_wheel_speeds(&self.scale, speeds) {
@@ -793,12 +793,12 @@ mod tests {
         Downlink::new(Lm629Scale::default(), 100 * MS, 150 * MS)
     }
 
-    fn wheels(left: f64, right: f64, flags: u32) -> WheelCmdV1 {
-        WheelCmdV1 {
+    fn wheels(left: f64, right: f64, flags: u32) -> WheelCmdV2 {
+        WheelCmdV2 {
             left_cm_s: left,
             right_cm_s: right,
             flags,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         }
     }
 
@@ -813,7 +813,7 @@ mod tests {
             })
         );
         assert_eq!(
-            d.on_wheel_cmd(&wheels(0.0, 0.0, WheelCmdV1::STOP), 50 * MS),
+            d.on_wheel_cmd(&wheels(0.0, 0.0, WheelCmdV2::STOP), 50 * MS),
             HostToRobot::Stop
         );
         assert_eq!(

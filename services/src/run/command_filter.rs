@@ -21,7 +21,7 @@ pub const COUNTERS: [&str; 4] = ["backlog", "stale_epoch", "publish_errors", ""]
 pub struct FilterCore {
     filter: Option<CommandFilter>,
     /// The newest epoch seen: commands of older epochs still queued are dropped when it changes.
-    epoch: u32,
+    epoch: u64,
     /// Commands refused because their epoch was older than the newest seen.
     pub stale: u64,
 }
@@ -68,21 +68,22 @@ impl FilterCore {
     /// An operator command arrived at `now_ns`; emissions go to `out`.
     pub fn on_command(
         &mut self,
-        c: &OperatorCommandV1,
+        c: &OperatorCommandV2,
         now_ns: i64,
-        out: &mut impl FnMut(FilterCommandV1),
+        out: &mut impl FnMut(FilterCommandV2),
     ) {
         match c.kind() {
             Some(CommandKind::Stop) => {
                 if let Some(f) = self.filter.as_mut() {
                     f.flush(now_ns);
                 }
-                out(FilterCommandV1 {
+                out(FilterCommandV2 {
                     kind: CommandKind::Stop as u8,
                     epoch: c.epoch,
                     index: c.index,
+                    stop_id: c.stop_id,
                     emit_ns: stamp_u64(now_ns),
-                    ..FilterCommandV1::default()
+                    ..FilterCommandV2::default()
                 });
             }
             Some(CommandKind::Command) => {
@@ -100,6 +101,7 @@ impl FilterCore {
                 let q = QueuedCommand {
                     index: c.index,
                     epoch: c.epoch,
+                    after_stop: c.after_stop,
                     twist: Twist::new(c.v_cm_s, c.omega_rad_s),
                     issue_ns: c.issue_ns,
                     arrival_ns: now_ns,
@@ -109,6 +111,7 @@ impl FilterCore {
                     None => out(to_message(&FilteredCommand {
                         index: q.index,
                         epoch: q.epoch,
+                        after_stop: q.after_stop,
                         twist: q.twist,
                         issue_ns: q.issue_ns,
                         arrival_ns: now_ns,
@@ -123,11 +126,11 @@ impl FilterCore {
                 if let Some(f) = self.filter.as_mut() {
                     f.flush(now_ns);
                 }
-                out(FilterCommandV1 {
+                out(FilterCommandV2 {
                     kind: CommandKind::Resync as u8,
                     epoch: c.epoch,
                     emit_ns: stamp_u64(now_ns),
-                    ..FilterCommandV1::default()
+                    ..FilterCommandV2::default()
                 });
             }
             // Unknown kinds never reach the robot.
@@ -136,25 +139,26 @@ impl FilterCore {
     }
 
     /// Runs the filter to `now_ns`.
-    pub fn advance(&mut self, now_ns: i64, out: &mut impl FnMut(FilterCommandV1)) {
+    pub fn advance(&mut self, now_ns: i64, out: &mut impl FnMut(FilterCommandV2)) {
         if let Some(f) = self.filter.as_mut() {
             f.advance_to(now_ns, &mut |e| out(to_message(&e)));
         }
     }
 }
 
-fn to_message(e: &FilteredCommand) -> FilterCommandV1 {
-    FilterCommandV1 {
+fn to_message(e: &FilteredCommand) -> FilterCommandV2 {
+    FilterCommandV2 {
         emit_ns: stamp_u64(e.emit_ns),
         issue_ns: e.issue_ns,
         v_cm_s: e.twist.v,
         omega_rad_s: e.twist.omega,
         index: e.index,
         epoch: e.epoch,
+        after_stop: e.after_stop,
         backlog: e.backlog,
         catch_up: u8::from(e.backlog > 0),
         kind: CommandKind::Command as u8,
-        ..FilterCommandV1::default()
+        ..FilterCommandV2::default()
     }
 }
 
@@ -181,7 +185,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
-        let mut publish = |m: FilterCommandV1| {
+        let mut publish = |m: FilterCommandV2| {
             if output.publish(m, stamp_i64(m.emit_ns)).is_err() {
                 errors += 1;
             }
@@ -216,13 +220,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
 mod tests {
     use super::*;
 
-    fn cmd(index: u32, epoch: u32) -> OperatorCommandV1 {
-        OperatorCommandV1 {
+    fn cmd(index: u32, epoch: u64) -> OperatorCommandV2 {
+        OperatorCommandV2 {
             index,
             epoch,
             v_cm_s: 10.0,
             kind: CommandKind::Command as u8,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         }
     }
 
@@ -254,9 +258,9 @@ mod tests {
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
         }
-        let stop = OperatorCommandV1 {
+        let stop = OperatorCommandV2 {
             kind: CommandKind::Stop as u8,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         };
         f.on_command(&stop, 10, &mut |m| out.push(m));
         f.advance(5_000_000_000, &mut |m| out.push(m));
@@ -273,9 +277,9 @@ mod tests {
                 f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
             }
             let before = out.len();
-            let request = OperatorCommandV1 {
+            let request = OperatorCommandV2 {
                 kind: stop as u8,
-                ..OperatorCommandV1::default()
+                ..OperatorCommandV2::default()
             };
             f.on_command(&request, 10, &mut |m| out.push(m));
             f.advance(5_000_000_000, &mut |m| out.push(m));

@@ -5,6 +5,10 @@
 //!
 //! The loop runs on absolute deadlines, counts overruns, records wake-up lateness and compute
 //! time, and allocates nothing per tick but the one block iceoryx2 boxes per loan.
+//!
+//! The link's policies live in the [`Controller`]: the latched operator stop and the
+//! `[control] on-link-silence` rule; this service only hands it the stop ids, the commands'
+//! `after_stop` and, from `link/state`, when the gateway last heard the driving operator.
 
 use super::common::{Service, finish};
 use crate::clock::{PeriodicTimer, monotonic_ns};
@@ -12,7 +16,9 @@ use crate::health::LoopStats;
 use ipc_types::*;
 use rt_config::{ServiceKind, StackConfig};
 use std::path::Path;
-use teleop::control::{Available, ControlParams, Controller, ExecutionMode, ResyncReason};
+use teleop::control::{
+    Available, ControlParams, Controller, ExecutionMode, LinkSilence, ResyncReason,
+};
 use teleop::env::{N_SENSORS, Ranges};
 use teleop::path::PathParams;
 use teleop::sim::Architecture;
@@ -88,7 +94,7 @@ impl ControlCore {
             .ok()
             .and_then(|ms| ms.checked_mul(1_000_000))
             .ok_or_else(|| anyhow::anyhow!("control.pose-timeout-ms does not fit in ns"))?;
-        Self::new(
+        let mut core = Self::new(
             cfg.architecture(),
             t.control,
             t.robot,
@@ -97,7 +103,21 @@ impl ControlCore {
             t.command_period_s,
             cfg.plant_sim().start.pose(),
             pose_timeout_ns,
-        )
+        )?;
+        core.set_link_silence(cfg.control().on_link_silence.policy());
+        Ok(core)
+    }
+
+    /// See [`Controller::set_link_silence`].
+    pub fn set_link_silence(&mut self, policy: LinkSilence) {
+        self.controller.set_link_silence(policy);
+    }
+
+    /// `link/state`: the gateway last heard the driving operator at `last_rx_ns`.
+    pub fn on_link_state(&mut self, l: &LinkStateV2) {
+        if l.last_rx_ns != 0 {
+            self.controller.heard(stamp_i64(l.last_rx_ns));
+        }
     }
 
     pub fn controller(&self) -> &Controller {
@@ -105,19 +125,20 @@ impl ControlCore {
     }
 
     /// See [`Controller::start_unsynchronised`].
-    pub fn start_unsynchronised(&mut self, epoch: u32) {
+    pub fn start_unsynchronised(&mut self, epoch: u64) {
         self.controller.start_unsynchronised(epoch);
     }
 
     /// A Command Filter output (or a stop it forwarded).
-    pub fn on_filter_command(&mut self, c: &FilterCommandV1) {
+    pub fn on_filter_command(&mut self, c: &FilterCommandV2) {
         match CommandKind::from_u8(c.kind) {
-            Some(CommandKind::Stop) => self.controller.stop(),
+            Some(CommandKind::Stop) => self.controller.stop(c.stop_id),
             Some(CommandKind::Resync) => self.controller.new_session(),
             Some(CommandKind::Command) => {
                 self.controller.command(Available {
                     index: c.index,
                     epoch: c.epoch,
+                    after_stop: c.after_stop,
                     twist: Twist::new(c.v_cm_s, c.omega_rad_s),
                     issue_ns: c.issue_ns,
                     at_ns: stamp_i64(c.emit_ns),
@@ -147,19 +168,20 @@ impl ControlCore {
     }
 
     /// One tick at `now_ns`: the wheel command to publish.
-    pub fn tick(&mut self, now_ns: i64) -> WheelCmdV1 {
+    pub fn tick(&mut self, now_ns: i64) -> WheelCmdV2 {
         self.tick += 1;
         let fresh = |stamp: u64| now_ns - stamp_i64(stamp) <= self.pose_timeout_ns;
-        let mut cmd = WheelCmdV1 {
+        let mut cmd = WheelCmdV2 {
             tick: self.tick,
             epoch: self.controller.epoch(),
+            stop_ack: self.controller.stop_ack(),
             forward_cap_cm_s: f64::INFINITY,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         };
         let Some((pose, pose_stamp)) = self.pose.filter(|(_, s)| fresh(*s)) else {
             // No usable pose: hold the robot, leave the path untouched.
             self.limiter.halt();
-            cmd.flags = WheelCmdV1::NO_POSE | WheelCmdV1::STOP;
+            cmd.flags = WheelCmdV2::NO_POSE | WheelCmdV2::STOP;
             return cmd;
         };
         let ranges = match self.ranges.filter(|(_, s)| fresh(*s)) {
@@ -188,6 +210,10 @@ impl ControlCore {
         cmd.pose_theta_rad = pose.theta;
         cmd.forward_cap_cm_s = out.forward_cap_cm_s;
         cmd.epoch = out.epoch;
+        cmd.stop_ack = out.stop_ack;
+        if out.stop_latched {
+            cmd.flags |= WheelCmdV2::STOP_LATCHED;
+        }
         let started = out.started.as_slice();
         if let Some(&first) = started.first() {
             cmd.started_first = first;
@@ -195,19 +221,19 @@ impl ControlCore {
         }
         if let Some(k) = out.active {
             cmd.active_index = k;
-            cmd.flags |= WheelCmdV1::ACTIVE;
+            cmd.flags |= WheelCmdV2::ACTIVE;
         }
         if out.safety_stop {
-            cmd.flags |= WheelCmdV1::SAFETY_STOP;
+            cmd.flags |= WheelCmdV2::SAFETY_STOP;
         }
         if out.speed_limited {
-            cmd.flags |= WheelCmdV1::SPEED_LIMITED;
+            cmd.flags |= WheelCmdV2::SPEED_LIMITED;
         }
         if twist == Twist::ZERO {
-            cmd.flags |= WheelCmdV1::STOP;
+            cmd.flags |= WheelCmdV2::STOP;
         }
         if let Some(reason) = out.resync {
-            cmd.flags |= WheelCmdV1::RESYNC;
+            cmd.flags |= WheelCmdV2::RESYNC;
             cmd.resync_reason = match reason {
                 ResyncReason::OperatorStop => 1,
                 ResyncReason::Blocked => 2,
@@ -215,6 +241,7 @@ impl ControlCore {
                 ResyncReason::StaleCommand => 4,
                 ResyncReason::Startup => 5,
                 ResyncReason::NewSession => 6,
+                ResyncReason::LinkSilence => 7,
             };
         }
         cmd
@@ -226,10 +253,12 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let cfg = &svc.cfg;
     let mut core = ControlCore::from_config(cfg)?;
     // A (re)started controller knows nothing of the path the operator drove: it announces a new
-    // epoch at the robot's posture. Milliseconds of the monotonic clock keep epochs increasing
-    // across restarts.
-    core.start_unsynchronised((monotonic_ns() / 1_000_000) as u32);
+    // epoch at the robot's posture. Milliseconds of the monotonic clock, in 64 bits, keep
+    // epochs increasing across restarts for 584 million years of uptime (32 bits wrapped after
+    // 49.7 days, and a restarted control then announced an epoch older than the others knew).
+    core.start_unsynchronised(epoch_base(monotonic_ns()));
     let mut commands = svc.bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
+    let mut link = svc.bus.subscriber_on(LINK_STATE_TOPIC)?;
     let mut poses = svc.bus.subscriber_on(VISION_POSE_TOPIC)?;
     let mut ranges = svc.bus.subscriber_on(ROBOT_RANGES_TOPIC)?;
     let mut wheel = svc.bus.publisher_on(ROBOT_WHEEL_CMD_TOPIC)?;
@@ -246,6 +275,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
+        if let Some(l) = link.latest(now) {
+            core.on_link_state(&l);
+        }
         commands.drain(now, |c| core.on_filter_command(c));
         if let Some(p) = poses.latest(now) {
             core.on_pose(&p);
@@ -255,7 +287,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
         let cmd = core.tick(now);
         // Without a pose the robot is held: the service is alive but not doing its job.
-        health.set_state(if cmd.flags & WheelCmdV1::NO_POSE != 0 {
+        health.set_state(if cmd.flags & WheelCmdV2::NO_POSE != 0 {
             ServiceState::Degraded
         } else {
             ServiceState::Running
@@ -270,15 +302,15 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         let _ = health.tick(
             monotonic_ns(),
             &mut [&mut stats],
-            &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+            &mut [&mut commands, &mut poses, &mut ranges, &mut wheel, &mut link],
         );
     }
     svc.stopping();
     // Leave the plant a stop, so it does not wait for its watchdog.
-    let stop = WheelCmdV1 {
-        flags: WheelCmdV1::STOP,
+    let stop = WheelCmdV2 {
+        flags: WheelCmdV2::STOP,
         tick: u64::MAX,
-        ..WheelCmdV1::default()
+        ..WheelCmdV2::default()
     };
     let _ = wheel.publish(stop, monotonic_ns());
     tracing::info!(
@@ -293,9 +325,14 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         health,
         monotonic_ns(),
         &mut [&mut stats],
-        &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+        &mut [&mut commands, &mut poses, &mut ranges, &mut wheel, &mut link],
     );
     Ok(())
+}
+
+/// The first epoch of a control process started at `now_ns` (monotonic): the clock in ms.
+pub fn epoch_base(now_ns: i64) -> u64 {
+    u64::try_from(now_ns / 1_000_000).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -325,13 +362,13 @@ mod tests {
         }
     }
 
-    fn command(index: u32, v: f64, emit: i64) -> FilterCommandV1 {
-        FilterCommandV1 {
+    fn command(index: u32, v: f64, emit: i64) -> FilterCommandV2 {
+        FilterCommandV2 {
             index,
             v_cm_s: v,
             emit_ns: stamp_u64(emit),
             kind: CommandKind::Command as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         }
     }
 
@@ -340,13 +377,13 @@ mod tests {
         let mut c = core(Architecture::III);
         c.on_filter_command(&command(0, 20.0, 0));
         let cmd = c.tick(50_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::NO_POSE, WheelCmdV1::NO_POSE);
+        assert_eq!(cmd.flags & WheelCmdV2::NO_POSE, WheelCmdV2::NO_POSE);
         assert_eq!(cmd.v_cm_s, 0.0);
         // A stale pose is no pose.
         c.on_pose(&pose(0.0, 0));
         assert_eq!(
-            c.tick(500_000_000).flags & WheelCmdV1::NO_POSE,
-            WheelCmdV1::NO_POSE
+            c.tick(500_000_000).flags & WheelCmdV2::NO_POSE,
+            WheelCmdV2::NO_POSE
         );
     }
 
@@ -358,7 +395,7 @@ mod tests {
         let cmd = c.tick(50_000_000);
         assert_eq!((cmd.started_first, cmd.started_count), (0, 1));
         assert!(cmd.v_cm_s > 0.0);
-        assert_eq!(cmd.flags & WheelCmdV1::ACTIVE, WheelCmdV1::ACTIVE);
+        assert_eq!(cmd.flags & WheelCmdV2::ACTIVE, WheelCmdV2::ACTIVE);
     }
 
     #[test]
@@ -369,7 +406,7 @@ mod tests {
             c.on_pose(&pose(0.0, k * 50_000_000));
             let cmd = c.tick(k * 50_000_000);
             assert!(cmd.v_cm_s <= 0.0);
-            assert_eq!(cmd.flags & WheelCmdV1::SAFETY_STOP, WheelCmdV1::SAFETY_STOP);
+            assert_eq!(cmd.flags & WheelCmdV2::SAFETY_STOP, WheelCmdV2::SAFETY_STOP);
         }
     }
 
@@ -377,13 +414,76 @@ mod tests {
     fn stop_starts_a_new_epoch_and_flags_resync() {
         let mut c = core(Architecture::III);
         c.on_pose(&pose(0.0, 0));
-        c.on_filter_command(&FilterCommandV1 {
+        c.on_filter_command(&FilterCommandV2 {
             kind: CommandKind::Stop as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         });
         let cmd = c.tick(10_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
+        assert_eq!(cmd.flags & WheelCmdV2::RESYNC, WheelCmdV2::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 1));
+    }
+
+    /// A control restarted after 49.7 days of uptime (the old 32-bit epoch's wrap) announces
+    /// an epoch above its predecessor's, and the commands of that epoch run.
+    #[test]
+    fn epochs_started_across_the_old_32_bit_wrap_keep_growing() {
+        let before_wrap = (u64::from(u32::MAX) - 10_000) as i64 * 1_000_000;
+        let after_wrap = (u64::from(u32::MAX) + 10_000) as i64 * 1_000_000;
+        let mut old = core(Architecture::III);
+        old.start_unsynchronised(epoch_base(before_wrap));
+        old.on_pose(&pose(0.0, before_wrap));
+        let announced_before = old.tick(before_wrap + 1).epoch;
+        let mut restarted = core(Architecture::III);
+        restarted.start_unsynchronised(epoch_base(after_wrap));
+        restarted.on_pose(&pose(0.0, after_wrap));
+        let announced = restarted.tick(after_wrap + 1).epoch;
+        assert!(announced > announced_before, "{announced} <= {announced_before}");
+        assert!(announced > u64::from(u32::MAX));
+        let mut c = command(0, 20.0, after_wrap + 2);
+        c.epoch = announced;
+        restarted.on_filter_command(&c);
+        restarted.on_pose(&pose(0.0, after_wrap + 50_000_000));
+        let cmd = restarted.tick(after_wrap + 50_000_000);
+        assert_eq!((cmd.started_first, cmd.started_count), (0, 1));
+    }
+
+    #[test]
+    fn a_latched_stop_is_reported_and_released_by_a_later_command() {
+        let mut c = core(Architecture::III);
+        c.on_pose(&pose(0.0, 0));
+        c.on_filter_command(&FilterCommandV2 {
+            kind: CommandKind::Stop as u8,
+            stop_id: 2,
+            ..FilterCommandV2::default()
+        });
+        let cmd = c.tick(10_000_000);
+        assert_eq!((cmd.stop_ack, cmd.resync_reason), (2, 1));
+        assert_ne!(cmd.flags & WheelCmdV2::STOP_LATCHED, 0);
+        let mut drive = command(0, 20.0, 20_000_000);
+        drive.epoch = 1;
+        drive.after_stop = 2;
+        c.on_filter_command(&drive);
+        c.on_pose(&pose(0.0, 40_000_000));
+        let cmd = c.tick(50_000_000);
+        assert_eq!(cmd.flags & WheelCmdV2::STOP_LATCHED, 0);
+        assert!(cmd.v_cm_s > 0.0);
+    }
+
+    #[test]
+    fn link_silence_from_link_state_stops_the_robot_after_the_configured_time() {
+        let mut c = core(Architecture::III);
+        c.set_link_silence(LinkSilence::StopAfter {
+            after_ns: 200_000_000,
+        });
+        c.on_link_state(&LinkStateV2 {
+            last_rx_ns: 1_000_000,
+            ..LinkStateV2::default()
+        });
+        c.on_pose(&pose(0.0, 0));
+        assert_eq!(c.tick(100_000_000).resync_reason, 0);
+        c.on_pose(&pose(0.0, 200_000_000));
+        let cmd = c.tick(201_000_000);
+        assert_eq!(cmd.resync_reason, 7, "{cmd:?}");
     }
 
     #[test]
@@ -392,14 +492,14 @@ mod tests {
         c.on_pose(&pose(0.0, 0));
         c.on_filter_command(&command(0, 10.0, 0));
         c.tick(10_000_000);
-        c.on_filter_command(&FilterCommandV1 {
+        c.on_filter_command(&FilterCommandV2 {
             kind: CommandKind::Resync as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         });
         c.on_filter_command(&command(1, 10.0, 20_000_000));
         let cmd = c.tick(60_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
+        assert_eq!(cmd.flags & WheelCmdV2::RESYNC, WheelCmdV2::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 6));
-        assert_eq!(cmd.flags & WheelCmdV1::STOP, WheelCmdV1::STOP, "{cmd:?}");
+        assert_eq!(cmd.flags & WheelCmdV2::STOP, WheelCmdV2::STOP, "{cmd:?}");
     }
 }

@@ -1,8 +1,17 @@
-//! `gateway`: the robot PC's only network socket. It authenticates every datagram from the
-//! operator (`docs/wire-protocol.md`), publishes commands and stops on `operator/command`,
-//! sends `remote/feedback` and a health summary back, answers and sends clock-sync pings, and
-//! publishes `link/state`. Forged, malformed, replayed or rate-limited datagrams are counted by
-//! reason and dropped: nothing of them reaches a topic.
+//! `gateway`: the robot PC's only network socket. Every datagram goes through the robot's end
+//! of the link (`link::RobotLink`: handshakes with the operators on `[gateway] operators`,
+//! their sessions, floods; `docs/wire-protocol.md`); what authenticates is converted here:
+//! commands and stops onto `operator/command`, `remote/feedback` and a health summary back,
+//! clock-sync pings both ways, and `link/state`. Forged, malformed, replayed or rate-limited
+//! datagrams are counted by reason and dropped: nothing of them reaches a topic.
+//!
+//! One operator drives at a time: the first to connect when nobody drives (or whose driver's
+//! link has been down for `link-timeout-ms`). Any connected operator may stop the robot; only
+//! the driver's commands run, the others get a notice. Replies go only to the address that
+//! completed each operator's handshake.
+//!
+//! The allow list is re-read when the configuration file changes: an operator removed from it
+//! loses its session at once and is refused at its next handshake.
 //!
 //! Under a flood it reads the socket in batches and, while datagrams keep coming faster than one
 //! pass reads, goes round again without sleeping, servicing the topics between passes; the
@@ -13,16 +22,14 @@ use super::common::{Service, finish};
 use super::gateway_socket::{BatchReceiver, set_recv_buffer};
 use crate::clock::{monotonic_ns, sleep_until_ns};
 use crate::health::LoopStats;
-use crate::link::wire::{self, Direction, Message, NoticeReason};
-use crate::link::{
-    ClockSync, DropReason, Keys, LinkReceiver, LinkSender, load_key_file, new_session_id,
-    unix_ms_now,
-};
+use crate::link::keys::{self, Psk, PublicKey, SecretKey, read_regular_file};
+use crate::link::wire::{self, Drive, Message, NoticeReason};
+use crate::link::{ClockSync, ClockSyncParams, DropReason, PeerId, RobotEvent, RobotLink};
 use anyhow::Context;
 use ipc_types::*;
-use rt_config::{GatewaySection, ServiceKind};
-use std::net::{SocketAddr, UdpSocket};
-use std::path::Path;
+use rt_config::{GatewaySection, ServiceKind, StackConfig};
+use std::net::{IpAddr, SocketAddr, UdpSocket};
+use std::path::{Path, PathBuf};
 
 /// What `health/gateway`'s counters mean.
 pub const COUNTERS: [&str; 4] = ["rx_accepted", "rx_dropped", "send_failures", "unexpected"];
@@ -37,86 +44,117 @@ const MAX_DATAGRAMS_PER_PASS: usize = 1024;
 /// fast as it comes, but a pause, so that a gateway running SCHED_FIFO cannot keep the other
 /// services on its CPU waiting for longer than one pass however long the flood lasts.
 const BACKLOG_PAUSE_NS: i64 = 50_000;
+/// `link/state` goes out when the driver was heard again, at most this often: the control
+/// service's `on-link-silence` rule reads it.
+const LINK_STATE_MIN_PERIOD_NS: i64 = 100_000_000;
+/// A refused operator hears why at most this often.
+const NOTICE_PERIOD_NS: i64 = 1_000_000_000;
+/// The largest session-floor file read (bytes): 64 operators of 82 bytes a line fit.
+const FLOOR_FILE_MAX_LEN: u64 = 64 * 1024;
 
 /// What to do with one received datagram.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Inbound {
     /// Publish on `operator/command`.
-    Publish(OperatorCommandV1),
-    /// Send the first `n` bytes of the output buffer back to the operator.
-    Reply(usize),
+    Publish(OperatorCommandV2),
+    /// Send the first `len` bytes of the output buffer to `to`.
+    Reply { len: usize, to: SocketAddr },
     /// Accepted, nothing to do (e.g. a pong).
     Accepted,
     /// Dropped for this reason.
     Dropped(DropReason),
 }
 
+/// Per connected operator: its clock relation and ping schedule.
+#[derive(Debug)]
+struct PeerState {
+    id: PeerId,
+    clock: ClockSync,
+    next_ping_ns: i64,
+    /// The newest stop of this operator forwarded while it did not drive (such stops go
+    /// unnumbered and always execute: the gateway acknowledges them itself).
+    stops_forwarded: u32,
+    last_notice_ns: i64,
+}
+
 /// The gateway without its socket and ports: every decision is testable.
 #[derive(Debug)]
 pub struct GatewayCore {
-    receiver: LinkReceiver,
-    sender: LinkSender,
-    clock: ClockSync,
-    peer: Option<SocketAddr>,
-    last_rx_ns: Option<i64>,
-    /// The controller's latest epoch announcement (a re-synchronising feedback). A new operator
-    /// session, or a command of an older epoch, gets it again: an operator that missed it (it
+    link: RobotLink,
+    peers: Vec<PeerState>,
+    clock_params: ClockSyncParams,
+    /// Who drives, and the token of its run on `operator/command` (`session`).
+    driver: Option<PeerId>,
+    runs: u32,
+    /// The controller's latest epoch announcement (a re-synchronising feedback). A new driver,
+    /// a stale command, or a repeated stop gets it again: an operator that missed it (it
     /// started later, or the datagram was lost) would otherwise send commands the robot must
-    /// refuse.
-    announcement: Option<RemoteFeedbackV1>,
-    /// A new operator session began (its low 32 bits) and `operator/command` has not been
-    /// told yet.
+    /// refuse, or resend a stop forever.
+    announcement: Option<RemoteFeedbackV2>,
+    /// A new driver run began and `operator/command` has not been told yet.
     session_started: Option<u32>,
     /// When the announcement is due again (`i64::MAX`: not requested).
     next_announcement_ns: i64,
     last_announced_ns: i64,
     link_timeout_ns: i64,
     ping_period_ns: i64,
-    next_ping_ns: i64,
+    /// `[control] on-link-silence` as the operator is shown it: 0 = finish the path.
+    silence_stop_ms: u32,
+    /// The driver's stops the robot executed, from the feedback.
+    stop_ack: u32,
     /// Datagrams the kernel dropped at the socket because its receive buffer was full.
     kernel_dropped: u64,
-    /// Datagrams this side could not send (no peer yet, or encoding refused).
+    /// Datagrams this side could not send (no session, or encoding refused).
     pub send_failures: u64,
-    /// Authentic datagrams of a type the operator never sends (a peer bug).
+    /// Authentic datagrams of a kind the operator never sends (a peer bug).
     pub unexpected: u64,
 }
 
 impl GatewayCore {
-    pub fn new(keys: Keys, cfg: &GatewaySection, session_floor: u64, session: u64) -> Self {
-        Self {
-            receiver: LinkReceiver::new(
-                keys.clone(),
-                Direction::LocalToRemote,
-                cfg.link,
-                session_floor,
-            ),
-            sender: LinkSender::new(keys, Direction::RemoteToLocal, session),
-            clock: ClockSync::new(cfg.clock),
-            peer: None,
-            last_rx_ns: None,
+    /// The gateway with the robot's key, the optional pre-shared key, and the configuration's
+    /// allow list and timers; `silence_stop_ms` is `[control] on-link-silence` (0: finish the
+    /// path).
+    pub fn new(
+        secret: SecretKey,
+        psk: Option<Psk>,
+        cfg: &GatewaySection,
+        silence_stop_ms: u32,
+    ) -> anyhow::Result<Self> {
+        let link = RobotLink::new(secret, psk, &cfg.allowed_operators(), cfg.link)
+            .context("gateway: setting up the link")?;
+        Ok(Self {
+            link,
+            peers: Vec::with_capacity(crate::link::robot::MAX_OPERATORS),
+            clock_params: cfg.clock,
+            driver: None,
+            runs: 0,
             announcement: None,
             session_started: None,
             next_announcement_ns: i64::MAX,
             last_announced_ns: i64::MIN / 2,
             link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
             ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
-            next_ping_ns: 0,
+            silence_stop_ms,
+            stop_ack: 0,
             kernel_dropped: 0,
             send_failures: 0,
             unexpected: 0,
-        }
+        })
     }
 
-    pub fn peer(&self) -> Option<SocketAddr> {
-        self.peer
+    pub fn link(&self) -> &RobotLink {
+        &self.link
     }
 
-    pub fn receiver(&self) -> &LinkReceiver {
-        &self.receiver
+    /// The operator who drives.
+    pub fn driver(&self) -> Option<PeerId> {
+        self.driver
     }
 
-    pub fn clock(&self) -> &ClockSync {
-        &self.clock
+    /// The driver's clock relation, if anyone drives.
+    pub fn clock(&self) -> Option<&ClockSync> {
+        let d = self.driver?;
+        self.peers.iter().find(|p| p.id == d).map(|p| &p.clock)
     }
 
     /// The kernel's count of datagrams it dropped at the socket (a full receive buffer): they
@@ -125,15 +163,70 @@ impl GatewayCore {
         self.kernel_dropped = total;
     }
 
-    /// Up: an authenticated datagram arrived within the link timeout.
-    pub fn link_up(&self, now_ns: i64) -> bool {
-        self.last_rx_ns
-            .is_some_and(|t| now_ns - t <= self.link_timeout_ns)
+    /// A new allow list (the configuration changed): see `RobotLink::set_operators`.
+    pub fn set_operators(&mut self, cfg: &GatewaySection) -> anyhow::Result<()> {
+        self.link
+            .set_operators(&cfg.allowed_operators())
+            .context("gateway: the new [gateway] operators")?;
+        if let Some(d) = self.driver
+            && self.link.name(d).is_none()
+        {
+            self.driver = None;
+        }
+        let link = &self.link;
+        self.peers.retain(|p| link.name(p.id).is_some());
+        Ok(())
     }
 
-    fn seal(&mut self, msg: &Message, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        match self.sender.seal(msg, now_ns, out) {
-            Ok(n) => Some(n),
+    fn live(&self, peer: PeerId, now_ns: i64) -> bool {
+        self.link.is_connected(peer, now_ns)
+            && self
+                .link
+                .last_rx_ns(peer)
+                .is_some_and(|t| now_ns - t <= self.link_timeout_ns)
+    }
+
+    /// Up: the driver sent an authentic datagram within the link timeout.
+    pub fn link_up(&self, now_ns: i64) -> bool {
+        self.driver.is_some_and(|d| self.live(d, now_ns))
+    }
+
+    /// `peer` drives from now on, in a new run: the robot starts a new epoch for it.
+    fn take_drive(&mut self, peer: PeerId, now_ns: i64) {
+        self.driver = Some(peer);
+        self.runs = self.runs.wrapping_add(1).max(1);
+        self.session_started = Some(self.runs);
+        self.stop_ack = 0;
+        self.request_announcement(now_ns);
+        tracing::info!(
+            "{} drives the robot",
+            self.link.name(peer).unwrap_or("an operator")
+        );
+    }
+
+    fn peer_state(&mut self, id: PeerId) -> &mut PeerState {
+        if let Some(i) = self.peers.iter().position(|p| p.id == id) {
+            return &mut self.peers[i];
+        }
+        self.peers.push(PeerState {
+            id,
+            clock: ClockSync::new(self.clock_params),
+            next_ping_ns: 0,
+            stops_forwarded: 0,
+            last_notice_ns: i64::MIN / 2,
+        });
+        self.peers.last_mut().expect("just pushed")
+    }
+
+    fn seal_to(
+        &mut self,
+        peer: PeerId,
+        msg: &Message,
+        now_ns: i64,
+        out: &mut [u8],
+    ) -> Option<(usize, SocketAddr)> {
+        match self.link.seal_to(peer, msg, now_ns, out) {
+            Ok(r) => Some(r),
             Err(_) => {
                 self.send_failures += 1;
                 None
@@ -147,73 +240,118 @@ impl GatewayCore {
         bytes: &[u8],
         from: SocketAddr,
         now_ns: i64,
-        now_unix_ms: u64,
         out: &mut [u8],
     ) -> Inbound {
-        let rx = match self.receiver.receive(bytes, from, now_ns, now_unix_ms) {
-            Ok(rx) => rx,
-            Err(reason) => return Inbound::Dropped(reason),
+        let (peer, decoded, started) = match self.link.receive(bytes, from, now_ns, out) {
+            RobotEvent::Dropped(r) => return Inbound::Dropped(r),
+            RobotEvent::Reply(len) => return Inbound::Reply { len, to: from },
+            RobotEvent::Message {
+                peer,
+                decoded,
+                started,
+            } => (peer, decoded, started),
         };
-        if rx.new_session {
-            // A restarted operator: its clock relation is new, it must learn the epoch, and
-            // the robot starts a fresh one if the old session drove it.
-            self.clock.reset();
-            self.request_announcement(now_ns);
-            self.session_started = Some((rx.header.session & 0xffff_ffff) as u32);
-        }
-        // Replies go where authentic traffic comes from (the operator may change address).
-        self.peer = Some(from);
-        self.last_rx_ns = Some(now_ns);
-        let session = (rx.header.session & 0xffff_ffff) as u32;
-        match rx.msg {
-            Message::Command(c) if self.announcement.is_some_and(|a| c.epoch < a.epoch) => {
-                // The robot refuses commands of an older epoch; tell the operator the current one.
-                self.request_announcement(now_ns);
-                Inbound::Accepted
+        if let Some(s) = started {
+            let name = self.link.name(peer).unwrap_or("?").to_owned();
+            if s.new_run {
+                tracing::info!("{name} connected from {from}");
+                self.peer_state(peer).clock.reset();
+                self.peer_state(peer).stops_forwarded = 0;
+                // A restarted driver, or the first operator while nobody drives: a new run.
+                if self.driver == Some(peer)
+                    || self.driver.is_none_or(|d| !self.live(d, now_ns))
+                {
+                    self.take_drive(peer, now_ns);
+                }
+            } else {
+                tracing::debug!("{name} rekeyed");
             }
+        }
+        self.peer_state(peer);
+        let driving = self.driver == Some(peer);
+        let stamp = decoded.header.stamp_ns;
+        match decoded.msg {
             Message::Command(c) => {
-                // The operator's issue time on this clock: remote = local − offset, offset being
-                // operator − robot. Unsynchronised clocks leave the arrival time.
-                let (issue_ns, flags) = match self.clock.offset_ns() {
+                if !driving {
+                    if self.driver.is_some_and(|d| self.live(d, now_ns)) {
+                        return self.not_driver(peer, c.index, now_ns, out);
+                    }
+                    // The driver is gone: this operator takes over.
+                    self.take_drive(peer, now_ns);
+                }
+                if self.announcement.is_some_and(|a| c.epoch < a.epoch) {
+                    // The robot refuses commands of an older epoch; tell the operator the
+                    // current one.
+                    self.request_announcement(now_ns);
+                    return Inbound::Accepted;
+                }
+                // The operator's issue time on this clock: remote = local − offset, offset
+                // being operator − robot. Unsynchronised clocks leave the arrival time.
+                let offset = self.peer_state(peer).clock.offset_ns();
+                let (issue_ns, flags) = match offset {
                     Some(offset) => (c.issue_ns - offset, 0),
-                    None => (now_ns, OperatorCommandV1::CLOCK_UNSYNCED),
+                    None => (now_ns, OperatorCommandV2::CLOCK_UNSYNCED),
                 };
-                Inbound::Publish(OperatorCommandV1 {
+                Inbound::Publish(OperatorCommandV2 {
                     kind: CommandKind::Command as u8,
                     index: c.index,
                     epoch: c.epoch,
-                    session,
+                    after_stop: c.after_stop,
+                    session: self.runs,
                     v_cm_s: c.v_cm_s,
                     omega_rad_s: c.omega_rad_s,
-                    operator_send_ns: rx.header.stamp_ns as u64,
+                    operator_send_ns: stamp as u64,
                     arrival_ns: stamp_u64(now_ns),
                     issue_ns,
                     flags,
-                    ..OperatorCommandV1::default()
+                    ..OperatorCommandV2::default()
                 })
             }
-            Message::Stop(s) => Inbound::Publish(OperatorCommandV1 {
-                kind: CommandKind::Stop as u8,
-                epoch: s.epoch,
-                session,
-                operator_send_ns: rx.header.stamp_ns as u64,
-                arrival_ns: stamp_u64(now_ns),
-                issue_ns: now_ns,
-                ..OperatorCommandV1::default()
-            }),
+            Message::Stop(s) => {
+                // Any connected operator may stop the robot. The driver's stops are numbered
+                // (a resend of one executed changes nothing, and it is acknowledged again);
+                // another operator's always execute, unnumbered.
+                let stop_id = if driving {
+                    if s.stop_id <= self.stop_ack {
+                        self.request_announcement(now_ns);
+                    }
+                    s.stop_id
+                } else {
+                    let p = self.peer_state(peer);
+                    p.stops_forwarded = p.stops_forwarded.max(s.stop_id);
+                    0
+                };
+                tracing::info!(
+                    "stop {} from {}",
+                    s.stop_id,
+                    self.link.name(peer).unwrap_or("?")
+                );
+                Inbound::Publish(OperatorCommandV2 {
+                    kind: CommandKind::Stop as u8,
+                    epoch: s.epoch,
+                    stop_id,
+                    session: self.runs,
+                    operator_send_ns: stamp as u64,
+                    arrival_ns: stamp_u64(now_ns),
+                    issue_ns: now_ns,
+                    ..OperatorCommandV2::default()
+                })
+            }
             Message::Ping(p) => {
                 let pong = Message::Pong(wire::Pong {
                     t1_ns: p.t1_ns,
                     t2_ns: now_ns,
                     t3_ns: monotonic_ns(),
                 });
-                match self.seal(&pong, now_ns, out) {
-                    Some(n) => Inbound::Reply(n),
+                match self.seal_to(peer, &pong, now_ns, out) {
+                    Some((len, to)) => Inbound::Reply { len, to },
                     None => Inbound::Accepted,
                 }
             }
             Message::Pong(p) => {
-                self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                self.peer_state(peer)
+                    .clock
+                    .on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
                 Inbound::Accepted
             }
             _ => {
@@ -223,33 +361,57 @@ impl GatewayCore {
         }
     }
 
-    /// The resync request of a new operator session, once: publish it on `operator/command`
-    /// before anything the session sent.
-    pub fn take_session_start(&mut self, now_ns: i64) -> Option<OperatorCommandV1> {
+    /// A command from an operator who does not drive: dropped, and a notice (at most one a
+    /// second).
+    fn not_driver(&mut self, peer: PeerId, index: u32, now_ns: i64, out: &mut [u8]) -> Inbound {
+        self.link.record_drop(DropReason::NotDriver);
+        let p = self.peer_state(peer);
+        if now_ns - p.last_notice_ns < NOTICE_PERIOD_NS {
+            return Inbound::Dropped(DropReason::NotDriver);
+        }
+        p.last_notice_ns = now_ns;
+        let epoch = self.announcement.map_or(0, |a| a.epoch);
+        let notice = Message::Notice(wire::Notice {
+            reason: NoticeReason::NotDriver,
+            index,
+            epoch,
+            detail: 0,
+        });
+        match self.seal_to(peer, &notice, now_ns, out) {
+            Some((len, to)) => Inbound::Reply { len, to },
+            None => Inbound::Dropped(DropReason::NotDriver),
+        }
+    }
+
+    /// The resync request of a new driver run, once: publish it on `operator/command` before
+    /// anything the run sent.
+    pub fn take_session_start(&mut self, now_ns: i64) -> Option<OperatorCommandV2> {
         let session = self.session_started.take()?;
-        Some(OperatorCommandV1 {
+        Some(OperatorCommandV2 {
             kind: CommandKind::Resync as u8,
             epoch: self.announcement.map_or(0, |a| a.epoch),
             session,
             arrival_ns: stamp_u64(now_ns),
             issue_ns: now_ns,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         })
     }
 
-    /// A feedback for the operator, and a notice when it started a new epoch.
+    /// A feedback for the driver, and a notice when it started a new epoch. Returns the
+    /// lengths in `out` and `notice` and where to send them.
     pub fn feedback(
         &mut self,
-        f: &RemoteFeedbackV1,
+        f: &RemoteFeedbackV2,
         now_ns: i64,
         out: &mut [u8],
         notice: &mut [u8],
-    ) -> (Option<usize>, Option<usize>) {
-        if f.flags & RemoteFeedbackV1::RESYNC != 0
+    ) -> (Option<(usize, SocketAddr)>, Option<(usize, SocketAddr)>) {
+        if f.flags & RemoteFeedbackV2::RESYNC != 0
             && self.announcement.is_none_or(|a| f.epoch >= a.epoch)
         {
             self.announcement = Some(*f);
         }
+        self.stop_ack = f.stop_ack;
         self.send_feedback(f, now_ns, out, notice, true)
     }
 
@@ -260,35 +422,40 @@ impl GatewayCore {
         }
     }
 
-    /// The epoch announcement again, when an operator needs it.
-    pub fn announce(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+    /// The epoch announcement again, when the driver needs it.
+    pub fn announce(&mut self, now_ns: i64, out: &mut [u8]) -> Option<(usize, SocketAddr)> {
         let a = self.announcement?;
-        if self.peer.is_none() || now_ns < self.next_announcement_ns {
+        if self.driver.is_none() || now_ns < self.next_announcement_ns {
             return None;
         }
         self.next_announcement_ns = i64::MAX;
         self.last_announced_ns = now_ns;
         let mut no_notice = [0u8; 0];
+        let a = RemoteFeedbackV2 {
+            stop_ack: self.stop_ack,
+            ..a
+        };
         self.send_feedback(&a, now_ns, out, &mut no_notice, false).0
     }
 
     fn send_feedback(
         &mut self,
-        f: &RemoteFeedbackV1,
+        f: &RemoteFeedbackV2,
         now_ns: i64,
         out: &mut [u8],
         notice: &mut [u8],
         with_notice: bool,
-    ) -> (Option<usize>, Option<usize>) {
-        if self.peer.is_none() {
+    ) -> (Option<(usize, SocketAddr)>, Option<(usize, SocketAddr)>) {
+        let Some(driver) = self.driver else {
             return (None, None);
-        }
+        };
         let mut flags = 0;
         for (ours, theirs) in [
-            (RemoteFeedbackV1::RESYNC, wire::FLAG_RESYNC),
-            (RemoteFeedbackV1::BLOCKED, wire::FLAG_BLOCKED),
-            (RemoteFeedbackV1::SAFETY_STOP, wire::FLAG_SAFETY_STOP),
-            (RemoteFeedbackV1::PATH_DONE, wire::FLAG_PATH_DONE),
+            (RemoteFeedbackV2::RESYNC, wire::FLAG_RESYNC),
+            (RemoteFeedbackV2::BLOCKED, wire::FLAG_BLOCKED),
+            (RemoteFeedbackV2::SAFETY_STOP, wire::FLAG_SAFETY_STOP),
+            (RemoteFeedbackV2::PATH_DONE, wire::FLAG_PATH_DONE),
+            (RemoteFeedbackV2::STOP_LATCHED, wire::FLAG_STOP_LATCHED),
         ] {
             if f.flags & ours != 0 {
                 flags |= theirs;
@@ -299,79 +466,123 @@ impl GatewayCore {
         }
         let msg = Message::Feedback(wire::Feedback {
             j: f.index,
+            flags,
             epoch: f.epoch,
             x_cm: f.x_cm,
             y_cm: f.y_cm,
             theta_rad: f.theta_rad,
             ranges_cm: f.ranges_cm,
             pose_ns: stamp_i64(f.pose_ns),
-            flags,
+            stop_ack: f.stop_ack,
         });
-        let fb = self.seal(&msg, now_ns, out);
+        let fb = self.seal_to(driver, &msg, now_ns, out);
         let reason = match (
-            with_notice && f.flags & RemoteFeedbackV1::RESYNC != 0,
+            with_notice && f.flags & RemoteFeedbackV2::RESYNC != 0,
             f.resync_reason,
         ) {
-            (true, 1) => Some(NoticeReason::StopExecuted),
-            (true, 2) => Some(NoticeReason::Blocked),
-            (true, 3) => Some(NoticeReason::MissingCommand),
-            (true, 4) => Some(NoticeReason::StaleCommand),
+            (true, 1) => Some((NoticeReason::StopExecuted, i64::from(f.stop_ack))),
+            (true, 2) => Some((NoticeReason::Blocked, 0)),
+            (true, 3) => Some((NoticeReason::MissingCommand, 0)),
+            (true, 4) => Some((NoticeReason::StaleCommand, 0)),
+            (true, 7) => Some((NoticeReason::LinkSilence, i64::from(self.silence_stop_ms))),
             _ => None,
         };
-        let n = reason.and_then(|reason| {
+        let n = reason.and_then(|(reason, detail)| {
             let msg = Message::Notice(wire::Notice {
                 reason,
                 index: f.index,
                 epoch: f.epoch,
-                detail: 0,
+                detail,
             });
-            self.seal(&msg, now_ns, notice)
+            self.seal_to(driver, &msg, now_ns, notice)
         });
         (fb, n)
     }
 
-    /// A clock-sync ping, when one is due and there is a peer.
-    pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        if self.peer.is_none() || now_ns < self.next_ping_ns {
-            return None;
+    /// A clock-sync ping to every connected operator whose ping is due; `send` sends each
+    /// (false: it could not).
+    pub fn pings(
+        &mut self,
+        now_ns: i64,
+        out: &mut [u8],
+        mut send: impl FnMut(&[u8], SocketAddr) -> bool,
+    ) {
+        for i in 0..self.peers.len() {
+            let p = &self.peers[i];
+            if now_ns < p.next_ping_ns || !self.link.is_connected(p.id, now_ns) {
+                continue;
+            }
+            let id = p.id;
+            self.peers[i].next_ping_ns = now_ns + self.ping_period_ns;
+            let ping = Message::Ping(wire::Ping { t1_ns: now_ns });
+            if let Some((len, to)) = self.seal_to(id, &ping, now_ns, out)
+                && !send(&out[..len], to)
+            {
+                self.send_failures += 1;
+            }
         }
-        self.next_ping_ns = now_ns + self.ping_period_ns;
-        self.seal(&Message::Ping(wire::Ping { t1_ns: now_ns }), now_ns, out)
     }
 
-    /// The health summary datagram.
-    pub fn summary(
+    /// The health summary to every connected operator; `send` sends each (false: it could
+    /// not).
+    pub fn summaries(
         &mut self,
         health: &[Option<HealthV1>],
         now_ns: i64,
         out: &mut [u8],
-    ) -> Option<usize> {
-        self.peer?;
-        let msg = Message::Health(self.health_summary(health));
-        self.seal(&msg, now_ns, out)
+        mut send: impl FnMut(&[u8], SocketAddr) -> bool,
+    ) {
+        let base = self.health_summary(health);
+        for i in 0..self.peers.len() {
+            let id = self.peers[i].id;
+            if !self.link.is_connected(id, now_ns) {
+                continue;
+            }
+            let (drive, stop_ack) = match self.driver {
+                Some(d) if d == id => (Drive::You, self.stop_ack),
+                Some(_) => (Drive::Other, self.peers[i].stops_forwarded),
+                None => (Drive::Nobody, self.peers[i].stops_forwarded),
+            };
+            let accepted = self
+                .link
+                .connected(now_ns)
+                .find(|p| p.id == id)
+                .map_or(0, |p| p.accepted);
+            let clock = &self.peers[i].clock;
+            let msg = Message::Health(wire::Health {
+                drive,
+                stop_ack,
+                link_rx_ok: u32::try_from(accepted).unwrap_or(u32::MAX),
+                link_rtt_us: clock
+                    .rtt_ns()
+                    .map_or(wire::NO_DATA_US, |r| us(r.max(0) as u64)),
+                link_offset_ns: clock.offset_ns().unwrap_or(0),
+                ..base
+            });
+            if let Some((len, to)) = self.seal_to(id, &msg, now_ns, out)
+                && !send(&out[..len], to)
+            {
+                self.send_failures += 1;
+            }
+        }
     }
 
     fn health_summary(&self, health: &[Option<HealthV1>]) -> wire::Health {
-        let us = |ns: u64| u32::try_from(ns / 1_000).unwrap_or(wire::NO_DATA_US - 1);
+        let c = self.link.counters();
         let mut h = wire::Health {
             topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
             loop_overruns: 0,
             loop_lateness_p99_us: wire::NO_DATA_US,
             service_restarts: 0,
             services_alive: 0,
-            link_rx_ok: u32::try_from(self.receiver.counters().accepted).unwrap_or(u32::MAX),
-            link_rx_dropped: u32::try_from(
-                self.receiver
-                    .counters()
-                    .dropped_total()
-                    .saturating_add(self.kernel_dropped),
-            )
-            .unwrap_or(u32::MAX),
-            link_rtt_us: self
-                .clock
-                .rtt_ns()
-                .map_or(wire::NO_DATA_US, |r| us(r.max(0) as u64)),
-            link_offset_ns: self.clock.offset_ns().unwrap_or(0),
+            link_rx_ok: 0,
+            link_rx_dropped: u32::try_from(c.dropped_total().saturating_add(self.kernel_dropped))
+                .unwrap_or(u32::MAX),
+            link_rtt_us: wire::NO_DATA_US,
+            link_offset_ns: 0,
+            silence_stop_ms: self.silence_stop_ms,
+            drive: Drive::Nobody,
+            stop_ack: 0,
         };
         for report in health.iter().flatten() {
             if let Some(bit) = wire::HEALTH_SERVICE_NAMES
@@ -412,55 +623,166 @@ impl GatewayCore {
     }
 
     /// `link/state` now.
-    pub fn link_state(&self, now_ns: i64) -> LinkStateV1 {
-        let c = self.receiver.counters();
-        let mut dropped = [0u64; drop_reason::COUNT];
+    pub fn link_state(&self, now_ns: i64) -> LinkStateV2 {
+        let c = self.link.counters();
+        let mut dropped = [0u64; LINK_DROP_REASONS];
         for (reason, n) in c.iter() {
-            let slot = match reason {
-                DropReason::AuthFailed => drop_reason::UNAUTHENTICATED,
-                DropReason::TooShort
-                | DropReason::BadMagic
-                | DropReason::BadHeader
-                | DropReason::UnknownType
-                | DropReason::BadLength
-                | DropReason::BadValue
-                | DropReason::WrongDirection => drop_reason::MALFORMED,
-                DropReason::Replayed | DropReason::OldSession | DropReason::FutureSession => {
-                    drop_reason::REPLAYED
-                }
-                DropReason::TooLong => drop_reason::OVERSIZED,
-                DropReason::TooOld => drop_reason::TOO_OLD,
-                DropReason::BadVersion => drop_reason::WRONG_VERSION,
-                DropReason::RateLimited => drop_reason::OTHER,
-            };
-            dropped[slot] += n;
+            if let Some(slot) = dropped.get_mut(reason.index()) {
+                *slot = n;
+            }
         }
-        dropped[drop_reason::QUEUE_FULL] += self.kernel_dropped;
-        LinkStateV1 {
+        let clock = self.clock();
+        let mut peers = [LinkPeerV2::default(); LINK_MAX_PEERS];
+        let mut peer_count = 0;
+        for (slot, p) in peers.iter_mut().zip(self.link.connected(now_ns)) {
+            slot.set_name(&p.name);
+            let ip = match p.addr.ip() {
+                IpAddr::V4(v4) => v4.to_ipv6_mapped(),
+                IpAddr::V6(v6) => v6,
+            };
+            slot.addr_ip = ip.octets();
+            slot.addr_port = p.addr.port();
+            slot.connected_since_ns = stamp_u64(p.connected_since_ns);
+            slot.last_rx_ns = stamp_u64(p.last_rx_ns);
+            slot.accepted = p.accepted;
+            slot.fingerprint = p.public_key.fingerprint().0;
+            slot.driving = u8::from(self.driver == Some(p.id));
+            slot.rtt_ns = self
+                .peers
+                .iter()
+                .find(|s| s.id == p.id)
+                .and_then(|s| s.clock.rtt_ns())
+                .map_or(0, |r| r.max(0) as u64);
+            peer_count += 1;
+        }
+        LinkStateV2 {
             up: u8::from(self.link_up(now_ns)),
-            rtt_last_ns: self.clock.rtt_ns().map_or(0, |r| r.max(0) as u64),
-            clock_offset_ns: self.clock.offset_ns().unwrap_or(0),
-            one_way_local_to_remote_ns: self.clock.rtt_ns().map_or(0, |r| r / 2),
-            one_way_remote_to_local_ns: self.clock.rtt_ns().map_or(0, |r| r / 2),
-            last_rx_ns: self.last_rx_ns.map_or(0, stamp_u64),
+            rtt_last_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r.max(0) as u64),
+            clock_offset_ns: clock.and_then(|c| c.offset_ns()).unwrap_or(0),
+            one_way_local_to_remote_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r / 2),
+            one_way_remote_to_local_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r / 2),
+            last_rx_ns: self
+                .driver
+                .and_then(|d| self.link.last_rx_ns(d))
+                .map_or(0, stamp_u64),
             dropped,
-            ..LinkStateV1::default()
+            queue_full: self.kernel_dropped,
+            handshakes: c.handshakes,
+            cookie_replies: self.link.cookie_replies,
+            peers,
+            peer_count,
+            ..LinkStateV2::default()
+        }
+    }
+
+    /// Forgets expired sessions (see `RobotLink::expire`).
+    pub fn expire(&mut self, now_ns: i64) {
+        self.link.expire(now_ns);
+    }
+}
+
+fn us(ns: u64) -> u32 {
+    u32::try_from(ns / 1_000).unwrap_or(wire::NO_DATA_US - 1)
+}
+
+/// The robot's keys as the gateway loads them, `[gateway] key-file` and `psk-file`: the checks
+/// `yonder config check` runs too.
+pub fn load_keys(g: &GatewaySection) -> anyhow::Result<(SecretKey, Option<Psk>)> {
+    let secret = keys::load_secret_key(&g.key_file)
+        .with_context(|| format!("[gateway] key-file = {}", g.key_file.display()))?;
+    let psk = g
+        .psk_file
+        .as_deref()
+        .map(|p| {
+            keys::load_psk(p).with_context(|| format!("[gateway] psk-file = {}", p.display()))
+        })
+        .transpose()?;
+    Ok((secret, psk))
+}
+
+/// The session-floor file: one `PUBLIC-KEY TIMESTAMP-NS` line per operator. A missing file is
+/// an empty floor; a malformed line is skipped with a warning (the floor only saves work).
+pub fn read_floor(path: &Path) -> Vec<(PublicKey, u64)> {
+    let text = match read_regular_file(path, FLOOR_FILE_MAX_LEN) {
+        Ok((bytes, _)) => String::from_utf8_lossy(&bytes).into_owned(),
+        Err(keys::FileError::Read { source, .. })
+            if source.kind() == std::io::ErrorKind::NotFound =>
+        {
+            return Vec::new();
+        }
+        Err(e) => {
+            tracing::warn!("{e}; starting without a session floor");
+            return Vec::new();
+        }
+    };
+    let mut out = Vec::new();
+    for (n, line) in text.lines().enumerate() {
+        let mut f = line.split_whitespace();
+        match (
+            f.next().map(PublicKey::parse),
+            f.next().map(str::parse::<u64>),
+        ) {
+            (Some(Ok(k)), Some(Ok(t))) => out.push((k, t)),
+            _ if line.trim().is_empty() => {}
+            _ => tracing::warn!(
+                "{}:{}: not `PUBLIC-KEY TIMESTAMP-NS`; line skipped",
+                path.display(),
+                n + 1
+            ),
+        }
+    }
+    out
+}
+
+/// Writes the session floor atomically (a temporary file renamed over it).
+pub fn write_floor(path: &Path, floor: &[(PublicKey, u64)]) -> std::io::Result<()> {
+    let mut text = String::new();
+    for (k, t) in floor {
+        text.push_str(&format!("{k} {t}\n"));
+    }
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, text)?;
+    std::fs::rename(&tmp, path)
+}
+
+/// Tells when the configuration file changed (its size, modification time or inode).
+#[derive(Debug)]
+struct ConfigWatch {
+    path: PathBuf,
+    seen: Option<(u64, std::time::SystemTime, u64)>,
+}
+
+impl ConfigWatch {
+    fn new(path: &Path) -> Self {
+        let mut w = Self {
+            path: path.to_path_buf(),
+            seen: None,
+        };
+        w.seen = w.stamp();
+        w
+    }
+
+    fn stamp(&self) -> Option<(u64, std::time::SystemTime, u64)> {
+        use std::os::unix::fs::MetadataExt;
+        let m = std::fs::metadata(&self.path).ok()?;
+        Some((m.len(), m.modified().ok()?, m.ino()))
+    }
+
+    fn changed(&mut self) -> bool {
+        let now = self.stamp();
+        if now.is_some() && now != self.seen {
+            self.seen = now;
+            true
+        } else {
+            false
         }
     }
 }
 
-fn read_floor(path: Option<&Path>) -> u64 {
-    path.and_then(|p| std::fs::read_to_string(p).ok())
-        .and_then(|t| t.trim().parse().ok())
-        .unwrap_or(0)
-}
-
-fn write_floor(path: Option<&Path>, floor: u64) {
-    if let Some(p) = path {
-        let tmp = p.with_extension("tmp");
-        if std::fs::write(&tmp, format!("{floor}\n")).is_ok() {
-            let _ = std::fs::rename(&tmp, p);
-        }
+fn silence_stop_ms(cfg: &StackConfig) -> u32 {
+    match cfg.control().on_link_silence {
+        rt_config::config::OnLinkSilence::FinishPath => 0,
+        rt_config::config::OnLinkSilence::StopAfterMs(ms) => u32::try_from(ms).unwrap_or(u32::MAX),
     }
 }
 
@@ -468,13 +790,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut svc = Service::start(ServiceKind::Gateway, config)?;
     let cfg = &svc.cfg;
     let g = cfg.gateway().clone();
-    let keys = load_key_file(&g.key_file)
-        .with_context(|| format!("gateway: [gateway] key-file = {}", g.key_file.display()))?;
+    let (secret, psk) = load_keys(&g)?;
+    let public = secret.public();
     let floor_path = g.session_floor_file.as_deref();
-    let session =
-        new_session_id().map_err(|e| anyhow::anyhow!("gateway: drawing a session id: {e}"))?;
-    let fingerprint = keys.fingerprint_hex();
-    let mut core = GatewayCore::new(keys, &g, read_floor(floor_path), session);
+    let mut core = GatewayCore::new(secret, psk, &g, silence_stop_ms(cfg))?;
+    if let Some(p) = floor_path {
+        core.link.restore_timestamps(&read_floor(p));
+    }
     let socket = UdpSocket::bind(g.listen_addr())
         .with_context(|| format!("gateway: binding [gateway] listen = {}", g.listen))?;
     socket
@@ -490,9 +812,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut rx = BatchReceiver::new(&socket)
         .context("gateway: asking the kernel to count its drops (SO_RXQ_OVFL)")?;
     tracing::info!(
-        "listening on {} (key fingerprint {fingerprint}); receive buffer {} KiB asked, \
-         {} KiB granted{}",
+        "listening on {} as the robot with public key {public} (fingerprint {}), {} operator(s) \
+         allowed; receive buffer {} KiB asked, {} KiB granted{}",
         socket.local_addr()?,
+        public.fingerprint(),
+        g.operators.len(),
         g.recv_buffer_kb,
         rcvbuf.granted / 1024,
         if rcvbuf.forced {
@@ -539,21 +863,22 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let summary_ns = i64::try_from(g.summary_period_ms)? * 1_000_000;
     let mut next_summary = monotonic_ns();
     let mut next_link_state = monotonic_ns();
+    let mut last_link_state = i64::MIN / 2;
+    let mut published_rx = 0u64;
+    let mut next_config_check = monotonic_ns() + 1_000_000_000;
+    let mut watch = ConfigWatch::new(config);
     let mut was_up = false;
-    let mut floor = core.receiver().session_floor();
+    let mut floor = core.link.timestamps();
     let mut out = [0u8; SEND_BUF];
     let mut notice = [0u8; SEND_BUF];
     svc.ready()?;
-    let send = |core: &mut GatewayCore, bytes: &[u8]| {
-        if let Some(peer) = core.peer()
-            && socket.send_to(bytes, peer).is_err()
-        {
+    let send = |core: &mut GatewayCore, bytes: &[u8], to: SocketAddr| {
+        if socket.send_to(bytes, to).is_err() {
             core.send_failures += 1;
         }
     };
     while !svc.shutdown.is_requested() {
         let now = monotonic_ns();
-        let unix_ms = unix_ms_now();
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
@@ -574,7 +899,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                     health.count_error();
                     continue;
                 };
-                let inbound = core.on_datagram(bytes, from, t, unix_ms, &mut out);
+                let inbound = core.on_datagram(bytes, from, t, &mut out);
                 if let Some(r) = core.take_session_start(t)
                     && commands.publish(r, t).is_err()
                 {
@@ -586,7 +911,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                             health.count_error();
                         }
                     }
-                    Inbound::Reply(len) => send(&mut core, &out[..len]),
+                    Inbound::Reply { len, to } => send(&mut core, &out[..len], to),
                     Inbound::Accepted | Inbound::Dropped(_) => {}
                 }
             }
@@ -595,21 +920,20 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         // More may be waiting: go round again after a short pause (the topics below first).
         let backlog = read >= MAX_DATAGRAMS_PER_PASS;
         core.set_kernel_dropped(rx.kernel_drops());
+        core.expire(now);
         feedback.drain(now, |f| {
             let (fb, n) = core.feedback(f, now, &mut out, &mut notice);
-            if let Some(len) = fb {
-                send(&mut core, &out[..len]);
+            if let Some((len, to)) = fb {
+                send(&mut core, &out[..len], to);
             }
-            if let Some(len) = n {
-                send(&mut core, &notice[..len]);
+            if let Some((len, to)) = n {
+                send(&mut core, &notice[..len], to);
             }
         });
-        if let Some(len) = core.announce(now, &mut out) {
-            send(&mut core, &out[..len]);
+        if let Some((len, to)) = core.announce(now, &mut out) {
+            send(&mut core, &out[..len], to);
         }
-        if let Some(len) = core.ping(now, &mut out) {
-            send(&mut core, &out[..len]);
-        }
+        core.pings(now, &mut out, |b, to| socket.send_to(b, to).is_ok());
         for (slot, sub) in latest.iter_mut().zip(healths.iter_mut()) {
             if let Some(h) = sub.latest(now) {
                 *slot = Some(h);
@@ -617,12 +941,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
         if now >= next_summary {
             next_summary = now + summary_ns;
-            if let Some(len) = core.summary(&latest, now, &mut out) {
-                send(&mut core, &out[..len]);
-            }
+            core.summaries(&latest, now, &mut out, |b, to| socket.send_to(b, to).is_ok());
         }
         let up = core.link_up(now);
-        if up != was_up || now >= next_link_state {
+        let state = core.link_state(now);
+        let heard_again = state.last_rx_ns != published_rx
+            && now - last_link_state >= LINK_STATE_MIN_PERIOD_NS;
+        if up != was_up || now >= next_link_state || heard_again {
             if up != was_up {
                 tracing::info!(
                     "link {}",
@@ -635,15 +960,50 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             }
             was_up = up;
             next_link_state = now + 1_000_000_000;
+            last_link_state = now;
+            published_rx = state.last_rx_ns;
             let _ = link
-                .publish(core.link_state(now), now)
+                .publish(state, now)
                 .inspect_err(|_| health.count_error());
         }
-        if core.receiver().session_floor() != floor {
-            floor = core.receiver().session_floor();
-            write_floor(floor_path, floor);
+        if let Some(p) = floor_path {
+            let now_floor = core.link.timestamps();
+            if now_floor != floor {
+                floor = now_floor;
+                if let Err(e) = write_floor(p, &floor) {
+                    health.count_warning();
+                    tracing::warn!("writing [gateway] session-floor-file = {}: {e}", p.display());
+                }
+            }
         }
-        let c = core.receiver().counters();
+        if now >= next_config_check {
+            next_config_check = now + 1_000_000_000;
+            if watch.changed() {
+                // Only the allow list changes under a running gateway; everything else needs a
+                // restart.
+                match StackConfig::load(config) {
+                    Ok(new) => match core.set_operators(new.gateway()) {
+                        Ok(()) => tracing::info!(
+                            "{}: [gateway] operators re-read: {} operator(s) allowed",
+                            config.display(),
+                            new.gateway().operators.len()
+                        ),
+                        Err(e) => {
+                            health.count_warning();
+                            tracing::warn!("{e:#}; keeping the previous allow list");
+                        }
+                    },
+                    Err(e) => {
+                        health.count_warning();
+                        tracing::warn!(
+                            "the configuration changed but does not load, so the allow list \
+                             stays as it was until it does:\n{e}"
+                        );
+                    }
+                }
+            }
+        }
+        let c = core.link.counters();
         health.counters_mut()[0] = c.accepted;
         health.counters_mut()[1] = c.dropped_total();
         health.counters_mut()[2] = core.send_failures;
@@ -668,71 +1028,4 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         &mut [&mut commands, &mut link, &mut feedback],
     );
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::link::session_id;
-
-    fn keys() -> Keys {
-        Keys::from_bytes(&[7u8; 32])
-    }
-
-    #[test]
-    fn each_new_operator_session_asks_for_a_new_epoch_once_before_its_first_message() {
-        let now_unix_ms = unix_ms_now();
-        let mut core = GatewayCore::new(keys(), &GatewaySection::default(), 0, 1);
-        let from: SocketAddr = "127.0.0.1:4000".parse().unwrap();
-        let (mut buf, mut out) = ([0u8; SEND_BUF], [0u8; SEND_BUF]);
-        let command = |epoch| {
-            Message::Command(wire::Command {
-                index: 0,
-                epoch,
-                v_cm_s: 10.0,
-                omega_rad_s: 0.0,
-                issue_ns: 0,
-            })
-        };
-        for (session, n) in [
-            (session_id(now_unix_ms, 1), 1),
-            (session_id(now_unix_ms + 5, 2), 2),
-        ] {
-            let mut op = LinkSender::new(keys(), Direction::LocalToRemote, session);
-            assert_eq!(core.take_session_start(0), None);
-            for i in 0..3 {
-                let len = op.seal(&command(0), i, &mut buf).unwrap();
-                let inbound = core.on_datagram(&buf[..len], from, i, now_unix_ms + 10, &mut out);
-                assert!(matches!(inbound, Inbound::Publish(_)), "{inbound:?}");
-                let start = core.take_session_start(i);
-                if i == 0 {
-                    let r = start.unwrap_or_else(|| panic!("session {n}: no resync request"));
-                    assert_eq!(r.kind(), Some(CommandKind::Resync));
-                    assert_eq!(r.session, (session & 0xffff_ffff) as u32);
-                } else {
-                    assert_eq!(start, None, "session {n}: asked twice");
-                }
-            }
-        }
-    }
-
-    /// What the kernel dropped at the socket is shown as `queue_full`, beside the receiver's
-    /// own drops, and counted in the summary the operator gets.
-    #[test]
-    fn kernel_drops_show_as_queue_full() {
-        let mut core =
-            GatewayCore::new(Keys::from_bytes(&[1; 32]), &GatewaySection::default(), 0, 1);
-        let mut out = [0u8; SEND_BUF];
-        let from: SocketAddr = "127.0.0.1:9".parse().unwrap();
-        assert_eq!(
-            core.on_datagram(&[0u8; 60], from, 0, 0, &mut out),
-            Inbound::Dropped(DropReason::BadMagic)
-        );
-        core.set_kernel_dropped(7);
-        let s = core.link_state(0);
-        assert_eq!(s.dropped[drop_reason::QUEUE_FULL], 7);
-        assert_eq!(s.dropped[drop_reason::MALFORMED], 1);
-        assert_eq!(s.dropped.iter().sum::<u64>(), 8);
-        assert_eq!(core.health_summary(&[]).link_rx_dropped, 8);
-    }
 }

@@ -102,7 +102,7 @@ impl PlantCore {
     }
 
     /// A wheel command arrived: the motors follow the wheel speeds from now on.
-    pub fn on_wheel_cmd(&mut self, c: &WheelCmdV1, now_ns: i64) {
+    pub fn on_wheel_cmd(&mut self, c: &WheelCmdV2, now_ns: i64) {
         self.set_wheels(
             WheelSpeeds {
                 left_cm_s: c.left_cm_s,
@@ -766,12 +766,12 @@ mod tests {
         )
     }
 
-    fn forward(v: f64) -> WheelCmdV1 {
-        WheelCmdV1 {
+    fn forward(v: f64) -> WheelCmdV2 {
+        WheelCmdV2 {
             left_cm_s: v,
             right_cm_s: v,
             v_cm_s: v,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         }
     }
 

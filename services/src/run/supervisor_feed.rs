@@ -27,8 +27,8 @@ impl FeedCore {
     }
 
     /// The feedback a wheel command calls for.
-    pub fn on_wheel_cmd(&mut self, w: &WheelCmdV1, out: &mut impl FnMut(RemoteFeedbackV1)) {
-        let base = RemoteFeedbackV1 {
+    pub fn on_wheel_cmd(&mut self, w: &WheelCmdV2, out: &mut impl FnMut(RemoteFeedbackV2)) {
+        let base = RemoteFeedbackV2 {
             pose_ns: w.pose_origin_ns,
             x_cm: w.pose_x_cm,
             y_cm: w.pose_y_cm,
@@ -40,27 +40,31 @@ impl FeedCore {
                 [40.0; RANGE_SENSORS]
             },
             epoch: w.epoch,
-            ..RemoteFeedbackV1::default()
+            stop_ack: w.stop_ack,
+            ..RemoteFeedbackV2::default()
         };
         let mut flags = 0;
-        if w.flags & WheelCmdV1::SAFETY_STOP != 0 {
-            flags |= RemoteFeedbackV1::SAFETY_STOP;
+        if w.flags & WheelCmdV2::SAFETY_STOP != 0 {
+            flags |= RemoteFeedbackV2::SAFETY_STOP;
+        }
+        if w.flags & WheelCmdV2::STOP_LATCHED != 0 {
+            flags |= RemoteFeedbackV2::STOP_LATCHED;
         }
         for k in 0..w.started_count {
             let j = w.started_first.wrapping_add(k);
             self.last_started = j;
-            out(RemoteFeedbackV1 {
+            out(RemoteFeedbackV2 {
                 index: j,
                 flags,
                 ..base
             });
         }
-        if w.flags & WheelCmdV1::RESYNC != 0 {
-            let mut f = flags | RemoteFeedbackV1::RESYNC;
+        if w.flags & WheelCmdV2::RESYNC != 0 {
+            let mut f = flags | RemoteFeedbackV2::RESYNC;
             if w.resync_reason == 2 {
-                f |= RemoteFeedbackV1::BLOCKED;
+                f |= RemoteFeedbackV2::BLOCKED;
             }
-            out(RemoteFeedbackV1 {
+            out(RemoteFeedbackV2 {
                 index: self.last_started,
                 flags: f,
                 resync_reason: w.resync_reason,
@@ -126,28 +130,45 @@ mod tests {
     fn one_feedback_per_started_command_and_one_for_a_resync() {
         let mut f = FeedCore::default();
         let mut out = vec![];
-        let w = WheelCmdV1 {
+        let w = WheelCmdV2 {
             started_first: 4,
             started_count: 2,
             pose_x_cm: 3.0,
             epoch: 0,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         };
         f.on_wheel_cmd(&w, &mut |m| out.push(m));
         assert_eq!(out.iter().map(|m| m.index).collect::<Vec<_>>(), vec![4, 5]);
         assert!(out.iter().all(|m| m.x_cm == 3.0 && m.flags == 0));
-        let r = WheelCmdV1 {
-            flags: WheelCmdV1::RESYNC,
+        let r = WheelCmdV2 {
+            flags: WheelCmdV2::RESYNC,
             resync_reason: 2,
             epoch: 1,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         };
         f.on_wheel_cmd(&r, &mut |m| out.push(m));
         let last = out.last().unwrap();
         assert_eq!((last.index, last.epoch, last.resync_reason), (5, 1, 2));
         assert_eq!(
-            last.flags & (RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED),
-            RemoteFeedbackV1::RESYNC | RemoteFeedbackV1::BLOCKED
+            last.flags & (RemoteFeedbackV2::RESYNC | RemoteFeedbackV2::BLOCKED),
+            RemoteFeedbackV2::RESYNC | RemoteFeedbackV2::BLOCKED
         );
+    }
+
+    #[test]
+    fn the_stop_acknowledgement_and_latch_travel_with_the_resync() {
+        let mut f = FeedCore::default();
+        let mut out = vec![];
+        let w = WheelCmdV2 {
+            flags: WheelCmdV2::RESYNC | WheelCmdV2::STOP_LATCHED,
+            resync_reason: 1,
+            stop_ack: 3,
+            epoch: 7,
+            ..WheelCmdV2::default()
+        };
+        f.on_wheel_cmd(&w, &mut |m| out.push(m));
+        assert_eq!(out.len(), 1);
+        assert_eq!((out[0].stop_ack, out[0].epoch), (3, 7));
+        assert_ne!(out[0].flags & RemoteFeedbackV2::STOP_LATCHED, 0);
     }
 }

@@ -6,8 +6,8 @@
 use super::*;
 use ipc_types::*;
 use services::bus::{Bus, BusConfig, files_under, shm_entries};
-use services::link::Keys;
-use services::link::keys::{generate_key, write_key_file};
+use services::keygen::LocalKeys;
+use services::link::PublicKey;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -49,23 +49,24 @@ impl Stack {
 
     /// `services`, in this start order; waits until every one reports `running`.
     pub fn start_services(tag: &str, services: &[&str], extra: &str) -> Stack {
-        Self::start_with(tag, Some(services), extra, |_| {})
+        Self::start_with(tag, Some(services), extra, |_| String::new())
     }
 
     /// `services` (default: the four of the simulated stack) with `extra` appended to the
-    /// config; `prepare` runs in the stack's directory before the launch (e.g. to write a key
-    /// file). A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
+    /// config; `prepare` runs in the stack's directory before the launch (e.g. to write key
+    /// files) and its text replaces `@PREPARED@` in `extra`. A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
     /// FIFO 70, so that a busy build machine cannot make the 50 ms loop overrun; where real
     /// time is not permitted they warn and run as normal processes.
     pub fn start_with(
         tag: &str,
         services: Option<&[&str]>,
         extra: &str,
-        prepare: impl FnOnce(&std::path::Path),
+        prepare: impl FnOnce(&std::path::Path) -> String,
     ) -> Stack {
         let services = services.unwrap_or(&DEFAULT_SERVICES);
         let dir = TempDir::new(tag);
-        prepare(&dir.0);
+        let extra = extra.replace("@PREPARED@", &prepare(&dir.0));
+        let extra = extra.as_str();
         let bus = BusConfig {
             root_path: dir.0.join("iox"),
             prefix: format!("yt{}{tag}", std::process::id()),
@@ -119,29 +120,71 @@ impl Stack {
         stack
     }
 
-    /// The simulated stack with the gateway, on a free 127.0.0.1 port with a fresh key (in
-    /// `link.key`); `extra` follows the `[gateway]` section and may open further sections.
-    /// Returns the stack, its key and the gateway's address.
-    pub fn start_with_gateway(tag: &str, extra: &str) -> (Stack, Keys, SocketAddr) {
+    /// The simulated stack with the gateway, on a free 127.0.0.1 port, with fresh key pairs
+    /// for the robot (`robot.key`) and for one operator (`operator.key`, allowed as `op`);
+    /// `extra` follows the `[gateway]` section and may open further sections. Returns the
+    /// stack, the keys and the gateway's address.
+    pub fn start_with_gateway(tag: &str, extra: &str) -> (Stack, LocalKeys, SocketAddr) {
+        Self::start_with_gateway_allowing(tag, extra, &[])
+    }
+
+    /// [`Stack::start_with_gateway`] allowing `others` too (name, public key).
+    pub fn start_with_gateway_allowing(
+        tag: &str,
+        extra: &str,
+        others: &[(&str, PublicKey)],
+    ) -> (Stack, LocalKeys, SocketAddr) {
         let port = UdpSocket::bind("127.0.0.1:0")
             .unwrap()
             .local_addr()
             .unwrap()
             .port();
         let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-        let key = generate_key().unwrap();
+        let mut keys = None;
         let stack = Self::start_with(
             tag,
             Some(&GATEWAY_SERVICES),
-            &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{extra}"),
-            |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+            &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"robot.key\"\n@PREPARED@\n{extra}"),
+            |dir| {
+                // The keys are made in the stack's directory; the allow list names them.
+                let k = LocalKeys::create(dir).unwrap();
+                let mut allowed = vec![format!(
+                    "{{ name = \"op\", public-key = \"{}\" }}",
+                    k.operator_public
+                )];
+                for (name, key) in others {
+                    allowed.push(format!("{{ name = \"{name}\", public-key = \"{key}\" }}"));
+                }
+                keys = Some(k);
+                format!("operators = [{}]", allowed.join(", "))
+            },
         );
-        (stack, Keys::from_bytes(&key), gateway)
+        (stack, keys.unwrap(), gateway)
+    }
+
+    /// The `[gateway] operators` line of the stack's config, as written.
+    pub fn operators_line(&self) -> String {
+        std::fs::read_to_string(&self.config)
+            .unwrap()
+            .lines()
+            .find(|l| l.starts_with("operators = "))
+            .unwrap()
+            .to_owned()
+    }
+
+    /// Rewrites the stack's config with `line` for `[gateway] operators` (the gateway re-reads
+    /// its allow list when the file changes).
+    pub fn set_operators_line(&self, line: &str) {
+        let text = std::fs::read_to_string(&self.config).unwrap();
+        let old = self.operators_line();
+        let tmp = self.config.with_extension("tmp");
+        std::fs::write(&tmp, text.replace(&old, line)).unwrap();
+        std::fs::rename(&tmp, &self.config).unwrap();
     }
 
     /// Writes the operator config `name` into the stack's directory: `scenario` in the final
-    /// architecture for `seconds` through `gateway` with the stack's `link.key`; `extra` lines
-    /// go into `[operator]`.
+    /// architecture for `seconds` through `gateway` with the stack's `operator.key` and the
+    /// robot's public key; `extra` lines go into `[operator]`.
     pub fn operator_config(
         &self,
         name: &str,
@@ -154,8 +197,10 @@ impl Stack {
         std::fs::write(
             &path,
             format!(
-                "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
+                "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\n\
+                 robot-public-key = \"{}\"\nscenario = \"{}\"\n\
                  architecture = \"final\"\nduration-s = {seconds}\ndrain-s = 2.0\nstatus = false\n{extra}",
+                self.robot_public_key(),
                 scenario.display()
             ),
         )
@@ -166,6 +211,11 @@ impl Stack {
     /// The stack's working directory.
     pub fn dir(&self) -> &std::path::Path {
         &self.dir.0
+    }
+
+    /// The robot's public key (`robot.key.pub` in the stack's directory).
+    pub fn robot_public_key(&self) -> PublicKey {
+        services::link::keys::load_public_key(&self.dir().join("robot.key.pub")).unwrap()
     }
 
     /// Everything the launcher printed so far (its services' lines are prefixed `[name]`).
@@ -435,4 +485,114 @@ pub fn predicted_path(seconds: f64) -> Vec<Pose> {
         .iter()
         .map(|t| t.pose)
         .collect()
+}
+
+/// An operator's end of the link over a UDP socket of its own, for the tests that talk to a
+/// gateway directly: as the operator would (with its key), or as an attacker would see it.
+pub struct LinkClient {
+    pub socket: UdpSocket,
+    pub link: services::link::OperatorLink,
+    pub gateway: SocketAddr,
+    /// When the client was made (the times passed to the link count from here).
+    t0: Instant,
+}
+
+impl LinkClient {
+    /// A client with the private key in `key_file`, for the robot `robot` at `gateway`, bound
+    /// to 127.0.0.1 on a free port.
+    pub fn new(key_file: &std::path::Path, robot: PublicKey, gateway: SocketAddr) -> LinkClient {
+        let secret = services::link::keys::load_secret_key(key_file).unwrap();
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket
+            .set_read_timeout(Some(Duration::from_millis(20)))
+            .unwrap();
+        LinkClient {
+            socket,
+            link: services::link::OperatorLink::new(
+                secret,
+                robot,
+                None,
+                services::link::LinkParams::default(),
+                1_000_000_000,
+            )
+            .unwrap(),
+            gateway,
+            t0: Instant::now(),
+        }
+    }
+
+    /// The link's clock (ns since the client was made).
+    pub fn now_ns(&self) -> i64 {
+        self.t0.elapsed().as_nanos() as i64
+    }
+
+    /// Hand-shakes until a session is up (watchdog 10 s), then confirms it with a ping.
+    /// Returns every datagram it sent, in order (a capture of the session's start).
+    pub fn connect(&mut self) -> Vec<Vec<u8>> {
+        let mut sent = Vec::new();
+        let t0 = Instant::now();
+        loop {
+            assert!(t0.elapsed() < Duration::from_secs(10), "no session: {:?}", self.link);
+            let mut init = [0u8; services::link::wire::INIT_LEN];
+            let now = self.now_ns();
+            if self.link.poll(now, services::operator::unix_ns_now(), &mut init).unwrap() {
+                self.socket.send_to(&init, self.gateway).unwrap();
+                sent.push(init.to_vec());
+            }
+            let mut buf = [0u8; 2048];
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf)
+                && let services::link::OperatorEvent::Established { .. } =
+                    self.link.receive(&buf[..n], self.now_ns())
+            {
+                let ping = self.seal(&services::link::Message::Ping(
+                    services::link::wire::Ping { t1_ns: 1 },
+                ));
+                self.send(&ping);
+                sent.push(ping);
+                return sent;
+            }
+        }
+    }
+
+    /// `msg` sealed in the current session.
+    pub fn seal(&mut self, msg: &services::link::Message) -> Vec<u8> {
+        let mut buf = [0u8; 512];
+        let n = self.link.seal(msg, self.now_ns(), &mut buf).unwrap();
+        buf[..n].to_vec()
+    }
+
+    pub fn send(&self, bytes: &[u8]) {
+        self.socket.send_to(bytes, self.gateway).unwrap();
+    }
+
+    /// Waits (watchdog 10 s) for the robot's re-synchronising feedback: its epoch for this
+    /// session. Returns that epoch.
+    pub fn await_resync(&mut self) -> u64 {
+        let t0 = Instant::now();
+        let mut buf = [0u8; 2048];
+        loop {
+            assert!(t0.elapsed() < Duration::from_secs(10), "no resync feedback");
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf)
+                && let services::link::OperatorEvent::Message(d) =
+                    self.link.receive(&buf[..n], self.now_ns())
+                && let services::link::Message::Feedback(f) = d.msg
+                && f.flags & services::link::wire::FLAG_RESYNC != 0
+            {
+                return f.epoch;
+            }
+        }
+    }
+
+    /// Every datagram waiting (for up to `wait`), through the link.
+    pub fn drain(&mut self, wait: Duration) -> Vec<services::link::OperatorEvent> {
+        let mut out = Vec::new();
+        let t0 = Instant::now();
+        let mut buf = [0u8; 2048];
+        while t0.elapsed() < wait {
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf) {
+                out.push(self.link.receive(&buf[..n], self.now_ns()));
+            }
+        }
+        out
+    }
 }

@@ -149,18 +149,22 @@ pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> 
 enum Uplink {
     Command {
         k: u32,
-        epoch: u32,
+        epoch: u64,
+        after_stop: u32,
         twist: Twist,
         issue_ns: i64,
     },
-    Stop,
+    Stop {
+        stop_id: u32,
+    },
 }
 
 /// What travels back: the feedback of spec §1.2 (j, P_r(j), d_r(j)), with the link epoch.
 #[derive(Debug, Clone, Copy, PartialEq)]
 struct Downlink {
     j: u32,
-    epoch: u32,
+    epoch: u64,
+    stop_ack: u32,
     pose: Pose,
     ranges: Ranges,
     measured_ns: i64,
@@ -465,6 +469,12 @@ impl<'a> Simulation<'a> {
             self.operator_done = true;
             return;
         }
+        // An unacknowledged stop is resent first (it may have been lost).
+        if let Some(Outgoing::Stop { stop_id, .. }) = self.local.stop_due(now)
+            && let Some(a) = self.uplink.send(now)
+        {
+            self.to_remote.push(a, Uplink::Stop { stop_id });
+        }
         let step = self.local.step(now, &mut self.operator);
         self.trace.resyncs += u32::from(step.resynced);
         self.trace.local.push(LocalRecord {
@@ -478,6 +488,7 @@ impl<'a> Simulation<'a> {
             Outgoing::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -503,17 +514,19 @@ impl<'a> Simulation<'a> {
                         Uplink::Command {
                             k: index,
                             epoch,
+                            after_stop,
                             twist,
                             issue_ns,
                         },
                     );
                 }
             }
-            Outgoing::Stop { .. } => {
+            Outgoing::Stop { stop_id, .. } => {
                 if let Some(a) = self.uplink.send(now) {
-                    self.to_remote.push(a, Uplink::Stop);
+                    self.to_remote.push(a, Uplink::Stop { stop_id });
                 }
             }
+            Outgoing::Hold => {}
             Outgoing::Nothing => self.operator_done = true,
         }
     }
@@ -522,6 +535,7 @@ impl<'a> Simulation<'a> {
         let input = FeedbackIn {
             j: fb.j,
             epoch: fb.epoch,
+            stop_ack: fb.stop_ack,
             pose: fb.pose,
             ranges: fb.ranges,
             measured_ns: fb.measured_ns,
@@ -551,10 +565,12 @@ impl<'a> Simulation<'a> {
 
     fn remote_receive(&mut self, p: Uplink) {
         let now = self.t_ns;
+        self.controller.heard(now);
         match p {
             Uplink::Command {
                 k,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -566,6 +582,7 @@ impl<'a> Simulation<'a> {
                     let q = QueuedCommand {
                         index: k,
                         epoch,
+                        after_stop,
                         twist,
                         issue_ns,
                         arrival_ns: now,
@@ -578,15 +595,16 @@ impl<'a> Simulation<'a> {
                     self.controller.command(Available {
                         index: k,
                         epoch,
+                        after_stop,
                         twist,
                         issue_ns,
                         at_ns: now,
                     });
                 }
             }
-            Uplink::Stop => {
+            Uplink::Stop { stop_id } => {
                 self.filter.flush(now);
-                self.controller.stop();
+                self.controller.stop(stop_id);
             }
         }
     }
@@ -601,6 +619,7 @@ impl<'a> Simulation<'a> {
         let available = Available {
             index: c.index,
             epoch: c.epoch,
+            after_stop: c.after_stop,
             twist: c.twist,
             issue_ns: c.issue_ns,
             at_ns: c.emit_ns,
@@ -671,7 +690,14 @@ impl<'a> Simulation<'a> {
         r
     }
 
-    fn send_feedback(&mut self, j: u32, epoch: u32, pose: Pose, ranges: Ranges, resync: bool) {
+    fn send_feedback(
+        &mut self,
+        j: u32,
+        (epoch, stop_ack): (u64, u32),
+        pose: Pose,
+        ranges: Ranges,
+        resync: bool,
+    ) {
         let now = self.t_ns;
         let arrival = self.downlink.send(now);
         self.trace.remote_to_local.push(PacketRecord {
@@ -685,6 +711,7 @@ impl<'a> Simulation<'a> {
                 Downlink {
                     j,
                     epoch,
+                    stop_ack,
                     pose,
                     ranges,
                     measured_ns: now,
@@ -711,7 +738,7 @@ impl<'a> Simulation<'a> {
         let v_max = self.robot.params().v_max_cm_s;
         let out = self.controller.tick(now, measured, &ranges, v_max);
         for &k in out.started.as_slice() {
-            self.send_feedback(k, out.epoch, measured, ranges, false);
+            self.send_feedback(k, (out.epoch, out.stop_ack), measured, ranges, false);
             if !self.arch.uses_path_follower() {
                 self.record_start(k, now, truth);
             }
@@ -723,7 +750,7 @@ impl<'a> Simulation<'a> {
             self.filter.flush(now);
             self.pending_entries.clear();
             let j = self.trace.commands.last().map_or(0, |c| c.k);
-            self.send_feedback(j, out.epoch, measured, ranges, true);
+            self.send_feedback(j, (out.epoch, out.stop_ack), measured, ranges, true);
         }
         let (target, cap, active, lateral) = (
             out.target,
