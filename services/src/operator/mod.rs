@@ -183,6 +183,8 @@ pub struct OperatorCore {
     next_ping_ns: i64,
     /// Datagrams that could not be sent for want of a session.
     pub unsent: u64,
+    /// The robot announced its epoch for this run (a re-synchronising feedback came).
+    pub announced: bool,
     /// The first send error, if sending failed.
     pub send_error: Option<String>,
     /// Every datagram that carried a stop, and when each stop was acknowledged.
@@ -250,6 +252,7 @@ impl OperatorCore {
             ping_period_ns,
             next_ping_ns: 0,
             unsent: 0,
+            announced: false,
             send_error: None,
             stop_sends: Vec::with_capacity(64),
             stop_acks: Vec::with_capacity(64),
@@ -519,6 +522,7 @@ impl OperatorCore {
                 let pose = Pose::new(f.x_cm, f.y_cm, f.theta_rad);
                 let measured_local = self.clock.remote_to_local_ns(f.pose_ns);
                 self.note_stop_ack(f.stop_ack, now_ns);
+                self.announced |= f.flags & wire::FLAG_RESYNC != 0;
                 self.local.on_feedback(
                     &FeedbackIn {
                         j: f.j,
@@ -839,8 +843,12 @@ fn run_driven(
     };
     let run_ns = s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
 
-    // No command is issued before the robot answered: the schedule starts with the session.
+    // No command is issued before the robot answered and announced the epoch of this run (its
+    // first command would be refused as of an older one): the schedule starts with the
+    // session. An announcement lost on the way costs a link timeout; the gateway repeats it
+    // for a command of an old epoch.
     let connect_start = monotonic_ns();
+    let mut established_at: Option<i64> = None;
     let mut told = false;
     loop {
         let now = monotonic_ns();
@@ -859,7 +867,10 @@ fn run_driven(
             }
         }
         if core.link().ever_established() {
-            break;
+            let at = *established_at.get_or_insert(now);
+            if core.announced || now - at >= s_to_ns(s.link_timeout_ms as f64 * 1e-3) {
+                break;
+            }
         }
         if let Some(p) = core.problem(connect_start, now) {
             let message = core.explain(&p, s.link_timeout_ms);
@@ -1071,4 +1082,159 @@ pub fn write_report(
         path_follower_options: Vec::new(),
     };
     crate::experiment::write_outputs(dir, &scenario, &[(arch, r.trace.clone())], &report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::fuzz::{fuzz_key, fuzz_robot};
+    use crate::link::{RobotEvent, RobotLink};
+
+    const MS: i64 = 1_000_000;
+    const GATEWAY: &str = "127.0.0.1:7700";
+
+    fn core(robot_key: &crate::link::PublicKey) -> OperatorCore {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let cfg = OperatorConfig::parse(
+            &dir.join("config/test-operator.toml"),
+            &format!(
+                "[operator]\ngateway = \"{GATEWAY}\"\nkey-file = \"k\"\nrobot-public-key = \"{robot_key}\"\n\
+                 scenario = \"../scenarios/thesis-sim.toml\"\nlink-timeout-ms = 1000\nping-period-ms = 500\n"
+            ),
+        )
+        .unwrap();
+        let scenario = load_scenario(&cfg.section.scenario).unwrap();
+        OperatorCore::new(&cfg, &scenario, (fuzz_key(0x10), None), None).unwrap()
+    }
+
+    fn gateway() -> SocketAddr {
+        GATEWAY.parse().unwrap()
+    }
+
+    /// Runs the handshake between `op` and `robot` at `now`; returns the confirming ping.
+    fn connect(op: &mut OperatorCore, robot: &mut RobotLink, now: i64) {
+        let mut init = [0u8; INIT_LEN];
+        let mut out = [0u8; 2048];
+        assert!(op.handshake(now, 1, &mut init).unwrap());
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let RobotEvent::Reply(n) = robot.receive(&init, from, now, &mut out) else {
+            panic!()
+        };
+        let reply = out[..n].to_vec();
+        let ping = op.on_datagram(&reply, gateway(), now, &mut out).expect("a ping confirms");
+        let confirm = out[..ping].to_vec();
+        assert!(matches!(
+            robot.receive(&confirm, from, now, &mut out),
+            RobotEvent::Message { .. }
+        ));
+    }
+
+    /// Finding 5 of issue 12: within link-timeout-ms the operator knows what is wrong, on its
+    /// own clock.
+    #[test]
+    fn the_operator_says_what_is_wrong_within_the_link_timeout() {
+        // No answer at all.
+        let mut op = core(&fuzz_key(0x40).public());
+        let mut init = [0u8; INIT_LEN];
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        assert_eq!(op.problem(0, 999 * MS), None, "before the timeout");
+        let p = op.problem(0, 1_000 * MS).expect("at the timeout");
+        assert_eq!(p, LinkProblem::NoAnswer(1));
+        let text = op.explain(&p, 1000);
+        assert!(text.contains("no answer from the gateway at 127.0.0.1:7700 within 1000 ms"), "{text}");
+        assert!(
+            text.contains(&fuzz_key(0x40).public().fingerprint().to_string()),
+            "the expected robot fingerprint: {text}"
+        );
+        // A send error (nothing listening) is named.
+        op.send_failed(&std::io::Error::from_raw_os_error(libc::ECONNREFUSED));
+        let p = op.problem(0, 1_000 * MS).unwrap();
+        assert!(op.explain(&p, 1000).contains("refused"), "{p:?}");
+
+        // Refused: the robot does not know this operator; said at once.
+        let mut op = core(&fuzz_key(0x40).public());
+        let mut stranger_robot = RobotLink::new(
+            fuzz_key(0x40),
+            None,
+            &[],
+            crate::link::LinkParams::default(),
+        )
+        .unwrap();
+        let mut out = [0u8; 2048];
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let RobotEvent::Reply(n) = stranger_robot.receive(&init, from, 0, &mut out) else {
+            panic!()
+        };
+        let reply = out[..n].to_vec();
+        assert_eq!(op.on_datagram(&reply, gateway(), MS, &mut out), None);
+        assert_eq!(op.problem(0, MS), Some(LinkProblem::Refused));
+        assert!(op.explain(&LinkProblem::Refused, 1000).contains("[gateway] operators"));
+
+        // Answers from a robot with another key do not authenticate.
+        let mut op = core(&fuzz_key(0x41).public());
+        let mut wrong = fuzz_robot();
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        // The fuzz robot only answers handshakes made for its key: nothing comes back.
+        assert!(matches!(
+            wrong.receive(&init, from, 0, &mut out),
+            RobotEvent::Dropped(crate::link::DropReason::BadMac1)
+        ));
+        assert_eq!(op.problem(0, 1_000 * MS), Some(LinkProblem::NoAnswer(1)));
+    }
+
+    #[test]
+    fn a_stop_goes_at_once_is_resent_every_ping_period_and_shows_when_acknowledged() {
+        let mut robot = fuzz_robot();
+        let mut op = core(&fuzz_key(0x40).public());
+        connect(&mut op, &mut robot, 0);
+        assert_eq!(op.problem(0, 5_000 * MS), None, "established");
+        let mut out = [0u8; 2048];
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let n = op.stop_now(10 * MS, &mut out).expect("a stop at once");
+        let first = out[..n].to_vec();
+        let mut rx = [0u8; 2048];
+        let RobotEvent::Message { decoded, .. } = robot.receive(&first, from, 10 * MS, &mut rx) else {
+            panic!()
+        };
+        assert_eq!(
+            decoded.msg,
+            Message::Stop(wire::Stop {
+                epoch: 0,
+                stop_id: 1
+            })
+        );
+        assert_eq!(op.stop_now(11 * MS, &mut out), None, "one stop outstanding");
+        assert_eq!(op.stop_due(509 * MS, &mut out), None);
+        assert!(op.stop_due(510 * MS, &mut out).is_some(), "resent after a ping period");
+        op.update_status(510 * MS);
+        assert!(status_line(&op.status).contains("STOPPING, not yet acknowledged"));
+        // The robot's health summary acknowledges it.
+        let health = Message::Health(wire::Health {
+            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
+            loop_overruns: 0,
+            loop_lateness_p99_us: 0,
+            service_restarts: 0,
+            services_alive: 0,
+            link_rx_ok: 0,
+            link_rx_dropped: 0,
+            link_rtt_us: wire::NO_DATA_US,
+            link_offset_ns: 0,
+            silence_stop_ms: 1500,
+            drive: Drive::You,
+            stop_ack: 1,
+        });
+        let peer = robot.connected(600 * MS).next().unwrap().id;
+        let (n, _) = robot.seal_to(peer, &health, 600 * MS, &mut rx).unwrap();
+        let h = rx[..n].to_vec();
+        op.on_datagram(&h, gateway(), 600 * MS, &mut out);
+        op.update_status(600 * MS);
+        let line = status_line(&op.status);
+        assert!(line.contains("STOPPED, acknowledged"), "{line}");
+        assert!(line.contains("on silence: stop after 1500 ms"), "{line}");
+        assert_eq!(op.status.stop, StopState::Acknowledged { stop_id: 1 });
+        assert_eq!(op.stop_due(5_000 * MS, &mut out), None, "no resend once acknowledged");
+        assert_eq!(op.stop_sends.len(), 2);
+        assert_eq!(op.stop_acks, vec![(1, 600 * MS)]);
+    }
 }

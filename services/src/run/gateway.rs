@@ -191,12 +191,14 @@ impl GatewayCore {
         self.driver.is_some_and(|d| self.live(d, now_ns))
     }
 
-    /// `peer` drives from now on, in a new run: the robot starts a new epoch for it.
+    /// `peer` drives from now on, in a new run: the robot starts a new epoch for it, and
+    /// announces it (the epoch announced before is void: a command of it would be refused).
     fn take_drive(&mut self, peer: PeerId, now_ns: i64) {
         self.driver = Some(peer);
         self.runs = self.runs.wrapping_add(1).max(1);
         self.session_started = Some(self.runs);
         self.stop_ack = 0;
+        self.announcement = None;
         self.request_announcement(now_ns);
         tracing::info!(
             "{} drives the robot",
@@ -1028,4 +1030,253 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         &mut [&mut commands, &mut link, &mut feedback],
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::fuzz::fuzz_key;
+    use crate::link::{LinkParams, OperatorEvent, OperatorLink};
+    use rt_config::config::AllowedOperator;
+
+    const MS: i64 = 1_000_000;
+
+    fn section(operators: &[(&str, &SecretKey)]) -> GatewaySection {
+        GatewaySection {
+            operators: operators
+                .iter()
+                .map(|(name, k)| AllowedOperator {
+                    name: (*name).into(),
+                    public_key: k.public().to_hex(),
+                })
+                .collect(),
+            ..GatewaySection::default()
+        }
+    }
+
+    fn core(operators: &[(&str, &SecretKey)]) -> GatewayCore {
+        GatewayCore::new(fuzz_key(0x40), None, &section(operators), 0).unwrap()
+    }
+
+    struct Op {
+        link: OperatorLink,
+        addr: SocketAddr,
+    }
+
+    impl Op {
+        fn new(key: &SecretKey, port: u16) -> Op {
+            Self::with(key, port, LinkParams::default())
+        }
+
+        fn with(key: &SecretKey, port: u16, params: LinkParams) -> Op {
+            Op {
+                link: OperatorLink::new(
+                    key.clone(),
+                    fuzz_key(0x40).public(),
+                    None,
+                    params,
+                    1_000 * MS,
+                )
+                .unwrap(),
+                addr: SocketAddr::from(([127, 0, 0, 1], port)),
+            }
+        }
+
+        /// Hand-shakes with `core` at `now`, and confirms with a ping: what the gateway made
+        /// of that ping.
+        fn connect(&mut self, core: &mut GatewayCore, now: i64) -> Inbound {
+            let mut init = [0u8; crate::link::wire::INIT_LEN];
+            let mut out = [0u8; SEND_BUF];
+            assert!(self.link.poll(now, 1 + now as u64, &mut init).unwrap());
+            let Inbound::Reply { len, to } = core.on_datagram(&init, self.addr, now, &mut out)
+            else {
+                panic!("no answer")
+            };
+            assert_eq!(to, self.addr);
+            assert!(matches!(
+                self.link.receive(&out[..len], now),
+                OperatorEvent::Established { .. }
+            ));
+            self.send(core, &Message::Ping(wire::Ping { t1_ns: now }), now)
+        }
+
+        fn send(&mut self, core: &mut GatewayCore, msg: &Message, now: i64) -> Inbound {
+            let mut buf = [0u8; SEND_BUF];
+            let mut out = [0u8; SEND_BUF];
+            let n = self.link.seal(msg, now, &mut buf).unwrap();
+            core.on_datagram(&buf[..n], self.addr, now, &mut out)
+        }
+    }
+
+    fn command(index: u32, epoch: u64) -> Message {
+        Message::Command(wire::Command {
+            index,
+            after_stop: 0,
+            epoch,
+            v_cm_s: 10.0,
+            omega_rad_s: 0.0,
+            issue_ns: 0,
+        })
+    }
+
+    fn stop(stop_id: u32) -> Message {
+        Message::Stop(wire::Stop { epoch: 0, stop_id })
+    }
+
+    #[test]
+    fn each_new_operator_run_asks_for_a_new_epoch_once_and_a_rekey_does_not() {
+        let key = fuzz_key(0x10);
+        let mut core = core(&[("alice", &key)]);
+        assert_eq!(core.take_session_start(0), None);
+        // Rekeying after 3 ms.
+        let mut params = LinkParams::default();
+        params.session.rekey_after_s = 0.003;
+        let mut op = Op::with(&key, 4000, params);
+        assert!(matches!(op.connect(&mut core, 0), Inbound::Reply { .. }), "the pong");
+        let r = core.take_session_start(MS).expect("a resync request");
+        assert_eq!(r.kind(), Some(CommandKind::Resync));
+        assert_eq!(core.take_session_start(MS), None, "asked twice");
+        for i in 0..3 {
+            assert!(matches!(
+                op.send(&mut core, &command(i, 0), 2 * MS),
+                Inbound::Publish(_)
+            ));
+            assert_eq!(core.take_session_start(2 * MS), None);
+        }
+        // The same run rekeys: no new epoch.
+        op.connect(&mut core, 3 * MS);
+        assert_eq!(core.link().counters().handshakes, 2);
+        assert_eq!(core.take_session_start(3 * MS), None, "a rekey started a new epoch");
+        // The operator restarts: a new run.
+        let mut again = Op::new(&key, 4001);
+        again.connect(&mut core, 4 * MS);
+        assert!(core.take_session_start(4 * MS).is_some());
+        assert_eq!(core.driver(), core.link().connected(4 * MS).next().map(|p| p.id));
+    }
+
+    #[test]
+    fn another_operator_cannot_drive_but_can_stop_and_takes_over_when_the_driver_is_gone() {
+        let (a, b) = (fuzz_key(0x10), fuzz_key(0x20));
+        let mut core = core(&[("alice", &a), ("bob", &b)]);
+        let (mut alice, mut bob) = (Op::new(&a, 4000), Op::new(&b, 4001));
+        alice.connect(&mut core, 0);
+        bob.connect(&mut core, MS);
+        let alice_id = core.driver().unwrap();
+        // Bob's command: refused, with a notice (once a second).
+        let r = bob.send(&mut core, &command(0, 0), 2 * MS);
+        assert!(matches!(r, Inbound::Reply { to, .. } if to == bob.addr), "{r:?}");
+        assert_eq!(
+            bob.send(&mut core, &command(1, 0), 3 * MS),
+            Inbound::Dropped(DropReason::NotDriver)
+        );
+        assert_eq!(core.link().counters().dropped(DropReason::NotDriver), 2);
+        // Bob's stop goes through, unnumbered.
+        let Inbound::Publish(s) = bob.send(&mut core, &stop(1), 4 * MS) else {
+            panic!()
+        };
+        assert_eq!((s.kind(), s.stop_id), (Some(CommandKind::Stop), 0));
+        // Alice's stop is numbered.
+        let Inbound::Publish(s) = alice.send(&mut core, &stop(3), 5 * MS) else {
+            panic!()
+        };
+        assert_eq!(s.stop_id, 3);
+        // Alice falls silent past the link timeout: Bob's next command takes over.
+        let later = 5 * MS + 1_001 * MS;
+        assert!(matches!(
+            bob.send(&mut core, &command(2, 0), later),
+            Inbound::Publish(_)
+        ));
+        assert_ne!(core.driver(), Some(alice_id));
+        assert!(core.take_session_start(later).is_some(), "a new run for the new driver");
+    }
+
+    #[test]
+    fn a_stop_the_robot_already_executed_is_acknowledged_again() {
+        let key = fuzz_key(0x10);
+        let mut core = core(&[("alice", &key)]);
+        let mut op = Op::new(&key, 4000);
+        op.connect(&mut core, 0);
+        let mut out = [0u8; SEND_BUF];
+        let mut notice = [0u8; SEND_BUF];
+        let resync = RemoteFeedbackV2 {
+            flags: RemoteFeedbackV2::RESYNC | RemoteFeedbackV2::STOP_LATCHED,
+            resync_reason: 1,
+            stop_ack: 1,
+            epoch: 9,
+            ..RemoteFeedbackV2::default()
+        };
+        let (fb, n) = core.feedback(&resync, MS, &mut out, &mut notice);
+        assert_eq!(fb.map(|f| f.1), Some(op.addr), "feedback to the driver's address");
+        assert!(n.is_some(), "a StopExecuted notice");
+        // The new driver asked for the announcement when it connected: it goes out once.
+        assert!(core.announce(MS, &mut out).is_some());
+        assert_eq!(core.announce(300 * MS, &mut out), None, "nothing asked");
+        // The operator resends stop 1 (it missed the feedback): the robot's answer again.
+        assert!(matches!(
+            op.send(&mut core, &stop(1), 400 * MS),
+            Inbound::Publish(_)
+        ));
+        let (len, to) = core.announce(400 * MS, &mut out).expect("announced again");
+        assert_eq!(to, op.addr);
+        let OperatorEvent::Message(d) = op.link.receive(&out[..len], 400 * MS) else {
+            panic!()
+        };
+        let Message::Feedback(f) = d.msg else { panic!() };
+        assert_eq!((f.stop_ack, f.epoch), (1, 9));
+        assert_ne!(f.flags & wire::FLAG_STOP_LATCHED, 0);
+    }
+
+    /// What the kernel dropped at the socket is shown as `queue_full`, beside the link's own
+    /// drops, and counted in the summary the operator gets.
+    #[test]
+    fn kernel_drops_show_as_queue_full() {
+        let key = fuzz_key(0x10);
+        let mut core = core(&[("alice", &key)]);
+        let mut out = [0u8; SEND_BUF];
+        let from: SocketAddr = "127.0.0.1:9".parse().unwrap();
+        assert_eq!(
+            core.on_datagram(&[0u8; 60], from, 0, &mut out),
+            Inbound::Dropped(DropReason::BadMagic)
+        );
+        core.set_kernel_dropped(7);
+        let s = core.link_state(0);
+        assert_eq!(s.queue_full, 7);
+        assert_eq!(s.dropped[DropReason::BadMagic.index()], 1);
+        assert_eq!(s.dropped.iter().sum::<u64>(), 1);
+        assert_eq!(core.health_summary(&[]).link_rx_dropped, 8);
+    }
+
+    #[test]
+    fn link_state_lists_who_is_connected_since_when_and_who_drives() {
+        let (a, b) = (fuzz_key(0x10), fuzz_key(0x20));
+        let mut core = core(&[("alice", &a), ("bob", &b)]);
+        Op::new(&a, 4000).connect(&mut core, 10 * MS);
+        Op::new(&b, 4001).connect(&mut core, 20 * MS);
+        let s = core.link_state(30 * MS);
+        assert_eq!(s.peer_count, 2);
+        let p = &s.peers[..2];
+        assert_eq!((p[0].name(), p[0].driving, p[0].addr_port), ("alice", 1, 4000));
+        assert_eq!((p[1].name(), p[1].driving, p[1].connected_since_ns), ("bob", 0, 20_000_000));
+        assert_eq!(p[0].fingerprint, a.public().fingerprint().0);
+        assert_eq!(s.handshakes, 2);
+        // Bob is removed from the list: gone at once.
+        core.set_operators(&section(&[("alice", &a)])).unwrap();
+        assert_eq!(core.link_state(31 * MS).peer_count, 1);
+    }
+
+    #[test]
+    fn the_session_floor_file_round_trips_and_bad_lines_are_skipped() {
+        let dir = std::env::temp_dir().join(format!("yonder-floor-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("floor");
+        assert!(read_floor(&path).is_empty(), "no file: no floor");
+        let floor = vec![(fuzz_key(1).public(), 5), (fuzz_key(2).public(), 7)];
+        write_floor(&path, &floor).unwrap();
+        assert_eq!(read_floor(&path), floor);
+        let mut text = std::fs::read_to_string(&path).unwrap();
+        text.push_str("not a line\n");
+        std::fs::write(&path, text).unwrap();
+        assert_eq!(read_floor(&path), floor);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }
