@@ -175,13 +175,16 @@ pub fn fuzz_robot() -> RobotLink {
 /// Properties: nothing panics; nothing but an authentic transport datagram is ever a message;
 /// a robot never answers a datagram whose mac1 is wrong; an answered initiation gets the same
 /// answer when repeated, and a repeat never creates a second session; an operator never
-/// establishes a session from bytes the fuzz robot did not produce for it.
+/// establishes a session from bytes the fuzz robot did not produce for it. Returns whether the
+/// robot answered `data` itself or its mutant.
 pub fn handshake(data: &[u8]) -> bool {
     let mut out = [0u8; MAX_DATAGRAM_LEN];
     let mut robot = fuzz_robot();
+    let mut answered = false;
     match robot.receive(data, from(), 0, &mut out) {
         RobotEvent::Message { .. } => panic!("a fresh robot accepted a message"),
         RobotEvent::Reply(n) => {
+            answered = true;
             assert!(n <= MAX_DATAGRAM_LEN);
             assert!(
                 data.len() == INIT_LEN && crate::handshake::Responder::new(fuzz_key(0x40), None)
@@ -252,5 +255,5 @@ pub fn handshake(data: &[u8]) -> bool {
             "a mutated initiation was answered"
         );
     }
-    matches!(r, RobotEvent::Reply(_))
+    answered || matches!(r, RobotEvent::Reply(_))
 }

@@ -819,4 +819,36 @@ pub(crate) mod tests {
         assert_eq!(keys_hex, GOLDEN_KEYS);
         assert_eq!(from_hex(GOLDEN_INIT.trim()).unwrap().len(), INIT_LEN);
     }
+
+    /// The seeds of the `handshake` fuzz target: the golden initiation (the fuzz operator's,
+    /// for the fuzz robot: it must be answered), its response, a cookie reply, and broken
+    /// initiations.
+    #[test]
+    fn the_handshake_corpus_seeds_are_the_golden_datagrams() {
+        let (init, resp, _) = golden_handshake();
+        let mut r = Responder::new(key(0x40), None);
+        r.set_cookie_secret([5; 32], 0);
+        let mut cookie = [0u8; COOKIE_REPLY_LEN];
+        r.cookie_reply(&init, op_addr(), [9; 24], &mut cookie);
+        let mut bad_mac1 = init;
+        bad_mac1[INIT_MAC1] ^= 1;
+        let seeds: [(&str, &[u8]); 5] = [
+            ("golden-init", &init),
+            ("response", &resp),
+            ("cookie-reply", &cookie),
+            ("bad-mac1-init", &bad_mac1),
+            ("truncated-init", &init[..INIT_LEN - 1]),
+        ];
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../fuzz/corpus/handshake");
+        for (name, bytes) in seeds {
+            let path = format!("{dir}/{name}");
+            if std::env::var_os("YONDER_WRITE_GOLDEN").is_some() {
+                std::fs::create_dir_all(dir).unwrap();
+                std::fs::write(&path, bytes).unwrap();
+            } else {
+                assert_eq!(std::fs::read(&path).unwrap(), bytes, "{path}");
+            }
+        }
+        assert!(crate::fuzz::handshake(&init), "the golden initiation is answered");
+    }
 }

@@ -67,6 +67,54 @@ pub struct NetemConfig {
     /// Windows of emulator time in which a direction drops everything (a cut cable, a dead
     /// access point).
     pub outages: Vec<Outage>,
+    /// Targeted losses: the first few datagrams of one exact length in a direction (the link's
+    /// message kinds each have one length, so this drops, say, the first stop).
+    pub drop_lengths: Vec<DropLength>,
+}
+
+/// Drop the first `count` datagrams of exactly `len` bytes travelling `direction`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct DropLength {
+    pub len: usize,
+    pub count: u64,
+    pub direction: OutageDirection,
+}
+
+impl std::str::FromStr for DropLength {
+    type Err = String;
+    /// `LEN:COUNT[:both|lr|rl]`.
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let parts: Vec<&str> = s.split(':').collect();
+        if !(2..=3).contains(&parts.len()) {
+            return Err(format!("drop-length {s:?}: expected LEN:COUNT[:both|lr|rl]"));
+        }
+        let int = |t: &str, what: &str| {
+            t.parse::<u64>()
+                .map_err(|_| format!("drop-length {s:?}: {what} {t:?} must be a whole number"))
+        };
+        let direction = match parts.get(2).copied().unwrap_or("both") {
+            "both" => OutageDirection::Both,
+            "lr" => OutageDirection::LocalToRemote,
+            "rl" => OutageDirection::RemoteToLocal,
+            d => return Err(format!("drop-length {s:?}: direction {d:?} must be both, lr or rl")),
+        };
+        Ok(DropLength {
+            len: usize::try_from(int(parts[0], "length")?).map_err(|e| e.to_string())?,
+            count: int(parts[1], "count")?,
+            direction,
+        })
+    }
+}
+
+impl DropLength {
+    fn applies(&self, side: Side, len: usize) -> bool {
+        let dir = match self.direction {
+            OutageDirection::Both => true,
+            OutageDirection::LocalToRemote => side == Side::LocalToRemote,
+            OutageDirection::RemoteToLocal => side == Side::RemoteToLocal,
+        };
+        dir && len == self.len
+    }
 }
 
 /// Which way an [`Outage`] cuts.
@@ -153,6 +201,7 @@ impl NetemConfig {
             queue_capacity: 4096,
             max_datagram_len: 2048,
             outages: Vec::new(),
+            drop_lengths: Vec::new(),
         }
     }
 }
@@ -198,6 +247,8 @@ pub struct DirectionStats {
     pub lost: u64,
     /// Dropped inside an outage window.
     pub outage: u64,
+    /// Dropped by a `drop-length` fault.
+    pub dropped_by_length: u64,
     /// Dropped because the queue was full.
     pub queue_full: u64,
     /// Dropped because longer than `max-datagram-len`.
@@ -581,6 +632,8 @@ fn receive_loop(
     let mut stats = DirectionStats::default();
     let mut buf = vec![0u8; MAX_UDP_PAYLOAD + 1];
     let mut max_delay_ns = 0i64;
+    // What is left of each targeted loss in this direction.
+    let mut drops_left: Vec<u64> = config.drop_lengths.iter().map(|d| d.count).collect();
     while !should_stop() {
         let (n, from) = match socket.recv_from(&mut buf) {
             Ok(r) => r,
@@ -620,6 +673,17 @@ fn receive_loop(
         stats.received += 1;
         if config.outages.iter().any(|o| o.cuts(side, now_ns)) {
             stats.outage += 1;
+            continue;
+        }
+        if let Some(left) = config
+            .drop_lengths
+            .iter()
+            .zip(drops_left.iter_mut())
+            .find(|(d, left)| **left > 0 && d.applies(side, n))
+            .map(|(_, left)| left)
+        {
+            *left -= 1;
+            stats.dropped_by_length += 1;
             continue;
         }
         if n > config.max_datagram_len {
@@ -746,6 +810,10 @@ pub struct NetemArgs {
     /// Repeat for several (a flapping link).
     #[arg(long, value_name = "START:DURATION[:DIR]")]
     pub outage: Vec<Outage>,
+    /// Drop the first COUNT datagrams of exactly LEN bytes (one kind of message of the link:
+    /// a stop is 64 bytes): LEN:COUNT[:both|lr|rl]. Repeat for several.
+    #[arg(long, value_name = "LEN:COUNT[:DIR]")]
+    pub drop_length: Vec<DropLength>,
 }
 
 /// Parses an inline TOML link description given to `flag`: either a whole link table (it has a
@@ -808,6 +876,7 @@ pub fn config_from_args(args: &NetemArgs) -> anyhow::Result<NetemConfig> {
     c.queue_capacity = args.queue;
     c.max_datagram_len = args.max_datagram;
     c.outages = args.outage.clone();
+    c.drop_lengths = args.drop_length.clone();
     Ok(c)
 }
 
@@ -1318,7 +1387,21 @@ mod tests {
             duration_s: None,
             stats_json: None,
             outage: Vec::new(),
+            drop_length: Vec::new(),
         }
+    }
+
+    #[test]
+    fn drop_length_parses_and_names_what_is_wrong() {
+        let d: DropLength = "64:1:lr".parse().unwrap();
+        assert_eq!((d.len, d.count, d.direction), (64, 1, OutageDirection::LocalToRemote));
+        assert_eq!("64:2".parse::<DropLength>().unwrap().direction, OutageDirection::Both);
+        assert!("64".parse::<DropLength>().unwrap_err().contains("LEN:COUNT"));
+        assert!("x:1".parse::<DropLength>().unwrap_err().contains("length"));
+        assert!("64:1:up".parse::<DropLength>().unwrap_err().contains("direction"));
+        assert!(d.applies(Side::LocalToRemote, 64));
+        assert!(!d.applies(Side::RemoteToLocal, 64));
+        assert!(!d.applies(Side::LocalToRemote, 65));
     }
 
     #[test]

@@ -20,6 +20,9 @@ use std::path::{Path, PathBuf};
 /// the ones that load). `YONDER_HOSTILE_SCALE=N` multiplies them for a longer soak (e.g.
 /// `YONDER_HOSTILE_SCALE=20 cargo test --release -p yonder --test hostile_input`).
 const MUTATIONS_DECODE: usize = 40_000;
+/// A handshake input costs about twenty X25519 operations (a fresh robot and operator each
+/// time, a genuine initiation answered twice): about 1.5 ms.
+const MUTATIONS_HANDSHAKE: usize = 4_000;
 const MUTATIONS_SERIAL: usize = 50_000;
 const MUTATIONS_CONFIG: usize = 40_000;
 const MUTATIONS_SCENARIO: usize = 10_000;
@@ -81,8 +84,8 @@ fn dictionary(target: &str) -> Vec<Vec<u8>> {
         i64::MAX.to_le_bytes().to_vec(),
     ]);
     match target {
-        "decode" => {
-            d.extend([b"YL".to_vec(), vec![1], vec![2], vec![3], vec![7], vec![8]]);
+        "decode" | "handshake" => {
+            d.extend([b"YL".to_vec(), vec![1], vec![2], vec![3], vec![4], vec![7], vec![8]]);
         }
         "serial_frames" => {
             // Type bytes of all three protocols, another version's, COBS code bytes.
@@ -419,6 +422,16 @@ fn hostile(target: &str, check: fn(&[u8]) -> Verdict, mutations: usize, text: bo
 #[test]
 fn decode_hostile_datagrams_never_panic() {
     hostile("decode", fuzzing::wire_datagram, MUTATIONS_DECODE, false);
+}
+
+#[test]
+fn handshake_hostile_datagrams_never_panic() {
+    hostile(
+        "handshake",
+        fuzzing::handshake_datagram,
+        MUTATIONS_HANDSHAKE,
+        false,
+    );
 }
 
 #[test]

@@ -841,6 +841,23 @@ fn run_driven(
             core.send_failed(&e);
         }
     };
+    // Everything waiting, through the link. An error here is what ICMP said about an
+    // earlier send (a connected socket reports it on the next call): nothing listens there.
+    let receive = |core: &mut OperatorCore, buf: &mut [u8], out: &mut [u8]| loop {
+        match socket.recv(buf) {
+            Ok(n) => {
+                if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), out) {
+                    send(core, &out[..len]);
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => {
+                core.send_failed(&e);
+                break;
+            }
+        }
+    };
     let run_ns = s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
 
     // No command is issued before the robot answered and announced the epoch of this run (its
@@ -861,11 +878,7 @@ fn run_driven(
         if core.handshake(now, unix_ns_now(), &mut init)? {
             send(&mut core, &init);
         }
-        while let Ok(n) = socket.recv(&mut buf) {
-            if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), &mut out) {
-                send(&mut core, &out[..len]);
-            }
-        }
+        receive(&mut core, &mut buf, &mut out);
         if core.link().ever_established() {
             let at = *established_at.get_or_insert(now);
             if core.announced || now - at >= s_to_ns(s.link_timeout_ms as f64 * 1e-3) {
@@ -920,11 +933,7 @@ fn run_driven(
             // At once, not at the next period.
             send(&mut core, &out[..len]);
         }
-        while let Ok(n) = socket.recv(&mut buf) {
-            if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), &mut out) {
-                send(&mut core, &out[..len]);
-            }
-        }
+        receive(&mut core, &mut buf, &mut out);
         if core.handshake(now, unix_ns_now(), &mut init)? {
             send(&mut core, &init);
         }

@@ -104,6 +104,17 @@ impl Watched {
         }
     }
 
+    /// A child whose output goes elsewhere (a terminal): nothing to collect, the same
+    /// watchdog.
+    pub fn without_pipes(child: Child) -> Self {
+        Self {
+            child,
+            out: Arc::new(Mutex::new(Vec::new())),
+            err: Arc::new(Mutex::new(Vec::new())),
+            readers: Vec::new(),
+        }
+    }
+
     pub fn stdout(&self) -> String {
         String::from_utf8_lossy(&self.out.lock().unwrap()).into_owned()
     }
@@ -115,6 +126,11 @@ impl Watched {
     pub fn signal(&self, sig: libc::c_int) {
         // SAFETY: kill on our own, not yet reaped, child.
         unsafe { libc::kill(self.child.id() as libc::pid_t, sig) };
+    }
+
+    /// The child's process id.
+    pub fn id(&self) -> u32 {
+        self.child.id()
     }
 
     /// Waits for `cond(stderr)` (watchdog `timeout`).

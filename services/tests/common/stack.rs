@@ -37,7 +37,22 @@ pub struct Stack {
     pub bus: BusConfig,
     pub config: PathBuf,
     pub services: Vec<String>,
+    /// A command the stack's processes run under (e.g. `unshare -T --monotonic=… --fork`),
+    /// `yonder stats` too; empty: none.
+    wrap: Vec<String>,
     launcher: Option<Watched>,
+}
+
+/// `yonder` under `wrap` (see [`Stack::start_wrapped`]).
+fn yonder_command(wrap: &[String]) -> Command {
+    match wrap.split_first() {
+        Some((first, rest)) => {
+            let mut c = Command::new(first);
+            c.args(rest).arg(YONDER);
+            c
+        }
+        None => Command::new(YONDER),
+    }
 }
 
 impl Stack {
@@ -52,6 +67,18 @@ impl Stack {
         Self::start_with(tag, Some(services), extra, |_| String::new())
     }
 
+    /// [`Stack::start_with`] with every process of the stack (and `yonder stats`) run under
+    /// `wrap`, e.g. `["unshare", "-T", "--monotonic=N", "--fork"]` for a time namespace.
+    pub fn start_wrapped(
+        tag: &str,
+        services: Option<&[&str]>,
+        extra: &str,
+        prepare: impl FnOnce(&std::path::Path) -> String,
+        wrap: &[String],
+    ) -> Stack {
+        Self::start_inner(tag, services, extra, prepare, wrap)
+    }
+
     /// `services` (default: the four of the simulated stack) with `extra` appended to the
     /// config; `prepare` runs in the stack's directory before the launch (e.g. to write key
     /// files) and its text replaces `@PREPARED@` in `extra`. A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
@@ -62,6 +89,16 @@ impl Stack {
         services: Option<&[&str]>,
         extra: &str,
         prepare: impl FnOnce(&std::path::Path) -> String,
+    ) -> Stack {
+        Self::start_inner(tag, services, extra, prepare, &[])
+    }
+
+    fn start_inner(
+        tag: &str,
+        services: Option<&[&str]>,
+        extra: &str,
+        prepare: impl FnOnce(&std::path::Path) -> String,
+        wrap: &[String],
     ) -> Stack {
         let services = services.unwrap_or(&DEFAULT_SERVICES);
         let dir = TempDir::new(tag);
@@ -86,7 +123,7 @@ impl Stack {
         );
         let config = dir.0.join("stack.toml");
         std::fs::write(&config, text).unwrap();
-        let child = Command::new(YONDER)
+        let child = yonder_command(wrap)
             .args(["launch", "--config", config.to_str().unwrap()])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -98,6 +135,7 @@ impl Stack {
             bus,
             config,
             services: services.iter().map(|s| s.to_string()).collect(),
+            wrap: wrap.to_vec(),
             launcher: Some(Watched::new(child)),
         };
         // Every service reports health once it is in its loop.
@@ -134,6 +172,16 @@ impl Stack {
         extra: &str,
         others: &[(&str, PublicKey)],
     ) -> (Stack, LocalKeys, SocketAddr) {
+        Self::start_with_gateway_wrapped(tag, extra, others, &[])
+    }
+
+    /// [`Stack::start_with_gateway_allowing`] under `wrap` (see [`Stack::start_wrapped`]).
+    pub fn start_with_gateway_wrapped(
+        tag: &str,
+        extra: &str,
+        others: &[(&str, PublicKey)],
+        wrap: &[String],
+    ) -> (Stack, LocalKeys, SocketAddr) {
         let port = UdpSocket::bind("127.0.0.1:0")
             .unwrap()
             .local_addr()
@@ -141,7 +189,7 @@ impl Stack {
             .port();
         let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
         let mut keys = None;
-        let stack = Self::start_with(
+        let stack = Self::start_inner(
             tag,
             Some(&GATEWAY_SERVICES),
             &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"robot.key\"\n@PREPARED@\n{extra}"),
@@ -158,6 +206,7 @@ impl Stack {
                 keys = Some(k);
                 format!("operators = [{}]", allowed.join(", "))
             },
+            wrap,
         );
         (stack, keys.unwrap(), gateway)
     }
@@ -226,16 +275,16 @@ impl Stack {
     }
 
     pub fn stats(&self) -> serde_json::Value {
-        let (status, out, err) = run_yonder(
-            &[
-                "stats",
-                "--config",
-                self.config.to_str().unwrap(),
-                "--once",
-                "--json",
-            ],
-            Duration::from_secs(20),
-        );
+        let child = yonder_command(&self.wrap)
+            .args(["stats", "--config", self.config.to_str().unwrap(), "--once", "--json"])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut w = Watched::new(child);
+        let status = w.wait(Duration::from_secs(20));
+        let (out, err) = (w.stdout(), w.stderr());
         assert!(status.success(), "stats failed: {err}");
         serde_json::from_str(&out).unwrap_or_else(|e| panic!("stats printed no JSON ({e}): {out}"))
     }
@@ -266,9 +315,27 @@ impl Stack {
 
     /// Ctrl-C to the launcher; checks it exits 0 and that no iceoryx2 file remains. Returns
     /// everything it printed.
+    /// Ctrl-C to `yonder launch` itself (under a wrapper such as `unshare --fork`, to the
+    /// wrapper's child: the wrapper ignores it).
+    fn interrupt_launcher(&self) {
+        let Some(l) = self.launcher.as_ref() else {
+            return;
+        };
+        if self.wrap.is_empty() {
+            l.signal(libc::SIGINT);
+            return;
+        }
+        let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", l.id()))
+            .unwrap_or_default();
+        for pid in children.split_whitespace().filter_map(|p| p.parse::<libc::pid_t>().ok()) {
+            // SAFETY: kill on the child of our own child process (the launcher).
+            unsafe { libc::kill(pid, libc::SIGINT) };
+        }
+    }
+
     pub fn stop(mut self) -> String {
+        self.interrupt_launcher();
         let mut l = self.launcher.take().unwrap();
-        l.signal(libc::SIGINT);
         let status = l.wait(Duration::from_secs(20));
         let out = format!("{}{}", l.stdout(), l.stderr());
         assert!(status.success(), "launcher exit {status:?}:\n{out}");
@@ -288,8 +355,8 @@ impl Stack {
 
 impl Drop for Stack {
     fn drop(&mut self) {
+        self.interrupt_launcher();
         if let Some(l) = self.launcher.as_mut() {
-            l.signal(libc::SIGINT);
             let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 l.wait(Duration::from_secs(20))
             }));
