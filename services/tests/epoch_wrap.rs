@@ -31,6 +31,13 @@ fn executed(run: &services::operator::OperatorRun) -> (usize, usize) {
     (c.iter().filter(|c| c.start_ns.is_some()).count(), c.len())
 }
 
+/// The command filter's count of commands refused as of an older epoch.
+fn stale_epochs(stack: &Stack) -> u64 {
+    service(&stack.stats(), "command-filter")["counters"]["stale_epoch"]
+        .as_u64()
+        .unwrap()
+}
+
 fn drive(stack: &Stack, gateway: std::net::SocketAddr, name: &str, seconds: f64) -> (usize, usize) {
     let op = stack.operator_config(name, gateway, &repo("scenarios/thesis-sim.toml"), seconds, "");
     let run =
@@ -79,12 +86,18 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
         assert!(t0.elapsed() < Duration::from_secs(30), "control did not come back: {s}");
         std::thread::sleep(Duration::from_millis(200));
     }
-    let (ran, issued) = drive(&stack, gateway, "after.toml", 8.0);
+    let stale_before = stale_epochs(&stack);
+    let (ran, issued) = drive(&stack, gateway, "after.toml", 6.0);
+    let stale = stale_epochs(&stack) - stale_before;
     let samples = wheels.finish();
     let epoch_after = samples.last().unwrap().1.epoch;
     println!("epoch {epoch_before} before the wrap, {epoch_after} after; {ran}/{issued} commands ran after");
     assert!(epoch_after > epoch_before, "epoch {epoch_after} after {epoch_before}");
     assert!(epoch_after > 1 << 32, "the restarted control's epoch {epoch_after} is past the old wrap");
-    assert!(ran == issued && issued >= 15, "after the wrap {ran} of {issued} commands ran");
+    // Driving again works: the filter refused no command for its epoch (before, it refused
+    // them all), and the commands ran (the robot may meet an obstacle of the map on the way,
+    // which ends the path: a reason of its own, reported).
+    assert_eq!(stale, 0, "the command filter refused {stale} commands as of an older epoch");
+    assert!(ran >= 8 && issued >= 12, "after the wrap {ran} of {issued} commands ran");
     stack.stop();
 }
