@@ -741,7 +741,8 @@ mod tests {
             prefix: "ybt".into(),
         };
         let keys = services::keygen::LocalKeys::create(&dir).unwrap();
-        let text = crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
+        let text =
+            crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
         let path = dir.join("stack.toml");
         let cfg =
             rt_config::StackConfig::parse(&path, &text).unwrap_or_else(|e| panic!("{e}\n{text}"));

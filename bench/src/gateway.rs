@@ -463,7 +463,10 @@ fn core_case(
         let t1 = monotonic_ns();
         h.saturating_record(u64::try_from(t1 - t0).unwrap_or(0));
         // The first datagram confirms the session (and the gateway asks for a new epoch).
-        if !matches!(r, Inbound::Publish(_) | Inbound::Reply { .. } | Inbound::Accepted) {
+        if !matches!(
+            r,
+            Inbound::Publish(_) | Inbound::Reply { .. } | Inbound::Accepted
+        ) {
             bail!("datagram {k}: the core answered {r:?}");
         }
         let _ = core.take_session_start(t1);
@@ -602,8 +605,7 @@ fn v2_path_case(count: u64) -> anyhow::Result<Histogram<u64>> {
     let mut h = new_histogram();
     for (k, d) in datagrams.chunks_exact(len).enumerate() {
         let t0 = monotonic_ns();
-        let r = wire::peek_transport(d, Direction::LocalToRemote)
-            .and_then(|hd| rx.open(d, hd, 0));
+        let r = wire::peek_transport(d, Direction::LocalToRemote).and_then(|hd| rx.open(d, hd, 0));
         let t1 = monotonic_ns();
         h.saturating_record(u64::try_from(t1 - t0).unwrap_or(0));
         if r.is_err() {
@@ -727,7 +729,9 @@ fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
     };
     tracing::info!("gateway: starting a gateway process for the rate sweep");
     let mut stack = BenchStack::start(yonder, &spec)?;
-    let robot = stack.robot_public.context("the sweep's stack was made with keys")?;
+    let robot = stack
+        .robot_public
+        .context("the sweep's stack was made with keys")?;
     let op_secret = load_secret_key(&stack.dir.join("operator.key"))?;
     let bus_cfg = stack.bus.clone();
     let rates = args.rates.clone();
@@ -756,8 +760,13 @@ fn rate_sweep(args: &GatewayArgs, yonder: &Path) -> anyhow::Result<Sweep> {
         tx.poll(monotonic_ns(), 1, &mut init)?;
         s.send(&init).context("sending the handshake")?;
         let mut buf = [0u8; 2048];
-        let n = s.recv(&mut buf).context("the gateway's answer to the handshake")?;
-        if !matches!(tx.receive(&buf[..n], monotonic_ns()), OperatorEvent::Established { .. }) {
+        let n = s
+            .recv(&mut buf)
+            .context("the gateway's answer to the handshake")?;
+        if !matches!(
+            tx.receive(&buf[..n], monotonic_ns()),
+            OperatorEvent::Established { .. }
+        ) {
             bail!("the gateway did not complete the handshake");
         }
         let mut steps = Vec::new();
@@ -1042,8 +1051,13 @@ fn measure_all(
             report.notes.push(format!(
                 "per-datagram receive path, version 2 − version 1 (same run, same CPU): p50 {} \
                  µs, p99 {} µs; in-process ceilings {:.0} /s (v1) and {:.0} /s (v2)",
-                signed((v2.value_at_quantile(0.5) as f64 - v1.value_at_quantile(0.5) as f64) / 1000.0),
-                signed((v2.value_at_quantile(0.99) as f64 - v1.value_at_quantile(0.99) as f64) / 1000.0),
+                signed(
+                    (v2.value_at_quantile(0.5) as f64 - v1.value_at_quantile(0.5) as f64) / 1000.0
+                ),
+                signed(
+                    (v2.value_at_quantile(0.99) as f64 - v1.value_at_quantile(0.99) as f64)
+                        / 1000.0
+                ),
                 1e9 / v1.mean().max(1.0),
                 1e9 / v2.mean().max(1.0)
             ));

@@ -1949,7 +1949,8 @@ mod tests {
             prefix: "ybt".into(),
         };
         let keys = services::keygen::LocalKeys::create(&dir).unwrap();
-        let text = crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
+        let text =
+            crate::stack::with_operator(&crate::stack::config_text(&spec, &dir, &bus), &keys);
         let cfg = rt_config::StackConfig::parse(&dir.join("stack.toml"), &text)
             .unwrap_or_else(|e| panic!("{e}\n{text}"));
         assert_eq!(cfg.control().rt.cpu_affinity, vec![1]);

@@ -523,5 +523,4 @@ mod tests {
         assert_eq!(c.offset_ns(), None);
         assert_eq!(c.counters().accepted, 1);
     }
-
 }

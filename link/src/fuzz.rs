@@ -68,11 +68,7 @@ pub fn transport(data: &[u8]) -> bool {
 
 /// Seals `plain` (header, body) into `out` with the fuzz key of `dir`; `None` if the header is
 /// too short.
-fn seal_plaintext(
-    plain: &[u8],
-    dir: Direction,
-    out: &mut [u8; MAX_DATAGRAM_LEN],
-) -> Option<usize> {
+fn seal_plaintext(plain: &[u8], dir: Direction, out: &mut [u8; MAX_DATAGRAM_LEN]) -> Option<usize> {
     use chacha20poly1305::AeadInOut;
     let header = plain.get(..TRANSPORT_HEADER_LEN)?;
     let body_len = MessageType::from_code(header[16])
@@ -145,7 +141,10 @@ fn transport_checks(data: &[u8]) -> bool {
         if let Ok(h) = peeked
             && first.is_ok()
         {
-            assert!(s.open(data, h, 1).is_err(), "the same datagram was accepted twice");
+            assert!(
+                s.open(data, h, 1).is_err(),
+                "the same datagram was accepted twice"
+            );
         }
     }
     opened
@@ -187,8 +186,8 @@ pub fn handshake(data: &[u8]) -> bool {
             answered = true;
             assert!(n <= MAX_DATAGRAM_LEN);
             assert!(
-                data.len() == INIT_LEN && crate::handshake::Responder::new(fuzz_key(0x40), None)
-                    .check_mac1(data),
+                data.len() == INIT_LEN
+                    && crate::handshake::Responder::new(fuzz_key(0x40), None).check_mac1(data),
                 "answered a datagram whose mac1 is wrong"
             );
         }
@@ -235,7 +234,10 @@ pub fn handshake(data: &[u8]) -> bool {
     };
     let mut robot = fuzz_robot();
     let first = robot.receive(&genuine, from(), 0, &mut out);
-    assert!(matches!(first, RobotEvent::Reply(wire::RESPONSE_LEN)), "{first:?}");
+    assert!(
+        matches!(first, RobotEvent::Reply(wire::RESPONSE_LEN)),
+        "{first:?}"
+    );
     let answer = out;
     let again = robot.receive(&genuine, from(), 1, &mut out);
     assert_eq!(again, first, "a repeat got another answer");

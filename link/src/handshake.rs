@@ -520,9 +520,13 @@ impl Responder {
         init: &[u8],
         fixed_ephemeral: Option<&[u8; KEY_LEN]>,
     ) -> Result<ReadInit, DropReason> {
-        let mut hs = builder(&self.secret, self.psk.as_ref().map(|p| p.bytes()), fixed_ephemeral)
-            .and_then(|b| Ok(b.build_responder()?))
-            .map_err(|_| DropReason::HandshakeFailed)?;
+        let mut hs = builder(
+            &self.secret,
+            self.psk.as_ref().map(|p| p.bytes()),
+            fixed_ephemeral,
+        )
+        .and_then(|b| Ok(b.build_responder()?))
+        .map_err(|_| DropReason::HandshakeFailed)?;
         let mut plain = [0u8; INIT_PAYLOAD_LEN];
         let n = hs
             .read_message(&init[INIT_NOISE..INIT_MAC1], &mut plain)
@@ -712,7 +716,10 @@ pub(crate) mod tests {
         );
         let mut forged = resp;
         forged[RESP_NOISE + 40] ^= 1;
-        let m = mac(&MacKeys::for_receiver(&op.public()).mac1, &forged[..RESP_MAC1]);
+        let m = mac(
+            &MacKeys::for_receiver(&op.public()).mac1,
+            &forged[..RESP_MAC1],
+        );
         forged[RESP_MAC1..RESP_MAC2].copy_from_slice(&m);
         assert_eq!(
             i.read_response(&forged).unwrap_err(),
@@ -740,14 +747,31 @@ pub(crate) mod tests {
         let cookie = i.read_cookie(&reply).unwrap();
         // Another initiation's cookie reply (another mac1) does not open for this one.
         let mut other_init = [0u8; INIT_LEN];
-        let other =
-            Initiator::start(&op, &robot.public(), None, p, 8, None, None, &mut other_init)
-                .unwrap();
+        let other = Initiator::start(
+            &op,
+            &robot.public(),
+            None,
+            p,
+            8,
+            None,
+            None,
+            &mut other_init,
+        )
+        .unwrap();
         assert_eq!(other.read_cookie(&reply), Err(DropReason::AuthFailed));
         // The next initiation with the cookie's mac2 passes from that address only.
         let mut again = [0u8; INIT_LEN];
-        Initiator::start(&op, &robot.public(), None, p, 9, Some(&cookie), None, &mut again)
-            .unwrap();
+        Initiator::start(
+            &op,
+            &robot.public(),
+            None,
+            p,
+            9,
+            Some(&cookie),
+            None,
+            &mut again,
+        )
+        .unwrap();
         assert!(r.check_mac1(&again));
         assert!(r.check_mac2(&again, op_addr()));
         assert!(!r.check_mac2(&again, "127.0.0.1:40001".parse().unwrap()));
@@ -849,6 +873,9 @@ pub(crate) mod tests {
                 assert_eq!(std::fs::read(&path).unwrap(), bytes, "{path}");
             }
         }
-        assert!(crate::fuzz::handshake(&init), "the golden initiation is answered");
+        assert!(
+            crate::fuzz::handshake(&init),
+            "the golden initiation is answered"
+        );
     }
 }

@@ -11,8 +11,8 @@
 //! Nothing here may ever print, log or format secret key material: [`SecretKey`] and [`Psk`]
 //! show only what they are in `Debug`, and parse errors report a position, never a character.
 
-use snow::resolvers::{CryptoResolver, DefaultResolver};
 use snow::params::DHChoice;
+use snow::resolvers::{CryptoResolver, DefaultResolver};
 use std::fmt;
 use std::fs::{self, File, OpenOptions};
 use std::io::{Read, Write};
@@ -165,9 +165,7 @@ pub fn generate_psk() -> Result<Psk, KeyFileError> {
 }
 
 fn random_bytes() -> Result<[u8; KEY_LEN], KeyFileError> {
-    let mut rng = DefaultResolver
-        .resolve_rng()
-        .ok_or(KeyFileError::Random)?;
+    let mut rng = DefaultResolver.resolve_rng().ok_or(KeyFileError::Random)?;
     let mut b = [0u8; KEY_LEN];
     rng.try_fill_bytes(&mut b)
         .map_err(|_| KeyFileError::Random)?;
@@ -477,10 +475,11 @@ pub(crate) mod tests {
     /// RFC 7748 §6.1: Alice's private and public keys.
     #[test]
     fn public_key_is_x25519_of_the_private_key() {
-        let sk: [u8; 32] = from_hex("77076d0a7318a57d3c16c17251b26645df4c2f87ebc0992ab177fba51db92c2a")
-            .unwrap()
-            .try_into()
-            .unwrap();
+        let sk: [u8; 32] =
+            from_hex("77076d0a7318a57d3c16c17251b26645df4c2f87ebc0992ab177fba51db92c2a")
+                .unwrap()
+                .try_into()
+                .unwrap();
         assert_eq!(
             SecretKey::from_bytes(sk).public().to_hex(),
             "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a"
@@ -546,7 +545,10 @@ pub(crate) mod tests {
             }
         }
         fs::set_permissions(&path, fs::Permissions::from_mode(0o400)).unwrap();
-        assert!(load_secret_key(&path).is_ok(), "read-only for the owner is fine");
+        assert!(
+            load_secret_key(&path).is_ok(),
+            "read-only for the owner is fine"
+        );
     }
 
     fn load_text(text: &[u8]) -> KeyFileError {
@@ -573,12 +575,18 @@ pub(crate) mod tests {
         assert_eq!(text_error(e), KeyTextError::Length(62));
         let mut long = good.to_string();
         long.push_str("00");
-        assert_eq!(text_error(load_text(long.as_bytes())), KeyTextError::Length(66));
+        assert_eq!(
+            text_error(load_text(long.as_bytes())),
+            KeyTextError::Length(66)
+        );
         let mut bad = good.as_bytes().to_vec();
         bad[9] = b'g';
         let e = load_text(&bad);
         assert!(e.to_string().contains("character 10"), "{e}");
-        assert!(!e.to_string().contains("0011223344"), "no key material: {e}");
+        assert!(
+            !e.to_string().contains("0011223344"),
+            "no key material: {e}"
+        );
         assert_eq!(text_error(e), KeyTextError::Hex(10));
         assert_eq!(
             text_error(load_text("0".repeat(64).as_bytes())),
@@ -598,15 +606,24 @@ pub(crate) mod tests {
         let dir = TempDir::new("keys");
         let missing = dir.0.join("none.key");
         let e = load_secret_key(&missing).unwrap_err();
-        assert!(matches!(e, KeyFileError::File(FileError::Read { .. })), "{e}");
+        assert!(
+            matches!(e, KeyFileError::File(FileError::Read { .. })),
+            "{e}"
+        );
         assert!(e.to_string().contains("none.key"), "{e}");
         let e = load_secret_key(&dir.0).unwrap_err();
-        assert!(e.to_string().contains("is a directory, not a regular file"), "{e}");
+        assert!(
+            e.to_string().contains("is a directory, not a regular file"),
+            "{e}"
+        );
         let e = load_secret_key(Path::new("/dev/zero")).unwrap_err();
         assert!(e.to_string().contains("character device"), "{e}");
         // A FIFO with no writer: a blocking open would hang here.
         let fifo = dir.0.join("fifo.key");
-        let status = std::process::Command::new("mkfifo").arg(&fifo).status().unwrap();
+        let status = std::process::Command::new("mkfifo")
+            .arg(&fifo)
+            .status()
+            .unwrap();
         assert!(status.success());
         let e = load_secret_key(&fifo).unwrap_err();
         assert!(e.to_string().contains("FIFO"), "{e}");
@@ -631,10 +648,7 @@ pub(crate) mod tests {
     fn public_key_text_round_trip() {
         let (_, p) = generate_keypair().unwrap();
         assert_eq!(PublicKey::parse(&format!(" {p}\n")).unwrap(), p);
-        assert_eq!(
-            PublicKey::parse("abc"),
-            Err(KeyTextError::Length(3))
-        );
+        assert_eq!(PublicKey::parse("abc"), Err(KeyTextError::Length(3)));
     }
 
     #[test]

@@ -10,8 +10,8 @@
 //! Pure: times come from the caller, randomness from `snow`'s generator; the transport path
 //! allocates nothing.
 
-use crate::handshake::{COOKIE_LEN, HandshakeError, InitPayload, Initiator, ResponseStatus};
 use crate::handshake::COOKIE_SECRET_LIFETIME_NS;
+use crate::handshake::{COOKIE_LEN, HandshakeError, InitPayload, Initiator, ResponseStatus};
 use crate::keys::{Psk, PublicKey, SecretKey};
 use crate::params::LinkParams;
 use crate::session::Session;

@@ -221,7 +221,10 @@ mod tests {
         assert_eq!(t.evictions, 1);
         assert_eq!(t.len(), 2);
         assert!(!t.take(a, 4 * MS), "a kept its (empty) bucket");
-        assert!(t.take(b, 5 * MS), "b returns with a fresh bucket, evicting c");
+        assert!(
+            t.take(b, 5 * MS),
+            "b returns with a fresh bucket, evicting c"
+        );
         assert_eq!(t.evictions, 2);
     }
 
@@ -230,9 +233,9 @@ mod tests {
         let a: SocketAddr = "[::1]:1".parse().unwrap();
         // Same folded key: the port moves into the address's top bits.
         let b: SocketAddr = SocketAddr::new(
-            IpAddr::V6(std::net::Ipv6Addr::from(u128::from(std::net::Ipv6Addr::LOCALHOST)
-                ^ (1u128 << 112)
-                ^ (2u128 << 112))),
+            IpAddr::V6(std::net::Ipv6Addr::from(
+                u128::from(std::net::Ipv6Addr::LOCALHOST) ^ (1u128 << 112) ^ (2u128 << 112),
+            )),
             2,
         );
         assert_eq!(key(a), key(b));

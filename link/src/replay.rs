@@ -102,7 +102,6 @@ mod tests {
     use proptest::prelude::*;
     use std::collections::HashSet;
 
-
     #[test]
     fn window_accepts_each_seq_once_in_any_order_within_window() {
         let mut w = ReplayWindow::new();

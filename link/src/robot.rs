@@ -31,9 +31,7 @@
 //! Pure: times and randomness come from the caller or `snow`'s generator; nothing reads a
 //! clock; the transport path allocates nothing.
 
-use crate::handshake::{
-    HandshakeError, InitPayload, MAC_LEN, ReadInit, Responder, ResponseStatus,
-};
+use crate::handshake::{HandshakeError, InitPayload, MAC_LEN, ReadInit, Responder, ResponseStatus};
 use crate::keys::{Psk, PublicKey, SecretKey};
 use crate::params::LinkParams;
 use crate::ratelimit::{AddressBuckets, TokenBucket};
@@ -240,7 +238,11 @@ impl RobotLink {
         self.peers
             .retain(|p| operators.iter().any(|o| o.public_key == p.entry.public_key));
         for o in operators {
-            match self.peers.iter_mut().find(|p| p.entry.public_key == o.public_key) {
+            match self
+                .peers
+                .iter_mut()
+                .find(|p| p.entry.public_key == o.public_key)
+            {
                 Some(p) => p.entry.name = o.name.clone(),
                 None => {
                     let r = &self.params.rate_limit;
@@ -342,11 +344,17 @@ impl RobotLink {
     /// never confirmed.
     pub fn expire(&mut self, now_ns: i64) {
         for p in &mut self.peers {
-            if p.current.as_ref().is_some_and(|l| l.session.expired(now_ns)) {
+            if p.current
+                .as_ref()
+                .is_some_and(|l| l.session.expired(now_ns))
+            {
                 p.current = None;
                 p.connected_since_ns = None;
             }
-            if p.previous.as_ref().is_some_and(|l| l.session.expired(now_ns)) {
+            if p.previous
+                .as_ref()
+                .is_some_and(|l| l.session.expired(now_ns))
+            {
                 p.previous = None;
             }
             for slot in &mut p.pending {
@@ -399,8 +407,12 @@ impl RobotLink {
         let index = header.receiver;
         // At most MAX_OPERATORS × (2 + MAX_PENDING) integer compares.
         let Some(pi) = self.peers.iter().position(|p| {
-            p.current.as_ref().is_some_and(|l| l.session.local_index == index)
-                || p.previous.as_ref().is_some_and(|l| l.session.local_index == index)
+            p.current
+                .as_ref()
+                .is_some_and(|l| l.session.local_index == index)
+                || p.previous
+                    .as_ref()
+                    .is_some_and(|l| l.session.local_index == index)
                 || p.pending
                     .iter()
                     .flatten()
@@ -496,7 +508,10 @@ impl RobotLink {
                     .into_iter()
                     .flatten()
                     .any(|l| l.session.local_index == i)
-                    || p.pending.iter().flatten().any(|q| q.session.local_index == i)
+                    || p.pending
+                        .iter()
+                        .flatten()
+                        .any(|q| q.session.local_index == i)
             });
             if i != 0 && !taken {
                 return i;
@@ -583,7 +598,12 @@ impl RobotLink {
         let p = &self.peers[pi];
         // Newer than the last confirmed; and than every other answered initiation, unless it is
         // a copy of one of them (same bytes, same timestamp).
-        let newest_pending = p.pending.iter().flatten().map(|q| q.payload.timestamp_ns).max();
+        let newest_pending = p
+            .pending
+            .iter()
+            .flatten()
+            .map(|q| q.payload.timestamp_ns)
+            .max();
         if ts <= p.last_timestamp_ns || (copies == 0 && newest_pending.is_some_and(|n| ts <= n)) {
             return Err(DropReason::ReplayedHandshake);
         }

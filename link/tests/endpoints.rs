@@ -9,8 +9,8 @@ use link::fuzz::fuzz_key;
 use link::keys::SecretKey;
 use link::wire::{self, Command, INIT_LEN, MAX_DATAGRAM_LEN, Ping, Stop};
 use link::{
-    DropReason, LinkParams, Message, OperatorEntry, OperatorEvent, OperatorLink, Phase,
-    RobotEvent, RobotLink,
+    DropReason, LinkParams, Message, OperatorEntry, OperatorEvent, OperatorLink, Phase, RobotEvent,
+    RobotLink,
 };
 use std::net::SocketAddr;
 
@@ -80,7 +80,13 @@ fn connect(op: &mut OperatorLink, robot: &mut RobotLink, from: SocketAddr, now: 
     let d = seal(op, &Message::Ping(Ping { t1_ns: now }), now);
     let e = robot.receive(&d, from, now, &mut out);
     assert!(
-        matches!(e, RobotEvent::Message { started: Some(_), .. }),
+        matches!(
+            e,
+            RobotEvent::Message {
+                started: Some(_),
+                ..
+            }
+        ),
         "{e:?}"
     );
 }
@@ -103,7 +109,12 @@ fn handshake_then_messages_flow_both_ways_and_each_is_accepted_once() {
     assert_eq!(op.phase(), Phase::Established);
     let d = seal(&mut op, &command(0), MS);
     let e = deliver(&mut robot, &d, addr(4000), MS);
-    let RobotEvent::Message { peer, decoded, started } = e else {
+    let RobotEvent::Message {
+        peer,
+        decoded,
+        started,
+    } = e
+    else {
         panic!("{e:?}")
     };
     assert_eq!((decoded.msg, started), (command(0), None));
@@ -118,7 +129,10 @@ fn handshake_then_messages_flow_both_ways_and_each_is_accepted_once() {
         .seal_to(peer, &Message::Ping(Ping { t1_ns: 5 }), 3 * MS, &mut out)
         .unwrap();
     assert_eq!(to, addr(4000));
-    assert!(matches!(op.receive(&out[..n], 3 * MS), OperatorEvent::Message(_)));
+    assert!(matches!(
+        op.receive(&out[..n], 3 * MS),
+        OperatorEvent::Message(_)
+    ));
     let info: Vec<_> = robot.connected(3 * MS).collect();
     assert_eq!(info.len(), 1);
     assert_eq!((info[0].name.as_str(), info[0].addr), ("alice", addr(4000)));
@@ -135,11 +149,17 @@ fn copies_raced_from_another_address_are_dropped_and_the_original_accepted() {
     let mut init = [0u8; INIT_LEN];
     op.poll(0, UNIX, &mut init).unwrap();
     let mut out = [0u8; MAX_DATAGRAM_LEN];
-    assert!(matches!(robot.receive(&init, thief, 0, &mut out), RobotEvent::Reply(_)));
+    assert!(matches!(
+        robot.receive(&init, thief, 0, &mut out),
+        RobotEvent::Reply(_)
+    ));
     let RobotEvent::Reply(n) = robot.receive(&init, real, 0, &mut out) else {
         panic!()
     };
-    assert!(matches!(op.receive(&out[..n], 0), OperatorEvent::Established { .. }));
+    assert!(matches!(
+        op.receive(&out[..n], 0),
+        OperatorEvent::Established { .. }
+    ));
     for k in 0..30 {
         let d = seal(&mut op, &command(k), i64::from(k) * MS);
         assert_eq!(
@@ -269,12 +289,18 @@ fn under_a_flood_of_initiations_the_operator_connects_with_a_cookie() {
     };
     assert_eq!(n, wire::COOKIE_REPLY_LEN);
     assert_eq!(op.receive(&out[..n], t), OperatorEvent::Cookie);
-    assert!(op.poll(t, UNIX + t as u64, &mut init).unwrap(), "hand-shakes again at once");
+    assert!(
+        op.poll(t, UNIX + t as u64, &mut init).unwrap(),
+        "hand-shakes again at once"
+    );
     let RobotEvent::Reply(n) = robot.receive(&init, addr(4000), t, &mut out) else {
         panic!()
     };
     assert_eq!(n, wire::RESPONSE_LEN);
-    assert!(matches!(op.receive(&out[..n], t), OperatorEvent::Established { .. }));
+    assert!(matches!(
+        op.receive(&out[..n], t),
+        OperatorEvent::Established { .. }
+    ));
 }
 
 #[test]
@@ -320,11 +346,20 @@ fn rekeying_keeps_the_run_a_restarted_operator_is_a_new_run() {
     for s in 1..=120 {
         let t = s * S;
         let d = seal(&mut op, &command(s as u32), t);
-        assert!(matches!(deliver(&mut robot, &d, addr(4000), t), RobotEvent::Message { .. }));
+        assert!(matches!(
+            deliver(&mut robot, &d, addr(4000), t),
+            RobotEvent::Message { .. }
+        ));
         let mut o = [0u8; MAX_DATAGRAM_LEN];
-        let (n, _) = robot.seal_to(link::PeerId(1), &command_ping(), t, &mut o).unwrap();
+        let (n, _) = robot
+            .seal_to(link::PeerId(1), &command_ping(), t, &mut o)
+            .unwrap();
         assert!(matches!(op.receive(&o[..n], t), OperatorEvent::Message(_)));
-        assert_eq!(op.poll(t, UNIX + t as u64, &mut init).unwrap(), s == 120, "second {s}");
+        assert_eq!(
+            op.poll(t, UNIX + t as u64, &mut init).unwrap(),
+            s == 120,
+            "second {s}"
+        );
     }
     let t = 120 * S;
     let RobotEvent::Reply(n) = robot.receive(&init, addr(4000), t, &mut out) else {
@@ -339,10 +374,19 @@ fn rekeying_keeps_the_run_a_restarted_operator_is_a_new_run() {
     let new = seal(&mut op, &command(501), t);
     let e = deliver(&mut robot, &new, addr(4000), t);
     assert!(
-        matches!(e, RobotEvent::Message { started: Some(link::SessionStart { new_run: false }), .. }),
+        matches!(
+            e,
+            RobotEvent::Message {
+                started: Some(link::SessionStart { new_run: false }),
+                ..
+            }
+        ),
         "{e:?}"
     );
-    assert!(matches!(deliver(&mut robot, &old, addr(4000), t), RobotEvent::Message { .. }));
+    assert!(matches!(
+        deliver(&mut robot, &old, addr(4000), t),
+        RobotEvent::Message { .. }
+    ));
     // The operator restarts (a new run id): a new run at the robot.
     let mut again = operator();
     connect(&mut again, &mut robot, addr(4001), t + S);
@@ -383,7 +427,10 @@ fn an_initiation_not_newer_than_the_last_is_a_replay() {
     };
     op.receive(&out[..n], 0);
     let d = seal(&mut op, &command(0), MS);
-    assert!(matches!(deliver(&mut robot, &d, addr(4000), MS), RobotEvent::Message { .. }));
+    assert!(matches!(
+        deliver(&mut robot, &d, addr(4000), MS),
+        RobotEvent::Message { .. }
+    ));
     assert_eq!(
         deliver(&mut robot, &first, addr(4000), 20 * MS),
         RobotEvent::Dropped(DropReason::ReplayedHandshake)
@@ -399,27 +446,39 @@ fn junk_of_every_kind_is_dropped_by_reason_at_both_ends() {
         (vec![], DropReason::TooShort),
         (vec![0x59; 600], DropReason::TooLong),
         (vec![0; 100], DropReason::BadMagic),
-        ({
-            let mut b = init.to_vec();
-            b[2] = 1;
-            b
-        }, DropReason::BadVersion),
-        ({
-            let mut b = init.to_vec();
-            b[3] = 9;
-            b
-        }, DropReason::UnknownType),
-        ({
-            let mut b = init.to_vec();
-            b[3] = 2;
-            b
-        }, DropReason::WrongDirection),
+        (
+            {
+                let mut b = init.to_vec();
+                b[2] = 1;
+                b
+            },
+            DropReason::BadVersion,
+        ),
+        (
+            {
+                let mut b = init.to_vec();
+                b[3] = 9;
+                b
+            },
+            DropReason::UnknownType,
+        ),
+        (
+            {
+                let mut b = init.to_vec();
+                b[3] = 2;
+                b
+            },
+            DropReason::WrongDirection,
+        ),
         (init[..120].to_vec(), DropReason::BadLength),
-        ({
-            let mut b = init.to_vec();
-            b[50] ^= 1;
-            b
-        }, DropReason::BadMac1),
+        (
+            {
+                let mut b = init.to_vec();
+                b[50] ^= 1;
+                b
+            },
+            DropReason::BadMac1,
+        ),
     ];
     for (bytes, reason) in &cases {
         assert_eq!(

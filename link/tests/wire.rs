@@ -121,7 +121,9 @@ fn seal_golden(m: &Message) -> Vec<u8> {
 }
 
 fn testdata(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("testdata").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("testdata")
+        .join(name)
 }
 
 fn corpus(name: &str) -> PathBuf {
@@ -220,7 +222,10 @@ fn header_layout_is_cleartext_little_endian() {
 fn exact_lengths_per_kind_fit_max_datagram() {
     let lens: Vec<usize> = MessageType::ALL.iter().map(|k| k.datagram_len()).collect();
     assert_eq!(lens, [88, 64, 144, 56, 72, 196, 72]);
-    assert!(lens.iter().all(|l| *l <= MAX_DATAGRAM_LEN && *l >= MIN_DATAGRAM_LEN));
+    assert!(
+        lens.iter()
+            .all(|l| *l <= MAX_DATAGRAM_LEN && *l >= MIN_DATAGRAM_LEN)
+    );
     assert_eq!((INIT_LEN, RESPONSE_LEN, COOKIE_REPLY_LEN), (152, 100, 64));
     // Only the stop is 64 bytes towards the robot (the link emulator drops it by length in
     // the tests).
@@ -230,7 +235,11 @@ fn exact_lengths_per_kind_fit_max_datagram() {
         .map(|k| k.datagram_len())
         .chain([INIT_LEN])
         .collect();
-    assert_eq!(to_robot.iter().filter(|l| **l == 64).count(), 1, "{to_robot:?}");
+    assert_eq!(
+        to_robot.iter().filter(|l| **l == 64).count(),
+        1,
+        "{to_robot:?}"
+    );
 }
 
 #[test]
@@ -244,7 +253,10 @@ fn structural_checks_in_order() {
         b
     };
     let dec = |b: &[u8]| open(b, &k, l2r);
-    assert_eq!(dec(&good[..MIN_DATAGRAM_LEN - 1]), Err(DropReason::TooShort));
+    assert_eq!(
+        dec(&good[..MIN_DATAGRAM_LEN - 1]),
+        Err(DropReason::TooShort)
+    );
     assert_eq!(dec(&[]), Err(DropReason::TooShort));
     assert_eq!(dec(&[0u8; MAX_DATAGRAM_LEN + 1]), Err(DropReason::TooLong));
     assert_eq!(dec(&with(0, b'X')), Err(DropReason::BadMagic));
@@ -262,7 +274,11 @@ fn structural_checks_in_order() {
     assert_eq!(dec(&with(16, 8)), Err(DropReason::UnknownType));
     // A Command reflected back to the operator.
     assert_eq!(
-        open(&good, &key(Direction::RemoteToLocal), Direction::RemoteToLocal),
+        open(
+            &good,
+            &key(Direction::RemoteToLocal),
+            Direction::RemoteToLocal
+        ),
         Err(DropReason::WrongDirection)
     );
     // Feedback kind in a datagram towards the robot.
@@ -324,30 +340,54 @@ fn authentic_but_out_of_domain_bodies_are_bad_value() {
     let dec = |b: &[u8], d| open(b, &key(d), d);
     let mut body = [0u8; Command::LEN];
     body[16..24].copy_from_slice(&f64::NAN.to_le_bytes());
-    assert_eq!(dec(&seal_raw(1, l2r, &body), l2r), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(1, l2r, &body), l2r),
+        Err(DropReason::BadValue)
+    );
     let mut body = [0u8; Command::LEN];
     body[24..32].copy_from_slice(&f64::INFINITY.to_le_bytes());
-    assert_eq!(dec(&seal_raw(1, l2r, &body), l2r), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(1, l2r, &body), l2r),
+        Err(DropReason::BadValue)
+    );
     // A stop's reserved word.
     let mut body = [0u8; Stop::LEN];
     body[12] = 1;
-    assert_eq!(dec(&seal_raw(2, l2r, &body), l2r), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(2, l2r, &body), l2r),
+        Err(DropReason::BadValue)
+    );
     // Feedback with an undefined flag bit, a NaN range, a reserved word.
     let mut body = [0u8; Feedback::LEN];
     body[4..8].copy_from_slice(&(1u32 << 31).to_le_bytes());
-    assert_eq!(dec(&seal_raw(3, r2l, &body), r2l), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(3, r2l, &body), r2l),
+        Err(DropReason::BadValue)
+    );
     let mut body = [0u8; Feedback::LEN];
     body[40..48].copy_from_slice(&f64::NAN.to_le_bytes());
-    assert_eq!(dec(&seal_raw(3, r2l, &body), r2l), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(3, r2l, &body), r2l),
+        Err(DropReason::BadValue)
+    );
     let mut body = [0u8; Feedback::LEN];
     body[92] = 1;
-    assert_eq!(dec(&seal_raw(3, r2l, &body), r2l), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(3, r2l, &body), r2l),
+        Err(DropReason::BadValue)
+    );
     // Health with an undefined drive code; Notice with an undefined reason.
     let mut body = [0u8; Health::LEN];
     body[Health::LEN - 12..Health::LEN - 8].copy_from_slice(&3u32.to_le_bytes());
-    assert_eq!(dec(&seal_raw(6, r2l, &body), r2l), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(6, r2l, &body), r2l),
+        Err(DropReason::BadValue)
+    );
     let body = [0u8; Notice::LEN];
-    assert_eq!(dec(&seal_raw(7, r2l, &body), r2l), Err(DropReason::BadValue));
+    assert_eq!(
+        dec(&seal_raw(7, r2l, &body), r2l),
+        Err(DropReason::BadValue)
+    );
     // The all-zero feedback is fine: the checks above are what failed.
     let body = [0u8; Feedback::LEN];
     assert!(dec(&seal_raw(3, r2l, &body), r2l).is_ok());
@@ -377,8 +417,19 @@ fn sealing_refuses_nan_and_the_wrong_direction() {
         Err(EncodeError::WrongDirection { .. })
     ));
     assert!(matches!(
-        seal(&samples()[2], &key(Direction::RemoteToLocal), Direction::RemoteToLocal, 1, 0, 0, &mut out[..10]),
-        Err(EncodeError::BufferTooSmall { have: 10, need: 144 })
+        seal(
+            &samples()[2],
+            &key(Direction::RemoteToLocal),
+            Direction::RemoteToLocal,
+            1,
+            0,
+            0,
+            &mut out[..10]
+        ),
+        Err(EncodeError::BufferTooSmall {
+            have: 10,
+            need: 144
+        })
     ));
 }
 
@@ -400,22 +451,28 @@ mod roundtrip {
             },
         );
         prop_oneof![
-            (any::<u32>(), any::<u32>(), any::<u64>(), finite(), finite(), any::<i64>()).prop_map(
-                |(index, after_stop, epoch, v_cm_s, omega_rad_s, issue_ns)| {
-                    Message::Command(Command {
-                        index,
-                        after_stop,
-                        epoch,
-                        v_cm_s,
-                        omega_rad_s,
-                        issue_ns,
-                    })
-                }
-            ),
-            (any::<u64>(), any::<u32>()).prop_map(|(epoch, stop_id)| Message::Stop(Stop {
-                epoch,
-                stop_id
-            })),
+            (
+                any::<u32>(),
+                any::<u32>(),
+                any::<u64>(),
+                finite(),
+                finite(),
+                any::<i64>()
+            )
+                .prop_map(
+                    |(index, after_stop, epoch, v_cm_s, omega_rad_s, issue_ns)| {
+                        Message::Command(Command {
+                            index,
+                            after_stop,
+                            epoch,
+                            v_cm_s,
+                            omega_rad_s,
+                            issue_ns,
+                        })
+                    }
+                ),
+            (any::<u64>(), any::<u32>())
+                .prop_map(|(epoch, stop_id)| Message::Stop(Stop { epoch, stop_id })),
             (
                 (any::<u32>(), any::<u64>(), any::<u32>()),
                 (finite(), finite(), finite()),
@@ -451,22 +508,24 @@ mod roundtrip {
                 prop::array::uniform7(any::<u32>()),
                 (any::<i64>(), any::<u32>(), 0u32..3, any::<u32>())
             )
-                .prop_map(|(topics, u, (link_offset_ns, silence_stop_ms, drive, stop_ack))| {
-                    Message::Health(Health {
-                        topics,
-                        loop_overruns: u[0],
-                        loop_lateness_p99_us: u[1],
-                        service_restarts: u[2],
-                        services_alive: u[3],
-                        link_rx_ok: u[4],
-                        link_rx_dropped: u[5],
-                        link_rtt_us: u[6],
-                        link_offset_ns,
-                        silence_stop_ms,
-                        drive: Drive::from_code(drive).unwrap(),
-                        stop_ack,
-                    })
-                }),
+                .prop_map(
+                    |(topics, u, (link_offset_ns, silence_stop_ms, drive, stop_ack))| {
+                        Message::Health(Health {
+                            topics,
+                            loop_overruns: u[0],
+                            loop_lateness_p99_us: u[1],
+                            service_restarts: u[2],
+                            services_alive: u[3],
+                            link_rx_ok: u[4],
+                            link_rx_dropped: u[5],
+                            link_rtt_us: u[6],
+                            link_offset_ns,
+                            silence_stop_ms,
+                            drive: Drive::from_code(drive).unwrap(),
+                            stop_ack,
+                        })
+                    }
+                ),
             (1u32..=9, any::<u32>(), any::<u64>(), any::<i64>()).prop_map(
                 |(code, index, epoch, detail)| Message::Notice(Notice {
                     reason: NoticeReason::from_code(code).unwrap(),

@@ -779,8 +779,7 @@ impl GatewaySection {
             let at = format!("{prefix}.operators[{i}]");
             let name_ok = !o.name.is_empty()
                 && o.name.len() <= 32
-                && o
-                    .name
+                && o.name
                     .chars()
                     .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
             if !name_ok {
@@ -807,7 +806,9 @@ impl GatewaySection {
                 Err(e) => v.push(
                     join(&at, "public-key"),
                     format!("{:?}", o.public_key),
-                    format!("{e}: paste the public key `yonder keygen` printed on that operator's PC"),
+                    format!(
+                        "{e}: paste the public key `yonder keygen` printed on that operator's PC"
+                    ),
                 ),
             }
         }
@@ -1934,11 +1935,11 @@ mod tests {
             ))
             .is_ok()
         );
-        let with = parse(&format!(
+        let with = parse(
             "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\nprefix = \"cfgtest\"\n\
              services = [\"command-filter\", \"control\", \"gateway\"]\n\
              [gateway]\nkey-file = \"/nonexistent/robot.key\"\npsk-file = \"/nonexistent/link.psk\"\n"
-        ))
+        )
         .unwrap_err()
         .to_string();
         for expect in [
@@ -1954,29 +1955,44 @@ mod tests {
     fn on_link_silence_is_finish_path_or_stop_after_ms() {
         let c = parse(MINIMAL).unwrap();
         assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
-        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"))
-            .unwrap();
-        assert_eq!(c.control().on_link_silence, OnLinkSilence::StopAfterMs(1500));
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"
+        ))
+        .unwrap();
+        assert_eq!(
+            c.control().on_link_silence,
+            OnLinkSilence::StopAfterMs(1500)
+        );
         assert_eq!(
             c.control().on_link_silence.policy(),
             teleop::control::LinkSilence::StopAfter {
                 after_ns: 1_500_000_000
             }
         );
-        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = \"finish-path\"\n")).unwrap();
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = \"finish-path\"\n"
+        ))
+        .unwrap();
         assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
         let e = error_of("[control]\non-link-silence = { stop-after-ms = 50 }\n");
         assert!(
-            e.contains("[control.on-link-silence] stop-after-ms = 50: must be between 200 and 600000"),
+            e.contains(
+                "[control.on-link-silence] stop-after-ms = 50: must be between 200 and 600000"
+            ),
             "{e}"
         );
         let e = error_of("[control]\non-link-silence = \"stop\"\n");
         assert!(e.contains("on-link-silence"), "{e}");
         // The resolved config prints and parses back.
-        let c = parse(&format!("{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"))
-            .unwrap();
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"
+        ))
+        .unwrap();
         let again = parse(&c.to_toml().unwrap()).unwrap();
-        assert_eq!(again.control().on_link_silence, OnLinkSilence::StopAfterMs(1500));
+        assert_eq!(
+            again.control().on_link_silence,
+            OnLinkSilence::StopAfterMs(1500)
+        );
     }
 
     #[test]

@@ -24,7 +24,8 @@ impl Validate for SessionParams {
         v.range(prefix, "reject-after-s", self.reject_after_s, 1.0, 86_400.0);
         if self.reject_after_s.is_finite()
             && self.rekey_after_s.is_finite()
-            && self.reject_after_s < self.rekey_after_s + 3.0 * self.handshake_retry_ms as f64 * 1e-3
+            && self.reject_after_s
+                < self.rekey_after_s + 3.0 * self.handshake_retry_ms as f64 * 1e-3
         {
             v.push(
                 join(prefix, "reject-after-s"),

@@ -75,14 +75,16 @@ fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
     if is_operator_config(file) {
         return check_operator(file);
     }
-    let loaded = StackConfig::load(file).map_err(anyhow::Error::from).and_then(|cfg| {
-        // The gateway's own loader: readable, private, well-formed key files.
-        if cfg.services().contains(&rt_config::ServiceKind::Gateway) {
-            crate::run::gateway::load_keys(cfg.gateway())
-                .map_err(|e| anyhow::anyhow!("{}: {e:#}", file.display()))?;
-        }
-        Ok(cfg)
-    });
+    let loaded = StackConfig::load(file)
+        .map_err(anyhow::Error::from)
+        .and_then(|cfg| {
+            // The gateway's own loader: readable, private, well-formed key files.
+            if cfg.services().contains(&rt_config::ServiceKind::Gateway) {
+                crate::run::gateway::load_keys(cfg.gateway())
+                    .map_err(|e| anyhow::anyhow!("{}: {e:#}", file.display()))?;
+            }
+            Ok(cfg)
+        });
     match loaded {
         Ok(cfg) => {
             for w in cfg.rendered_warnings() {

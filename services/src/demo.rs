@@ -218,7 +218,8 @@ fn run_one(
 ) -> anyhow::Result<DemoResult> {
     let dir = work.join(arch.name());
     std::fs::create_dir_all(&dir)?;
-    let keys = LocalKeys::create(&dir).context("demo: making the robot's and the operator's keys")?;
+    let keys =
+        LocalKeys::create(&dir).context("demo: making the robot's and the operator's keys")?;
     let gateway: SocketAddr = format!("127.0.0.1:{}", free_udp_port()?).parse()?;
     let file = stack_file(&dir, scenario, arch, gateway, arch.name(), &keys)?;
     let config = dir.join("stack.toml");

@@ -32,7 +32,7 @@ enum Command {
     Launch(services::launch::LaunchArgs),
     /// Live rates, latencies, loop timing and liveness of a running stack.
     Stats(services::stats::StatsArgs),
-    /// Create the link's pre-shared key (a file only the operator PC and the robot PC hold).
+    /// Make a key pair for the robot or an operator (or the optional pre-shared key).
     Keygen(services::keygen::KeygenArgs),
     /// The link emulator: a UDP proxy that applies the delay models in each direction.
     Netem(services::netem::NetemArgs),
@@ -60,6 +60,7 @@ fn main() -> anyhow::Result<ExitCode> {
             for name in message_versions() {
                 println!("  {name}");
             }
+            println!("  link wire version {}", services::link::wire::VERSION);
         }
     }
     Ok(ExitCode::SUCCESS)

@@ -86,7 +86,9 @@ impl std::str::FromStr for DropLength {
     fn from_str(s: &str) -> Result<Self, Self::Err> {
         let parts: Vec<&str> = s.split(':').collect();
         if !(2..=3).contains(&parts.len()) {
-            return Err(format!("drop-length {s:?}: expected LEN:COUNT[:both|lr|rl]"));
+            return Err(format!(
+                "drop-length {s:?}: expected LEN:COUNT[:both|lr|rl]"
+            ));
         }
         let int = |t: &str, what: &str| {
             t.parse::<u64>()
@@ -96,7 +98,11 @@ impl std::str::FromStr for DropLength {
             "both" => OutageDirection::Both,
             "lr" => OutageDirection::LocalToRemote,
             "rl" => OutageDirection::RemoteToLocal,
-            d => return Err(format!("drop-length {s:?}: direction {d:?} must be both, lr or rl")),
+            d => {
+                return Err(format!(
+                    "drop-length {s:?}: direction {d:?} must be both, lr or rl"
+                ));
+            }
         };
         Ok(DropLength {
             len: usize::try_from(int(parts[0], "length")?).map_err(|e| e.to_string())?,
@@ -1394,11 +1400,26 @@ mod tests {
     #[test]
     fn drop_length_parses_and_names_what_is_wrong() {
         let d: DropLength = "64:1:lr".parse().unwrap();
-        assert_eq!((d.len, d.count, d.direction), (64, 1, OutageDirection::LocalToRemote));
-        assert_eq!("64:2".parse::<DropLength>().unwrap().direction, OutageDirection::Both);
-        assert!("64".parse::<DropLength>().unwrap_err().contains("LEN:COUNT"));
+        assert_eq!(
+            (d.len, d.count, d.direction),
+            (64, 1, OutageDirection::LocalToRemote)
+        );
+        assert_eq!(
+            "64:2".parse::<DropLength>().unwrap().direction,
+            OutageDirection::Both
+        );
+        assert!(
+            "64".parse::<DropLength>()
+                .unwrap_err()
+                .contains("LEN:COUNT")
+        );
         assert!("x:1".parse::<DropLength>().unwrap_err().contains("length"));
-        assert!("64:1:up".parse::<DropLength>().unwrap_err().contains("direction"));
+        assert!(
+            "64:1:up"
+                .parse::<DropLength>()
+                .unwrap_err()
+                .contains("direction")
+        );
         assert!(d.applies(Side::LocalToRemote, 64));
         assert!(!d.applies(Side::RemoteToLocal, 64));
         assert!(!d.applies(Side::LocalToRemote, 65));

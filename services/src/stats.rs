@@ -835,7 +835,9 @@ mod tests {
         l.queue_full = 1;
         l.peer_count = 1;
         l.peers[0].set_name("alice");
-        l.peers[0].addr_ip = std::net::Ipv4Addr::new(192, 0, 2, 7).to_ipv6_mapped().octets();
+        l.peers[0].addr_ip = std::net::Ipv4Addr::new(192, 0, 2, 7)
+            .to_ipv6_mapped()
+            .octets();
         l.peers[0].addr_port = 40_000;
         l.peers[0].connected_since_ns = 1_000_000_000;
         l.peers[0].last_rx_ns = 9_500_000_000;
@@ -852,15 +854,26 @@ mod tests {
         assert_eq!(link.dropped_by_reason["queue-full"], 1);
         assert_eq!(link.dropped_by_reason["replayed"], 0);
         let o = &link.operators[0];
-        assert_eq!((o.name.as_str(), o.address.as_str(), o.driving), ("alice", "192.0.2.7:40000", true));
+        assert_eq!(
+            (o.name.as_str(), o.address.as_str(), o.driving),
+            ("alice", "192.0.2.7:40000", true)
+        );
         assert_eq!((o.connected_s, o.last_heard_s), (9.0, 0.5));
         let t = render_table(&r);
-        assert!(t.contains("link up: rtt p50 80.00 ms, last 90.00 ms"), "{t}");
+        assert!(
+            t.contains("link up: rtt p50 80.00 ms, last 90.00 ms"),
+            "{t}"
+        );
         assert!(
             t.contains("dropped by reason: auth-failed 2, queue-full 1, unknown-session 5"),
             "{t}"
         );
-        assert!(t.lines().any(|l| l.starts_with("alice") && l.contains("drives") && l.contains("192.0.2.7:40000")), "{t}");
+        assert!(
+            t.lines().any(|l| l.starts_with("alice")
+                && l.contains("drives")
+                && l.contains("192.0.2.7:40000")),
+            "{t}"
+        );
     }
 
     #[test]

@@ -54,4 +54,3 @@ pub(crate) mod alloc_count {
         ALLOCS.with(|c| c.get())
     }
 }
-

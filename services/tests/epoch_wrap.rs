@@ -24,9 +24,17 @@ const BEFORE_WRAP_S: i64 = 45;
 
 fn executed(run: &services::operator::OperatorRun) -> (usize, usize) {
     let c = &run.trace.commands;
-    let missing: Vec<u32> = c.iter().filter(|c| c.start_ns.is_none()).map(|c| c.k).collect();
+    let missing: Vec<u32> = c
+        .iter()
+        .filter(|c| c.start_ns.is_none())
+        .map(|c| c.k)
+        .collect();
     if !missing.is_empty() {
-        println!("commands that did not start: {missing:?} of 0..{}; notices {:?}", c.len(), run.notices);
+        println!(
+            "commands that did not start: {missing:?} of 0..{}; notices {:?}",
+            c.len(),
+            run.notices
+        );
     }
     (c.iter().filter(|c| c.start_ns.is_some()).count(), c.len())
 }
@@ -39,7 +47,13 @@ fn stale_epochs(stack: &Stack) -> u64 {
 }
 
 fn drive(stack: &Stack, gateway: std::net::SocketAddr, name: &str, seconds: f64) -> (usize, usize) {
-    let op = stack.operator_config(name, gateway, &repo("scenarios/thesis-sim.toml"), seconds, "");
+    let op = stack.operator_config(
+        name,
+        gateway,
+        &repo("scenarios/thesis-sim.toml"),
+        seconds,
+        "",
+    );
     let run =
         services::operator::run_with(&OperatorConfig::load(&op).unwrap(), false, &Shutdown::new())
             .unwrap();
@@ -52,9 +66,14 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
     let here_s = services::clock::monotonic_ns() / 1_000_000_000;
     let offset_s = WRAP_NS / 1_000_000_000 - BEFORE_WRAP_S - here_s;
     let offset = |host_ns: i64| host_ns + offset_s * 1_000_000_000;
-    let wrap: Vec<String> = ["unshare", "-T", &format!("--monotonic={offset_s}"), "--fork"]
-        .map(String::from)
-        .to_vec();
+    let wrap: Vec<String> = [
+        "unshare",
+        "-T",
+        &format!("--monotonic={offset_s}"),
+        "--fork",
+    ]
+    .map(String::from)
+    .to_vec();
     let (stack, _, gateway) = Stack::start_with_gateway_wrapped("wrap", "", &[], &wrap);
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
     // Before the wrap: the gateway and the filter learn an epoch just below it.
@@ -66,9 +85,15 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
          {BEFORE_WRAP_S} s",
         (now_ns - WRAP_NS) / 1_000_000_000
     );
-    assert!(ran + 1 >= issued && issued >= 10, "before the wrap {ran}/{issued} ran");
+    assert!(
+        ran + 1 >= issued && issued >= 10,
+        "before the wrap {ran}/{issued} ran"
+    );
     let epoch_before = wheels.samples().last().unwrap().1.epoch;
-    assert!(epoch_before < 1 << 32, "epoch {epoch_before} is the clock's ms, below the wrap");
+    assert!(
+        epoch_before < 1 << 32,
+        "epoch {epoch_before} is the clock's ms, below the wrap"
+    );
     // Past the wrap, control dies and the launcher starts it again.
     let past = Duration::from_nanos((WRAP_NS - now_ns) as u64) + Duration::from_secs(1);
     std::thread::sleep(past);
@@ -83,7 +108,10 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
         if c["pid"].as_u64() != Some(pid) && c["state"] == "running" {
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(30), "control did not come back: {s}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "control did not come back: {s}"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     let stale_before = stale_epochs(&stack);
@@ -91,13 +119,27 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
     let stale = stale_epochs(&stack) - stale_before;
     let samples = wheels.finish();
     let epoch_after = samples.last().unwrap().1.epoch;
-    println!("epoch {epoch_before} before the wrap, {epoch_after} after; {ran}/{issued} commands ran after");
-    assert!(epoch_after > epoch_before, "epoch {epoch_after} after {epoch_before}");
-    assert!(epoch_after > 1 << 32, "the restarted control's epoch {epoch_after} is past the old wrap");
+    println!(
+        "epoch {epoch_before} before the wrap, {epoch_after} after; {ran}/{issued} commands ran after"
+    );
+    assert!(
+        epoch_after > epoch_before,
+        "epoch {epoch_after} after {epoch_before}"
+    );
+    assert!(
+        epoch_after > 1 << 32,
+        "the restarted control's epoch {epoch_after} is past the old wrap"
+    );
     // Driving again works: the filter refused no command for its epoch (before, it refused
     // them all), and the commands ran (the robot may meet an obstacle of the map on the way,
     // which ends the path: a reason of its own, reported).
-    assert_eq!(stale, 0, "the command filter refused {stale} commands as of an older epoch");
-    assert!(ran >= 8 && issued >= 12, "after the wrap {ran} of {issued} commands ran");
+    assert_eq!(
+        stale, 0,
+        "the command filter refused {stale} commands as of an older epoch"
+    );
+    assert!(
+        ran >= 8 && issued >= 12,
+        "after the wrap {ran} of {issued} commands ran"
+    );
     stack.stop();
 }

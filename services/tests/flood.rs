@@ -16,8 +16,8 @@ use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use services::clock::monotonic_ns;
 use services::link::fuzz::fuzz_key;
-use services::link::handshake::{InitPayload, Initiator};
 use services::link::handshake::TransportKeys;
+use services::link::handshake::{InitPayload, Initiator};
 use services::link::session::Session;
 use services::link::wire::{self, Direction, Message};
 use services::operator::config::OperatorConfig;
@@ -96,7 +96,14 @@ fn junk(n: usize, rng: &mut Pcg64Mcg) -> Vec<Vec<u8>> {
                 local_to_remote: rng.random(),
                 remote_to_local: rng.random(),
             };
-            let mut tx = Session::new(&keys, Direction::LocalToRemote, 1, rng.random(), 0, i64::MAX);
+            let mut tx = Session::new(
+                &keys,
+                Direction::LocalToRemote,
+                1,
+                rng.random(),
+                0,
+                i64::MAX,
+            );
             let msg = match i % 6 {
                 1 => Message::Command(wire::Command {
                     index: rng.random_range(0..1000),
@@ -458,7 +465,11 @@ fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
         "the gateway dropped {dropped} of {junk_sent} junk datagrams ({kdrops} dropped by the kernel)"
     );
     // The gateway counted the kernel's drops (SO_RXQ_OVFL) as queue_full.
-    assert_eq!(d("queue-full"), kdrops, "queue_full against /proc/net/udp's drops");
+    assert_eq!(
+        d("queue-full"),
+        kdrops,
+        "queue_full against /proc/net/udp's drops"
+    );
     // By reason: every kind of junk was refused before any cryptography (no session has its
     // index, no handshake its mac1), so the flood cost no decryption and no public-key work.
     let by_reason: u64 = after
@@ -471,7 +482,12 @@ fn junk_flood_operator_traffic_gets_through_junk_counted_memory_flat() {
         by_reason, dropped,
         "link/state's reasons add up to rx_dropped"
     );
-    for costly in ["auth-failed", "handshake-failed", "unknown-peer", "rate-limited"] {
+    for costly in [
+        "auth-failed",
+        "handshake-failed",
+        "unknown-peer",
+        "rate-limited",
+    ] {
         assert_eq!(d(costly), 0, "{costly}: {:?}", after.by_reason);
     }
     assert!(

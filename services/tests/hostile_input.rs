@@ -85,7 +85,15 @@ fn dictionary(target: &str) -> Vec<Vec<u8>> {
     ]);
     match target {
         "decode" | "handshake" => {
-            d.extend([b"YL".to_vec(), vec![1], vec![2], vec![3], vec![4], vec![7], vec![8]]);
+            d.extend([
+                b"YL".to_vec(),
+                vec![1],
+                vec![2],
+                vec![3],
+                vec![4],
+                vec![7],
+                vec![8],
+            ]);
         }
         "serial_frames" => {
             // Type bytes of all three protocols, another version's, COBS code bytes.

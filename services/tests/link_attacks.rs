@@ -107,7 +107,11 @@ impl Proxy {
 /// (started, issued) of the run's commands.
 fn executed(run: &services::operator::OperatorRun) -> (usize, usize) {
     let c = &run.trace.commands;
-    let missing: Vec<u32> = c.iter().filter(|c| c.start_ns.is_none()).map(|c| c.k).collect();
+    let missing: Vec<u32> = c
+        .iter()
+        .filter(|c| c.start_ns.is_none())
+        .map(|c| c.k)
+        .collect();
     if !missing.is_empty() {
         println!("commands that did not start: {missing:?} of 0..{}", c.len());
     }
@@ -147,7 +151,11 @@ fn finding_1_copies_raced_from_another_port_do_not_take_the_replies() {
     );
     let ops = link["operators"].as_array().unwrap();
     assert_eq!(ops.len(), 1, "{link}");
-    assert_eq!(ops[0]["address"], relay.to_string(), "replies go to the operator, not {thief}");
+    assert_eq!(
+        ops[0]["address"],
+        relay.to_string(),
+        "replies go to the operator, not {thief}"
+    );
     assert!(thief_replies <= 1, "the thief got {thief_replies} replies");
     // Every command ran.
     assert!(
@@ -184,7 +192,10 @@ fn kill_gateway(stack: &Stack) {
         if g["pid"].as_u64() != Some(pid) && g["state"] == "running" {
             return;
         }
-        assert!(t0.elapsed() < Duration::from_secs(30), "the gateway did not come back: {s}");
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the gateway did not come back: {s}"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
 }
@@ -215,7 +226,10 @@ fn replay_after_restart(tag: &str, extra: &str, floor: bool) {
     let stats = stack.stats();
     let g = service(&stats, "gateway");
     let link = &stats["link"];
-    println!("{tag}: {} captured datagrams replayed; gateway {g}; link {link}", capture.len());
+    println!(
+        "{tag}: {} captured datagrams replayed; gateway {g}; link {link}",
+        capture.len()
+    );
     assert_eq!(g["counters"]["rx_accepted"], 0, "{g}");
     assert_eq!(link["up"], false, "{link}");
     assert_eq!(link["operators"].as_array().unwrap().len(), 0, "{link}");
@@ -231,13 +245,18 @@ fn replay_after_restart(tag: &str, extra: &str, floor: bool) {
     assert_eq!(d["replayed-handshake"], u64::from(floor), "{link}");
     let published = commands.finish();
     assert!(
-        published.iter().all(|(_, c)| c.kind() != Some(CommandKind::Command)
-            && c.kind() != Some(CommandKind::Stop)),
+        published
+            .iter()
+            .all(|(_, c)| c.kind() != Some(CommandKind::Command)
+                && c.kind() != Some(CommandKind::Stop)),
         "the replay reached operator/command: {published:?}"
     );
     let samples = truth.finish();
     let first = samples.first().unwrap().1;
-    let moved = samples.iter().map(|(_, p)| p.distance(first)).fold(0.0, f64::max);
+    let moved = samples
+        .iter()
+        .map(|(_, p)| p.distance(first))
+        .fold(0.0, f64::max);
     assert!(moved < 1e-6, "the robot moved {moved} cm during the replay");
     stack.stop();
 }
@@ -261,7 +280,20 @@ fn forged(src: SocketAddr, dst: SocketAddr, payload: &[u8]) -> Vec<u8> {
     };
     let total = 20 + 8 + payload.len();
     let mut p = Vec::with_capacity(total);
-    p.extend_from_slice(&[0x45, 0, (total >> 8) as u8, total as u8, 0, 0, 0x40, 0, 64, 17, 0, 0]);
+    p.extend_from_slice(&[
+        0x45,
+        0,
+        (total >> 8) as u8,
+        total as u8,
+        0,
+        0,
+        0x40,
+        0,
+        64,
+        17,
+        0,
+        0,
+    ]);
     p.extend_from_slice(&s.ip().octets());
     p.extend_from_slice(&d.ip().octets());
     p.extend_from_slice(&s.port().to_be_bytes());
@@ -312,7 +344,11 @@ fn send_raw(fd: libc::c_int, packet: &[u8], dst: SocketAddr) -> bool {
 fn finding_3_a_flood_forging_the_operators_address_does_not_silence_it() {
     let (stack, _, gateway) = Stack::start_with_gateway("spoof", "");
     // The operator on a port known before it starts, so the flood can forge it.
-    let port = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
     let op_addr: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
     let op = stack.operator_config(
         "operator.toml",
@@ -347,7 +383,7 @@ fn finding_3_a_flood_forging_the_operators_address_does_not_silence_it() {
             x ^= x << 17;
             let len = 40 + (x % 200) as usize;
             let mut payload: Vec<u8> = (0..len).map(|i| (x >> (i % 56)) as u8).collect();
-            if x % 2 == 0 {
+            if x.is_multiple_of(2) {
                 payload[..4].copy_from_slice(&[b'Y', b'L', 2, 4]);
             }
             if send_raw(fd, &forged(op_addr, gateway, &payload), gateway) {
@@ -371,13 +407,27 @@ fn finding_3_a_flood_forging_the_operators_address_does_not_silence_it() {
     let forged_n = sent.load(Ordering::Relaxed);
     println!("spoofed flood: {forged_n} forged datagrams; {ran}/{issued} commands ran; {link}");
     let d = &link["dropped_by_reason"];
-    let junk: u64 = ["unknown-session", "bad-magic", "too-short", "bad-length", "unknown-type",
-        "bad-version", "bad-header", "wrong-direction"]
-        .iter()
-        .map(|r| d[*r].as_u64().unwrap())
-        .sum();
-    assert!(junk as f64 >= forged_n as f64 * 0.9, "{junk} of {forged_n} forged datagrams dropped: {link}");
-    assert_eq!(d["rate-limited"], 0, "the operator's budget was touched: {link}");
+    let junk: u64 = [
+        "unknown-session",
+        "bad-magic",
+        "too-short",
+        "bad-length",
+        "unknown-type",
+        "bad-version",
+        "bad-header",
+        "wrong-direction",
+    ]
+    .iter()
+    .map(|r| d[*r].as_u64().unwrap())
+    .sum();
+    assert!(
+        junk as f64 >= forged_n as f64 * 0.9,
+        "{junk} of {forged_n} forged datagrams dropped: {link}"
+    );
+    assert_eq!(
+        d["rate-limited"], 0,
+        "the operator's budget was touched: {link}"
+    );
     assert_eq!(d["auth-failed"], 0, "{link}");
     assert!(
         ran == issued && issued >= 25,
@@ -421,15 +471,23 @@ fn a_revoked_operator_loses_its_session_and_is_refused_at_its_next_handshake() {
     stack.set_operators_line(&without_bob);
     let t0 = Instant::now();
     while names(&stack.stats()) != ["op"] {
-        assert!(t0.elapsed() < Duration::from_secs(10), "bob is still connected");
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "bob is still connected"
+        );
         std::thread::sleep(Duration::from_millis(200));
     }
     // Bob's datagrams find no session; his next handshake is refused.
-    let ping = bob.seal(&services::link::Message::Ping(services::link::wire::Ping { t1_ns: 1 }));
+    let ping = bob.seal(&services::link::Message::Ping(services::link::wire::Ping {
+        t1_ns: 1,
+    }));
     bob.send(&ping);
     let mut again = LinkClient::new(&bob_key, robot, gateway);
     let mut init = [0u8; services::link::wire::INIT_LEN];
-    again.link.poll(0, services::operator::unix_ns_now(), &mut init).unwrap();
+    again
+        .link
+        .poll(0, services::operator::unix_ns_now(), &mut init)
+        .unwrap();
     again.send(&init);
     let answers = again.drain(Duration::from_millis(1000));
     assert!(
@@ -437,22 +495,42 @@ fn a_revoked_operator_loses_its_session_and_is_refused_at_its_next_handshake() {
         "{answers:?}"
     );
     let out = std::process::Command::new(YONDER)
-        .args(["stats", "--config", stack.config.to_str().unwrap(), "--once"])
+        .args([
+            "stats",
+            "--config",
+            stack.config.to_str().unwrap(),
+            "--once",
+        ])
         .output()
         .unwrap();
     let table = String::from_utf8_lossy(&out.stdout);
     println!("{table}");
-    assert!(table.lines().any(|l| l.starts_with("op ") && l.contains("drives")), "{table}");
+    assert!(
+        table
+            .lines()
+            .any(|l| l.starts_with("op ") && l.contains("drives")),
+        "{table}"
+    );
     assert!(!table.contains("bob"), "{table}");
     // Alice was never disturbed.
-    let ping = alice.seal(&services::link::Message::Ping(services::link::wire::Ping { t1_ns: 2 }));
+    let ping = alice.seal(&services::link::Message::Ping(services::link::wire::Ping {
+        t1_ns: 2,
+    }));
     alice.send(&ping);
     let answers = alice.drain(Duration::from_millis(500));
     assert!(
-        answers.iter().any(|e| matches!(e, services::link::OperatorEvent::Message(_))),
+        answers
+            .iter()
+            .any(|e| matches!(e, services::link::OperatorEvent::Message(_))),
         "{answers:?}"
     );
     let s = stack.stats();
-    assert!(s["link"]["dropped_by_reason"]["unknown-peer"].as_u64().unwrap() >= 1, "{s}");
+    assert!(
+        s["link"]["dropped_by_reason"]["unknown-peer"]
+            .as_u64()
+            .unwrap()
+            >= 1,
+        "{s}"
+    );
     stack.stop();
 }

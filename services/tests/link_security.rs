@@ -67,7 +67,8 @@ fn bad_datagrams_are_dropped_by_reason_and_the_robot_never_moves() {
     // A handshake made for another robot's key, and one by an operator not on the list.
     let dir = stack.dir();
     write_secret_file(&dir.join("stranger.key"), &fuzz_key(0x99), false).unwrap();
-    let mut other_robot = LinkClient::new(&dir.join("stranger.key"), fuzz_key(0x55).public(), gateway);
+    let mut other_robot =
+        LinkClient::new(&dir.join("stranger.key"), fuzz_key(0x55).public(), gateway);
     let mut init = [0u8; wire::INIT_LEN];
     other_robot.link.poll(0, 1, &mut init).unwrap();
     other_robot.send(&init);

@@ -52,22 +52,49 @@ fn without_a_gateway_or_with_a_bad_address_the_operator_says_so_and_fails() {
     write_keypair(&dir.0.join("operator.key"), false).unwrap();
     let robot = write_keypair(&dir.0.join("robot.key"), false).unwrap();
     // Nothing listens on this port.
-    let port = UdpSocket::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let nobody = operator_file(&dir.0, "nobody.toml", &format!("127.0.0.1:{port}"), "127.0.0.1:0", &robot);
+    let port = UdpSocket::bind("127.0.0.1:0")
+        .unwrap()
+        .local_addr()
+        .unwrap()
+        .port();
+    let nobody = operator_file(
+        &dir.0,
+        "nobody.toml",
+        &format!("127.0.0.1:{port}"),
+        "127.0.0.1:0",
+        &robot,
+    );
     let (code, err) = run_operator(&nobody);
     assert_ne!(code, Some(0));
-    assert!(err.contains(&format!("cannot reach the gateway at 127.0.0.1:{port}")), "{err}");
-    assert!(err.contains("no session with the robot was ever established"), "{err}");
-    assert!(err.contains(&robot.fingerprint().to_string()), "the expected fingerprint: {err}");
+    assert!(
+        err.contains(&format!("cannot reach the gateway at 127.0.0.1:{port}")),
+        "{err}"
+    );
+    assert!(
+        err.contains("no session with the robot was ever established"),
+        "{err}"
+    );
+    assert!(
+        err.contains(&robot.fingerprint().to_string()),
+        "the expected fingerprint: {err}"
+    );
     // Port 0, and an IPv6 gateway from an IPv4 bind: refused before anything is sent.
     let zero = operator_file(&dir.0, "zero.toml", "127.0.0.1:0", "127.0.0.1:0", &robot);
     let (code, err) = run_operator(&zero);
     assert_ne!(code, Some(0));
-    assert!(err.contains("operator.gateway = \"127.0.0.1:0\": must name the robot's gateway"), "{err}");
+    assert!(
+        err.contains("operator.gateway = \"127.0.0.1:0\": must name the robot's gateway"),
+        "{err}"
+    );
     let v6 = operator_file(&dir.0, "v6.toml", "[::1]:7700", "0.0.0.0:0", &robot);
     let (code, err) = run_operator(&v6);
     assert_ne!(code, Some(0));
-    assert!(err.contains("operator.bind = \"0.0.0.0:0\": is an IPv4 address but the gateway [::1]:7700 is IPv6"), "{err}");
+    assert!(
+        err.contains(
+            "operator.bind = \"0.0.0.0:0\": is an IPv4 address but the gateway [::1]:7700 is IPv6"
+        ),
+        "{err}"
+    );
     assert!(err.contains("use bind = \"[::]:0\""), "{err}");
 }
 
@@ -77,11 +104,25 @@ fn a_wrong_robot_key_gets_no_answer_and_an_unknown_operator_is_refused() {
     let dir = stack.dir();
     // This operator, but another robot's key: the gateway stays silent.
     let other_robot = write_keypair(&dir.join("other-robot.key"), false).unwrap();
-    let wrong = operator_file(dir, "wrong-robot.toml", &gateway.to_string(), "127.0.0.1:0", &other_robot);
+    let wrong = operator_file(
+        dir,
+        "wrong-robot.toml",
+        &gateway.to_string(),
+        "127.0.0.1:0",
+        &other_robot,
+    );
     let (code, err) = run_operator(&wrong);
     assert_ne!(code, Some(0));
-    assert!(err.contains(&format!("no answer from the gateway at {gateway} within 500 ms")), "{err}");
-    assert!(err.contains(&other_robot.fingerprint().to_string()), "{err}");
+    assert!(
+        err.contains(&format!(
+            "no answer from the gateway at {gateway} within 500 ms"
+        )),
+        "{err}"
+    );
+    assert!(
+        err.contains(&other_robot.fingerprint().to_string()),
+        "{err}"
+    );
     assert!(err.contains("robot-public-key"), "{err}");
     // The robot's key, but an operator the robot does not know: refused, at once.
     let stranger_dir = TempDir::new("operr2-stranger");
@@ -95,10 +136,21 @@ fn a_wrong_robot_key_gets_no_answer_and_an_unknown_operator_is_refused() {
     );
     let (code, err) = run_operator(&stranger);
     assert_ne!(code, Some(0));
-    assert!(err.contains(&format!("the robot at {gateway} refused this operator's key")), "{err}");
+    assert!(
+        err.contains(&format!(
+            "the robot at {gateway} refused this operator's key"
+        )),
+        "{err}"
+    );
     assert!(err.contains("[gateway] operators"), "{err}");
     // The right keys: a session, and exit 0.
-    let right = operator_file(dir, "right.toml", &gateway.to_string(), "127.0.0.1:0", &stack.robot_public_key());
+    let right = operator_file(
+        dir,
+        "right.toml",
+        &gateway.to_string(),
+        "127.0.0.1:0",
+        &stack.robot_public_key(),
+    );
     assert_eq!(keys.operator_key, dir.join("operator.key"));
     let (code, err) = run_operator(&right);
     assert_eq!(code, Some(0), "{err}");

@@ -15,7 +15,9 @@ mod common;
 
 use common::stack::*;
 use common::{YONDER, repo};
-use ipc_types::{CommandKind, OPERATOR_COMMAND_TOPIC, OperatorCommandV2, ROBOT_WHEEL_CMD_TOPIC, WheelCmdV2};
+use ipc_types::{
+    CommandKind, OPERATOR_COMMAND_TOPIC, OperatorCommandV2, ROBOT_WHEEL_CMD_TOPIC, WheelCmdV2,
+};
 use services::netem::{DropLength, Netem, NetemConfig, OutageDirection};
 use services::operator::Driver;
 use services::operator::config::OperatorConfig;
@@ -35,7 +37,11 @@ const PERIOD_NS: u64 = 50_000_000;
 /// Control ticks (`robot/wheel_cmd`, by their tick stamp) from the stop's arrival until the
 /// one that carried it out (a re-synchronisation for an operator stop, standing still),
 /// counting that one; and whether the robot then stood still until `until` (stamp, ns).
-fn ticks_to_stop(wheels: &[(Instant, WheelCmdV2)], arrival_ns: u64, until_ns: u64) -> (usize, bool) {
+fn ticks_to_stop(
+    wheels: &[(Instant, WheelCmdV2)],
+    arrival_ns: u64,
+    until_ns: u64,
+) -> (usize, bool) {
     let after: Vec<&WheelCmdV2> = wheels
         .iter()
         .map(|(_, w)| w)
@@ -49,7 +55,9 @@ fn ticks_to_stop(wheels: &[(Instant, WheelCmdV2)], arrival_ns: u64, until_ns: u6
     let still = after[at..]
         .iter()
         .filter(|w| w.header.origin_ns < until_ns)
-        .all(|w| w.v_cm_s == 0.0 && w.omega_rad_s == 0.0 && w.flags & WheelCmdV2::STOP_LATCHED != 0);
+        .all(|w| {
+            w.v_cm_s == 0.0 && w.omega_rad_s == 0.0 && w.flags & WheelCmdV2::STOP_LATCHED != 0
+        });
     (at + 1, still)
 }
 
@@ -76,7 +84,12 @@ fn openpty() -> (std::fs::File, OwnedFd) {
     };
     assert_eq!(rc, 0, "openpty: {}", std::io::Error::last_os_error());
     // SAFETY: both descriptors were just opened and are owned here.
-    unsafe { (std::fs::File::from_raw_fd(master), OwnedFd::from_raw_fd(slave)) }
+    unsafe {
+        (
+            std::fs::File::from_raw_fd(master),
+            OwnedFd::from_raw_fd(slave),
+        )
+    }
 }
 
 #[test]
@@ -91,11 +104,19 @@ fn space_in_the_terminal_stops_the_robot_within_three_control_periods_and_says_s
         60.0,
         "",
     );
-    let text = std::fs::read_to_string(&op).unwrap().replace("status = false", "status = true");
+    let text = std::fs::read_to_string(&op)
+        .unwrap()
+        .replace("status = false", "status = true");
     std::fs::write(&op, text).unwrap();
     let (mut master, slave) = openpty();
     let child = Command::new(YONDER)
-        .args(["run", "operator", "--keyboard", "--config", op.to_str().unwrap()])
+        .args([
+            "run",
+            "operator",
+            "--keyboard",
+            "--config",
+            op.to_str().unwrap(),
+        ])
         .stdin(Stdio::from(slave.try_clone().unwrap()))
         .stdout(Stdio::from(slave.try_clone().unwrap()))
         .stderr(Stdio::from(slave))
@@ -111,7 +132,9 @@ fn space_in_the_terminal_stops_the_robot_within_three_control_periods_and_says_s
             if n == 0 {
                 break;
             }
-            s2.lock().unwrap().push_str(&String::from_utf8_lossy(&buf[..n]));
+            s2.lock()
+                .unwrap()
+                .push_str(&String::from_utf8_lossy(&buf[..n]));
         }
     });
     let wait_for = |what: &str, timeout: Duration| {
@@ -139,7 +162,11 @@ fn space_in_the_terminal_stops_the_robot_within_three_control_periods_and_says_s
     let held_until = services::clock::monotonic_ns() as u64;
     master.write_all(b"q").unwrap();
     let status = operator.wait(Duration::from_secs(30));
-    assert!(status.success(), "operator exit {status:?}:\n{}", screen.lock().unwrap());
+    assert!(
+        status.success(),
+        "operator exit {status:?}:\n{}",
+        screen.lock().unwrap()
+    );
     let commands = commands.finish();
     let wheels = wheels.finish();
     let stop = first_stop(&commands);
@@ -155,7 +182,10 @@ fn space_in_the_terminal_stops_the_robot_within_three_control_periods_and_says_s
         PERIOD_NS / 1_000_000,
         acknowledged.as_secs_f64() * 1e3
     );
-    assert!(ticks <= 3, "the stop took {ticks} control periods after its arrival");
+    assert!(
+        ticks <= 3,
+        "the stop took {ticks} control periods after its arrival"
+    );
     assert!(still, "the robot moved while the stop held");
     assert_eq!(stop.stop_id, 1);
     stack.stop();
@@ -200,7 +230,13 @@ fn a_stop_dropped_by_the_link_emulator_is_resent_acknowledged_and_held() {
     let stop_flag = Arc::new(AtomicBool::new(false));
     let s2 = stop_flag.clone();
     let netem_thread = std::thread::spawn(move || netem.run(&s2));
-    let op = stack.operator_config("operator.toml", front, &repo("scenarios/thesis-sim.toml"), 60.0, "");
+    let op = stack.operator_config(
+        "operator.toml",
+        front,
+        &repo("scenarios/thesis-sim.toml"),
+        60.0,
+        "",
+    );
     let run = services::operator::run_with_driver(
         &OperatorConfig::load(&op).unwrap(),
         Driver::Other(Box::new(StopAndGo)),
@@ -216,11 +252,17 @@ fn a_stop_dropped_by_the_link_emulator_is_resent_acknowledged_and_held() {
         "stop sends {:?}; acknowledged {:?}; netem dropped {} by length",
         run.stop_sends, run.stop_acks, netem_stats.local_to_remote.dropped_by_length
     );
-    assert_eq!(netem_stats.local_to_remote.dropped_by_length, 1, "the first stop was dropped");
+    assert_eq!(
+        netem_stats.local_to_remote.dropped_by_length, 1,
+        "the first stop was dropped"
+    );
     let sends: Vec<_> = run.stop_sends.iter().filter(|s| s.stop_id == 1).collect();
     assert!(sends.len() >= 2, "stop 1 was not resent: {sends:?}");
     // Resent a ping period (500 ms) after the first send.
-    assert!(sends[1].sent_ns - sends[0].sent_ns >= 500_000_000, "{sends:?}");
+    assert!(
+        sends[1].sent_ns - sends[0].sent_ns >= 500_000_000,
+        "{sends:?}"
+    );
     assert_eq!(
         run.stop_acks.len(),
         1,
@@ -245,13 +287,22 @@ fn a_stop_dropped_by_the_link_emulator_is_resent_acknowledged_and_held() {
         .expect("the operator drove again after the stop")
         .1;
     let (ticks, still) = ticks_to_stop(&wheels, stop.arrival_ns, again.arrival_ns);
-    assert!(ticks <= 3, "the stop took {ticks} control periods after its arrival");
-    assert!(still, "the robot moved while the operator stood still after the stop");
+    assert!(
+        ticks <= 3,
+        "the stop took {ticks} control periods after its arrival"
+    );
+    assert!(
+        still,
+        "the robot moved while the operator stood still after the stop"
+    );
     let moved_after = wheels
         .iter()
         .filter(|(_, w)| w.header.origin_ns > again.arrival_ns)
         .any(|(_, w)| w.v_cm_s > 0.0);
-    assert!(moved_after, "the robot did not drive again when the operator did");
+    assert!(
+        moved_after,
+        "the robot did not drive again when the operator did"
+    );
     // Every command issued before the stop or after it ran; none while the operator stood.
     let missing: Vec<u32> = run
         .trace
@@ -261,6 +312,10 @@ fn a_stop_dropped_by_the_link_emulator_is_resent_acknowledged_and_held() {
         .map(|c| c.k)
         .collect();
     assert_eq!(run.trace.commands.len(), 15);
-    assert!(missing.is_empty(), "commands that did not start: {missing:?}; notices {:?}", run.notices);
+    assert!(
+        missing.is_empty(),
+        "commands that did not start: {missing:?}; notices {:?}",
+        run.notices
+    );
     stack.stop();
 }

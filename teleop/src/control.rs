@@ -558,7 +558,10 @@ impl Controller {
         if self.stop_latched {
             // Nothing can be queued while a stop holds (commands are refused), but the
             // assertion keeps the invariant where it matters: a latched stop never moves.
-            assert!(out.started.is_empty(), "a command started under a latched stop");
+            assert!(
+                out.started.is_empty(),
+                "a command started under a latched stop"
+            );
             out.target = Twist::ZERO;
         }
         out
@@ -739,7 +742,10 @@ mod tests {
         c.tick(TR, Pose::default(), &CLEAR, 30.0);
         c.stop(1);
         let out = c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
-        assert_eq!((out.resync, out.epoch), (Some(ResyncReason::OperatorStop), 1));
+        assert_eq!(
+            (out.resync, out.epoch),
+            (Some(ResyncReason::OperatorStop), 1)
+        );
         assert!(out.stop_latched);
         assert_eq!(out.stop_ack, 1);
         assert_eq!(out.target, Twist::ZERO);

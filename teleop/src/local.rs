@@ -505,19 +505,36 @@ mod tests {
         const T: i64 = 400_000_000;
         let mut s = site();
         let mut op = Person(0);
-        assert!(matches!(s.step(0, &mut op).outgoing, Outgoing::Command { after_stop: 0, .. }));
+        assert!(matches!(
+            s.step(0, &mut op).outgoing,
+            Outgoing::Command { after_stop: 0, .. }
+        ));
         assert_eq!(
             s.step(T, &mut op).outgoing,
-            Outgoing::Stop { index: 1, epoch: 0, stop_id: 1 }
+            Outgoing::Stop {
+                index: 1,
+                epoch: 0,
+                stop_id: 1
+            }
         );
-        assert_eq!(s.stop_state(), StopState::Pending { stop_id: 1, since_ns: T });
+        assert_eq!(
+            s.stop_state(),
+            StopState::Pending {
+                stop_id: 1,
+                since_ns: T
+            }
+        );
         assert_eq!(s.stop_due(T + STOP_RESEND_NS - 1), None);
         assert!(matches!(
             s.stop_due(T + STOP_RESEND_NS),
             Some(Outgoing::Stop { stop_id: 1, .. })
         ));
         assert_eq!(s.step(2 * T, &mut op).outgoing, Outgoing::Hold);
-        assert_eq!(s.step(3 * T, &mut op).outgoing, Outgoing::Hold, "a second stop stands");
+        assert_eq!(
+            s.step(3 * T, &mut op).outgoing,
+            Outgoing::Hold,
+            "a second stop stands"
+        );
         // The robot's resync feedback acknowledges it.
         let mut ack = fb(1, 1, Pose::new(10.0, 10.0, 0.0), true);
         ack.stop_ack = 1;
@@ -528,7 +545,11 @@ mod tests {
         assert_eq!(s.step(5 * T, &mut op).outgoing, Outgoing::Hold);
         assert!(matches!(
             s.step(6 * T, &mut op).outgoing,
-            Outgoing::Command { epoch: 1, after_stop: 1, .. }
+            Outgoing::Command {
+                epoch: 1,
+                after_stop: 1,
+                ..
+            }
         ));
         assert_eq!(s.stop_state(), StopState::Driving);
     }

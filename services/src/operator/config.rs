@@ -119,8 +119,8 @@ pub const CONFIG_MAX_LEN: u64 = 1 << 20;
 
 impl OperatorConfig {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let (bytes, _) = read_regular_file(path, CONFIG_MAX_LEN)
-            .context("reading the operator config")?;
+        let (bytes, _) =
+            read_regular_file(path, CONFIG_MAX_LEN).context("reading the operator config")?;
         let text = String::from_utf8(bytes)
             .map_err(|e| anyhow::anyhow!("{}: not UTF-8 text ({e})", path.display()))?;
         Self::parse(path, &text)
@@ -136,8 +136,7 @@ impl OperatorConfig {
             .psk_file
             .as_deref()
             .map(|p| {
-                keys::load_psk(p)
-                    .with_context(|| format!("[operator] psk-file = {}", p.display()))
+                keys::load_psk(p).with_context(|| format!("[operator] psk-file = {}", p.display()))
             })
             .transpose()?;
         Ok((secret, psk))
@@ -304,7 +303,10 @@ mod tests {
         assert_eq!(with("192.0.2.10:7700", "0.0.0.0:0"), "");
         assert_eq!(with("[2001:db8::1]:7700", "[::]:0"), "");
         let e = with("127.0.0.1:0", "0.0.0.0:0");
-        assert!(e.contains("operator.gateway = \"127.0.0.1:0\": must name the robot's gateway"), "{e}");
+        assert!(
+            e.contains("operator.gateway = \"127.0.0.1:0\": must name the robot's gateway"),
+            "{e}"
+        );
         let e = with("0.0.0.0:7700", "0.0.0.0:0");
         assert!(e.contains("operator.gateway"), "{e}");
         let e = with("[::1]:7700", "0.0.0.0:0");

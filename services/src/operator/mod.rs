@@ -19,9 +19,7 @@ use crate::clock::MonotonicClock;
 use crate::link::clocksync::ClockSample;
 use crate::link::keys::{Psk, SecretKey};
 use crate::link::wire::{self, Drive, INIT_LEN, Message, NoticeReason};
-use crate::link::{
-    ClockSync, ClockSyncCounters, OperatorEvent, OperatorLink, Phase, RxCounters,
-};
+use crate::link::{ClockSync, ClockSyncCounters, OperatorEvent, OperatorLink, Phase, RxCounters};
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
 use anyhow::Context;
@@ -239,7 +237,9 @@ impl OperatorCore {
         let mut local = local;
         local.set_stop_resend_ns(ping_period_ns);
         let link = OperatorLink::new(secret, cfg.robot_key, psk, s.link, link_timeout_ns)
-            .ok_or_else(|| anyhow::anyhow!("operator: the operating system's random source failed"))?;
+            .ok_or_else(|| {
+                anyhow::anyhow!("operator: the operating system's random source failed")
+            })?;
         Ok(Self {
             local,
             driver,
@@ -817,9 +817,12 @@ fn run_driven(
         UdpSocket::bind(cfg.bind).with_context(|| format!("operator: binding {}", cfg.bind))?;
     // Connected: the kernel passes only the gateway's datagrams, and reports what ICMP says
     // about the gateway's address (nothing listens there) as send errors.
-    socket
-        .connect(cfg.gateway)
-        .with_context(|| format!("operator: cannot address the gateway {} from {}", cfg.gateway, cfg.bind))?;
+    socket.connect(cfg.gateway).with_context(|| {
+        format!(
+            "operator: cannot address the gateway {} from {}",
+            cfg.gateway, cfg.bind
+        )
+    })?;
     socket.set_nonblocking(true)?;
     tracing::info!(
         "hand-shaking with the robot at {}, expecting its key with fingerprint {}; this \
@@ -1130,7 +1133,9 @@ mod tests {
             panic!()
         };
         let reply = out[..n].to_vec();
-        let ping = op.on_datagram(&reply, gateway(), now, &mut out).expect("a ping confirms");
+        let ping = op
+            .on_datagram(&reply, gateway(), now, &mut out)
+            .expect("a ping confirms");
         let confirm = out[..ping].to_vec();
         assert!(matches!(
             robot.receive(&confirm, from, now, &mut out),
@@ -1150,7 +1155,10 @@ mod tests {
         let p = op.problem(0, 1_000 * MS).expect("at the timeout");
         assert_eq!(p, LinkProblem::NoAnswer(1));
         let text = op.explain(&p, 1000);
-        assert!(text.contains("no answer from the gateway at 127.0.0.1:7700 within 1000 ms"), "{text}");
+        assert!(
+            text.contains("no answer from the gateway at 127.0.0.1:7700 within 1000 ms"),
+            "{text}"
+        );
         assert!(
             text.contains(&fuzz_key(0x40).public().fingerprint().to_string()),
             "the expected robot fingerprint: {text}"
@@ -1178,7 +1186,10 @@ mod tests {
         let reply = out[..n].to_vec();
         assert_eq!(op.on_datagram(&reply, gateway(), MS, &mut out), None);
         assert_eq!(op.problem(0, MS), Some(LinkProblem::Refused));
-        assert!(op.explain(&LinkProblem::Refused, 1000).contains("[gateway] operators"));
+        assert!(
+            op.explain(&LinkProblem::Refused, 1000)
+                .contains("[gateway] operators")
+        );
 
         // Answers from a robot with another key do not authenticate.
         let mut op = core(&fuzz_key(0x41).public());
@@ -1203,7 +1214,8 @@ mod tests {
         let n = op.stop_now(10 * MS, &mut out).expect("a stop at once");
         let first = out[..n].to_vec();
         let mut rx = [0u8; 2048];
-        let RobotEvent::Message { decoded, .. } = robot.receive(&first, from, 10 * MS, &mut rx) else {
+        let RobotEvent::Message { decoded, .. } = robot.receive(&first, from, 10 * MS, &mut rx)
+        else {
             panic!()
         };
         assert_eq!(
@@ -1215,7 +1227,10 @@ mod tests {
         );
         assert_eq!(op.stop_now(11 * MS, &mut out), None, "one stop outstanding");
         assert_eq!(op.stop_due(509 * MS, &mut out), None);
-        assert!(op.stop_due(510 * MS, &mut out).is_some(), "resent after a ping period");
+        assert!(
+            op.stop_due(510 * MS, &mut out).is_some(),
+            "resent after a ping period"
+        );
         op.update_status(510 * MS);
         assert!(status_line(&op.status).contains("STOPPING, not yet acknowledged"));
         // The robot's health summary acknowledges it.
@@ -1242,7 +1257,11 @@ mod tests {
         assert!(line.contains("STOPPED, acknowledged"), "{line}");
         assert!(line.contains("on silence: stop after 1500 ms"), "{line}");
         assert_eq!(op.status.stop, StopState::Acknowledged { stop_id: 1 });
-        assert_eq!(op.stop_due(5_000 * MS, &mut out), None, "no resend once acknowledged");
+        assert_eq!(
+            op.stop_due(5_000 * MS, &mut out),
+            None,
+            "no resend once acknowledged"
+        );
         assert_eq!(op.stop_sends.len(), 2);
         assert_eq!(op.stop_acks, vec![(1, 600 * MS)]);
     }

@@ -302,7 +302,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         let _ = health.tick(
             monotonic_ns(),
             &mut [&mut stats],
-            &mut [&mut commands, &mut poses, &mut ranges, &mut wheel, &mut link],
+            &mut [
+                &mut commands,
+                &mut poses,
+                &mut ranges,
+                &mut wheel,
+                &mut link,
+            ],
         );
     }
     svc.stopping();
@@ -325,7 +331,13 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         health,
         monotonic_ns(),
         &mut [&mut stats],
-        &mut [&mut commands, &mut poses, &mut ranges, &mut wheel, &mut link],
+        &mut [
+            &mut commands,
+            &mut poses,
+            &mut ranges,
+            &mut wheel,
+            &mut link,
+        ],
     );
     Ok(())
 }
@@ -437,7 +449,10 @@ mod tests {
         restarted.start_unsynchronised(epoch_base(after_wrap));
         restarted.on_pose(&pose(0.0, after_wrap));
         let announced = restarted.tick(after_wrap + 1).epoch;
-        assert!(announced > announced_before, "{announced} <= {announced_before}");
+        assert!(
+            announced > announced_before,
+            "{announced} <= {announced_before}"
+        );
         assert!(announced > u64::from(u32::MAX));
         let mut c = command(0, 20.0, after_wrap + 2);
         c.epoch = announced;

@@ -65,6 +65,9 @@ pub enum Inbound {
     Dropped(DropReason),
 }
 
+/// A datagram to send: its length in the output buffer, and where to.
+pub type Outgoing = (usize, SocketAddr);
+
 /// Per connected operator: its clock relation and ping schedule.
 #[derive(Debug)]
 struct PeerState {
@@ -260,9 +263,7 @@ impl GatewayCore {
                 self.peer_state(peer).clock.reset();
                 self.peer_state(peer).stops_forwarded = 0;
                 // A restarted driver, or the first operator while nobody drives: a new run.
-                if self.driver == Some(peer)
-                    || self.driver.is_none_or(|d| !self.live(d, now_ns))
-                {
+                if self.driver == Some(peer) || self.driver.is_none_or(|d| !self.live(d, now_ns)) {
                     self.take_drive(peer, now_ns);
                 }
             } else {
@@ -407,7 +408,7 @@ impl GatewayCore {
         now_ns: i64,
         out: &mut [u8],
         notice: &mut [u8],
-    ) -> (Option<(usize, SocketAddr)>, Option<(usize, SocketAddr)>) {
+    ) -> (Option<Outgoing>, Option<Outgoing>) {
         if f.flags & RemoteFeedbackV2::RESYNC != 0
             && self.announcement.is_none_or(|a| f.epoch >= a.epoch)
         {
@@ -447,7 +448,7 @@ impl GatewayCore {
         out: &mut [u8],
         notice: &mut [u8],
         with_notice: bool,
-    ) -> (Option<(usize, SocketAddr)>, Option<(usize, SocketAddr)>) {
+    ) -> (Option<Outgoing>, Option<Outgoing>) {
         let Some(driver) = self.driver else {
             return (None, None);
         };
@@ -659,7 +660,9 @@ impl GatewayCore {
         }
         LinkStateV2 {
             up: u8::from(self.link_up(now_ns)),
-            rtt_last_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r.max(0) as u64),
+            rtt_last_ns: clock
+                .and_then(|c| c.rtt_ns())
+                .map_or(0, |r| r.max(0) as u64),
             clock_offset_ns: clock.and_then(|c| c.offset_ns()).unwrap_or(0),
             one_way_local_to_remote_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r / 2),
             one_way_remote_to_local_ns: clock.and_then(|c| c.rtt_ns()).map_or(0, |r| r / 2),
@@ -695,9 +698,7 @@ pub fn load_keys(g: &GatewaySection) -> anyhow::Result<(SecretKey, Option<Psk>)>
     let psk = g
         .psk_file
         .as_deref()
-        .map(|p| {
-            keys::load_psk(p).with_context(|| format!("[gateway] psk-file = {}", p.display()))
-        })
+        .map(|p| keys::load_psk(p).with_context(|| format!("[gateway] psk-file = {}", p.display())))
         .transpose()?;
     Ok((secret, psk))
 }
@@ -943,12 +944,14 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
         if now >= next_summary {
             next_summary = now + summary_ns;
-            core.summaries(&latest, now, &mut out, |b, to| socket.send_to(b, to).is_ok());
+            core.summaries(&latest, now, &mut out, |b, to| {
+                socket.send_to(b, to).is_ok()
+            });
         }
         let up = core.link_up(now);
         let state = core.link_state(now);
-        let heard_again = state.last_rx_ns != published_rx
-            && now - last_link_state >= LINK_STATE_MIN_PERIOD_NS;
+        let heard_again =
+            state.last_rx_ns != published_rx && now - last_link_state >= LINK_STATE_MIN_PERIOD_NS;
         if up != was_up || now >= next_link_state || heard_again {
             if up != was_up {
                 tracing::info!(
@@ -974,7 +977,10 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 floor = now_floor;
                 if let Err(e) = write_floor(p, &floor) {
                     health.count_warning();
-                    tracing::warn!("writing [gateway] session-floor-file = {}: {e}", p.display());
+                    tracing::warn!(
+                        "writing [gateway] session-floor-file = {}: {e}",
+                        p.display()
+                    );
                 }
             }
         }
@@ -1132,7 +1138,10 @@ mod tests {
         let mut params = LinkParams::default();
         params.session.rekey_after_s = 0.003;
         let mut op = Op::with(&key, 4000, params);
-        assert!(matches!(op.connect(&mut core, 0), Inbound::Reply { .. }), "the pong");
+        assert!(
+            matches!(op.connect(&mut core, 0), Inbound::Reply { .. }),
+            "the pong"
+        );
         let r = core.take_session_start(MS).expect("a resync request");
         assert_eq!(r.kind(), Some(CommandKind::Resync));
         assert_eq!(core.take_session_start(MS), None, "asked twice");
@@ -1146,12 +1155,19 @@ mod tests {
         // The same run rekeys: no new epoch.
         op.connect(&mut core, 3 * MS);
         assert_eq!(core.link().counters().handshakes, 2);
-        assert_eq!(core.take_session_start(3 * MS), None, "a rekey started a new epoch");
+        assert_eq!(
+            core.take_session_start(3 * MS),
+            None,
+            "a rekey started a new epoch"
+        );
         // The operator restarts: a new run.
         let mut again = Op::new(&key, 4001);
         again.connect(&mut core, 4 * MS);
         assert!(core.take_session_start(4 * MS).is_some());
-        assert_eq!(core.driver(), core.link().connected(4 * MS).next().map(|p| p.id));
+        assert_eq!(
+            core.driver(),
+            core.link().connected(4 * MS).next().map(|p| p.id)
+        );
     }
 
     #[test]
@@ -1164,7 +1180,10 @@ mod tests {
         let alice_id = core.driver().unwrap();
         // Bob's command: refused, with a notice (once a second).
         let r = bob.send(&mut core, &command(0, 0), 2 * MS);
-        assert!(matches!(r, Inbound::Reply { to, .. } if to == bob.addr), "{r:?}");
+        assert!(
+            matches!(r, Inbound::Reply { to, .. } if to == bob.addr),
+            "{r:?}"
+        );
         assert_eq!(
             bob.send(&mut core, &command(1, 0), 3 * MS),
             Inbound::Dropped(DropReason::NotDriver)
@@ -1187,7 +1206,10 @@ mod tests {
             Inbound::Publish(_)
         ));
         assert_ne!(core.driver(), Some(alice_id));
-        assert!(core.take_session_start(later).is_some(), "a new run for the new driver");
+        assert!(
+            core.take_session_start(later).is_some(),
+            "a new run for the new driver"
+        );
     }
 
     #[test]
@@ -1206,7 +1228,11 @@ mod tests {
             ..RemoteFeedbackV2::default()
         };
         let (fb, n) = core.feedback(&resync, MS, &mut out, &mut notice);
-        assert_eq!(fb.map(|f| f.1), Some(op.addr), "feedback to the driver's address");
+        assert_eq!(
+            fb.map(|f| f.1),
+            Some(op.addr),
+            "feedback to the driver's address"
+        );
         assert!(n.is_some(), "a StopExecuted notice");
         // The new driver asked for the announcement when it connected: it goes out once.
         assert!(core.announce(MS, &mut out).is_some());
@@ -1221,7 +1247,9 @@ mod tests {
         let OperatorEvent::Message(d) = op.link.receive(&out[..len], 400 * MS) else {
             panic!()
         };
-        let Message::Feedback(f) = d.msg else { panic!() };
+        let Message::Feedback(f) = d.msg else {
+            panic!()
+        };
         assert_eq!((f.stop_ack, f.epoch), (1, 9));
         assert_ne!(f.flags & wire::FLAG_STOP_LATCHED, 0);
     }
@@ -1255,8 +1283,14 @@ mod tests {
         let s = core.link_state(30 * MS);
         assert_eq!(s.peer_count, 2);
         let p = &s.peers[..2];
-        assert_eq!((p[0].name(), p[0].driving, p[0].addr_port), ("alice", 1, 4000));
-        assert_eq!((p[1].name(), p[1].driving, p[1].connected_since_ns), ("bob", 0, 20_000_000));
+        assert_eq!(
+            (p[0].name(), p[0].driving, p[0].addr_port),
+            ("alice", 1, 4000)
+        );
+        assert_eq!(
+            (p[1].name(), p[1].driving, p[1].connected_since_ns),
+            ("bob", 0, 20_000_000)
+        );
         assert_eq!(p[0].fingerprint, a.public().fingerprint().0);
         assert_eq!(s.handshakes, 2);
         // Bob is removed from the list: gone at once.

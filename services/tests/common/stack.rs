@@ -192,7 +192,9 @@ impl Stack {
         let stack = Self::start_inner(
             tag,
             Some(&GATEWAY_SERVICES),
-            &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"robot.key\"\n@PREPARED@\n{extra}"),
+            &format!(
+                "[gateway]\nlisten = \"{gateway}\"\nkey-file = \"robot.key\"\n@PREPARED@\n{extra}"
+            ),
             |dir| {
                 // The keys are made in the stack's directory; the allow list names them.
                 let k = LocalKeys::create(dir).unwrap();
@@ -276,7 +278,13 @@ impl Stack {
 
     pub fn stats(&self) -> serde_json::Value {
         let child = yonder_command(&self.wrap)
-            .args(["stats", "--config", self.config.to_str().unwrap(), "--once", "--json"])
+            .args([
+                "stats",
+                "--config",
+                self.config.to_str().unwrap(),
+                "--once",
+                "--json",
+            ])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
@@ -327,7 +335,10 @@ impl Stack {
         }
         let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", l.id()))
             .unwrap_or_default();
-        for pid in children.split_whitespace().filter_map(|p| p.parse::<libc::pid_t>().ok()) {
+        for pid in children
+            .split_whitespace()
+            .filter_map(|p| p.parse::<libc::pid_t>().ok())
+        {
             // SAFETY: kill on the child of our own child process (the launcher).
             unsafe { libc::kill(pid, libc::SIGINT) };
         }
@@ -599,10 +610,18 @@ impl LinkClient {
         let mut sent = Vec::new();
         let t0 = Instant::now();
         loop {
-            assert!(t0.elapsed() < Duration::from_secs(10), "no session: {:?}", self.link);
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "no session: {:?}",
+                self.link
+            );
             let mut init = [0u8; services::link::wire::INIT_LEN];
             let now = self.now_ns();
-            if self.link.poll(now, services::operator::unix_ns_now(), &mut init).unwrap() {
+            if self
+                .link
+                .poll(now, services::operator::unix_ns_now(), &mut init)
+                .unwrap()
+            {
                 self.socket.send_to(&init, self.gateway).unwrap();
                 sent.push(init.to_vec());
             }
@@ -611,9 +630,9 @@ impl LinkClient {
                 && let services::link::OperatorEvent::Established { .. } =
                     self.link.receive(&buf[..n], self.now_ns())
             {
-                let ping = self.seal(&services::link::Message::Ping(
-                    services::link::wire::Ping { t1_ns: 1 },
-                ));
+                let ping = self.seal(&services::link::Message::Ping(services::link::wire::Ping {
+                    t1_ns: 1,
+                }));
                 self.send(&ping);
                 sent.push(ping);
                 return sent;
