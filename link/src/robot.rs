@@ -500,10 +500,9 @@ impl RobotLink {
     }
 
     /// A fresh non-zero index no live or pending session of this robot uses.
-    fn fresh_index(&mut self) -> u32 {
-        loop {
-            let i = u32::from_le_bytes(self.random());
-            let taken = self.peers.iter().any(|p| {
+    fn index_taken(&self, i: u32) -> bool {
+        i == 0
+            || self.peers.iter().any(|p| {
                 [p.current.as_ref(), p.previous.as_ref()]
                     .into_iter()
                     .flatten()
@@ -512,11 +511,22 @@ impl RobotLink {
                         .iter()
                         .flatten()
                         .any(|q| q.session.local_index == i)
-            });
-            if i != 0 && !taken {
+            })
+    }
+
+    /// A receiver index no live, previous or pending session uses. At most
+    /// `MAX_OPERATORS × (2 + MAX_PENDING)` of the 2^32 indices are taken, so a random draw
+    /// almost always succeeds; the scan after 16 unlucky draws bounds the work anyway.
+    fn fresh_index(&mut self) -> u32 {
+        for _ in 0..16 {
+            let i = u32::from_le_bytes(self.random());
+            if !self.index_taken(i) {
                 return i;
             }
         }
+        (1..=u32::MAX)
+            .find(|&i| !self.index_taken(i))
+            .expect("fewer sessions than receiver indices")
     }
 
     fn initiation(
@@ -530,6 +540,8 @@ impl RobotLink {
             return Err(DropReason::BadLength);
         }
         if out.len() < RESPONSE_LEN.max(COOKIE_REPLY_LEN) {
+            // A caller's mistake, not the sender's: refuse rather than panic on the robot.
+            debug_assert!(false, "reply buffer shorter than RESPONSE_LEN");
             return Err(DropReason::TooLong);
         }
         if !self.responder.check_mac1(bytes) {
