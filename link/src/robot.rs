@@ -494,12 +494,13 @@ impl RobotLink {
     fn random<const N: usize>(&mut self) -> [u8; N] {
         let mut b = [0u8; N];
         // The OS generator does not fail once it has been opened; if it ever did, the zero
-        // bytes only make an index or a cookie nonce predictable, never a key.
+        // bytes would make an index, a cookie nonce or the cookie secret predictable: that
+        // weakens only the flood protection, never a session (snow draws its own keys).
         let _ = self.rng.try_fill_bytes(&mut b);
         b
     }
 
-    /// A fresh non-zero index no live or pending session of this robot uses.
+    /// Whether `i` is zero or the index of a live, previous or pending session of this robot.
     fn index_taken(&self, i: u32) -> bool {
         i == 0
             || self.peers.iter().any(|p| {
