@@ -179,7 +179,7 @@ pub fn run(args: &RecordArgs) -> anyhow::Result<Report> {
             .to_vec(),
         architecture: "final".into(),
         health_period_ms: 1000,
-        key: None,
+        keys: false,
         sections: stack_sections_for(&placement, &PlantSpec::thesis_sim(), 0),
     };
     let mut stack = BenchStack::start(&yonder, &spec)?;

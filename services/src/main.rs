@@ -32,7 +32,7 @@ enum Command {
     Launch(services::launch::LaunchArgs),
     /// Live rates, latencies, loop timing and liveness of a running stack.
     Stats(services::stats::StatsArgs),
-    /// Create the link's pre-shared key (a file only the operator PC and the robot PC hold).
+    /// Make a key pair for the robot or an operator (or the optional pre-shared key).
     Keygen(services::keygen::KeygenArgs),
     /// The link emulator: a UDP proxy that applies the delay models in each direction.
     Netem(services::netem::NetemArgs),
@@ -68,6 +68,7 @@ fn main() -> anyhow::Result<ExitCode> {
             for name in message_versions() {
                 println!("  {name}");
             }
+            println!("  link wire version {}", services::link::wire::VERSION);
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -101,11 +102,11 @@ fn message_versions() -> [&'static str; 8] {
     [
         VisionPoseV1::TYPE_NAME,
         RobotRangesV1::TYPE_NAME,
-        WheelCmdV1::TYPE_NAME,
-        OperatorCommandV1::TYPE_NAME,
-        FilterCommandV1::TYPE_NAME,
-        RemoteFeedbackV1::TYPE_NAME,
+        WheelCmdV2::TYPE_NAME,
+        OperatorCommandV2::TYPE_NAME,
+        FilterCommandV2::TYPE_NAME,
+        RemoteFeedbackV2::TYPE_NAME,
         HealthV1::TYPE_NAME,
-        LinkStateV1::TYPE_NAME,
+        LinkStateV2::TYPE_NAME,
     ]
 }

@@ -171,7 +171,7 @@ fn take_control(b: &mut Browser, tab: &Tab) {
 }
 
 /// filter/command samples after `t`.
-fn commands_after(rec: &Recorder<FilterCommandV1>, t: Instant) -> Vec<FilterCommandV1> {
+fn commands_after(rec: &Recorder<FilterCommandV2>, t: Instant) -> Vec<FilterCommandV2> {
     rec.samples()
         .into_iter()
         .filter(|(s, _)| *s > t)
@@ -732,12 +732,7 @@ fn ws_request(addr: SocketAddr, host: &str, origin: &str, path: &str) -> String 
 fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
     let _t = turn();
     let dir = TempDir::new("console-attack");
-    services::link::keys::write_key_file(
-        &dir.0.join("link.key"),
-        &services::link::keys::generate_key().unwrap(),
-        false,
-    )
-    .unwrap();
+    let keys = services::keygen::LocalKeys::create(&dir.0).unwrap();
     let start = |web: &str| {
         let cfg = dir
             .0
@@ -745,7 +740,8 @@ fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
         std::fs::write(
             &cfg,
             format!(
-                "[operator]\ngateway = \"127.0.0.1:9\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\nstatus = false\nweb = \"{web}\"\n",
+                "[operator]\ngateway = \"127.0.0.1:9\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\nrobot-public-key = \"{}\"\nscenario = \"{}\"\nstatus = false\nweb = \"{web}\"\n",
+                keys.robot_public,
                 repo("scenarios/thesis-sim.toml").display()
             ),
         )
@@ -789,7 +785,7 @@ fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
         page.starts_with("HTTP/1.1 200") && page.contains("Content-Security-Policy"),
         "{page}"
     );
-    assert!(!page.contains("link.key"));
+    assert!(!page.contains("operator.key"));
     for junk in [
         "\r\n\r\n",
         "GET\r\n\r\n",

@@ -115,7 +115,7 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
                 ..VisionPoseV1::default()
             };
             pose_pub.publish(pose, now).unwrap();
-            cmd_pub.publish(OperatorCommandV1::default(), now).unwrap();
+            cmd_pub.publish(OperatorCommandV2::default(), now).unwrap();
             let got = pose_sub.latest(monotonic_ns()).unwrap();
             assert_eq!(got.frame, k);
             assert_eq!(cmd_sub.drain(monotonic_ns(), |_| {}), 1);
@@ -177,14 +177,14 @@ fn control_tick_allocates_nothing() {
                 let now = s as i64 * period;
                 if s.is_multiple_of(8) {
                     let k = (s / 8) as u32;
-                    let c = FilterCommandV1 {
+                    let c = FilterCommandV2 {
                         index: k,
                         v_cm_s: 15.0,
                         omega_rad_s: if k.is_multiple_of(3) { 0.5 } else { 0.0 },
                         emit_ns: stamp_u64(now),
                         issue_ns: now,
                         kind: CommandKind::Command as u8,
-                        ..FilterCommandV1::default()
+                        ..FilterCommandV2::default()
                     };
                     core.on_filter_command(&c);
                 }
@@ -266,7 +266,7 @@ fn watchdog_tick_allocates_nothing() {
 
 #[test]
 fn console_snapshot_allocates_nothing() {
-    use services::link::Keys;
+    use services::link::fuzz::fuzz_key;
     use services::operator::OperatorCore;
     use services::operator::config::OperatorConfig;
     use services::operator::snapshot::{Phase, SnapshotBuilder, SnapshotQueue};
@@ -280,14 +280,14 @@ fn console_snapshot_allocates_nothing() {
     let cfg = OperatorConfig::parse(
         &root.join("config/operator.toml"),
         &format!(
-            "[operator]\ngateway = \"127.0.0.1:9\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n",
+            "[operator]\ngateway = \"127.0.0.1:9\"\nkey-file = \"operator.key\"\nrobot-public-key = \"{}\"\nscenario = \"{}\"\n",
+            fuzz_key(0x40).public(),
             scenario_path.display()
         ),
     )
     .unwrap();
     let scenario = services::scenario_io::load_scenario(&scenario_path).unwrap();
-    let keys = Keys::from_bytes(&services::link::keys::generate_key().unwrap());
-    let mut core = OperatorCore::new(&cfg, &scenario, keys, 1, None).unwrap();
+    let mut core = OperatorCore::new(&cfg, &scenario, (fuzz_key(0x10), None), None).unwrap();
     let (mut queue, rx) = SnapshotQueue::new();
     let mut builder = SnapshotBuilder::new(0.4, 1_000_000_000);
     let mut out = [0u8; 2048];
@@ -302,6 +302,7 @@ fn console_snapshot_allocates_nothing() {
             &FeedbackIn {
                 j: i as u32,
                 epoch: 0,
+                stop_ack: 0,
                 pose: Pose::new(120.0, 75.0, 0.0),
                 ranges: [22.0; 5],
                 measured_ns: now,

@@ -12,13 +12,12 @@ mod common;
 use common::stack::*;
 use common::*;
 use ipc_types::*;
-use services::link::keys::{generate_key, write_key_file};
 use services::operator::config::OperatorConfig;
 use services::recording::codec::BusJson;
 use services::recording::reader::{ReadOutcome, read_file};
 use services::shutdown::Shutdown;
 use std::collections::BTreeMap;
-use std::net::{SocketAddr, UdpSocket};
+use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -134,21 +133,10 @@ fn assert_readers_agree(r: &ReadOutcome, py: &serde_json::Value) {
 /// The simulated stack with the gateway and the recorder on a free loopback port with a fresh
 /// key; `record` is the `[record]` section.
 fn gateway_stack_with_recorder(tag: &str, record: &str) -> (Stack, SocketAddr) {
-    let port = UdpSocket::bind("127.0.0.1:0")
-        .unwrap()
-        .local_addr()
-        .unwrap()
-        .port();
-    let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-    let key = generate_key().unwrap();
     let mut services = GATEWAY_SERVICES.to_vec();
     services.push("record");
-    let stack = Stack::start_with(
-        tag,
-        Some(&services),
-        &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{record}"),
-        |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
-    );
+    let (stack, _keys, gateway) =
+        Stack::start_with_gateway_services(tag, &services, record, &[], &[]);
     (stack, gateway)
 }
 
@@ -509,7 +497,7 @@ fn announce_a_new_epoch(stack: &Stack) {
     let bus = services::bus::Bus::open("test-session", &stack.bus).unwrap();
     let mut wheel = bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC).unwrap();
     let mut commands = bus.publisher_on(OPERATOR_COMMAND_TOPIC).unwrap();
-    let resync = OperatorCommandV1 {
+    let resync = OperatorCommandV2 {
         kind: CommandKind::Resync as u8,
         ..Default::default()
     };
@@ -520,7 +508,7 @@ fn announce_a_new_epoch(stack: &Stack) {
     loop {
         let mut seen = false;
         wheel.drain(services::clock::monotonic_ns(), |w| {
-            seen |= w.flags & WheelCmdV1::RESYNC != 0 && w.resync_reason == 6;
+            seen |= w.flags & WheelCmdV2::RESYNC != 0 && w.resync_reason == 6;
         });
         if seen {
             break;
@@ -730,10 +718,10 @@ fn replay_refuses_a_bus_with_live_publishers_and_a_damaged_file() {
         );
         let ch = w.channel(
             OPERATOR_COMMAND,
-            OperatorCommandV1::SCHEMA_NAME,
-            &OperatorCommandV1::json_schema(),
+            OperatorCommandV2::SCHEMA_NAME,
+            &OperatorCommandV2::json_schema(),
         );
-        let good = OperatorCommandV1 {
+        let good = OperatorCommandV2 {
             kind: CommandKind::Command as u8,
             ..Default::default()
         };

@@ -5,6 +5,13 @@
 //! sync with four-stamp pings, shows a live status line, and at the end writes a run report with
 //! the same metrics as `yonder experiment`. With `--web ADDR` it also serves the browser
 //! console (`web/`), fed by [`snapshot`]s through a bounded queue.
+//!
+//! The link: it hand-shakes with the robot (the operator's end of `link`: the robot's public
+//! key from the config, this operator's key pair) before it issues anything, and says what is
+//! wrong within `link-timeout-ms` if no session comes up: no answer, refused (unknown key),
+//! answers that do not authenticate, a send error. With no session ever established it exits
+//! with an error. An operator stop (the scenario's, or the space bar at once) is resent every
+//! ping period until the robot acknowledges it; the status line shows it.
 
 pub mod config;
 pub mod keyboard;
@@ -13,11 +20,9 @@ pub mod web;
 
 use crate::clock::MonotonicClock;
 use crate::link::clocksync::ClockSample;
-use crate::link::wire::{self, Direction, Message, NoticeReason};
-use crate::link::{
-    ClockSync, ClockSyncCounters, Keys, LinkReceiver, LinkSender, RxCounters, load_key_file,
-    new_session_id, unix_ms_now,
-};
+use crate::link::keys::{Psk, SecretKey};
+use crate::link::wire::{self, Drive, INIT_LEN, Message, NoticeReason};
+use crate::link::{ClockSync, ClockSyncCounters, OperatorEvent, OperatorLink, Phase, RxCounters};
 use crate::scenario_io::load_scenario;
 use crate::shutdown::Shutdown;
 use anyhow::Context;
@@ -27,7 +32,7 @@ use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
 use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
-use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing};
+use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing, StopState};
 use teleop::operator::{Operator, OperatorAction, OperatorView};
 use teleop::scenario::Scenario;
 use teleop::sim::{
@@ -55,6 +60,8 @@ pub enum Driver {
     Keyboard(KeyboardOperator),
     /// The browser console, in front of the scenario's operator or the keyboard.
     Console(Box<web::ConsoleOperator>),
+    /// Any other operator (tests, tools).
+    Other(Box<dyn Operator + Send>),
 }
 
 impl Driver {
@@ -63,7 +70,7 @@ impl Driver {
         match self {
             Driver::Keyboard(k) => k.press(key),
             Driver::Console(c) => c.terminal_key(key),
-            Driver::Scenario(_) => {}
+            Driver::Scenario(_) | Driver::Other(_) => {}
         }
     }
 }
@@ -74,6 +81,7 @@ impl std::fmt::Debug for Driver {
             Driver::Scenario(_) => "Driver::Scenario",
             Driver::Keyboard(_) => "Driver::Keyboard",
             Driver::Console(_) => "Driver::Console",
+            Driver::Other(_) => "Driver::Other",
         })
     }
 }
@@ -84,6 +92,7 @@ impl Operator for Driver {
             Driver::Scenario(o) => o.next_command(i, pe, view),
             Driver::Keyboard(k) => k.next_command(i, pe, view),
             Driver::Console(c) => c.next_command(i, pe, view),
+            Driver::Other(o) => o.next_command(i, pe, view),
         }
     }
 }
@@ -109,15 +118,25 @@ pub struct PingRecord {
 }
 
 /// The live state the status line shows.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+#[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Status {
     pub link_up: bool,
+    /// Where the link's handshake stands.
+    pub phase: Phase,
+    /// Where the operator's last stop stands: driving, pending (resent until acknowledged),
+    /// acknowledged by the robot.
+    pub stop: StopState,
+    /// Who drives the robot, from its health summary (`None` before the first).
+    pub drive: Option<Drive>,
+    /// The robot's `[control] on-link-silence` (ms after which it stops; 0: it finishes its
+    /// path), from its health summary.
+    pub silence_stop_ms: Option<u32>,
     pub rtt_ns: Option<i64>,
     pub offset_ns: Option<i64>,
     pub last_issued: Option<u32>,
     pub last_feedback: Option<u32>,
     pub path_error_cm: Option<f64>,
-    pub epoch: u32,
+    pub epoch: u64,
     pub resyncs: u64,
     pub notices: u64,
     pub last_notice: Option<NoticeReason>,
@@ -125,13 +144,55 @@ pub struct Status {
     pub loop_overruns: u32,
 }
 
+impl Default for Status {
+    fn default() -> Self {
+        Status {
+            link_up: false,
+            phase: Phase::Connecting,
+            stop: StopState::Driving,
+            drive: None,
+            silence_stop_ms: None,
+            rtt_ns: None,
+            offset_ns: None,
+            last_issued: None,
+            last_feedback: None,
+            path_error_cm: None,
+            epoch: 0,
+            resyncs: 0,
+            notices: 0,
+            last_notice: None,
+            robot_rtt_us: None,
+            loop_overruns: 0,
+        }
+    }
+}
+
+/// What is wrong with a link that never came up, as the operator tells the person.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum LinkProblem {
+    /// Sending to the gateway failed (the OS error, e.g. connection refused: nothing listens).
+    SendFailed(String),
+    /// The robot refused this operator's key.
+    Refused,
+    /// Answers came that did not authenticate as the robot's key with this pre-shared key.
+    BadAnswers(u64),
+    /// No answer at all to this many handshakes.
+    NoAnswer(u64),
+}
+
+/// One datagram that carried an operator stop (a first send or a resend).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StopRecord {
+    pub stop_id: u32,
+    pub sent_ns: i64,
+}
+
 /// The local site and its link, without the socket.
 #[derive(Debug)]
 pub struct OperatorCore {
     pub local: LocalSite,
     pub driver: Driver,
-    sender: LinkSender,
-    receiver: LinkReceiver,
+    link: OperatorLink,
     clock: ClockSync,
     gateway: SocketAddr,
     /// Datagrams from any other address, ignored.
@@ -140,10 +201,19 @@ pub struct OperatorCore {
     link_timeout_ns: i64,
     ping_period_ns: i64,
     next_ping_ns: i64,
+    /// Datagrams that could not be sent for want of a session.
+    pub unsent: u64,
+    /// The robot announced its epoch for this run (a re-synchronising feedback came).
+    pub announced: bool,
+    /// The first send error, if sending failed.
+    pub send_error: Option<String>,
+    /// Every datagram that carried a stop, and when each stop was acknowledged.
+    pub stop_sends: Vec<StopRecord>,
+    pub stop_acks: Vec<(u32, i64)>,
     /// What the report needs.
     pub commands: Vec<CommandRecord>,
     /// The epoch each of `commands` was issued in (the record itself has none).
-    pub command_epochs: Vec<u32>,
+    pub command_epochs: Vec<u64>,
     pub feedback: Vec<FeedbackRecord>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
@@ -164,8 +234,7 @@ impl OperatorCore {
     pub fn new(
         cfg: &OperatorConfig,
         scenario: &Scenario,
-        keys: Keys,
-        session: u64,
+        (secret, psk): (SecretKey, Option<Psk>),
         driver: Option<Driver>,
     ) -> anyhow::Result<Self> {
         let f = &scenario.file;
@@ -187,18 +256,30 @@ impl OperatorCore {
             None => Driver::Scenario(ScenarioOperator::new(scenario, &local.view(0))),
         };
         let s = &cfg.section;
+        let link_timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
+        let ping_period_ns = i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000;
+        let mut local = local;
+        local.set_stop_resend_ns(ping_period_ns);
+        let link = OperatorLink::new(secret, cfg.robot_key, psk, s.link, link_timeout_ns)
+            .ok_or_else(|| {
+                anyhow::anyhow!("operator: the operating system's random source failed")
+            })?;
         Ok(Self {
             local,
             driver,
-            sender: LinkSender::new(keys.clone(), Direction::LocalToRemote, session),
-            receiver: LinkReceiver::new(keys, Direction::RemoteToLocal, s.link, 0),
+            link,
             clock: ClockSync::new(s.clock),
             gateway: cfg.gateway,
             foreign: 0,
             last_rx_ns: None,
-            link_timeout_ns: i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000,
-            ping_period_ns: i64::try_from(s.ping_period_ms).unwrap_or(500) * 1_000_000,
+            link_timeout_ns,
+            ping_period_ns,
             next_ping_ns: 0,
+            unsent: 0,
+            announced: false,
+            send_error: None,
+            stop_sends: Vec::with_capacity(64),
+            stop_acks: Vec::with_capacity(64),
             commands: Vec::with_capacity(4096),
             command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
@@ -217,12 +298,128 @@ impl OperatorCore {
         &self.clock
     }
 
-    pub fn receiver(&self) -> &LinkReceiver {
-        &self.receiver
+    /// The operator's end of the link.
+    pub fn link(&self) -> &OperatorLink {
+        &self.link
     }
 
     fn seal(&mut self, msg: &Message, now_ns: i64, out: &mut [u8]) -> Option<usize> {
-        self.sender.seal(msg, now_ns, out).ok()
+        match self.link.seal(msg, now_ns, out) {
+            Ok(n) => Some(n),
+            Err(_) => {
+                self.unsent += 1;
+                None
+            }
+        }
+    }
+
+    /// A handshake initiation to send now, if one is due (first, retry, rekey, after silence);
+    /// `unix_ns` is the wall clock.
+    pub fn handshake(
+        &mut self,
+        now_ns: i64,
+        unix_ns: u64,
+        out: &mut [u8; INIT_LEN],
+    ) -> anyhow::Result<bool> {
+        Ok(self.link.poll(now_ns, unix_ns, out)?)
+    }
+
+    /// A send to the gateway failed with `e`: remembered for the diagnosis.
+    pub fn send_failed(&mut self, e: &std::io::Error) {
+        if self.send_error.is_none() {
+            self.send_error = Some(e.to_string());
+        }
+    }
+
+    /// What is wrong, if no session was ever established `since_ns` ago and the link timeout
+    /// has passed: the first thing the operator tells the person.
+    pub fn problem(&self, since_ns: i64, now_ns: i64) -> Option<LinkProblem> {
+        if self.link.ever_established() {
+            return None;
+        }
+        if self.link.phase() == Phase::Refused {
+            return Some(LinkProblem::Refused);
+        }
+        if now_ns - since_ns < self.link_timeout_ns {
+            return None;
+        }
+        if let Some(e) = &self.send_error {
+            return Some(LinkProblem::SendFailed(e.clone()));
+        }
+        if self.link.bad_answers > 0 {
+            return Some(LinkProblem::BadAnswers(self.link.bad_answers));
+        }
+        Some(LinkProblem::NoAnswer(self.link.initiations))
+    }
+
+    /// The message for `p`, with what to do.
+    pub fn explain(&self, p: &LinkProblem, timeout_ms: u64) -> String {
+        let robot = self.link.robot_key();
+        let fp = robot.fingerprint();
+        match p {
+            LinkProblem::SendFailed(e) => format!(
+                "cannot reach the gateway at {}: {e}. Is the robot's gateway running there \
+                 ([gateway] listen), and is this address right?",
+                self.gateway
+            ),
+            LinkProblem::Refused => format!(
+                "the robot at {} refused this operator's key: add it to the robot's \
+                 [gateway] operators (`yonder keygen --check` on this PC prints the line)",
+                self.gateway
+            ),
+            LinkProblem::BadAnswers(n) => format!(
+                "{n} answer(s) from {} did not authenticate as the robot with public key \
+                 fingerprint {fp}: psk-file must be the robot's pre-shared key (or absent if \
+                 the robot has none), and robot-public-key the robot's key",
+                self.gateway
+            ),
+            LinkProblem::NoAnswer(n) => format!(
+                "no answer from the gateway at {} within {timeout_ms} ms ({n} handshake(s) \
+                 sent). Check that the robot's gateway runs and listens there ([gateway] \
+                 listen), that UDP reaches it, and that robot-public-key is the robot's: the \
+                 gateway answers only handshakes made for its key, and this operator expects \
+                 the robot key with fingerprint {fp}",
+                self.gateway
+            ),
+        }
+    }
+
+    /// An operator stop now (a key, a button): the datagram to send, if a stop was not
+    /// already outstanding.
+    pub fn stop_now(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let o = self.local.stop(now_ns)?;
+        self.send_outgoing(o, now_ns, out)
+    }
+
+    /// The outstanding stop again, when its resend is due (every ping period, until the
+    /// robot acknowledges it).
+    pub fn stop_due(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let o = self.local.stop_due(now_ns)?;
+        self.send_outgoing(o, now_ns, out)
+    }
+
+    fn send_outgoing(&mut self, o: Outgoing, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        let Outgoing::Stop { epoch, stop_id, .. } = o else {
+            return None;
+        };
+        self.stop_sends.push(StopRecord {
+            stop_id,
+            sent_ns: now_ns,
+        });
+        self.status.stop = self.local.stop_state();
+        self.seal(&Message::Stop(wire::Stop { epoch, stop_id }), now_ns, out)
+    }
+
+    fn note_stop_ack(&mut self, ack: u32, now_ns: i64) {
+        let before = self.local.stop_state();
+        self.local.on_stop_ack(ack);
+        let after = self.local.stop_state();
+        if before != after
+            && let StopState::Acknowledged { stop_id } = after
+        {
+            self.stop_acks.push((stop_id, now_ns));
+        }
+        self.status.stop = after;
     }
 
     /// One local step at `now_ns`: the datagram to send, if any.
@@ -242,6 +439,7 @@ impl OperatorCore {
             Outgoing::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -260,22 +458,31 @@ impl OperatorCore {
                 self.status.last_issued = Some(index);
                 Some(Message::Command(wire::Command {
                     index,
+                    after_stop,
                     epoch,
                     v_cm_s: twist.v,
                     omega_rad_s: twist.omega,
                     issue_ns,
                 }))
             }
-            Outgoing::Stop { epoch, .. } => Some(Message::Stop(wire::Stop { epoch })),
-            Outgoing::Nothing => None,
+            o @ Outgoing::Stop { .. } => {
+                let n = self.send_outgoing(o, now_ns, out);
+                self.status.epoch = self.local.epoch();
+                return (step, n);
+            }
+            Outgoing::Hold | Outgoing::Nothing => None,
         };
         self.status.epoch = self.local.epoch();
+        self.status.stop = self.local.stop_state();
         let n = msg.and_then(|m| self.seal(&m, now_ns, out));
         (step, n)
     }
 
-    /// A ping, when due.
+    /// A ping, when due (and a session is up).
     pub fn ping(&mut self, now_ns: i64, out: &mut [u8]) -> Option<usize> {
+        if !self.link.can_send(now_ns) {
+            return None;
+        }
         // Further away than a period: the clock jumped back; ping now rather than after the
         // jump's length.
         if now_ns < self.next_ping_ns && self.next_ping_ns - now_ns <= self.ping_period_ns {
@@ -303,24 +510,52 @@ impl OperatorCore {
             self.foreign += 1;
             return None;
         }
-        let rx = self
-            .receiver
-            .receive(bytes, from, now_ns, unix_ms_now())
-            .ok()?;
-        if rx.new_session {
-            self.clock.reset();
-            self.figures.on_new_session(rx.header.seq);
-        }
-        self.figures.on_accepted(rx.header.seq);
+        let decoded = match self.link.receive(bytes, now_ns) {
+            OperatorEvent::Message(d) => d,
+            OperatorEvent::Established { first } => {
+                if first {
+                    tracing::info!(
+                        "session with the robot at {} established (robot key fingerprint {})",
+                        self.gateway,
+                        self.link.robot_key().fingerprint()
+                    );
+                }
+                self.status.phase = Phase::Established;
+                // A session's counters start at 0: the console's loss figures restart.
+                self.figures.on_new_session(0);
+                // The first datagram of the session confirms it at the robot: a ping, which
+                // also starts the clock sync at once.
+                self.next_ping_ns = now_ns;
+                return self.ping(now_ns, out);
+            }
+            OperatorEvent::Refused => {
+                self.status.phase = Phase::Refused;
+                tracing::error!(
+                    "the robot at {} refused this operator's key: it is not on its [gateway] \
+                     operators",
+                    self.gateway
+                );
+                return None;
+            }
+            OperatorEvent::Cookie => {
+                tracing::debug!("the gateway is under load: hand-shaking again with its cookie");
+                return None;
+            }
+            OperatorEvent::Dropped(_) => return None,
+        };
+        self.figures.on_accepted(decoded.header.counter);
         self.last_rx_ns = Some(now_ns);
-        match rx.msg {
+        match decoded.msg {
             Message::Feedback(f) => {
                 let pose = Pose::new(f.x_cm, f.y_cm, f.theta_rad);
                 let measured_local = self.clock.remote_to_local_ns(f.pose_ns);
+                self.note_stop_ack(f.stop_ack, now_ns);
+                self.announced |= f.flags & wire::FLAG_RESYNC != 0;
                 self.local.on_feedback(
                     &FeedbackIn {
                         j: f.j,
                         epoch: f.epoch,
+                        stop_ack: f.stop_ack,
                         pose,
                         ranges: f.ranges_cm,
                         measured_ns: measured_local.unwrap_or(now_ns),
@@ -369,6 +604,9 @@ impl OperatorCore {
                 self.status.robot_rtt_us =
                     (h.link_rtt_us != wire::NO_DATA_US).then_some(h.link_rtt_us);
                 self.status.loop_overruns = h.loop_overruns;
+                self.status.drive = Some(h.drive);
+                self.status.silence_stop_ms = Some(h.silence_stop_ms);
+                self.note_stop_ack(h.stop_ack, now_ns);
                 self.health = Some(h);
                 None
             }
@@ -405,6 +643,8 @@ impl OperatorCore {
 
     /// Refreshes the link part of the status.
     pub fn update_status(&mut self, now_ns: i64) {
+        self.status.phase = self.link.phase();
+        self.status.stop = self.local.stop_state();
         self.status.link_up = self.link_up(now_ns);
         self.status.rtt_ns = self.clock.rtt_ns();
         self.status.offset_ns = self.clock.offset_ns();
@@ -480,9 +720,30 @@ pub fn status_line(s: &Status) -> String {
         (Some(i), None) => (i + 1).to_string(),
         _ => "0".into(),
     };
+    let stop = match s.stop {
+        StopState::Driving => String::new(),
+        StopState::Pending { .. } => " | STOPPING, not yet acknowledged".into(),
+        StopState::Acknowledged { .. } => " | STOPPED, acknowledged".into(),
+    };
+    let drive = match s.drive {
+        Some(Drive::Other) => " | another operator drives",
+        Some(Drive::Nobody) => " | nobody drives",
+        _ => "",
+    };
+    let silence = match s.silence_stop_ms {
+        Some(0) => " | on silence: finish path".to_string(),
+        Some(ms) => format!(" | on silence: stop after {ms} ms"),
+        None => String::new(),
+    };
+    let link = match (s.phase, s.link_up) {
+        (Phase::Refused, _) => "REFUSED",
+        (Phase::Connecting, _) => "CONNECTING",
+        (Phase::Established, true) => "up  ",
+        (Phase::Established, false) => "DOWN",
+    };
     format!(
-        "link {} rtt {} ms offset {} ms | cmd {} backlog {} | err {} cm | epoch {} resyncs {} | notices {}{}",
-        if s.link_up { "up  " } else { "DOWN" },
+        "link {} rtt {} ms offset {} ms | cmd {} backlog {} | err {} cm | epoch {} resyncs {} | notices {}{}{stop}{drive}{silence}",
+        link,
         ms(s.rtt_ns),
         ms(s.offset_ns),
         s.last_issued.map_or("-".into(), |i| i.to_string()),
@@ -505,6 +766,13 @@ pub struct OperatorRun {
     /// Every clock-sync ping with its round trip: the link's latency as the operator saw it.
     pub pings: Vec<PingRecord>,
     pub dropped_datagrams: u64,
+    /// Every datagram that carried a stop (first sends and resends), and when each stop was
+    /// acknowledged by the robot.
+    pub stop_sends: Vec<StopRecord>,
+    pub stop_acks: Vec<(u32, i64)>,
+    /// Handshakes sent and sessions established (rekeys included).
+    pub initiations: u64,
+    pub sessions: u64,
     /// The clock synchronisation's counters at the end (steps = clock jumps detected).
     pub clock: ClockSyncCounters,
     /// Times the issue schedule was re-anchored because the operator's clock jumped.
@@ -515,7 +783,7 @@ pub struct OperatorRun {
     /// Datagrams from any other address, ignored.
     pub foreign: u64,
     /// The epoch each command of `trace.commands` was issued in, in the same order.
-    pub command_epochs: Vec<u32>,
+    pub command_epochs: Vec<u64>,
     /// Round-trip time of every clock-sync exchange (ns).
     pub clock_rtt: Histogram<u64>,
     /// The clock-sync estimate at the end: best round trip of its window and offset (ns).
@@ -616,14 +884,8 @@ pub fn run_operator(
     clock: &dyn Clock,
     console: ConsoleOptions,
 ) -> anyhow::Result<OperatorRun> {
-    let monotonic_ns = || clock.now_ns();
-    let s = &cfg.section;
-    let scenario = load_scenario(&s.scenario)?;
-    let keys = load_key_file(&s.key_file)
-        .with_context(|| format!("operator: key-file = {}", s.key_file.display()))?;
-    let session =
-        new_session_id().map_err(|e| anyhow::anyhow!("operator: drawing a session id: {e}"))?;
-    let keyboard = keyboard || s.input == Input::Keyboard;
+    let scenario = load_scenario(&cfg.section.scenario)?;
+    let keyboard = keyboard || cfg.section.input == Input::Keyboard;
     let robot = scenario.file.remote.robot;
     let driver = keyboard.then(|| {
         Driver::Keyboard(KeyboardOperator::new(
@@ -631,19 +893,75 @@ pub fn run_operator(
             robot.omega_max_rad_s,
         ))
     });
-    let mut core = OperatorCore::new(cfg, &scenario, keys, session, driver)?;
+    run_driven(cfg, &scenario, driver, shutdown, clock, console)
+}
+
+/// [`run_with_clock`] with `driver` deciding instead of the scenario's operator.
+pub fn run_with_driver(
+    cfg: &OperatorConfig,
+    driver: Driver,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+) -> anyhow::Result<OperatorRun> {
+    let scenario = load_scenario(&cfg.section.scenario)?;
+    let console = ConsoleOptions {
+        addr: cfg.web,
+        keep_open: false,
+    };
+    run_driven(cfg, &scenario, Some(driver), shutdown, clock, console)
+}
+
+/// The wall clock in Unix ns (0 before 1970): the handshake's timestamp.
+pub fn unix_ns_now() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| u64::try_from(d.as_nanos()).unwrap_or(u64::MAX))
+}
+
+fn run_driven(
+    cfg: &OperatorConfig,
+    scenario: &Scenario,
+    driver: Option<Driver>,
+    shutdown: &Shutdown,
+    clock: &dyn Clock,
+    console: ConsoleOptions,
+) -> anyhow::Result<OperatorRun> {
+    let monotonic_ns = || clock.now_ns();
+    let s = &cfg.section;
+    let keys = cfg.load_keys()?;
+    let own_fingerprint = keys.0.public().fingerprint();
+    let keyboard = matches!(driver, Some(Driver::Keyboard(_)));
+    let mut core = OperatorCore::new(cfg, scenario, keys, driver)?;
     let socket =
         UdpSocket::bind(cfg.bind).with_context(|| format!("operator: binding {}", cfg.bind))?;
+    // Connected: the kernel passes only the gateway's datagrams, and reports what ICMP says
+    // about the gateway's address (nothing listens there) as send errors.
+    socket.connect(cfg.gateway).with_context(|| {
+        format!(
+            "operator: cannot address the gateway {} from {}",
+            cfg.gateway, cfg.bind
+        )
+    })?;
     socket.set_nonblocking(true)?;
-    let period_ns = s_to_ns(scenario.file.local.period_s);
-    let start = monotonic_ns();
+    tracing::info!(
+        "hand-shaking with the robot at {}, expecting its key with fingerprint {}; this \
+         operator's key has fingerprint {own_fingerprint}",
+        cfg.gateway,
+        cfg.robot_key.fingerprint()
+    );
     let mut web = match console.addr {
         Some(addr) => {
-            let limits = console_driver(&mut core, &scenario, console.keep_open);
+            let limits = console_driver(&mut core, scenario, console.keep_open);
             let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
-            let c =
-                web::Console::start(addr, &scenario, cfg.architecture, start, timeout_ns, limits)
-                    .with_context(|| format!("operator: web = {addr}"))?;
+            let c = web::Console::start(
+                addr,
+                scenario,
+                cfg.architecture,
+                monotonic_ns(),
+                timeout_ns,
+                limits,
+            )
+            .with_context(|| format!("operator: web = {addr}"))?;
             // The user interface, like the status line: always shown.
             eprintln!("operator: console at {}\r", c.url());
             Some(c)
@@ -656,19 +974,94 @@ pub fn run_operator(
         None
     };
     let mut parser = KeyParser::default();
+    let mut buf = [0u8; 2048];
+    let mut out = [0u8; 2048];
+    let mut init = [0u8; INIT_LEN];
+    let send = |core: &mut OperatorCore, bytes: &[u8]| {
+        if let Err(e) = socket.send(bytes) {
+            core.send_failed(&e);
+        }
+    };
+    // Everything waiting, through the link. An error here is what ICMP said about an
+    // earlier send (a connected socket reports it on the next call): nothing listens there.
+    let receive = |core: &mut OperatorCore, buf: &mut [u8], out: &mut [u8]| loop {
+        match socket.recv(buf) {
+            Ok(n) => {
+                if let Some(len) = core.on_datagram(&buf[..n], cfg.gateway, monotonic_ns(), out) {
+                    send(core, &out[..len]);
+                }
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => break,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => {
+                core.send_failed(&e);
+                break;
+            }
+        }
+    };
+    let run_ns = s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s));
+
+    // No command is issued before the robot answered and announced the epoch of this run (its
+    // first command would be refused as of an older one): the schedule starts with the
+    // session. An announcement lost on the way costs a link timeout; the gateway repeats it
+    // for a command of an old epoch.
+    let connect_start = monotonic_ns();
+    let mut established_at: Option<i64> = None;
+    let mut told = false;
+    loop {
+        let now = monotonic_ns();
+        if shutdown.is_requested() {
+            anyhow::bail!("operator: stopped before a session with the robot was established");
+        }
+        if let Some(t) = terminal.as_mut() {
+            t.poll(&mut parser, |key| core.driver.terminal_key(key));
+        }
+        if let Some(w) = web.as_mut() {
+            w.drain_inputs(&mut core, now);
+            w.publish(&core, now, snapshot::Phase::Running, false);
+        }
+        if core.handshake(now, unix_ns_now(), &mut init)? {
+            send(&mut core, &init);
+        }
+        receive(&mut core, &mut buf, &mut out);
+        if core.link().ever_established() {
+            let at = *established_at.get_or_insert(now);
+            if core.announced || now - at >= s_to_ns(s.link_timeout_ms as f64 * 1e-3) {
+                break;
+            }
+        }
+        if let Some(p) = core.problem(connect_start, now) {
+            let message = core.explain(&p, s.link_timeout_ms);
+            if p == LinkProblem::Refused {
+                anyhow::bail!("operator: {message}");
+            }
+            if now - connect_start >= run_ns {
+                anyhow::bail!(
+                    "operator: no session with the robot was ever established in {:.1} s: {message}",
+                    run_ns as f64 * 1e-9
+                );
+            }
+            if !told {
+                told = true;
+                tracing::error!("{message}; still trying");
+            }
+        }
+        std::thread::sleep(std::time::Duration::from_millis(2));
+    }
+
     if keyboard {
         eprintln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
     }
+    let period_ns = s_to_ns(scenario.file.local.period_s);
+    let start = monotonic_ns();
     let mut end_issue = if console.keep_open {
         i64::MAX
     } else {
-        start + s_to_ns(s.duration_s.unwrap_or(scenario.file.duration_s))
+        start + run_ns
     };
     let mut next_step = start;
     let mut done_at: Option<i64> = None;
     let mut next_status = start;
-    let mut buf = [0u8; 2048];
-    let mut out = [0u8; 2048];
     let mut last_issue = start;
     let mut schedule_jumps = 0u32;
     let mut issue_lateness = crate::health::new_histogram();
@@ -684,19 +1077,30 @@ pub fn run_operator(
         if shutdown.is_requested() {
             break;
         }
+        let mut space = false;
         if let Some(t) = terminal.as_mut() {
-            t.poll(&mut parser, |key| core.driver.terminal_key(key));
+            t.poll(&mut parser, |key| {
+                space |= key == keyboard::Key::Space;
+                core.driver.terminal_key(key);
+            });
         }
         if let Some(w) = web.as_mut() {
-            w.drain_inputs(&mut core, now);
+            // The page's STOP (and its space bar) is the terminal's space: sent at once.
+            space |= w.drain_inputs(&mut core, now);
         }
-        while let Ok((n, from)) = socket.recv_from(&mut buf) {
-            if let Some(len) = core.on_datagram(&buf[..n], from, monotonic_ns(), &mut out) {
-                let _ = socket.send_to(&out[..len], cfg.gateway);
-            }
+        if space && let Some(len) = core.stop_now(now, &mut out) {
+            // At once, not at the next period.
+            send(&mut core, &out[..len]);
+        }
+        receive(&mut core, &mut buf, &mut out);
+        if core.handshake(now, unix_ns_now(), &mut init)? {
+            send(&mut core, &init);
+        }
+        if let Some(len) = core.stop_due(now, &mut out) {
+            send(&mut core, &out[..len]);
         }
         if let Some(len) = core.ping(now, &mut out) {
-            let _ = socket.send_to(&out[..len], cfg.gateway);
+            send(&mut core, &out[..len]);
         }
         let off_schedule =
             now < next_step - period_ns || now > next_step + SCHEDULE_JUMP_PERIODS * period_ns;
@@ -719,7 +1123,7 @@ pub fn run_operator(
             issue_lateness.saturating_record(u64::try_from(now - next_step).unwrap_or(0));
             let (step, n) = core.step(next_step, &mut out);
             if let Some(len) = n {
-                let _ = socket.send_to(&out[..len], cfg.gateway);
+                send(&mut core, &out[..len]);
                 last_issue = next_step;
             }
             if step.outgoing == Outgoing::Nothing {
@@ -747,7 +1151,7 @@ pub fn run_operator(
                         core.local.next_index()
                     ),
                 };
-                w.report(core.trace(&scenario), label);
+                w.report(core.trace(scenario), label);
             }
             let phase = if done_at.is_some() {
                 snapshot::Phase::Draining
@@ -789,7 +1193,7 @@ pub fn run_operator(
             eprintln!("operator: {}", status_line(&core.status));
         }
     }
-    let trace = core.trace(&scenario);
+    let trace = core.trace(scenario);
     let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
     if let Some(mut w) = web.take() {
         if !w.report_sent() {
@@ -798,15 +1202,20 @@ pub fn run_operator(
         w.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true);
         w.finish(std::time::Duration::from_secs(2));
     }
+    let rx = core.link().counters();
     Ok(OperatorRun {
         metrics,
         trace,
         notices: core.notices.iter().map(|(_, n)| *n).collect(),
         pings: core.pings.clone(),
-        dropped_datagrams: core.receiver().counters().dropped_total(),
+        dropped_datagrams: rx.dropped_total(),
+        stop_sends: core.stop_sends.clone(),
+        stop_acks: core.stop_acks.clone(),
+        initiations: core.link().initiations,
+        sessions: core.link().sessions,
         clock: core.clock().counters(),
         schedule_jumps,
-        rx: core.receiver().counters(),
+        rx,
         foreign: core.foreign,
         clock_rtt_best_ns: core.clock().rtt_ns(),
         clock_offset_ns: core.clock().offset_ns(),
@@ -881,4 +1290,175 @@ pub fn write_report(
         path_follower_options: Vec::new(),
     };
     crate::experiment::write_outputs(dir, &scenario, &[(arch, r.trace.clone())], &report)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::link::fuzz::{fuzz_key, fuzz_robot};
+    use crate::link::{RobotEvent, RobotLink};
+
+    const MS: i64 = 1_000_000;
+    const GATEWAY: &str = "127.0.0.1:7700";
+
+    fn core(robot_key: &crate::link::PublicKey) -> OperatorCore {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+        let cfg = OperatorConfig::parse(
+            &dir.join("config/test-operator.toml"),
+            &format!(
+                "[operator]\ngateway = \"{GATEWAY}\"\nkey-file = \"k\"\nrobot-public-key = \"{robot_key}\"\n\
+                 scenario = \"../scenarios/thesis-sim.toml\"\nlink-timeout-ms = 1000\nping-period-ms = 500\n"
+            ),
+        )
+        .unwrap();
+        let scenario = load_scenario(&cfg.section.scenario).unwrap();
+        OperatorCore::new(&cfg, &scenario, (fuzz_key(0x10), None), None).unwrap()
+    }
+
+    fn gateway() -> SocketAddr {
+        GATEWAY.parse().unwrap()
+    }
+
+    /// Runs the handshake between `op` and `robot` at `now`; returns the confirming ping.
+    fn connect(op: &mut OperatorCore, robot: &mut RobotLink, now: i64) {
+        let mut init = [0u8; INIT_LEN];
+        let mut out = [0u8; 2048];
+        assert!(op.handshake(now, 1, &mut init).unwrap());
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let RobotEvent::Reply(n) = robot.receive(&init, from, now, &mut out) else {
+            panic!()
+        };
+        let reply = out[..n].to_vec();
+        let ping = op
+            .on_datagram(&reply, gateway(), now, &mut out)
+            .expect("a ping confirms");
+        let confirm = out[..ping].to_vec();
+        assert!(matches!(
+            robot.receive(&confirm, from, now, &mut out),
+            RobotEvent::Message { .. }
+        ));
+    }
+
+    /// Finding 5 of issue 12: within link-timeout-ms the operator knows what is wrong, on its
+    /// own clock.
+    #[test]
+    fn the_operator_says_what_is_wrong_within_the_link_timeout() {
+        // No answer at all.
+        let mut op = core(&fuzz_key(0x40).public());
+        let mut init = [0u8; INIT_LEN];
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        assert_eq!(op.problem(0, 999 * MS), None, "before the timeout");
+        let p = op.problem(0, 1_000 * MS).expect("at the timeout");
+        assert_eq!(p, LinkProblem::NoAnswer(1));
+        let text = op.explain(&p, 1000);
+        assert!(
+            text.contains("no answer from the gateway at 127.0.0.1:7700 within 1000 ms"),
+            "{text}"
+        );
+        assert!(
+            text.contains(&fuzz_key(0x40).public().fingerprint().to_string()),
+            "the expected robot fingerprint: {text}"
+        );
+        // A send error (nothing listening) is named.
+        op.send_failed(&std::io::Error::from_raw_os_error(libc::ECONNREFUSED));
+        let p = op.problem(0, 1_000 * MS).unwrap();
+        assert!(op.explain(&p, 1000).contains("refused"), "{p:?}");
+
+        // Refused: the robot does not know this operator; said at once.
+        let mut op = core(&fuzz_key(0x40).public());
+        let mut stranger_robot = RobotLink::new(
+            fuzz_key(0x40),
+            None,
+            &[],
+            crate::link::LinkParams::default(),
+        )
+        .unwrap();
+        let mut out = [0u8; 2048];
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let RobotEvent::Reply(n) = stranger_robot.receive(&init, from, 0, &mut out) else {
+            panic!()
+        };
+        let reply = out[..n].to_vec();
+        assert_eq!(op.on_datagram(&reply, gateway(), MS, &mut out), None);
+        assert_eq!(op.problem(0, MS), Some(LinkProblem::Refused));
+        assert!(
+            op.explain(&LinkProblem::Refused, 1000)
+                .contains("[gateway] operators")
+        );
+
+        // Answers from a robot with another key do not authenticate.
+        let mut op = core(&fuzz_key(0x41).public());
+        let mut wrong = fuzz_robot();
+        assert!(op.handshake(0, 1, &mut init).unwrap());
+        // The fuzz robot only answers handshakes made for its key: nothing comes back.
+        assert!(matches!(
+            wrong.receive(&init, from, 0, &mut out),
+            RobotEvent::Dropped(crate::link::DropReason::BadMac1)
+        ));
+        assert_eq!(op.problem(0, 1_000 * MS), Some(LinkProblem::NoAnswer(1)));
+    }
+
+    #[test]
+    fn a_stop_goes_at_once_is_resent_every_ping_period_and_shows_when_acknowledged() {
+        let mut robot = fuzz_robot();
+        let mut op = core(&fuzz_key(0x40).public());
+        connect(&mut op, &mut robot, 0);
+        assert_eq!(op.problem(0, 5_000 * MS), None, "established");
+        let mut out = [0u8; 2048];
+        let from: SocketAddr = "127.0.0.1:40000".parse().unwrap();
+        let n = op.stop_now(10 * MS, &mut out).expect("a stop at once");
+        let first = out[..n].to_vec();
+        let mut rx = [0u8; 2048];
+        let RobotEvent::Message { decoded, .. } = robot.receive(&first, from, 10 * MS, &mut rx)
+        else {
+            panic!()
+        };
+        assert_eq!(
+            decoded.msg,
+            Message::Stop(wire::Stop {
+                epoch: 0,
+                stop_id: 1
+            })
+        );
+        assert_eq!(op.stop_now(11 * MS, &mut out), None, "one stop outstanding");
+        assert_eq!(op.stop_due(509 * MS, &mut out), None);
+        assert!(
+            op.stop_due(510 * MS, &mut out).is_some(),
+            "resent after a ping period"
+        );
+        op.update_status(510 * MS);
+        assert!(status_line(&op.status).contains("STOPPING, not yet acknowledged"));
+        // The robot's health summary acknowledges it.
+        let health = Message::Health(wire::Health {
+            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
+            loop_overruns: 0,
+            loop_lateness_p99_us: 0,
+            service_restarts: 0,
+            services_alive: 0,
+            link_rx_ok: 0,
+            link_rx_dropped: 0,
+            link_rtt_us: wire::NO_DATA_US,
+            link_offset_ns: 0,
+            silence_stop_ms: 1500,
+            drive: Drive::You,
+            stop_ack: 1,
+        });
+        let peer = robot.connected(600 * MS).next().unwrap().id;
+        let (n, _) = robot.seal_to(peer, &health, 600 * MS, &mut rx).unwrap();
+        let h = rx[..n].to_vec();
+        op.on_datagram(&h, gateway(), 600 * MS, &mut out);
+        op.update_status(600 * MS);
+        let line = status_line(&op.status);
+        assert!(line.contains("STOPPED, acknowledged"), "{line}");
+        assert!(line.contains("on silence: stop after 1500 ms"), "{line}");
+        assert_eq!(op.status.stop, StopState::Acknowledged { stop_id: 1 });
+        assert_eq!(
+            op.stop_due(5_000 * MS, &mut out),
+            None,
+            "no resend once acknowledged"
+        );
+        assert_eq!(op.stop_sends.len(), 2);
+        assert_eq!(op.stop_acks, vec![(1, 600 * MS)]);
+    }
 }

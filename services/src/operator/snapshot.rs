@@ -68,16 +68,28 @@ pub enum DriverKind {
     ConsoleIdle,
 }
 
-/// Whether the operator issued a stop. (The link's acknowledgement is a later addition.)
+/// Where the operator's last stop stands: the local site's [`teleop::local::StopState`], with
+/// the step it was issued at.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
 #[serde(rename_all = "kebab-case", tag = "state")]
 pub enum StopState {
-    /// The last step sent a command.
+    /// No stop outstanding: the operator drives (or never stopped).
     #[default]
     Driving,
-    /// The operator sent a stop at step `index` (`at_ns`, operator clock) and has not driven
-    /// since: "STOP sent".
-    Sent { index: u32, at_ns: i64 },
+    /// Stop `stop_id` was sent at step `index` (`at_ns`, operator clock) and the robot has
+    /// not acknowledged it yet: it is resent every ping period. "STOP sent".
+    Sent {
+        stop_id: u32,
+        index: u32,
+        at_ns: i64,
+    },
+    /// The robot executed stop `stop_id` and holds it until the operator drives again:
+    /// "STOPPED, acknowledged".
+    Acknowledged {
+        stop_id: u32,
+        index: u32,
+        at_ns: i64,
+    },
 }
 
 /// The run's phase, for the page's banner.
@@ -135,15 +147,17 @@ pub enum EventKind {
         #[serde(serialize_with = "reason_name")]
         reason: NoticeReason,
         index: u32,
-        epoch: u32,
+        epoch: u64,
         detail: i64,
     },
     /// The virtual robot was re-synchronised to the real one (a new epoch at the robot).
-    Resync { epoch: u32, pose: Pose },
+    Resync { epoch: u64, pose: Pose },
     /// The link came up (a datagram after silence) or went down (`link-timeout-ms`).
     Link { up: bool },
-    /// The operator sent a stop.
-    StopSent { index: u32 },
+    /// The operator sent stop `stop_id` at step `index`.
+    StopSent { stop_id: u32, index: u32 },
+    /// The robot acknowledged stop `stop_id`: it holds the robot.
+    StopAcknowledged { stop_id: u32 },
 }
 
 fn reason_name<S: serde::Serializer>(r: &NoticeReason, s: S) -> Result<S::Ok, S::Error> {
@@ -321,7 +335,7 @@ pub struct OperatorSnapshot {
     pub virtual_pose: Pose,
     /// The last real feedback P_r(j).
     pub feedback: Option<FeedbackView>,
-    pub epoch: u32,
+    pub epoch: u64,
     pub resyncs: u64,
     /// ‖P_e(j) − P_r(j)‖ of the last feedback: the path error as the operator can know it.
     pub path_error_cm: Option<f64>,
@@ -519,27 +533,48 @@ impl SnapshotBuilder {
                 EventKind::Resync {
                     epoch: match step.outgoing {
                         Outgoing::Command { epoch, .. } | Outgoing::Stop { epoch, .. } => epoch,
-                        Outgoing::Nothing => 0,
+                        Outgoing::Hold | Outgoing::Nothing => 0,
                     },
                     pose: step.virtual_pose,
                 },
             );
         }
-        match step.outgoing {
-            Outgoing::Stop { index, .. } => {
-                if self.stop == StopState::Driving {
-                    self.event(now_ns, EventKind::StopSent { index });
+    }
+
+    /// Follows the local site's stop: the first send of a stop and its acknowledgement are
+    /// logged once each.
+    fn follow_stop(&mut self, core: &OperatorCore, now_ns: i64) {
+        use teleop::local::StopState as Local;
+        self.stop = match (core.local.stop_state(), self.stop) {
+            (Local::Driving, _) => StopState::Driving,
+            (Local::Pending { stop_id, since_ns }, old) => match old {
+                StopState::Sent { stop_id: s, .. } if s == stop_id => old,
+                _ => {
+                    let index = core.local.next_index();
+                    self.event(now_ns, EventKind::StopSent { stop_id, index });
+                    StopState::Sent {
+                        stop_id,
+                        index,
+                        at_ns: since_ns,
+                    }
                 }
-                self.stop = StopState::Sent {
-                    index,
-                    at_ns: now_ns,
-                };
-            }
-            Outgoing::Command { twist, .. } if twist != Twist::ZERO => {
-                self.stop = StopState::Driving;
-            }
-            _ => {}
-        }
+            },
+            (Local::Acknowledged { stop_id }, old) => match old {
+                StopState::Acknowledged { stop_id: s, .. } if s == stop_id => old,
+                _ => {
+                    self.event(now_ns, EventKind::StopAcknowledged { stop_id });
+                    let (index, at_ns) = match old {
+                        StopState::Sent { index, at_ns, .. } => (index, at_ns),
+                        _ => (core.local.next_index(), now_ns),
+                    };
+                    StopState::Acknowledged {
+                        stop_id,
+                        index,
+                        at_ns,
+                    }
+                }
+            },
+        };
     }
 
     /// Fills `s` from the core at `now_ns`. Allocates nothing while the bounds hold.
@@ -699,10 +734,11 @@ impl SnapshotBuilder {
             down_expected,
             pings_unanswered: unanswered,
             pings_sent: sent,
-            rx_dropped: core.receiver().counters().dropped_total(),
+            rx_dropped: core.link().counters().dropped_total(),
             robot_rtt_us: core.status.robot_rtt_us,
             robot_overruns: core.status.loop_overruns,
         };
+        self.follow_stop(core, now_ns);
         s.stop = self.stop;
         s.events = self.events;
         s.delays = f.delays;
@@ -735,6 +771,8 @@ fn driver_kind(d: &Driver) -> DriverKind {
         Driver::Scenario(ScenarioOperator::Waypoint(_)) => DriverKind::Waypoint,
         Driver::Scenario(_) => DriverKind::Script,
         Driver::Keyboard(_) => DriverKind::Keyboard,
+        // Tests' and tools' operators drive as a script would.
+        Driver::Other(_) => DriverKind::Script,
         Driver::Console(c) => c.kind().unwrap_or_else(|| driver_kind(c.base())),
     }
 }

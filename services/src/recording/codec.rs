@@ -123,7 +123,7 @@ macro_rules! int_field {
         }
     )*};
 }
-int_field!(u8, u32, u64, i64);
+int_field!(u8, u16, u32, u64, i64);
 
 impl JsonField for f64 {
     fn to_json(&self) -> Value {
@@ -409,25 +409,26 @@ bus_json!(VisionPoseV1 = "yonder.v1.VisionPose" {
     x_cm: num, y_cm: num, theta_rad: num, frame: num, capture_ns: stamp, quality: num,
 });
 bus_json!(RobotRangesV1 = "yonder.v1.RobotRanges" { ranges_cm: num, status: num });
-bus_json!(WheelCmdV1 = "yonder.v1.WheelCmd" {
+bus_json!(WheelCmdV2 = "yonder.v2.WheelCmd" {
     v_cm_s: num, omega_rad_s: num, left_cm_s: num, right_cm_s: num, pose_origin_ns: stamp,
     tick: num, pose_x_cm: num, pose_y_cm: num, pose_theta_rad: num, forward_cap_cm_s: num,
     flags: num, epoch: num, active_index: num, started_first: num, started_count: num,
-    resync_reason: num,
+    resync_reason: num, stop_ack: num,
 });
-bus_json!(OperatorCommandV1 = "yonder.v1.OperatorCommand" {
+bus_json!(OperatorCommandV2 = "yonder.v2.OperatorCommand" {
     // operator_send_ns is on the operator PC's clock: a replay moves it with the rest, so
     // that the robot-clock estimate issue_ns = send − offset keeps its meaning.
     operator_send_ns: stamp, arrival_ns: stamp, issue_ns: istamp, v_cm_s: num,
-    omega_rad_s: num, session: num, epoch: num, index: num, flags: num, kind: num,
+    omega_rad_s: num, session: num, epoch: num, index: num, flags: num, stop_id: num,
+    after_stop: num, kind: num,
 });
-bus_json!(FilterCommandV1 = "yonder.v1.FilterCommand" {
+bus_json!(FilterCommandV2 = "yonder.v2.FilterCommand" {
     emit_ns: stamp, issue_ns: istamp, v_cm_s: num, omega_rad_s: num, index: num, epoch: num,
-    backlog: num, catch_up: num, kind: num,
+    backlog: num, stop_id: num, after_stop: num, catch_up: num, kind: num,
 });
-bus_json!(RemoteFeedbackV1 = "yonder.v1.RemoteFeedback" {
+bus_json!(RemoteFeedbackV2 = "yonder.v2.RemoteFeedback" {
     pose_ns: stamp, x_cm: num, y_cm: num, theta_rad: num, ranges_cm: num, index: num,
-    epoch: num, flags: num, resync_reason: num,
+    epoch: num, flags: num, resync_reason: num, stop_ack: num,
 });
 nested_json!(LoopStatV1 {
     name: text,
@@ -463,10 +464,22 @@ bus_json!(HealthV1 = "yonder.v1.Health" {
     pid: num, restarts: num, state: num, loop_count: num, topic_count: num, loops: num,
     topics: num,
 });
-bus_json!(LinkStateV1 = "yonder.v1.LinkState" {
+nested_json!(LinkPeerV2 {
+    name: text,
+    addr_ip: num,
+    connected_since_ns: num,
+    last_rx_ns: num,
+    accepted: num,
+    rtt_ns: num,
+    fingerprint: num,
+    addr_port: num,
+    driving: num,
+});
+bus_json!(LinkStateV2 = "yonder.v2.LinkState" {
     rtt_p50_ns: num, rtt_last_ns: num, clock_offset_ns: num, one_way_local_to_remote_ns: num,
     one_way_remote_to_local_ns: num, last_rx_ns: stamp, reordered: num, dropped: num,
-    loss_ppm: num, up: num,
+    queue_full: num, handshakes: num, cookie_replies: num, peers: num, loss_ppm: num, up: num,
+    peer_count: num,
 });
 
 #[cfg(test)]
@@ -516,31 +529,31 @@ mod tests {
             status: RobotRangesV1::STALE,
             _pad: 0,
         });
-        round_trip(WheelCmdV1 {
+        round_trip(WheelCmdV2 {
             header: header(),
             forward_cap_cm_s: f64::INFINITY,
             v_cm_s: -3.25,
-            flags: WheelCmdV1::ACTIVE | WheelCmdV1::RESYNC,
-            epoch: u32::MAX,
-            ..WheelCmdV1::default()
+            flags: WheelCmdV2::ACTIVE | WheelCmdV2::RESYNC,
+            epoch: u64::MAX,
+            ..WheelCmdV2::default()
         });
-        round_trip(OperatorCommandV1 {
+        round_trip(OperatorCommandV2 {
             header: header(),
             issue_ns: -5,
             index: 7,
             kind: CommandKind::Command as u8,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         });
-        round_trip(FilterCommandV1 {
+        round_trip(FilterCommandV2 {
             header: header(),
             issue_ns: i64::MIN,
             backlog: 3,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         });
-        round_trip(RemoteFeedbackV1 {
+        round_trip(RemoteFeedbackV2 {
             header: header(),
             ranges_cm: [40.0; RANGE_SENSORS],
-            ..RemoteFeedbackV1::default()
+            ..RemoteFeedbackV2::default()
         });
         let mut h = HealthV1 {
             header: header(),
@@ -554,23 +567,23 @@ mod tests {
         h.topics[0].set_topic("vision/pose");
         h.topics[0].lost = 12;
         round_trip(h);
-        round_trip(LinkStateV1 {
+        round_trip(LinkStateV2 {
             header: header(),
             clock_offset_ns: -77,
-            dropped: [1, 2, 3, 4, 5, 6, 7, 8],
+            dropped: std::array::from_fn(|i| i as u64 + 1),
             up: 1,
-            ..LinkStateV1::default()
+            ..LinkStateV2::default()
         });
     }
 
     #[test]
     fn nan_round_trips_as_nan() {
-        let m = WheelCmdV1 {
+        let m = WheelCmdV2 {
             v_cm_s: f64::NAN,
             forward_cap_cm_s: f64::NEG_INFINITY,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         };
-        let back = WheelCmdV1::from_json_bytes(&m.to_json_bytes()).unwrap();
+        let back = WheelCmdV2::from_json_bytes(&m.to_json_bytes()).unwrap();
         assert!(back.v_cm_s.is_nan());
         assert_eq!(back.forward_cap_cm_s, f64::NEG_INFINITY);
     }
@@ -622,13 +635,13 @@ mod tests {
 
     #[test]
     fn shifting_moves_robot_stamps_only_and_keeps_none() {
-        let mut c = OperatorCommandV1 {
+        let mut c = OperatorCommandV2 {
             header: header(),
             arrival_ns: 1_000,
             issue_ns: -10,
             operator_send_ns: 0,
             index: 5,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         };
         c.shift_stamps(500);
         assert_eq!(c.header.publish_ns, header().publish_ns + 500);
@@ -637,10 +650,10 @@ mod tests {
             (1_500, 490, 0)
         );
         assert_eq!(c.index, 5);
-        let mut l = LinkStateV1 {
+        let mut l = LinkStateV2 {
             rtt_p50_ns: 80,
             last_rx_ns: 10,
-            ..LinkStateV1::default()
+            ..LinkStateV2::default()
         };
         l.shift_stamps(5);
         assert_eq!(

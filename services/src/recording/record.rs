@@ -85,12 +85,12 @@ pub struct RecordArgs {
 pub enum Sample {
     Pose(VisionPoseV1),
     Ranges(RobotRangesV1),
-    Wheel(WheelCmdV1),
-    Operator(OperatorCommandV1),
-    Filter(FilterCommandV1),
-    Feedback(RemoteFeedbackV1),
+    Wheel(WheelCmdV2),
+    Operator(OperatorCommandV2),
+    Filter(FilterCommandV2),
+    Feedback(RemoteFeedbackV2),
     Health(HealthV1),
-    Link(LinkStateV1),
+    Link(LinkStateV2),
 }
 
 impl Sample {

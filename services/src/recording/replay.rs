@@ -93,17 +93,17 @@ pub struct ReplayArgs {
 }
 
 /// One decoded message, ready to publish. A whole recording is decoded before the first
-/// publish, so the rare large message (health) is boxed.
+/// publish, so the rare large messages (health, link state) are boxed.
 #[derive(Debug, Clone)]
 enum Decoded {
     Pose(VisionPoseV1),
     Ranges(RobotRangesV1),
-    Wheel(WheelCmdV1),
-    Operator(OperatorCommandV1),
-    Filter(FilterCommandV1),
-    Feedback(RemoteFeedbackV1),
+    Wheel(WheelCmdV2),
+    Operator(OperatorCommandV2),
+    Filter(FilterCommandV2),
+    Feedback(RemoteFeedbackV2),
     Health(Box<HealthV1>),
-    Link(LinkStateV1),
+    Link(Box<LinkStateV2>),
 }
 
 fn decode_as<T: BusJson>(m: &ReadMessage, wrap: fn(T) -> Decoded) -> anyhow::Result<Decoded> {
@@ -130,7 +130,7 @@ fn decode(m: &ReadMessage) -> anyhow::Result<Option<Decoded>> {
         OPERATOR_COMMAND => decode_as(m, Decoded::Operator)?,
         FILTER_COMMAND => decode_as(m, Decoded::Filter)?,
         REMOTE_FEEDBACK => decode_as(m, Decoded::Feedback)?,
-        LINK_STATE => decode_as(m, Decoded::Link)?,
+        LINK_STATE => decode_as(m, |l: LinkStateV2| Decoded::Link(Box::new(l)))?,
         h if h.starts_with(HEALTH_PREFIX) && !h.starts_with('/') => {
             decode_as(m, |h: HealthV1| Decoded::Health(Box::new(h)))?
         }
@@ -142,12 +142,12 @@ fn decode(m: &ReadMessage) -> anyhow::Result<Option<Decoded>> {
 enum AnyPub {
     Pose(Pub<VisionPoseV1>),
     Ranges(Pub<RobotRangesV1>),
-    Wheel(Pub<WheelCmdV1>),
-    Operator(Pub<OperatorCommandV1>),
-    Filter(Pub<FilterCommandV1>),
-    Feedback(Pub<RemoteFeedbackV1>),
+    Wheel(Pub<WheelCmdV2>),
+    Operator(Pub<OperatorCommandV2>),
+    Filter(Pub<FilterCommandV2>),
+    Feedback(Pub<RemoteFeedbackV2>),
     Health(Pub<HealthV1>),
-    Link(Pub<LinkStateV1>),
+    Link(Pub<LinkStateV2>),
 }
 
 fn refuse(topic: &str, bus: &Bus, e: PortError) -> anyhow::Error {
@@ -315,14 +315,14 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
         }
     }
     let replays_commands = topic_names.iter().any(|t| t == OPERATOR_COMMAND);
-    let mut wheel: Option<Sub<WheelCmdV1>> = None;
+    let mut wheel: Option<Sub<WheelCmdV2>> = None;
     if args.epochs == Epochs::Live
         && replays_commands
         && !topic_names.iter().any(|t| t == ROBOT_WHEEL_CMD)
     {
         wheel = Some(bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?);
     }
-    let mut live_epoch: Option<u32> = None;
+    let mut live_epoch: Option<u64> = None;
     tracing::info!(
         "{} messages on {} topic(s) onto bus {} at {}",
         plan.len(),
@@ -384,7 +384,7 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
             (AnyPub::Filter(p), Decoded::Filter(m)) => send(p, m, delta),
             (AnyPub::Feedback(p), Decoded::Feedback(m)) => send(p, m, delta),
             (AnyPub::Health(p), Decoded::Health(m)) => send(p, *m, delta),
-            (AnyPub::Link(p), Decoded::Link(m)) => send(p, m, delta),
+            (AnyPub::Link(p), Decoded::Link(m)) => send(p, *m, delta),
             _ => anyhow::bail!(
                 "replay: topic {} changed its type within the file",
                 topic_names[*idx]

@@ -179,7 +179,7 @@ pub fn loop_timing(service: &str, l: &ipc_types::LoopStatV1) -> Value {
 }
 
 /// `link/state`, flat, for plots.
-pub fn link_delays(l: &ipc_types::LinkStateV1) -> Value {
+pub fn link_delays(l: &ipc_types::LinkStateV2) -> Value {
     json!({
         "up": l.up != 0, "rtt_last_ms": ms(l.rtt_last_ns as f64), "rtt_p50_ms": ms(l.rtt_p50_ns as f64),
         "one_way_local_to_remote_ms": ms(l.one_way_local_to_remote_ns as f64),
@@ -351,7 +351,7 @@ mod tests {
             (SCENE_UPDATE, map_scene(0, "map", &map)),
             (SCENE_UPDATE, cells_scene(0, &[(3, 4)], 10.0)),
             (LOOP_TIMING, loop_timing("control", &l)),
-            (LINK_DELAYS, link_delays(&ipc_types::LinkStateV1::default())),
+            (LINK_DELAYS, link_delays(&ipc_types::LinkStateV2::default())),
             (
                 ONE_WAY_DELAY,
                 one_way_delay("remote_to_local", 3, 1_500_000),

@@ -49,9 +49,9 @@ impl FilterCore {
     /// reaches the robot.
     pub fn on_command(
         &mut self,
-        c: &OperatorCommandV1,
+        c: &OperatorCommandV2,
         now_ns: i64,
-        out: &mut impl FnMut(FilterCommandV1),
+        out: &mut impl FnMut(FilterCommandV2),
     ) {
         if let Some(u) = uplink(c) {
             self.filter
@@ -60,7 +60,7 @@ impl FilterCore {
     }
 
     /// Runs the filter to `now_ns`.
-    pub fn advance(&mut self, now_ns: i64, out: &mut impl FnMut(FilterCommandV1)) {
+    pub fn advance(&mut self, now_ns: i64, out: &mut impl FnMut(FilterCommandV2)) {
         self.filter
             .advance(now_ns, &mut |o| out(filter_message(&o)));
     }
@@ -82,7 +82,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
-        let mut publish = |m: FilterCommandV1| {
+        let mut publish = |m: FilterCommandV2| {
             if output.publish(m, stamp_i64(m.emit_ns)).is_err() {
                 errors += 1;
             }
@@ -126,13 +126,13 @@ mod tests {
         FilterCore::new(&params, 0)
     }
 
-    fn cmd(index: u32, epoch: u32) -> OperatorCommandV1 {
-        OperatorCommandV1 {
+    fn cmd(index: u32, epoch: u64) -> OperatorCommandV2 {
+        OperatorCommandV2 {
             index,
             epoch,
             v_cm_s: 10.0,
             kind: CommandKind::Command as u8,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         }
     }
 
@@ -164,9 +164,9 @@ mod tests {
         for k in 0..3 {
             f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
         }
-        let stop = OperatorCommandV1 {
+        let stop = OperatorCommandV2 {
             kind: CommandKind::Stop as u8,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         };
         f.on_command(&stop, 10, &mut |m| out.push(m));
         f.advance(5_000_000_000, &mut |m| out.push(m));
@@ -183,9 +183,9 @@ mod tests {
                 f.on_command(&cmd(k, 0), 0, &mut |m| out.push(m));
             }
             let before = out.len();
-            let request = OperatorCommandV1 {
+            let request = OperatorCommandV2 {
                 kind: stop as u8,
-                ..OperatorCommandV1::default()
+                ..OperatorCommandV2::default()
             };
             f.on_command(&request, 10, &mut |m| out.push(m));
             f.advance(5_000_000_000, &mut |m| out.push(m));

@@ -7,8 +7,8 @@
 //! negative, so they round-trip.
 
 use ipc_types::{
-    CommandKind, FilterCommandV1, OperatorCommandV1, RANGE_SENSORS, RemoteFeedbackV1,
-    RobotRangesV1, VisionPoseV1, WheelCmdV1, stamp_i64, stamp_u64,
+    CommandKind, FilterCommandV2, OperatorCommandV2, RANGE_SENSORS, RemoteFeedbackV2,
+    RobotRangesV1, VisionPoseV1, WheelCmdV2, stamp_i64, stamp_u64,
 };
 use teleop::Twist;
 use teleop::control::{Available, ResyncReason};
@@ -26,6 +26,7 @@ pub fn wire_reason(r: ResyncReason) -> ipc_types::ResyncReason {
         ResyncReason::StaleCommand => ipc_types::ResyncReason::StaleCommand,
         ResyncReason::Startup => ipc_types::ResyncReason::Startup,
         ResyncReason::NewSession => ipc_types::ResyncReason::NewSession,
+        ResyncReason::LinkSilence => ipc_types::ResyncReason::LinkSilence,
     }
 }
 
@@ -38,71 +39,78 @@ pub fn teleop_reason(r: ipc_types::ResyncReason) -> ResyncReason {
         ipc_types::ResyncReason::StaleCommand => ResyncReason::StaleCommand,
         ipc_types::ResyncReason::Startup => ResyncReason::Startup,
         ipc_types::ResyncReason::NewSession => ResyncReason::NewSession,
+        ipc_types::ResyncReason::LinkSilence => ResyncReason::LinkSilence,
     }
 }
 
 /// `operator/command` as the filter takes it; `None` for a kind this version does not know
 /// (it never reaches the robot).
-pub fn uplink(c: &OperatorCommandV1) -> Option<Uplink> {
+pub fn uplink(c: &OperatorCommandV2) -> Option<Uplink> {
     Some(match c.kind()? {
         CommandKind::Command => Uplink::Command {
             index: c.index,
             epoch: c.epoch,
+            after_stop: c.after_stop,
             twist: Twist::new(c.v_cm_s, c.omega_rad_s),
             issue_ns: c.issue_ns,
         },
         CommandKind::Stop => Uplink::Stop {
             index: c.index,
             epoch: c.epoch,
+            stop_id: c.stop_id,
         },
         CommandKind::Resync => Uplink::NewSession { epoch: c.epoch },
     })
 }
 
 /// A filter output as `filter/command`.
-pub fn filter_message(o: &FilterOutput) -> FilterCommandV1 {
+pub fn filter_message(o: &FilterOutput) -> FilterCommandV2 {
     match *o {
-        FilterOutput::Command(e) => FilterCommandV1 {
+        FilterOutput::Command(e) => FilterCommandV2 {
             emit_ns: stamp_u64(e.emit_ns),
             issue_ns: e.issue_ns,
             v_cm_s: e.twist.v,
             omega_rad_s: e.twist.omega,
             index: e.index,
             epoch: e.epoch,
+            after_stop: e.after_stop,
             backlog: e.backlog,
             catch_up: u8::from(e.backlog > 0),
             kind: CommandKind::Command as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         },
         FilterOutput::Stop {
             index,
             epoch,
+            stop_id,
             at_ns,
-        } => FilterCommandV1 {
+        } => FilterCommandV2 {
             kind: CommandKind::Stop as u8,
             epoch,
             index,
+            stop_id,
             emit_ns: stamp_u64(at_ns),
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         },
-        FilterOutput::NewSession { epoch, at_ns } => FilterCommandV1 {
+        FilterOutput::NewSession { epoch, at_ns } => FilterCommandV2 {
             kind: CommandKind::Resync as u8,
             epoch,
             emit_ns: stamp_u64(at_ns),
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         },
     }
 }
 
 /// `filter/command` as the controller takes it; `None` for an unknown kind (it never moves
 /// the robot).
-pub fn control_input(c: &FilterCommandV1) -> Option<ControlInput> {
+pub fn control_input(c: &FilterCommandV2) -> Option<ControlInput> {
     Some(match CommandKind::from_u8(c.kind)? {
-        CommandKind::Stop => ControlInput::Stop,
+        CommandKind::Stop => ControlInput::Stop { stop_id: c.stop_id },
         CommandKind::Resync => ControlInput::NewSession,
         CommandKind::Command => ControlInput::Command(Available {
             index: c.index,
             epoch: c.epoch,
+            after_stop: c.after_stop,
             twist: Twist::new(c.v_cm_s, c.omega_rad_s),
             issue_ns: c.issue_ns,
             at_ns: stamp_i64(c.emit_ns),
@@ -135,20 +143,24 @@ pub fn range_sample(r: &RobotRangesV1) -> RangeSample {
 }
 
 /// A control tick as `robot/wheel_cmd`.
-pub fn wheel_message(t: &ControlTick) -> WheelCmdV1 {
-    let mut cmd = WheelCmdV1 {
+pub fn wheel_message(t: &ControlTick) -> WheelCmdV2 {
+    let mut cmd = WheelCmdV2 {
         tick: t.tick,
         epoch: t.epoch,
+        stop_ack: t.stop_ack,
         v_cm_s: t.twist.v,
         omega_rad_s: t.twist.omega,
         left_cm_s: t.wheels.left_cm_s,
         right_cm_s: t.wheels.right_cm_s,
         forward_cap_cm_s: f64::INFINITY,
-        ..WheelCmdV1::default()
+        ..WheelCmdV2::default()
     };
+    if t.stop_latched {
+        cmd.flags |= WheelCmdV2::STOP_LATCHED;
+    }
     let (Some((pose, pose_ns)), Some(out)) = (t.pose, t.output) else {
         // No usable pose: the robot is held.
-        cmd.flags = WheelCmdV1::NO_POSE | WheelCmdV1::STOP;
+        cmd.flags |= WheelCmdV2::NO_POSE | WheelCmdV2::STOP;
         return cmd;
     };
     cmd.pose_origin_ns = stamp_u64(pose_ns);
@@ -161,19 +173,19 @@ pub fn wheel_message(t: &ControlTick) -> WheelCmdV1 {
     cmd.started_count = report.started_count;
     if let Some(k) = out.active {
         cmd.active_index = k;
-        cmd.flags |= WheelCmdV1::ACTIVE;
+        cmd.flags |= WheelCmdV2::ACTIVE;
     }
     if out.safety_stop {
-        cmd.flags |= WheelCmdV1::SAFETY_STOP;
+        cmd.flags |= WheelCmdV2::SAFETY_STOP;
     }
     if out.speed_limited {
-        cmd.flags |= WheelCmdV1::SPEED_LIMITED;
+        cmd.flags |= WheelCmdV2::SPEED_LIMITED;
     }
     if t.twist == Twist::ZERO {
-        cmd.flags |= WheelCmdV1::STOP;
+        cmd.flags |= WheelCmdV2::STOP;
     }
     if let Some(reason) = out.resync {
-        cmd.flags |= WheelCmdV1::RESYNC;
+        cmd.flags |= WheelCmdV2::RESYNC;
         cmd.resync_reason = wire_reason(reason).code();
     }
     cmd
@@ -181,33 +193,38 @@ pub fn wheel_message(t: &ControlTick) -> WheelCmdV1 {
 
 /// What the feed takes of `robot/wheel_cmd`. A resync flag with a reason this version does
 /// not know is still a new epoch: it is announced as a restart of the controller.
-pub fn tick_report(w: &WheelCmdV1) -> TickReport {
-    let resync = (w.flags & WheelCmdV1::RESYNC != 0)
+pub fn tick_report(w: &WheelCmdV2) -> TickReport {
+    let resync = (w.flags & WheelCmdV2::RESYNC != 0)
         .then(|| w.resync().map_or(ResyncReason::Startup, teleop_reason));
     TickReport {
         epoch: w.epoch,
+        stop_ack: w.stop_ack,
+        stop_latched: w.flags & WheelCmdV2::STOP_LATCHED != 0,
         pose: teleop::Pose::new(w.pose_x_cm, w.pose_y_cm, w.pose_theta_rad),
         pose_ns: stamp_i64(w.pose_origin_ns),
         started_first: w.started_first,
         started_count: w.started_count,
-        safety_stop: w.flags & WheelCmdV1::SAFETY_STOP != 0,
+        safety_stop: w.flags & WheelCmdV2::SAFETY_STOP != 0,
         resync,
     }
 }
 
 /// A feedback as `remote/feedback`.
-pub fn feedback_message(f: &RemoteFeedback) -> RemoteFeedbackV1 {
+pub fn feedback_message(f: &RemoteFeedback) -> RemoteFeedbackV2 {
     let mut flags = 0;
     if f.safety_stop {
-        flags |= RemoteFeedbackV1::SAFETY_STOP;
+        flags |= RemoteFeedbackV2::SAFETY_STOP;
     }
     if f.resync.is_some() {
-        flags |= RemoteFeedbackV1::RESYNC;
+        flags |= RemoteFeedbackV2::RESYNC;
     }
     if f.blocked() {
-        flags |= RemoteFeedbackV1::BLOCKED;
+        flags |= RemoteFeedbackV2::BLOCKED;
     }
-    RemoteFeedbackV1 {
+    if f.stop_latched {
+        flags |= RemoteFeedbackV2::STOP_LATCHED;
+    }
+    RemoteFeedbackV2 {
         pose_ns: stamp_u64(f.pose_ns),
         x_cm: f.pose.x,
         y_cm: f.pose.y,
@@ -217,7 +234,8 @@ pub fn feedback_message(f: &RemoteFeedback) -> RemoteFeedbackV1 {
         epoch: f.epoch,
         flags,
         resync_reason: f.resync.map_or(0, |r| wire_reason(r).code()),
-        ..RemoteFeedbackV1::default()
+        stop_ack: f.stop_ack,
+        ..RemoteFeedbackV2::default()
     }
 }
 
@@ -238,21 +256,21 @@ mod tests {
 
     #[test]
     fn unknown_kinds_never_reach_the_robot() {
-        let c = OperatorCommandV1 {
+        let c = OperatorCommandV2 {
             kind: 9,
             v_cm_s: 20.0,
-            ..OperatorCommandV1::default()
+            ..OperatorCommandV2::default()
         };
         assert_eq!(uplink(&c), None);
         assert_eq!(
-            uplink(&OperatorCommandV1::default()),
+            uplink(&OperatorCommandV2::default()),
             None,
             "a zeroed sample"
         );
-        let f = FilterCommandV1 {
+        let f = FilterCommandV2 {
             kind: 0,
             v_cm_s: 20.0,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         };
         assert_eq!(control_input(&f), None);
     }
@@ -273,14 +291,14 @@ mod tests {
 
     #[test]
     fn an_unknown_resync_reason_is_still_a_new_epoch() {
-        let w = WheelCmdV1 {
-            flags: WheelCmdV1::RESYNC,
+        let w = WheelCmdV2 {
+            flags: WheelCmdV2::RESYNC,
             resync_reason: 77,
             epoch: 4,
-            ..WheelCmdV1::default()
+            ..WheelCmdV2::default()
         };
         let r = tick_report(&w);
         assert_eq!((r.epoch, r.resync), (4, Some(ResyncReason::Startup)));
-        assert_eq!(tick_report(&WheelCmdV1::default()).resync, None);
+        assert_eq!(tick_report(&WheelCmdV2::default()).resync, None);
     }
 }

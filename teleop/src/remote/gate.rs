@@ -30,7 +30,7 @@
 /// ```
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct EpochGate<F> {
-    latest: Option<(u32, F)>,
+    latest: Option<(u64, F)>,
     /// When the announcement is due again; `None`: not requested.
     due_ns: Option<i64>,
     last_sent_ns: Option<i64>,
@@ -61,7 +61,7 @@ impl<F: Copy> EpochGate<F> {
     }
 
     /// The epoch of the latest announcement, if any.
-    pub fn epoch(&self) -> Option<u32> {
+    pub fn epoch(&self) -> Option<u64> {
         self.latest.map(|(e, _)| e)
     }
 
@@ -71,7 +71,7 @@ impl<F: Copy> EpochGate<F> {
     }
 
     /// An announcement of `epoch` passed towards the operator: it replaces an older one.
-    pub fn on_announcement(&mut self, epoch: u32, announcement: F) {
+    pub fn on_announcement(&mut self, epoch: u64, announcement: F) {
         if self.epoch().is_none_or(|e| epoch >= e) {
             self.latest = Some((epoch, announcement));
         }
@@ -79,7 +79,7 @@ impl<F: Copy> EpochGate<F> {
 
     /// A command of `epoch` arrived at `now_ns`: `false` when it is older than the announced
     /// epoch (refused; the announcement becomes due).
-    pub fn admit(&mut self, epoch: u32, now_ns: i64) -> bool {
+    pub fn admit(&mut self, epoch: u64, now_ns: i64) -> bool {
         match self.epoch() {
             Some(e) if epoch < e => {
                 self.stale_refused += 1;
@@ -99,6 +99,13 @@ impl<F: Copy> EpochGate<F> {
                 .map_or(i64::MIN, |t| t.saturating_add(Self::REPEAT_INTERVAL_NS));
             self.due_ns = Some(now_ns.max(earliest));
         }
+    }
+
+    /// A new operator run drives: the announcement before it is void (the run's own follows,
+    /// at the robot's new epoch) and the next one is due at once.
+    pub fn restart(&mut self, now_ns: i64) {
+        self.latest = None;
+        self.request(now_ns);
     }
 
     /// When the announcement is due (`None`: not requested, or nothing announced yet).

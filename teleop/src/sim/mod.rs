@@ -382,6 +382,23 @@ impl<'a> Simulation<'a> {
             self.operator_done = true;
             return;
         }
+        // An unacknowledged stop is resent first (it may have been lost).
+        if let Some(Outgoing::Stop {
+            index,
+            epoch,
+            stop_id,
+        }) = self.local.stop_due(now)
+            && let Some(a) = self.uplink.send(now)
+        {
+            self.to_remote.push(
+                a,
+                Uplink::Stop {
+                    index,
+                    epoch,
+                    stop_id,
+                },
+            );
+        }
         let step = self.local.step(now, &mut self.operator);
         self.trace.resyncs += u32::from(step.resynced);
         self.trace.local.push(LocalRecord {
@@ -395,6 +412,7 @@ impl<'a> Simulation<'a> {
             Outgoing::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -420,17 +438,30 @@ impl<'a> Simulation<'a> {
                         Uplink::Command {
                             index,
                             epoch,
+                            after_stop,
                             twist,
                             issue_ns,
                         },
                     );
                 }
             }
-            Outgoing::Stop { index, epoch } => {
+            Outgoing::Stop {
+                index,
+                epoch,
+                stop_id,
+            } => {
                 if let Some(a) = self.uplink.send(now) {
-                    self.to_remote.push(a, Uplink::Stop { index, epoch });
+                    self.to_remote.push(
+                        a,
+                        Uplink::Stop {
+                            index,
+                            epoch,
+                            stop_id,
+                        },
+                    );
                 }
             }
+            Outgoing::Hold => {}
             Outgoing::Nothing => self.operator_done = true,
         }
     }
@@ -440,6 +471,7 @@ impl<'a> Simulation<'a> {
         let input = FeedbackIn {
             j: fb.j,
             epoch: fb.epoch,
+            stop_ack: fb.stop_ack,
             pose: fb.pose,
             ranges: fb.ranges,
             measured_ns: fb.pose_ns,

@@ -24,6 +24,7 @@ pub mod input;
 pub mod server;
 pub mod state;
 
+use super::keyboard::Key;
 use super::snapshot::{OperatorSnapshot, Phase, SnapshotBuilder, SnapshotQueue};
 use super::{Driver, OperatorCore};
 use crossbeam_channel::{Receiver, Sender, bounded};
@@ -101,15 +102,20 @@ impl Console {
 
     /// Once per loop iteration, before the step: expire a stale held command and apply the
     /// inputs that arrived.
-    pub fn drain_inputs(&mut self, core: &mut OperatorCore, now_ns: i64) {
+    /// Returns whether one of them was a stop (the STOP button or the page's space bar), which
+    /// the loop sends at once, as it does the terminal's space.
+    pub fn drain_inputs(&mut self, core: &mut OperatorCore, now_ns: i64) -> bool {
         let view = core.local.view(now_ns);
+        let mut stop = false;
         if let Driver::Console(c) = &mut core.driver {
             c.tick(now_ns);
             for input in self.inputs.try_iter().take(INPUTS_PER_ITERATION) {
+                stop |= input == ConsoleInput::Key(Key::Space);
                 c.apply(input, now_ns, &view);
                 self.inputs_applied += 1;
             }
         }
+        stop
     }
 
     /// The local step that ran at `now_ns`.

@@ -419,8 +419,11 @@ impl Hub {
             },
             "stop": match s.stop {
                 StopState::Driving => json!({ "state": "driving" }),
-                StopState::Sent { index, at_ns } => json!({
-                    "state": "sent", "index": index, "age_ms": ms(now - at_ns)
+                StopState::Sent { stop_id, index, at_ns } => json!({
+                    "state": "sent", "id": stop_id, "index": index, "age_ms": ms(now - at_ns)
+                }),
+                StopState::Acknowledged { stop_id, index, at_ns } => json!({
+                    "state": "acknowledged", "id": stop_id, "index": index, "age_ms": ms(now - at_ns)
                 }),
             },
             "loop": {

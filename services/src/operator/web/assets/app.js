@@ -178,7 +178,8 @@ function panels(m) {
   text('backlog', m.backlog_len + ' command' + (m.backlog_len === 1 ? '' : 's'));
   text('cells', Y.hello && Y.hello.supervisor ? String(m.cells_total) : 'no supervisor');
   const st = $('stopstate');
-  if (m.stop.state === 'sent') { st.textContent = 'STOP sent (step ' + m.stop.index + ', ' + (m.stop.age_ms / 1000).toFixed(1) + ' s ago)'; st.style.color = '#ff8787'; }
+  if (m.stop.state === 'sent') { st.textContent = 'STOP sent (step ' + m.stop.index + ', ' + (m.stop.age_ms / 1000).toFixed(1) + ' s ago), resent until the robot acknowledges'; st.style.color = '#ff8787'; }
+  else if (m.stop.state === 'acknowledged') { st.textContent = 'STOPPED, acknowledged (step ' + m.stop.index + ')'; st.style.color = '#ff8787'; }
   else { st.textContent = 'driving'; st.style.color = ''; }
   const l = m.link;
   const ls = $('linkstate');
@@ -200,6 +201,7 @@ function addEvent(e) {
   else if (e.kind === 'resync') text = 'resync: epoch ' + e.epoch + ', virtual robot placed at (' + e.pose[0].toFixed(1) + ', ' + e.pose[1].toFixed(1) + ')';
   else if (e.kind === 'link') { text = 'link ' + (e.up ? 'up' : 'DOWN'); cls = e.up ? 'link-up' : 'link-down'; }
   else if (e.kind === 'stop-sent') { text = 'STOP sent at step ' + e.index; cls = 'stop'; }
+  else if (e.kind === 'stop-acknowledged') { text = 'STOP ' + e.stop_id + ' acknowledged by the robot'; cls = 'stop'; }
   else text = JSON.stringify(e);
   addLog({ t_ms: e.t_ms, cls, text, id: e.id });
 }

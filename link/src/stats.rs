@@ -1,7 +1,8 @@
 //! Why a received datagram was dropped ([`DropReason`]), and the receive counters by reason.
 //!
 //! Every datagram that reaches the gateway or the operator ends as exactly one of: accepted,
-//! or dropped for one reason. Nothing here allocates or reads a clock.
+//! or dropped for one reason. The codes are stable: `link/state` carries one counter per code
+//! and `yonder stats` shows them by name. Nothing here allocates or reads a clock.
 
 use std::fmt;
 
@@ -10,44 +11,65 @@ use std::fmt;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 #[repr(u8)]
 pub enum DropReason {
-    /// Shorter than a header and a tag (48 bytes).
+    /// Shorter than the smallest datagram of its type.
     TooShort = 0,
-    /// Longer than [`super::wire::MAX_DATAGRAM_LEN`].
+    /// Longer than [`crate::wire::MAX_DATAGRAM_LEN`].
     TooLong,
     /// The first two bytes are not the magic `YL`.
     BadMagic,
     /// A protocol version this build does not speak.
     BadVersion,
-    /// Invalid direction code or non-zero reserved header bytes.
-    BadHeader,
-    /// A message type code this version does not define.
+    /// A datagram type or message kind this version does not define.
     UnknownType,
-    /// Sent in the other direction (a reflected datagram), or a type that does not travel in
-    /// this direction (e.g. a Command sent to the operator).
+    /// A datagram type or message kind this side never receives (a handshake sent to the
+    /// operator, a command sent to the operator, a datagram reflected back to its sender).
     WrongDirection,
-    /// Not the exact length of its message type.
+    /// Not the exact length of its type.
     BadLength,
-    /// The tag does not verify: forged, tampered with, or sealed with another key.
+    /// Non-zero reserved bytes.
+    BadHeader,
+    /// A handshake datagram whose first MAC is wrong: not sealed for this side's public key
+    /// (or corrupted). Dropped before any public-key work, never answered.
+    BadMac1,
+    /// A handshake answered with a cookie reply instead of being processed: the gateway is
+    /// under load and the sender has not proven its address.
+    UnderLoad,
+    /// A rate limit refused it (handshake budget, a proven address's bucket, the cookie-reply
+    /// budget, or an authenticated session over its own rate).
+    RateLimited,
+    /// The handshake message does not decrypt: a different pre-shared key, a different
+    /// responder key, or forged.
+    HandshakeFailed,
+    /// A handshake from a static key that is not on the robot's allow list (answered with an
+    /// authenticated refusal).
+    UnknownPeer,
+    /// A handshake not newer than the last one accepted from that peer: a replay.
+    ReplayedHandshake,
+    /// A transport datagram for no session this side holds (an old capture, or the peer's
+    /// session ended here).
+    UnknownSession,
+    /// A transport datagram for a session, from another address than the one that completed
+    /// its handshake. Dropped before decryption; the peer must hand-shake again from a new
+    /// address.
+    WrongAddress,
+    /// The tag does not verify: forged or tampered with.
     AuthFailed,
     /// Authentic, but a field is out of its domain (a non-finite number, an undefined flag
     /// bit or reason code): a peer bug, never passed on.
     BadValue,
-    /// A sequence number already accepted in this session.
+    /// A counter already accepted in this session.
     Replayed,
-    /// A sequence number below the replay window: cannot be told apart from a replay.
+    /// A counter below the replay window: cannot be told apart from a replay.
     TooOld,
-    /// A session older than the current one (or below the persisted floor, or older than
-    /// `max-session-age-s`): a capture of a previous session.
-    OldSession,
-    /// A session that claims to start further in the future than `max-session-lead-s`.
-    FutureSession,
-    /// The sender's address (or all senders together) exceeded its token bucket.
-    RateLimited,
+    /// A datagram of a session older than `reject-after-s`.
+    Expired,
+    /// An authentic command from an operator that does not drive the robot now.
+    NotDriver,
 }
 
 impl DropReason {
     /// Number of reasons.
-    pub const COUNT: usize = 15;
+    pub const COUNT: usize = 22;
 
     /// Every reason, in code order.
     pub const ALL: [DropReason; DropReason::COUNT] = [
@@ -55,41 +77,60 @@ impl DropReason {
         DropReason::TooLong,
         DropReason::BadMagic,
         DropReason::BadVersion,
-        DropReason::BadHeader,
         DropReason::UnknownType,
         DropReason::WrongDirection,
         DropReason::BadLength,
+        DropReason::BadHeader,
+        DropReason::BadMac1,
+        DropReason::UnderLoad,
+        DropReason::RateLimited,
+        DropReason::HandshakeFailed,
+        DropReason::UnknownPeer,
+        DropReason::ReplayedHandshake,
+        DropReason::UnknownSession,
+        DropReason::WrongAddress,
         DropReason::AuthFailed,
         DropReason::BadValue,
         DropReason::Replayed,
         DropReason::TooOld,
-        DropReason::OldSession,
-        DropReason::FutureSession,
-        DropReason::RateLimited,
+        DropReason::Expired,
+        DropReason::NotDriver,
     ];
 
-    /// Stable kebab-case name (for counters in `health/*`, logs and JSON).
+    /// Stable kebab-case name (for counters, logs and JSON).
     pub const fn name(self) -> &'static str {
         match self {
             DropReason::TooShort => "too-short",
             DropReason::TooLong => "too-long",
             DropReason::BadMagic => "bad-magic",
             DropReason::BadVersion => "bad-version",
-            DropReason::BadHeader => "bad-header",
             DropReason::UnknownType => "unknown-type",
             DropReason::WrongDirection => "wrong-direction",
             DropReason::BadLength => "bad-length",
+            DropReason::BadHeader => "bad-header",
+            DropReason::BadMac1 => "bad-mac1",
+            DropReason::UnderLoad => "under-load",
+            DropReason::RateLimited => "rate-limited",
+            DropReason::HandshakeFailed => "handshake-failed",
+            DropReason::UnknownPeer => "unknown-peer",
+            DropReason::ReplayedHandshake => "replayed-handshake",
+            DropReason::UnknownSession => "unknown-session",
+            DropReason::WrongAddress => "wrong-address",
             DropReason::AuthFailed => "auth-failed",
             DropReason::BadValue => "bad-value",
             DropReason::Replayed => "replayed",
             DropReason::TooOld => "too-old",
-            DropReason::OldSession => "old-session",
-            DropReason::FutureSession => "future-session",
-            DropReason::RateLimited => "rate-limited",
+            DropReason::Expired => "expired",
+            DropReason::NotDriver => "not-driver",
         }
     }
 
-    /// Index into [`RxCounters`] (the discriminant).
+    /// The reason of a code, `None` for an undefined one.
+    pub fn from_index(i: usize) -> Option<DropReason> {
+        DropReason::ALL.get(i).copied()
+    }
+
+    /// Index into [`RxCounters`] and `link/state` (the discriminant).
     pub const fn index(self) -> usize {
         self as usize
     }
@@ -104,10 +145,10 @@ impl fmt::Display for DropReason {
 /// Receive counters: accepted datagrams, and dropped ones by reason.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct RxCounters {
-    /// Datagrams accepted and passed on.
+    /// Datagrams accepted (transport messages passed on, handshakes answered).
     pub accepted: u64,
-    /// Accepted datagrams that started a new session (included in `accepted`).
-    pub new_sessions: u64,
+    /// Handshakes completed (sessions confirmed; rekeys included).
+    pub handshakes: u64,
     dropped: [u64; DropReason::COUNT],
 }
 
@@ -131,6 +172,11 @@ impl RxCounters {
     /// Every (reason, count) pair, zeros included, in code order.
     pub fn iter(&self) -> impl Iterator<Item = (DropReason, u64)> + '_ {
         DropReason::ALL.iter().map(|r| (*r, self.dropped(*r)))
+    }
+
+    /// The counts by code, as `link/state` carries them.
+    pub fn by_code(&self) -> [u64; DropReason::COUNT] {
+        self.dropped
     }
 }
 
@@ -164,7 +210,9 @@ mod tests {
     fn drop_reason_all_is_in_code_order_with_unique_names() {
         for (i, r) in DropReason::ALL.iter().enumerate() {
             assert_eq!(r.index(), i);
+            assert_eq!(DropReason::from_index(i), Some(*r));
         }
+        assert_eq!(DropReason::from_index(DropReason::COUNT), None);
         let mut names: Vec<_> = DropReason::ALL.iter().map(|r| r.name()).collect();
         names.sort_unstable();
         names.dedup();
