@@ -381,7 +381,13 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
 
     // STOP, clicked where it is drawn.
     click_id(&mut b, &tab, "stop");
-    wait(&mut b, &tab, "yonder.state.stop.state === 'sent'", 10);
+    // Sent at once, resent until the robot acknowledges it: the page says so.
+    wait(
+        &mut b,
+        &tab,
+        "yonder.state.stop.state === 'acknowledged'",
+        20,
+    );
     let stopped_at = Instant::now();
     // The robot comes to rest: no motion over the last second of truth samples.
     wait_until("the real robot at rest", 30, || {
@@ -393,12 +399,17 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
             .collect();
         window.len() > 10 && window.iter().all(|(_, p)| p.distance(last) < 0.2)
     });
-    // It stays stopped while the console sends its zero commands: over the next 12 commands
-    // the robot does not move, and every command it gets is zero.
+    // It stays stopped while the console stands still: over the next 12 steps the robot does
+    // not move, and nothing that reaches the controller would move it (the local site sends
+    // nothing while a stop holds; a resent stop is zero).
+    let step_at_rest = eval(&mut b, &tab, "yonder.state.step").as_u64().unwrap();
     let at_rest = Instant::now();
-    wait_until("12 commands after the stop", 60, || {
-        commands_after(&cmds, at_rest).len() >= 12
-    });
+    wait(
+        &mut b,
+        &tab,
+        &format!("yonder.state.step >= {}", step_at_rest + 12),
+        60,
+    );
     let after: Vec<_> = commands_after(&cmds, at_rest);
     assert!(
         after
@@ -409,7 +420,7 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     let drift = moved(&truth, at_rest);
     assert!(drift < 0.5, "the stopped robot moved {drift:.2} cm");
     let s = eval(&mut b, &tab, "yonder.state.stop");
-    assert_eq!(s["state"], "sent", "{s}");
+    assert_eq!(s["state"], "acknowledged", "{s}");
     save(&mut b, &tab, "3-stopped.png");
     // Driving again releases it.
     arrow(&mut b, &tab, "ArrowUp");
@@ -961,7 +972,7 @@ fn wasd_the_joystick_a_gamepad_and_a_click_on_the_map_drive_the_robot() {
         &tab,
         "window.__pad.axes = [0, 0]; window.__pad.buttons[0].pressed = true; true",
     );
-    wait(&mut b, &tab, "yonder.state.stop.state === 'sent'", 20);
+    wait(&mut b, &tab, "yonder.state.stop.state !== 'driving'", 20);
     eval(
         &mut b,
         &tab,
