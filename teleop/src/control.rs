@@ -104,37 +104,69 @@ pub struct Available {
     pub at_ns: i64,
 }
 
-/// Up to [`Started::CAPACITY`] commands that started in one tick, in order.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// The commands that started in one tick: `len` consecutive indices from `first`, in order.
+///
+/// One run of consecutive indices is what the wheel command carries (`started_first`,
+/// `started_count`) and what the path follower produces (a path passes its commands in order).
+/// In the modes with a waiting queue, a command after a missing index waits for the next tick,
+/// so that no index that never arrived is reported as started. There is no capacity: however many
+/// commands start at once (after a long link cut), each one is reported.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct Started {
-    list: [u32; Started::CAPACITY],
-    len: usize,
-    /// Starts beyond the capacity (their feedback is skipped; the next one covers them).
-    pub overflow: u32,
+    first: u32,
+    len: u32,
 }
 
 impl Started {
-    pub const CAPACITY: usize = 32;
-
+    /// Appends `k`, which must continue the run (see [`Started::continues`]).
     fn push(&mut self, k: u32) {
-        if self.len < Self::CAPACITY {
-            self.list[self.len] = k;
-            self.len += 1;
-        } else {
-            self.overflow += 1;
+        assert!(self.continues(k), "command {k} does not continue {self:?}");
+        if self.len == 0 {
+            self.first = k;
+        }
+        self.len += 1;
+    }
+
+    /// The run `first..=last` (path following).
+    fn span(first: u32, last: u32) -> Self {
+        assert!(
+            first <= last,
+            "command span {first}..={last} runs backwards"
+        );
+        Self {
+            first,
+            len: last - first + 1,
         }
     }
 
-    pub fn as_slice(&self) -> &[u32] {
-        &self.list[..self.len]
+    /// True when `k` would continue the run.
+    fn continues(&self, k: u32) -> bool {
+        self.len == 0 || self.first.checked_add(self.len) == Some(k)
+    }
+
+    /// The first index of the run.
+    pub fn first(&self) -> Option<u32> {
+        (self.len > 0).then_some(self.first)
+    }
+
+    /// The last index of the run: the command the robot executes after this tick.
+    pub fn last(&self) -> Option<u32> {
+        (self.len > 0).then(|| self.first + (self.len - 1))
+    }
+
+    /// Number of commands that started.
+    pub fn len(&self) -> u32 {
+        self.len
     }
 
     pub fn is_empty(&self) -> bool {
         self.len == 0
     }
 
-    pub fn last(&self) -> Option<u32> {
-        self.as_slice().last().copied()
+    /// Every index that started, in order.
+    pub fn iter(&self) -> impl Iterator<Item = u32> + use<> {
+        let (first, len) = (self.first, self.len);
+        (0..len).map(move |i| first + i)
     }
 }
 
@@ -346,6 +378,15 @@ impl Controller {
         self.epoch = self.epoch.wrapping_add(1);
     }
 
+    /// The waiting command that may start now: due, and continuing the run that started this
+    /// tick (a command after a missing index waits for the next tick; see [`Started`]).
+    fn next_due(&self, now_ns: i64, started: &Started) -> Option<Available> {
+        self.waiting
+            .front()
+            .copied()
+            .filter(|c| c.at_ns <= now_ns && started.continues(c.index))
+    }
+
     /// One control tick at `now_ns` with the measured posture and ranges.
     pub fn tick(
         &mut self,
@@ -381,7 +422,7 @@ impl Controller {
         let wants_forward;
         match self.mode {
             ExecutionMode::HoldOnArrival => {
-                while let Some(c) = self.waiting.front().copied().filter(|c| c.at_ns <= now_ns) {
+                while let Some(c) = self.next_due(now_ns, &out.started) {
                     self.waiting.pop_front();
                     out.started.push(c.index);
                     self.current = Some((c.index, c.twist, i64::MAX));
@@ -393,7 +434,7 @@ impl Controller {
                 wants_forward = out.target.v > 0.0;
             }
             ExecutionMode::FixedWindow => {
-                while let Some(c) = self.waiting.front().copied().filter(|c| c.at_ns <= now_ns) {
+                while let Some(c) = self.next_due(now_ns, &out.started) {
                     self.waiting.pop_front();
                     out.started.push(c.index);
                     self.current = Some((c.index, c.twist, c.at_ns + self.command_period_ns));
@@ -410,9 +451,7 @@ impl Controller {
             ExecutionMode::PathFollowing => {
                 let f = self.tracker.step(measured, cap);
                 if let Some(span) = f.started_commands {
-                    for k in span.first..=span.last {
-                        out.started.push(k);
-                    }
+                    out.started = Started::span(span.first, span.last);
                 }
                 out.target = f.target;
                 out.active = f.active_command;
@@ -420,7 +459,7 @@ impl Controller {
                 wants_forward = f.mode == FollowMode::Line && f.remaining_cm > 1.0;
             }
         }
-        self.counters.started += out.started.as_slice().len() as u64 + out.started.overflow as u64;
+        self.counters.started += u64::from(out.started.len());
         if !out.safety_stop {
             out.target.v = out.target.v.min(cap);
         }
@@ -479,11 +518,68 @@ mod tests {
         c.command(cmd(0, 10.0, 5));
         c.command(cmd(1, 20.0, 6));
         let out = c.tick(TR, Pose::default(), &CLEAR, 30.0);
-        assert_eq!(out.started.as_slice(), &[0, 1]);
+        assert_eq!(out.started.iter().collect::<Vec<_>>(), vec![0, 1]);
         assert_eq!(out.target.v, 20.0);
         let later = c.tick(100 * TR, Pose::default(), &CLEAR, 30.0);
         assert_eq!(later.target.v, 20.0);
         assert!(later.started.is_empty());
+    }
+
+    /// Issue 14, finding 10: after a long link cut far more than 32 commands arrive in one tick;
+    /// every one of them is reported as started (feedback for each), the last one drives.
+    #[test]
+    fn a_burst_of_arrivals_reports_every_start_and_drives_the_last() {
+        for mode in [ExecutionMode::HoldOnArrival, ExecutionMode::FixedWindow] {
+            let mut c = controller(mode, false);
+            for k in 0..100 {
+                assert!(c.command(cmd(k, 1.0 + k as f64 / 10.0, 5)));
+            }
+            let out = c.tick(TR, Pose::default(), &CLEAR, 30.0);
+            assert_eq!(
+                out.started.iter().collect::<Vec<_>>(),
+                (0..100).collect::<Vec<_>>(),
+                "{mode:?}"
+            );
+            assert_eq!(out.active, Some(99), "{mode:?}");
+            assert_eq!(out.target.v, 1.0 + 99.0 / 10.0, "{mode:?}");
+            assert_eq!(c.counters().started, 100, "{mode:?}");
+        }
+    }
+
+    /// Zero-length commands (the operator standing still) are all passed in one tick.
+    #[test]
+    fn path_following_reports_every_zero_length_command_passed_in_one_tick() {
+        let mut c = controller(ExecutionMode::PathFollowing, false);
+        for k in 0..60 {
+            assert!(c.command(cmd(k, 0.0, 0)));
+        }
+        assert!(c.command(cmd(60, 20.0, 0)));
+        let out = c.tick(TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(out.started.first(), Some(0));
+        assert_eq!(out.started.last(), Some(out.active.unwrap()));
+        assert!(out.started.len() > 32, "{:?}", out.started);
+        assert_eq!(c.counters().started, u64::from(out.started.len()));
+    }
+
+    /// A command after a missing index is not reported in the same run: it starts at the next
+    /// tick, so no index that never arrived is claimed as started.
+    #[test]
+    fn a_missing_index_splits_the_starts_over_two_ticks() {
+        let mut c = controller(ExecutionMode::HoldOnArrival, false);
+        for k in [0, 1, 2, 4, 5] {
+            assert!(c.command(cmd(k, 10.0 + k as f64, 5)));
+        }
+        let first = c.tick(TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(first.started.iter().collect::<Vec<_>>(), vec![0, 1, 2]);
+        assert_eq!(first.active, Some(2));
+        let second = c.tick(2 * TR, Pose::default(), &CLEAR, 30.0);
+        assert_eq!(second.started.iter().collect::<Vec<_>>(), vec![4, 5]);
+        assert_eq!(second.active, Some(5));
+        assert!(
+            c.tick(3 * TR, Pose::default(), &CLEAR, 30.0)
+                .started
+                .is_empty()
+        );
     }
 
     #[test]

@@ -214,3 +214,49 @@ fn soak_waypoint_laps_keep_the_robot_driving_without_collision() {
     assert!(trace.cells_hit.is_empty(), "{:?}", trace.cells_hit);
     assert!(m.commands_issued >= 290, "{} commands", m.commands_issued);
 }
+
+/// Issue 14, finding 10: a queue build-up on the uplink (a sawtooth to 20 s between 2 and 12 s,
+/// delivered in order) holds every command sent in the 20 s after the drop behind the peak
+/// packet, so about 50 commands arrive at the remote site in one tick. Every one of them is
+/// started and fed back, in every architecture, including the last one, which the robot drives.
+#[test]
+fn a_long_cut_delivering_dozens_of_commands_at_once_starts_and_reports_each() {
+    use teleop::delay::{BurstShape, BurstSpec, LinkSpec};
+    let mut sc = common::load("thesis-sim");
+    sc.file.duration_s = 40.0;
+    sc.file.link.local_to_remote = LinkSpec {
+        bursts: vec![BurstSpec {
+            start_s: 2.0,
+            end_s: 12.0,
+            peak_ms: 20_000.0,
+            shape: BurstShape::Sawtooth,
+            count: 1,
+        }],
+        ..LinkSpec::ideal()
+    };
+    sc.file.link.remote_to_local = LinkSpec::ideal();
+    for arch in [Architecture::Direct, Architecture::I] {
+        let trace = run(&sc, arch, sc.file.seed);
+        // Arrivals per control tick: the largest bunch is far above the old bound of 32.
+        let mut per_tick = std::collections::BTreeMap::<i64, u32>::new();
+        for c in &trace.commands {
+            let a = c.arrival_ns.expect("lossless link");
+            *per_tick.entry(a / trace.remote_period_ns).or_default() += 1;
+        }
+        let bunch = per_tick.values().copied().max().unwrap();
+        assert!(bunch > 40, "{arch:?}: largest bunch {bunch}");
+        for c in &trace.commands {
+            assert!(
+                c.start_ns.is_some(),
+                "{arch:?}: command {} never started",
+                c.k
+            );
+        }
+        // One feedback per started command, each index once (no resync in this run).
+        assert_eq!(trace.resyncs, 0, "{arch:?}");
+        let mut fed_back: Vec<u32> = trace.remote_to_local.iter().map(|p| p.index).collect();
+        fed_back.sort_unstable();
+        let issued: Vec<u32> = trace.commands.iter().map(|c| c.k).collect();
+        assert_eq!(fed_back, issued, "{arch:?}");
+    }
+}

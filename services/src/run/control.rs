@@ -188,10 +188,9 @@ impl ControlCore {
         cmd.pose_theta_rad = pose.theta;
         cmd.forward_cap_cm_s = out.forward_cap_cm_s;
         cmd.epoch = out.epoch;
-        let started = out.started.as_slice();
-        if let Some(&first) = started.first() {
+        if let Some(first) = out.started.first() {
             cmd.started_first = first;
-            cmd.started_count = started.len() as u32;
+            cmd.started_count = out.started.len();
         }
         if let Some(k) = out.active {
             cmd.active_index = k;

@@ -710,7 +710,7 @@ impl<'a> Simulation<'a> {
         let ranges = self.measured_ranges(truth);
         let v_max = self.robot.params().v_max_cm_s;
         let out = self.controller.tick(now, measured, &ranges, v_max);
-        for &k in out.started.as_slice() {
+        for k in out.started.iter() {
             self.send_feedback(k, out.epoch, measured, ranges, false);
             if !self.arch.uses_path_follower() {
                 self.record_start(k, now, truth);
