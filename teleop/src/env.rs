@@ -11,7 +11,7 @@
 //! closed sets and the map boundary is a wall, so touching counts as a collision.
 //! The file format is documented in `docs/map-format.md`.
 
-use crate::kinematics::Pose;
+use crate::kinematics::{Pose, Twist};
 use crate::validate::{Violations, join};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -24,6 +24,9 @@ pub const MAX_MAP_SIZE_CM: f64 = 100_000.0;
 /// Smallest accepted obstacle size (rectangle side, circle radius): 0.1 mm, below any sensor
 /// or vision resolution; it only rules out zero and negative sizes.
 pub const MIN_OBSTACLE_CM: f64 = 0.01;
+/// Bound on the samples of one [`Map::sweep`]: a tick at 500 cm/s samples 14 poses; only a
+/// motion longer than 4096 quarter bodies (77 m for the 7.5 cm body) samples more sparsely.
+pub const MAX_SWEEP_SAMPLES: u32 = 4096;
 /// Largest accepted number of obstacles of each kind. Bounds the cost of every query
 /// (a range scan casts 25 rays over all obstacles).
 pub const MAX_OBSTACLES_PER_KIND: usize = 10_000;
@@ -317,6 +320,78 @@ impl Map {
             }
         }
         t.min(max_range)
+    }
+}
+
+/// What [`Map::sweep`] found along one motion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sweep {
+    /// The last posture of the motion at which the body touches nothing: the end of the motion
+    /// when nothing was hit, else the last free sample before the hit (the start itself when
+    /// the very first sample collides).
+    pub end: Pose,
+    /// Some sample of the motion touches or overlaps a wall or an obstacle.
+    pub collided: bool,
+    /// Smallest clearance over the samples up to `end` (cm, see [`Map::clearance_cm`]); 0 when
+    /// the motion collided. Only computed when asked for (`f64::INFINITY` otherwise).
+    pub min_clearance_cm: f64,
+    /// Poses tested, the end of the motion included.
+    pub samples: u32,
+}
+
+impl Map {
+    /// Tests the whole motion of the body from `start` with the constant `twist` for `dt_s`,
+    /// not only its end: the exact arc is sampled so that no point of the body moves more than a
+    /// quarter of the body side between two samples (at most [`MAX_SWEEP_SAMPLES`]). A square
+    /// contains the disc of half its side, so consecutive samples overlap and together cover the
+    /// centre line and all but a sliver of the swept band (1.6 % of the side deep at each
+    /// edge): a thin wall in the way is hit however fast the robot moves, where testing the
+    /// tick poses alone lets a body faster than one body length per tick pass through it.
+    ///
+    /// `measure_clearance` also computes the smallest clearance along the motion.
+    pub fn sweep(
+        &self,
+        start: Pose,
+        twist: Twist,
+        dt_s: f64,
+        body_cm: f64,
+        measure_clearance: bool,
+    ) -> Sweep {
+        let travel = twist.v.abs() * dt_s.abs();
+        let corner_travel =
+            twist.omega.abs() * dt_s.abs() * body_cm * std::f64::consts::FRAC_1_SQRT_2;
+        let step = 0.25 * body_cm;
+        let needed = (travel.max(corner_travel) / step).ceil();
+        let samples = if needed.is_finite() && step > 0.0 {
+            (needed as u32).clamp(1, MAX_SWEEP_SAMPLES)
+        } else {
+            1
+        };
+        let mut out = Sweep {
+            end: start,
+            collided: false,
+            min_clearance_cm: f64::INFINITY,
+            samples: 0,
+        };
+        for i in 1..=samples {
+            let tau_s = if i == samples {
+                dt_s
+            } else {
+                dt_s * f64::from(i) / f64::from(samples)
+            };
+            let pose = start.advance(twist, tau_s);
+            out.samples = i;
+            if self.collides(pose, body_cm) {
+                out.collided = true;
+                out.min_clearance_cm = 0.0;
+                return out;
+            }
+            if measure_clearance {
+                out.min_clearance_cm = out.min_clearance_cm.min(self.clearance_cm(pose, body_cm));
+            }
+            out.end = pose;
+        }
+        out
     }
 }
 
@@ -1002,6 +1077,58 @@ mod tests {
         // Beyond the segment's end the closest feature is its end point.
         let cl = m.clearance_cm(Pose::new(20.0, 94.0, 0.0), W);
         assert!((cl - 0.25).abs() < 1e-12, "{cl}");
+    }
+
+    /// Issue 14, finding 11: at 500 cm/s a 50 ms tick moves 25 cm, more than three bodies;
+    /// the tick poses are both free of the thin wall in between, the swept motion is not.
+    #[test]
+    fn sweep_finds_a_thin_wall_between_two_free_tick_poses() {
+        let m = Map::builder(200.0, 100.0)
+            .segment(60.0, 10.0, 60.0, 90.0)
+            .build()
+            .unwrap();
+        let start = Pose::new(50.0, 50.0, 0.0);
+        let twist = Twist::new(500.0, 0.0);
+        let end = start.advance(twist, 0.05);
+        assert!(
+            !m.collides(start, W) && !m.collides(end, W),
+            "both tick poses free"
+        );
+        let s = m.sweep(start, twist, 0.05, W, true);
+        assert!(s.collided);
+        assert_eq!(s.min_clearance_cm, 0.0);
+        assert!(
+            s.end.x + W / 2.0 < 60.0,
+            "stopped before the wall: {:?}",
+            s.end
+        );
+        assert!(s.end.x > start.x, "moved up to the wall: {:?}", s.end);
+        assert!(!m.collides(s.end, W));
+        // 25 cm in quarter bodies (1.875 cm): 14 samples 1.79 cm apart; the 4th, at x = 57.1,
+        // is the first whose front (x + 3.75) reaches the wall.
+        assert_eq!(s.samples, 4);
+    }
+
+    #[test]
+    fn sweep_of_a_free_motion_ends_at_the_tick_pose_with_its_smallest_clearance() {
+        let m = Map::builder(200.0, 100.0)
+            .circle(100.0, 62.0, 5.0)
+            .build()
+            .unwrap();
+        let start = Pose::new(50.0, 50.0, 0.0);
+        let twist = Twist::new(400.0, 0.0);
+        let s = m.sweep(start, twist, 0.25, W, true);
+        assert!(!s.collided);
+        assert_eq!(s.end, start.advance(twist, 0.25));
+        // Passing under the circle: 62 − 5 − 50 − 3.75 = 3.25 cm at x = 100, far below the
+        // clearance at either end.
+        assert!(s.min_clearance_cm <= 3.25 + 0.1, "{}", s.min_clearance_cm);
+        assert!(m.clearance_cm(start, W) > 10.0 && m.clearance_cm(s.end, W) > 10.0);
+        // A rotation in place samples by the corners' travel; a standstill tests one pose.
+        assert!(m.sweep(start, Twist::new(0.0, 6.0), 1.0, W, false).samples > 1);
+        let still = m.sweep(start, Twist::ZERO, 0.05, W, false);
+        assert_eq!((still.samples, still.end), (1, start));
+        assert_eq!(still.min_clearance_cm, f64::INFINITY);
     }
 
     #[test]

@@ -260,3 +260,78 @@ fn a_long_cut_delivering_dozens_of_commands_at_once_starts_and_reports_each() {
         assert_eq!(fed_back, issued, "{arch:?}");
     }
 }
+
+/// thesis-sim with one command script, an ideal link and `real` as the real environment.
+fn scripted(v_cm_s: f64, periods: u32, real: teleop::env::Map) -> teleop::scenario::Scenario {
+    use teleop::delay::LinkSpec;
+    use teleop::operator::ScriptSegment;
+    use teleop::scenario::OperatorSpec;
+    let mut sc = common::load("thesis-sim");
+    sc.file.operator = OperatorSpec::Script {
+        segments: vec![
+            ScriptSegment {
+                v_cm_s,
+                omega_rad_s: 0.0,
+                periods,
+            },
+            ScriptSegment {
+                v_cm_s: 0.0,
+                omega_rad_s: 0.0,
+                periods: 3,
+            },
+        ],
+    };
+    sc.file.link.local_to_remote = LinkSpec::ideal();
+    sc.file.link.remote_to_local = LinkSpec::ideal();
+    assert!(sc.file.validate().is_empty(), "{}", sc.file.validate());
+    sc.virtual_map = real.clone();
+    sc.real_map = real;
+    sc
+}
+
+/// Issue 14, finding 11: at 400 cm/s the robot moves 20 cm per 50 ms tick, more than twice its
+/// 7.5 cm body. A thin wall across the map between two tick poses stops it: the collision is
+/// counted, the robot never gets past the wall, and the clearance reported is 0.
+#[test]
+fn a_fast_robot_never_passes_through_a_thin_wall() {
+    use teleop::env::Map;
+    let wall_x = 161.0;
+    let real = Map::builder(312.0, 153.0)
+        .segment(wall_x, 1.0, wall_x, 152.0)
+        .build()
+        .unwrap();
+    let mut sc = scripted(400.0, 5, real);
+    sc.file.remote.robot.v_max_cm_s = 400.0;
+    sc.file.remote.robot.a_max_cm_s2 = 10_000.0;
+    assert!(sc.file.validate().is_empty(), "{}", sc.file.validate());
+    for arch in [Architecture::Direct, Architecture::I, Architecture::II] {
+        let trace = run(&sc, arch, sc.file.seed);
+        let body = sc.file.remote.robot.body_cm;
+        let furthest = trace
+            .ticks
+            .iter()
+            .map(|t| t.pose.x)
+            .fold(f64::MIN, f64::max);
+        assert!(
+            furthest + body / 2.0 < wall_x,
+            "{arch:?}: got to x = {furthest}"
+        );
+        assert!(trace.collisions >= 1, "{arch:?}");
+        assert_eq!(trace.min_clearance_cm, 0.0, "{arch:?}");
+    }
+}
+
+/// Issue 14, finding 11: a collision at an ordinary speed puts the robot back to where it was,
+/// and the clearance must be measured before that: a run with a collision has clearance 0.
+#[test]
+fn a_run_with_a_collision_reports_zero_clearance() {
+    use teleop::env::Map;
+    let mut sc = scripted(20.0, 60, Map::empty(312.0, 153.0).unwrap());
+    sc.file.duration_s = 30.0;
+    let trace = run(&sc, Architecture::Direct, sc.file.seed);
+    assert!(
+        trace.collisions >= 1,
+        "drove 20 cm/s × 24 s into the east wall"
+    );
+    assert_eq!(trace.min_clearance_cm, 0.0);
+}

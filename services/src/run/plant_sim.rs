@@ -147,12 +147,17 @@ impl PlantCore {
         if dt <= 0.0 || self.twist == Twist::ZERO {
             return;
         }
-        let next = self.pose.advance(self.twist, dt);
-        if self.map.collides(next, self.body_cm) {
+        // The whole motion since the last step (a stalled process makes it long), so that a
+        // fast robot cannot pass through a thin wall between two steps.
+        let sweep = self
+            .map
+            .sweep(self.pose, self.twist, dt, self.body_cm, false);
+        if sweep.collided {
+            // The wheels stop where the robot stood, as before the step.
             self.collisions += 1;
             self.twist = Twist::ZERO;
         } else {
-            self.pose = next;
+            self.pose = sweep.end;
             let w = WheelSpeeds::from_twist(self.twist, self.wheel_separation_cm);
             self.wheel_travel_cm.0 += w.left_cm_s * dt;
             self.wheel_travel_cm.1 += w.right_cm_s * dt;
@@ -812,6 +817,32 @@ mod tests {
         let x = p.pose().x;
         p.step(500_000_000);
         assert_eq!(p.pose().x, x);
+    }
+
+    /// Issue 14, finding 11: a stalled plant-sim (100 ms between two steps) at 200 cm/s moves
+    /// 20 cm in one step, past a thin wall 8 cm ahead; the step tests the whole motion.
+    #[test]
+    fn plant_never_passes_through_a_thin_wall_in_one_long_step() {
+        let map = Map::builder(300.0, 150.0)
+            .segment(62.0, 10.0, 62.0, 140.0)
+            .build()
+            .unwrap();
+        let mut p = PlantCore::new(
+            map,
+            RangeSensorParams::default(),
+            NoiseSpec::default(),
+            7.5,
+            7.0,
+            150_000_000,
+            Pose::new(50.0, 75.0, 0.0),
+            1,
+        );
+        p.step(0);
+        p.on_wheel_cmd(&forward(200.0), 0);
+        p.step(100_000_000);
+        assert_eq!(p.collisions, 1);
+        assert_eq!(p.twist(), Twist::ZERO);
+        assert!(p.pose().x + 3.75 < 62.0, "{:?}", p.pose());
     }
 
     #[test]

@@ -732,11 +732,20 @@ impl<'a> Simulation<'a> {
             out.lateral_error_cm,
         );
         let prev = truth;
-        let next = self.robot.step(target, cap);
+        self.robot.step(target, cap);
         let body = self.robot.params().body_cm;
-        let hit = self.sc.real_map.collides(next, body);
+        // The whole motion of the tick, not only its end: a fast robot must not pass through a
+        // thin wall between two tick poses.
+        let sweep = self.sc.real_map.sweep(
+            prev,
+            self.robot.twist(),
+            self.robot.params().period_s,
+            body,
+            true,
+        );
+        let hit = sweep.collided;
         if hit {
-            self.robot.set_pose(prev);
+            self.robot.set_pose(sweep.end);
             self.robot.halt();
             if !self.colliding {
                 self.trace.collisions += 1;
@@ -749,10 +758,9 @@ impl<'a> Simulation<'a> {
         {
             self.next_goal_real += 1;
         }
-        self.trace.min_clearance_cm = self
-            .trace
-            .min_clearance_cm
-            .min(self.sc.real_map.clearance_cm(pose, body));
+        // Measured along the motion, before a collision puts the robot back: a tick that
+        // touched an obstacle had zero clearance.
+        self.trace.min_clearance_cm = self.trace.min_clearance_cm.min(sweep.min_clearance_cm);
         self.last_true = Some((now, truth));
         self.trace.ticks.push(TickRecord {
             t_ns: now,
