@@ -135,6 +135,7 @@ fn sim_part(ctx: &Ctx) -> anyhow::Result<Report> {
     crate::sim::run(&crate::sim::SimArgs {
         scenario,
         iterations: None,
+        planner_iterations: None,
         quick: ctx.quick,
         out: OutArgs::default(),
     })

@@ -98,6 +98,7 @@ pub struct Map {
     rects: Vec<Rect>,
     circles: Vec<Circle>,
     segments: Vec<Segment>,
+    index: PointIndex,
 }
 
 /// Builds a [`Map`] from code (tests, scenarios); [`MapBuilder::build`] validates like a file.
@@ -171,6 +172,7 @@ impl Map {
     fn from_file(f: MapFile) -> Result<Map, MapError> {
         let v = validate_file(&f);
         v.into_result().map_err(MapError::Invalid)?;
+        let index = PointIndex::new(f.width_cm, f.height_cm, &f.rect, &f.circle, &f.segment);
         Ok(Map {
             name: f.name,
             width_cm: f.width_cm,
@@ -178,6 +180,7 @@ impl Map {
             rects: f.rect,
             circles: f.circle,
             segments: f.segment,
+            index,
         })
     }
 
@@ -248,22 +251,29 @@ impl Map {
     }
 
     /// True when the point is on or outside the boundary, inside a rectangle or circle, or
-    /// exactly on a segment. Non-finite points are blocked.
+    /// exactly on a segment. Non-finite points are blocked. Looks only at the obstacles whose
+    /// bounding box touches the point's bucket (see [`PointIndex`]), so a grid planner can
+    /// sample millions of points of a map with thousands of obstacles.
     pub fn point_blocked(&self, x_cm: f64, y_cm: f64) -> bool {
         if !(x_cm > 0.0 && x_cm < self.width_cm && y_cm > 0.0 && y_cm < self.height_cm) {
             return true;
         }
-        self.rects
+        let blocked_by = |item: u32| {
+            let i = (item & ITEM_INDEX) as usize;
+            match item & ITEM_KIND {
+                ITEM_RECT => rect_distance(&self.rects[i], x_cm, y_cm) <= 0.0,
+                ITEM_CIRCLE => {
+                    let c = &self.circles[i];
+                    (x_cm - c.x_cm).hypot(y_cm - c.y_cm) <= c.r_cm
+                }
+                _ => point_segment_distance(x_cm, y_cm, &self.segments[i]) <= 0.0,
+            }
+        };
+        self.index
+            .candidates(x_cm, y_cm)
             .iter()
-            .any(|r| rect_distance(r, x_cm, y_cm) <= 0.0)
-            || self
-                .circles
-                .iter()
-                .any(|c| (x_cm - c.x_cm).hypot(y_cm - c.y_cm) <= c.r_cm)
-            || self
-                .segments
-                .iter()
-                .any(|s| point_segment_distance(x_cm, y_cm, s) <= 0.0)
+            .any(|&it| blocked_by(it))
+            || self.index.everywhere.iter().any(|&it| blocked_by(it))
     }
 
     /// Distance from the point to the nearest wall or obstacle (cm); 0 when blocked. For a
@@ -393,6 +403,173 @@ impl Map {
         }
         out
     }
+}
+
+/// Kind bits of a [`PointIndex`] item; the low 30 bits are the obstacle's index in its list.
+const ITEM_KIND: u32 = 0b11 << 30;
+const ITEM_INDEX: u32 = !ITEM_KIND;
+const ITEM_RECT: u32 = 0;
+const ITEM_CIRCLE: u32 = 1 << 30;
+const ITEM_SEGMENT: u32 = 2 << 30;
+/// Buckets of a [`PointIndex`]: about four per obstacle, at most this many.
+const MAX_BUCKETS: usize = 1 << 16;
+/// Bound on a [`PointIndex`]'s bucket entries (2 MiB of `u32`).
+const MAX_INDEX_ENTRIES: usize = 8 * MAX_BUCKETS;
+
+/// A uniform grid of buckets over the map, each listing the obstacles whose bounding box
+/// (padded by a rounding margin) touches it, for [`Map::point_blocked`]. A point inside an
+/// obstacle lies in its bounding box, hence in a bucket that lists it, so looking only at the
+/// point's bucket gives exactly the answer of looking at every obstacle. Obstacles are listed
+/// smallest first while the entries fit in [`MAX_INDEX_ENTRIES`]; the larger rest (and any that
+/// covers more than an eighth of the map) is kept in one list that every query checks, so the
+/// index stays small whatever the map, and a query is never slower than testing every obstacle.
+#[derive(Clone, PartialEq)]
+struct PointIndex {
+    side_cm: f64,
+    nx: usize,
+    ny: usize,
+    /// Bucket b lists `items[starts[b]..starts[b + 1]]`.
+    starts: Vec<u32>,
+    items: Vec<u32>,
+    /// Obstacles that cover too many buckets to list in each.
+    everywhere: Vec<u32>,
+}
+
+impl std::fmt::Debug for PointIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The lists are derived from the obstacles; show the shape only.
+        f.debug_struct("PointIndex")
+            .field("side_cm", &self.side_cm)
+            .field("buckets", &(self.nx, self.ny))
+            .field("entries", &self.items.len())
+            .field("everywhere", &self.everywhere.len())
+            .finish()
+    }
+}
+
+impl PointIndex {
+    fn new(
+        width_cm: f64,
+        height_cm: f64,
+        rects: &[Rect],
+        circles: &[Circle],
+        segments: &[Segment],
+    ) -> Self {
+        let n = rects.len() + circles.len() + segments.len();
+        let target = (4 * n).clamp(1, MAX_BUCKETS) as f64;
+        // Square buckets, about `target` of them over the map.
+        let side_cm = (width_cm * height_cm / target)
+            .sqrt()
+            .max(f64::MIN_POSITIVE);
+        let nx = ((width_cm / side_cm).ceil() as usize).clamp(1, MAX_BUCKETS);
+        let ny = ((height_cm / side_cm).ceil() as usize).clamp(1, MAX_BUCKETS / nx);
+        let mut boxes: Vec<(u32, [f64; 4])> = Vec::with_capacity(n);
+        for (i, r) in rects.iter().enumerate() {
+            boxes.push((
+                ITEM_RECT | i as u32,
+                [r.x_cm, r.y_cm, r.x_cm + r.w_cm, r.y_cm + r.h_cm],
+            ));
+        }
+        for (i, c) in circles.iter().enumerate() {
+            let b = [
+                c.x_cm - c.r_cm,
+                c.y_cm - c.r_cm,
+                c.x_cm + c.r_cm,
+                c.y_cm + c.r_cm,
+            ];
+            boxes.push((ITEM_CIRCLE | i as u32, b));
+        }
+        for (i, s) in segments.iter().enumerate() {
+            let b = [
+                s.x1_cm.min(s.x2_cm),
+                s.y1_cm.min(s.y2_cm),
+                s.x1_cm.max(s.x2_cm),
+                s.y1_cm.max(s.y2_cm),
+            ];
+            boxes.push((ITEM_SEGMENT | i as u32, b));
+        }
+        let mut index = Self {
+            side_cm,
+            nx,
+            ny,
+            starts: vec![0; nx * ny + 1],
+            items: Vec::new(),
+            everywhere: Vec::new(),
+        };
+        let mut ranges: Vec<(usize, u32, [usize; 4])> = boxes
+            .iter()
+            .map(|&(item, b)| {
+                let [x0, y0] = index.bucket(pad_down(b[0]), pad_down(b[1]));
+                let [x1, y1] = index.bucket(pad_up(b[2]), pad_up(b[3]));
+                ((x1 - x0 + 1) * (y1 - y0 + 1), item, [x0, y0, x1, y1])
+            })
+            .collect();
+        ranges.sort_unstable();
+        let mut budget = MAX_INDEX_ENTRIES;
+        let listed = ranges
+            .iter()
+            .take_while(|(covered, _, _)| {
+                let fits = *covered * 8 <= nx * ny && *covered <= budget;
+                budget = budget.saturating_sub(*covered);
+                fits
+            })
+            .count();
+        index.everywhere = ranges[listed..].iter().map(|&(_, item, _)| item).collect();
+        index.everywhere.sort_unstable();
+        let ranges = &ranges[..listed];
+        // Counting pass, prefix sums, filling pass: one allocation of the exact size.
+        let mut counts = vec![0u32; nx * ny];
+        for (_, _, [x0, y0, x1, y1]) in ranges {
+            for by in *y0..=*y1 {
+                for bx in *x0..=*x1 {
+                    counts[by * nx + bx] += 1;
+                }
+            }
+        }
+        let mut total = 0u32;
+        for (b, c) in counts.iter().enumerate() {
+            index.starts[b] = total;
+            total += c;
+        }
+        index.starts[nx * ny] = total;
+        index.items = vec![0; total as usize];
+        let mut fill: Vec<u32> = index.starts[..nx * ny].to_vec();
+        for (_, item, [x0, y0, x1, y1]) in ranges {
+            for by in *y0..=*y1 {
+                for bx in *x0..=*x1 {
+                    let b = by * nx + bx;
+                    index.items[fill[b] as usize] = *item;
+                    fill[b] += 1;
+                }
+            }
+        }
+        index
+    }
+
+    /// The bucket (column, row) holding (x, y), clamped to the grid; monotone in x and y.
+    fn bucket(&self, x_cm: f64, y_cm: f64) -> [usize; 2] {
+        let cell = |v: f64, n: usize| {
+            let k = (v / self.side_cm).floor();
+            if k >= 0.0 { (k as usize).min(n - 1) } else { 0 }
+        };
+        [cell(x_cm, self.nx), cell(y_cm, self.ny)]
+    }
+
+    /// The obstacles listed in the bucket of (x, y) (finite).
+    fn candidates(&self, x_cm: f64, y_cm: f64) -> &[u32] {
+        let [bx, by] = self.bucket(x_cm, y_cm);
+        let b = by * self.nx + bx;
+        &self.items[self.starts[b] as usize..self.starts[b + 1] as usize]
+    }
+}
+
+/// A bounding-box coordinate moved outwards by more than any rounding of the exact tests.
+fn pad_down(v: f64) -> f64 {
+    v - (1e-9 * v.abs() + 1e-9)
+}
+
+fn pad_up(v: f64) -> f64 {
+    v + (1e-9 * v.abs() + 1e-9)
 }
 
 fn validate_file(f: &MapFile) -> Violations {
@@ -858,6 +1035,7 @@ pub fn scan(map: &Map, pose: Pose, params: &RangeSensorParams) -> Ranges {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use rand::Rng;
     use std::f64::consts::{FRAC_PI_2, PI};
 
     const W: f64 = 7.5;
@@ -1327,6 +1505,100 @@ mod tests {
             t += step;
         }
         max
+    }
+
+    /// `Map::point_blocked` without the index: every obstacle tested.
+    fn point_blocked_reference(m: &Map, x: f64, y: f64) -> bool {
+        if !(x > 0.0 && x < m.width_cm && y > 0.0 && y < m.height_cm) {
+            return true;
+        }
+        m.rects.iter().any(|r| rect_distance(r, x, y) <= 0.0)
+            || m.circles
+                .iter()
+                .any(|c| (x - c.x_cm).hypot(y - c.y_cm) <= c.r_cm)
+            || m.segments
+                .iter()
+                .any(|s| point_segment_distance(x, y, s) <= 0.0)
+    }
+
+    /// Points on and next to every obstacle's boundary, where a bucket error would show.
+    fn boundary_points(m: &Map) -> Vec<(f64, f64)> {
+        let mut pts = Vec::new();
+        let nudge = |v: f64| [v, v.next_up(), v.next_down(), v + 1e-6, v - 1e-6];
+        for r in &m.rects {
+            for x in nudge(r.x_cm).into_iter().chain(nudge(r.x_cm + r.w_cm)) {
+                for y in nudge(r.y_cm).into_iter().chain(nudge(r.y_cm + r.h_cm)) {
+                    pts.push((x, y));
+                }
+            }
+        }
+        for c in &m.circles {
+            for k in 0..16 {
+                let a = k as f64 * PI / 8.0;
+                for x in nudge(c.x_cm + c.r_cm * a.cos()) {
+                    pts.push((x, c.y_cm + c.r_cm * a.sin()));
+                }
+            }
+        }
+        for s in &m.segments {
+            for t in [0.0, 0.25, 0.5, 1.0] {
+                let x = s.x1_cm + t * (s.x2_cm - s.x1_cm);
+                let y = s.y1_cm + t * (s.y2_cm - s.y1_cm);
+                pts.extend(nudge(x).into_iter().map(|x| (x, y)));
+            }
+        }
+        pts
+    }
+
+    /// The index changes nothing: on maps with hundreds of obstacles (several per bucket, and
+    /// map-sized ones in the list every query checks), every point on, next to and between the
+    /// obstacles' boundaries gets the answer of testing every obstacle.
+    #[test]
+    fn point_blocked_with_the_index_equals_testing_every_obstacle() {
+        let mut rng = rand_pcg::Pcg64Mcg::new(14);
+        for n in [0usize, 1, 7, 60, 400] {
+            let mut b = Map::builder(1000.0, 600.0);
+            for _ in 0..n {
+                let (x, y) = (rng.random_range(0.0..990.0), rng.random_range(0.0..590.0));
+                b = match rng.random_range(0..3) {
+                    0 => b.rect(
+                        x,
+                        y,
+                        rng.random_range(0.01..10.0),
+                        rng.random_range(0.01..10.0),
+                    ),
+                    1 => b.circle(x, y, rng.random_range(0.01..8.0)),
+                    _ => b.segment(
+                        x,
+                        y,
+                        (x + rng.random_range(-9.0..9.0)).clamp(0.0, 1000.0),
+                        y + 5.0,
+                    ),
+                };
+            }
+            // A rectangle over a quarter of the map: kept in the list every query checks.
+            if n == 400 {
+                b = b.rect(600.0, 200.0, 300.0, 300.0);
+            }
+            let m = b.build().unwrap();
+            if n == 400 {
+                assert!(!m.index.everywhere.is_empty(), "{:?}", m.index);
+            }
+            let mut pts = boundary_points(&m);
+            for _ in 0..20_000 {
+                pts.push((
+                    rng.random_range(-1.0..1001.0),
+                    rng.random_range(-1.0..601.0),
+                ));
+            }
+            for (x, y) in pts {
+                assert_eq!(
+                    m.point_blocked(x, y),
+                    point_blocked_reference(&m, x, y),
+                    "{n} obstacles, ({x}, {y})"
+                );
+            }
+        }
     }
 
     proptest! {
