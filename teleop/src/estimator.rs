@@ -56,20 +56,8 @@ impl EstimatorParams {
             }
         }
         v.range(prefix, "period-s", self.period_s, 0.001, 60.0);
-        v.range_int(
-            prefix,
-            "command-history",
-            self.command_history as i64,
-            2,
-            1 << 20,
-        );
-        v.range_int(
-            prefix,
-            "posture-history",
-            self.posture_history as i64,
-            2,
-            1 << 20,
-        );
+        v.range_int(prefix, "command-history", self.command_history, 2, 1 << 20);
+        v.range_int(prefix, "posture-history", self.posture_history, 2, 1 << 20);
     }
 }
 

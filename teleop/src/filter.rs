@@ -71,13 +71,7 @@ impl FilterParams {
             0.001,
             60.0,
         );
-        v.range_int(
-            prefix,
-            "queue-capacity",
-            self.queue_capacity as i64,
-            1,
-            1 << 20,
-        );
+        v.range_int(prefix, "queue-capacity", self.queue_capacity, 1, 1 << 20);
     }
 }
 

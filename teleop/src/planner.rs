@@ -142,6 +142,27 @@ impl PlannerParams {
     }
 }
 
+/// Cells of the planner's grid for a `width_cm × height_cm` map at `resolution_cm` (saturating).
+pub fn cells_for(resolution_cm: f64, width_cm: f64, height_cm: f64) -> usize {
+    let n = |side: f64| (side / resolution_cm).ceil() as usize;
+    n(width_cm).saturating_mul(n(height_cm))
+}
+
+/// The finest resolution, in steps of 0.01 cm, at which a `width_cm × height_cm` map fits in
+/// [`MAX_CELLS`]: what to tell a person whose map is too large.
+pub fn finest_resolution_cm(width_cm: f64, height_cm: f64) -> f64 {
+    let mut r = ((width_cm * height_cm / MAX_CELLS as f64).sqrt() * 100.0).ceil() / 100.0;
+    // At most a few steps: the square-root estimate is below the answer by under 0.01 cm per
+    // cell row of rounding; the bound keeps the loop finite for any input.
+    for _ in 0..1000 {
+        if cells_for(r, width_cm, height_cm) <= MAX_CELLS {
+            break;
+        }
+        r = ((r + 0.01) * 100.0).round() / 100.0;
+    }
+    r
+}
+
 /// Why [`GridPlanner::try_new`] refused a map size.
 #[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
 pub enum PlannerCreateError {
@@ -272,7 +293,7 @@ impl GridPlanner {
         let res = params.resolution_cm;
         let nx = (width_cm / res).ceil() as usize;
         let ny = (height_cm / res).ceil() as usize;
-        let cells = nx.saturating_mul(ny);
+        let cells = cells_for(res, width_cm, height_cm);
         if cells > MAX_CELLS {
             return Err(PlannerCreateError::TooManyCells { cells });
         }

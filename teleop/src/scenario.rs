@@ -12,9 +12,10 @@ use crate::estimator::EstimatorParams;
 use crate::kinematics::Pose;
 use crate::operator::{Goal, ScriptSegment, WaypointParams, goal_sequence, validate_script};
 use crate::path::PathParams;
+use crate::planner;
 use crate::robot::RobotParams;
 use crate::supervisor::{ObstacleGuardParams, SupervisorParams};
-use crate::validate::Violations;
+use crate::validate::{Violations, number};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
@@ -271,7 +272,7 @@ impl ScenarioFile {
         v.range_int(
             "remote.filter",
             "queue-capacity",
-            self.remote.filter.queue_capacity as i64,
+            self.remote.filter.queue_capacity,
             1,
             1 << 20,
         );
@@ -326,11 +327,12 @@ impl ScenarioFile {
                 v.range("operator", "amplitude-cm-s", s.amplitude_cm_s, 0.0, 500.0);
                 v.range("operator", "offset-cm-s", s.offset_cm_s, -500.0, 500.0);
                 v.range("operator", "frequency-hz", s.frequency_hz, 0.0, 100.0);
-                v.range_int("operator", "periods", s.periods as i64, 1, 1_000_000);
+                v.range_int("operator", "periods", s.periods, 1, 1_000_000);
                 v.range("operator", "omega-rad-s", s.omega_rad_s, -100.0, 100.0);
             }
         }
-        // Cross-section rules.
+        // Cross-section rules. T_r <= T_p < T matters only to the architectures that use T_p:
+        // `teleop::sim::Architecture::violations`.
         let t = self.local.period_s;
         let tr = self.remote.robot.period_s;
         if t.is_finite() && tr.is_finite() && tr > 0.0 {
@@ -338,16 +340,11 @@ impl ScenarioFile {
             if (ratio - ratio.round()).abs() > 1e-9 || ratio.round() < 1.0 {
                 v.push(
                     "local.period-s",
-                    t,
-                    format!("must be a whole multiple of remote.robot.period-s = {tr}"),
-                );
-            }
-            let tp = self.remote.filter.processing_time_s;
-            if tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
-                v.push(
-                    "remote.filter.processing-time-s",
-                    tp,
-                    format!("must satisfy T_r <= T_p < T, i.e. between {tr} and {t} (exclusive)"),
+                    number(t),
+                    format!(
+                        "must be a whole multiple of remote.robot.period-s = {}",
+                        number(tr)
+                    ),
                 );
             }
         }
@@ -355,8 +352,8 @@ impl ScenarioFile {
             // The estimator's H uses T; keep one source of truth.
             v.push(
                 "local.estimator.period-s",
-                self.local.estimator.period_s,
-                format!("must equal local.period-s = {t}"),
+                number(self.local.estimator.period_s),
+                format!("must equal local.period-s = {}", number(t)),
             );
         }
         v
@@ -423,6 +420,13 @@ impl Scenario {
                 });
             }
         }
+        let v = map_violations(&parsed, &virtual_map);
+        if !v.is_empty() {
+            return Err(ScenarioError::Invalid {
+                file: file.to_string(),
+                violations: v,
+            });
+        }
         Ok(Scenario {
             file: parsed,
             virtual_map,
@@ -433,6 +437,46 @@ impl Scenario {
     pub fn start(&self) -> Pose {
         self.file.start.pose()
     }
+}
+
+/// The rules that need the virtual map: every waypoint goal inside it, and the map small enough
+/// for the waypoint operator's planner at its resolution.
+fn map_violations(f: &ScenarioFile, map: &Map) -> Violations {
+    let mut v = Violations::new();
+    let OperatorSpec::Waypoint { goals, params } = &f.operator else {
+        return v;
+    };
+    let (w, h) = (map.width_cm(), map.height_cm());
+    for (n, g) in goals.iter().enumerate() {
+        if !(g.x_cm > 0.0 && g.x_cm < w && g.y_cm > 0.0 && g.y_cm < h) {
+            v.push(
+                format!("operator.goals[{n}]"),
+                format!("({}, {})", number(g.x_cm), number(g.y_cm)),
+                format!(
+                    "must lie inside the virtual map (0 < x < {}, 0 < y < {} cm)",
+                    number(w),
+                    number(h)
+                ),
+            );
+        }
+    }
+    let res = params.planner.resolution_cm;
+    let cells = planner::cells_for(res, w, h);
+    if cells > planner::MAX_CELLS {
+        v.push(
+            "operator.params.planner.resolution-cm",
+            number(res),
+            format!(
+                "a {} × {} cm map needs {cells} planner cells at this resolution, more than {}: \
+                 use resolution-cm = {} or more, or a smaller map",
+                number(w),
+                number(h),
+                planner::MAX_CELLS,
+                number(planner::finest_resolution_cm(w, h))
+            ),
+        );
+    }
+    v
 }
 
 /// Replaces `model = { kind = "trace-file", path = "..", by = .., repeat = .. }` in either link

@@ -55,14 +55,105 @@ fn missing_field_is_named() {
 fn out_of_range_values_name_field_and_range() {
     let text = base()
         .replace("k-e = 0.2", "k-e = 1.5")
-        .replace("processing-time-s = 0.05", "processing-time-s = 0.9");
+        .replace("processing-time-s = 0.05", "processing-time-s = 90.0");
     let e = load(&text, MAP).unwrap_err();
     assert!(e.contains("scenarios/broken.toml"), "{e}");
     assert!(
         e.contains("local.estimator.k-e = 1.5: must be between 0 and 1"),
         "{e}"
     );
-    assert!(e.contains("remote.filter.processing-time-s = 0.9"), "{e}");
+    assert!(
+        e.contains("remote.filter.processing-time-s = 90: must be between 0.001 and 60"),
+        "{e}"
+    );
+}
+
+/// T_r <= T_p < T is a rule of architectures III and final only: a T_p that breaks it is
+/// refused for them by name, and harmless to the others.
+#[test]
+fn processing_time_rule_belongs_to_the_architectures_that_use_it() {
+    use teleop::sim::Architecture;
+    let text = base().replace("processing-time-s = 0.05", "processing-time-s = 0.9");
+    let sc = load(&text, MAP).unwrap();
+    for arch in [Architecture::Direct, Architecture::I, Architecture::II] {
+        assert!(arch.violations(&sc.file).is_empty(), "{arch}");
+    }
+    for arch in [Architecture::III, Architecture::Final] {
+        assert_eq!(
+            arch.violations(&sc.file).to_string(),
+            format!(
+                "remote.filter.processing-time-s = 0.9: architecture {arch} needs T_r <= T_p < T, \
+                 i.e. at least remote.robot.period-s = 0.05 and less than local.period-s = 0.4"
+            )
+        );
+    }
+}
+
+/// Issue 14, finding 13: a scenario whose T equals T_r was refused for every T_p, although
+/// direct, I and II never use T_p. It loads now, runs under those three, and III and final
+/// say why no T_p fits.
+#[test]
+fn local_period_equal_to_the_robot_period_is_accepted_where_t_p_is_unused() {
+    use teleop::sim::Architecture;
+    let text = base()
+        .replace("[local]\nperiod-s = 0.4", "[local]\nperiod-s = 0.05")
+        .replace("k-e = 0.2\nperiod-s = 0.4", "k-e = 0.2\nperiod-s = 0.05");
+    let sc = load(&text, MAP).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(sc.file.local.period_s, sc.file.remote.robot.period_s);
+    for arch in [Architecture::Direct, Architecture::I, Architecture::II] {
+        assert!(arch.violations(&sc.file).is_empty(), "{arch}");
+        let trace = teleop::sim::run(&sc, arch, 1);
+        assert!(
+            trace.commands.iter().all(|c| c.start_ns.is_some()),
+            "{arch}"
+        );
+    }
+    let e = Architecture::III.violations(&sc.file).to_string();
+    assert!(e.ends_with("no T_p fits when T = T_r; run direct, I or II, or make local.period-s a larger multiple of remote.robot.period-s"), "{e}");
+}
+
+/// Issue 14, finding 13: a waypoint goal outside the virtual map was accepted silently (the
+/// operator could never reach it); it is refused with the map's size.
+#[test]
+fn goal_outside_the_map_is_refused() {
+    let text = std::fs::read_to_string(common::repo_root().join("scenarios/soak.toml")).unwrap();
+    let sc_ok = load(&text, MAP);
+    assert!(sc_ok.is_ok(), "{sc_ok:?}");
+    let goals = match &sc_ok.unwrap().file.operator {
+        teleop::scenario::OperatorSpec::Waypoint { goals, .. } => goals.len(),
+        other => panic!("soak drives to waypoints: {other:?}"),
+    };
+    assert!(goals >= 2);
+    // Move the first goal beyond the east wall.
+    let bad = text.replacen("{ x-cm = 280.0", "{ x-cm = 480.0", 1);
+    let e = load(&bad, MAP).unwrap_err();
+    assert!(e.contains("operator.goals[0]"), "{e}");
+    assert!(
+        e.contains(
+            "operator.goals[0] = (480, 45): must lie inside the virtual map (0 < x < 312, \
+             0 < y < 153 cm)"
+        ),
+        "{e}"
+    );
+}
+
+/// Issue 14, finding 12: a map too large for the waypoint operator's planner at its resolution
+/// is a validation error with the way out, not a panic when the run starts.
+#[test]
+fn map_too_large_for_the_planner_is_refused_with_the_resolution_to_use() {
+    let text = std::fs::read_to_string(common::repo_root().join("scenarios/soak.toml")).unwrap();
+    let big = "width-cm = 4200.0\nheight-cm = 4200.0\n";
+    let e = load(&text, big).unwrap_err();
+    assert!(
+        e.contains(
+            "operator.params.planner.resolution-cm = 2: a 4200 × 4200 cm map needs 4410000 \
+             planner cells at this resolution, more than 4194304: use resolution-cm = 2.06 or \
+             more, or a smaller map"
+        ),
+        "{e}"
+    );
+    // The script operator plans nothing: the same map is fine for it.
+    assert!(load(&base(), big).is_ok());
 }
 
 #[test]

@@ -25,8 +25,9 @@ use crate::kinematics::{Pose, Twist};
 use crate::local::{FeedbackIn, LocalSite, Outgoing};
 use crate::operator::{Operator, OperatorAction, OperatorView, ScriptOperator, WaypointOperator};
 use crate::robot::RobotLoop;
-use crate::scenario::{OperatorSpec, Scenario, SineSpec};
+use crate::scenario::{OperatorSpec, Scenario, ScenarioFile, SineSpec};
 use crate::time::s_to_ns;
+use crate::validate::{Violations, number};
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64Mcg;
 use std::cmp::Reverse;
@@ -82,6 +83,40 @@ impl Architecture {
 
     fn uses_path_follower(self) -> bool {
         matches!(self, Architecture::III | Architecture::Final)
+    }
+
+    /// The Command Filter releases the backlog every T_p (III and final), so T_r ≤ T_p < T must
+    /// hold; the other architectures never use T_p.
+    pub fn uses_processing_time(self) -> bool {
+        matches!(self, Architecture::III | Architecture::Final)
+    }
+
+    /// The rules `file` must satisfy for this architecture on top of
+    /// [`ScenarioFile::validate`]: T_r ≤ T_p < T where T_p is used. A scenario whose T equals
+    /// T_r is valid, and runs in direct, I and II only.
+    pub fn violations(self, file: &ScenarioFile) -> Violations {
+        let mut v = Violations::new();
+        let (t, tr) = (file.local.period_s, file.remote.robot.period_s);
+        let tp = file.remote.filter.processing_time_s;
+        if self.uses_processing_time() && tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
+            v.push(
+                "remote.filter.processing-time-s",
+                number(tp),
+                format!(
+                    "architecture {self} needs T_r <= T_p < T, i.e. at least \
+                     remote.robot.period-s = {} and less than local.period-s = {}{}",
+                    number(tr),
+                    number(t),
+                    if t <= tr {
+                        ": no T_p fits when T = T_r; run direct, I or II, or make local.period-s \
+                         a larger multiple of remote.robot.period-s"
+                    } else {
+                        ""
+                    }
+                ),
+            );
+        }
+        v
     }
 }
 
