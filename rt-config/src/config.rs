@@ -12,6 +12,7 @@
 //! and looking whether the key file exists ([`ConfigFiles`], which tests replace):
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
+use crate::files::{MAX_CONFIG_BYTES, MAX_DATA_BYTES, ReadFileError};
 use crate::rt::{RtSettings, SchedPolicy};
 use crate::serial::{Lm629Scale, NoiseParams, PortParams};
 use serde::{Deserialize, Serialize};
@@ -25,7 +26,7 @@ use teleop::robot::RobotParams;
 use teleop::scenario::{NoiseSpec, StartPose};
 use teleop::sim::Architecture;
 use teleop::supervisor::ObstacleGuardParams;
-use teleop::validate::{Violations, join};
+use teleop::validate::{Violations, join, number};
 
 /// Longest bus prefix: it is part of every file name iceoryx2 creates (same rule as the
 /// services' `BusConfig`, which this crate cannot import).
@@ -42,6 +43,62 @@ pub fn is_bus_root_path(p: &str) -> bool {
     p.len() <= MAX_ROOT_PATH_LEN
         && p.bytes()
             .all(|b| (b' '..=b'~').contains(&b) && !b"<>\"|?*".contains(&b))
+}
+
+/// Why `dir` (absolute, normalised) cannot be a stack's own root path: the file-system root, a
+/// top-level directory, the temporary directory, a home directory or another directory that
+/// other programs share; `None` when it can be.
+pub fn shared_directory(dir: &Path) -> Option<&'static str> {
+    let depth = dir
+        .components()
+        .filter(|c| matches!(c, Component::Normal(_)))
+        .count();
+    if depth == 0 {
+        return Some("the file-system root");
+    }
+    let same = |other: &Path| other.is_absolute() && resolve(Path::new("/"), other) == dir;
+    if same(&std::env::temp_dir()) {
+        return Some("the system's temporary directory");
+    }
+    for (var, what) in [
+        ("HOME", "the home directory"),
+        ("XDG_RUNTIME_DIR", "the user's runtime directory"),
+    ] {
+        if let Some(v) = std::env::var_os(var)
+            && !v.is_empty()
+            && same(Path::new(&v))
+        {
+            return Some(what);
+        }
+    }
+    if depth == 1 {
+        return Some("a top-level system directory");
+    }
+    const SHARED: [&str; 16] = [
+        "/var/tmp",
+        "/var/lib",
+        "/var/log",
+        "/var/cache",
+        "/var/run",
+        "/var/lock",
+        "/var/spool",
+        "/run/user",
+        "/run/lock",
+        "/run/shm",
+        "/dev/shm",
+        "/dev/mqueue",
+        "/usr/local",
+        "/usr/share",
+        "/usr/lib",
+        "/usr/bin",
+    ];
+    if SHARED.iter().any(|s| Path::new(s) == dir) {
+        return Some("a directory that other programs share");
+    }
+    if depth == 2 && dir.starts_with("/home") {
+        return Some("a home directory");
+    }
+    None
 }
 
 const NS_PER_MS: i64 = 1_000_000;
@@ -244,12 +301,28 @@ impl StackSection {
                      without any of < > \" | ? * (iceoryx2's path rules)"
                 ),
             ),
-            Some(_) => {}
+            Some(p) => {
+                if let Some(what) = shared_directory(Path::new(p)) {
+                    v.push(
+                        join(prefix, "root-path"),
+                        format!("{p:?}"),
+                        format!(
+                            "is {what}: the stack needs a directory of its own (yonder launch \
+                             removes what the stack creates there), e.g. \"/tmp/yonder/{}\"",
+                            if self.name.trim().is_empty() {
+                                "sim"
+                            } else {
+                                self.name.trim()
+                            }
+                        ),
+                    );
+                }
+            }
         }
         v.range_int(
             prefix,
             "health-period-ms",
-            int(self.health_period_ms),
+            self.health_period_ms,
             10,
             60_000,
         );
@@ -330,13 +403,7 @@ impl ThesisSection {
             0.001,
             60.0,
         );
-        v.range_int(
-            prefix,
-            "queue-capacity",
-            int(self.queue_capacity),
-            1,
-            1 << 20,
-        );
+        v.range_int(prefix, "queue-capacity", self.queue_capacity, 1, 1 << 20);
         self.robot.validate(&join(prefix, "robot"), v);
         self.path.validate(&join(prefix, "path"), v);
         self.guard.validate(&join(prefix, "guard"), v);
@@ -435,7 +502,7 @@ impl Default for PlantSimSection {
 
 impl PlantSimSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "step-ms", int(self.step_ms), 1, 100);
+        v.range_int(prefix, "step-ms", self.step_ms, 1, 100);
         v.range(prefix, "vision-hz", self.vision_hz, 0.1, 1000.0);
         v.range(prefix, "ranges-hz", self.ranges_hz, 0.1, 1000.0);
         let start = join(prefix, "start");
@@ -536,15 +603,15 @@ impl AcquisitionSection {
         self.robot_port.validate(&join(prefix, "robot-port"), v);
         self.vision_port.validate(&join(prefix, "vision-port"), v);
         self.scale.validate(&join(prefix, "scale"), v);
-        v.range_int(prefix, "keepalive-ms", int(self.keepalive_ms), 1, 10_000);
+        v.range_int(prefix, "keepalive-ms", self.keepalive_ms, 1, 10_000);
         v.range_int(
             prefix,
             "command-timeout-ms",
-            int(self.command_timeout_ms),
+            self.command_timeout_ms,
             1,
             60_000,
         );
-        v.range_int(prefix, "poll-us", int(self.poll_us), 100, 100_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 100, 100_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -570,7 +637,7 @@ impl Default for CommandFilterSection {
 
 impl CommandFilterSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -600,14 +667,8 @@ impl Default for ControlSection {
 
 impl ControlSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "period-ms", int(self.period_ms), 1, 1000);
-        v.range_int(
-            prefix,
-            "pose-timeout-ms",
-            int(self.pose_timeout_ms),
-            1,
-            60_000,
-        );
+        v.range_int(prefix, "period-ms", self.period_ms, 1, 1000);
+        v.range_int(prefix, "pose-timeout-ms", self.pose_timeout_ms, 1, 60_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -633,7 +694,7 @@ impl Default for SupervisorFeedSection {
 
 impl SupervisorFeedSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -699,35 +760,17 @@ impl GatewaySection {
                 "must be an address:port such as 0.0.0.0:7700",
             );
         }
-        v.range_int(
-            prefix,
-            "link-timeout-ms",
-            int(self.link_timeout_ms),
-            50,
-            600_000,
-        );
-        v.range_int(
-            prefix,
-            "ping-period-ms",
-            int(self.ping_period_ms),
-            10,
-            60_000,
-        );
+        v.range_int(prefix, "link-timeout-ms", self.link_timeout_ms, 50, 600_000);
+        v.range_int(prefix, "ping-period-ms", self.ping_period_ms, 10, 60_000);
         v.range_int(
             prefix,
             "summary-period-ms",
-            int(self.summary_period_ms),
+            self.summary_period_ms,
             100,
             60_000,
         );
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
-        v.range_int(
-            prefix,
-            "recv-buffer-kb",
-            int(self.recv_buffer_kb),
-            16,
-            1_048_576,
-        );
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
+        v.range_int(prefix, "recv-buffer-kb", self.recv_buffer_kb, 16, 1_048_576);
         self.link.validate(&join(prefix, "link"), v);
         self.clock.validate(&join(prefix, "clock"), v);
         self.rt.validate(&join(prefix, "rt"), v);
@@ -770,24 +813,12 @@ impl LaunchSection {
         v.range_int(
             prefix,
             "restart-initial-ms",
-            int(self.restart_initial_ms),
+            self.restart_initial_ms,
             1,
             60_000,
         );
-        v.range_int(
-            prefix,
-            "restart-max-ms",
-            int(self.restart_max_ms),
-            1,
-            600_000,
-        );
-        v.range_int(
-            prefix,
-            "stop-timeout-ms",
-            int(self.stop_timeout_ms),
-            1,
-            600_000,
-        );
+        v.range_int(prefix, "restart-max-ms", self.restart_max_ms, 1, 600_000);
+        v.range_int(prefix, "stop-timeout-ms", self.stop_timeout_ms, 1, 600_000);
     }
 }
 
@@ -800,13 +831,13 @@ fn int<T: TryInto<i64>>(x: T) -> i64 {
 /// Why a stack configuration could not be loaded. Every message starts with the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    /// The config file could not be read.
-    #[error("{}: cannot read the config file: {source}", file.display())]
+    /// The config file could not be read: missing, not a regular file, too large, not text.
+    #[error("{source}")]
     Read {
         /// The file as given.
         file: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// What was wrong with it.
+        source: ReadFileError,
     },
     /// Not TOML of the stack schema: a syntax error, an unknown key, a missing field or a
     /// wrong type. The message keeps toml's line and column and names the key.
@@ -862,10 +893,21 @@ fn render_one(file: &Path, x: &teleop::validate::Violation, tag: &str) -> String
 /// The files a configuration names, as [`StackConfig::parse_with_files`] sees them: always
 /// by their resolved, absolute path.
 pub trait ConfigFiles {
-    /// The contents of a text file (the plant-sim map).
-    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String>;
-    /// Whether a regular file exists there (the gateway's key file).
-    fn is_file(&mut self, path: &Path) -> bool;
+    /// The contents of a text file (the plant-sim map), read as [`crate::files::read_text`]
+    /// does: a regular file of at most `limit` bytes.
+    fn read_text(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<String, ReadFileError>;
+    /// Whether a regular file of at most `limit` bytes is there (the gateway's key file).
+    fn check_regular(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<(), ReadFileError>;
 }
 
 /// The real file system: what [`StackConfig::load`] and [`StackConfig::parse`] use.
@@ -873,11 +915,21 @@ pub trait ConfigFiles {
 pub struct DiskFiles;
 
 impl ConfigFiles for DiskFiles {
-    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String> {
-        std::fs::read_to_string(path)
+    fn read_text(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<String, ReadFileError> {
+        crate::files::read_text(path, what, limit)
     }
-    fn is_file(&mut self, path: &Path) -> bool {
-        path.is_file()
+    fn check_regular(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<(), ReadFileError> {
+        crate::files::check_regular(path, what, limit)
     }
 }
 
@@ -909,10 +961,12 @@ impl StackConfig {
         edit: impl FnOnce(&mut StackFile),
     ) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_text(path, "stack configuration", MAX_CONFIG_BYTES).map_err(
+            |source| ConfigError::Read {
+                file: path.to_path_buf(),
+                source,
+            },
+        )?;
         Self::parse_with(path, &text, edit)
     }
 
@@ -975,13 +1029,18 @@ impl StackConfig {
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
         // The gateway needs its key before it starts.
-        if services.contains(&ServiceKind::Gateway) && !files.is_file(&file.gateway.key_file) {
+        if services.contains(&ServiceKind::Gateway) {
             let key = file.gateway.key_file.display();
-            v.push(
-                "gateway.key-file",
-                format!("{:?}", key.to_string()),
-                format!("does not exist: create it with `yonder keygen --out {key}`"),
-            );
+            let rule = match files.check_regular(&file.gateway.key_file, "key", MAX_CONFIG_BYTES) {
+                Ok(()) => None,
+                Err(ReadFileError::NotFound { .. }) => Some(format!(
+                    "does not exist: create it with `yonder keygen --out {key}`"
+                )),
+                Err(e) => Some(e.reason()),
+            };
+            if let Some(rule) = rule {
+                v.push("gateway.key-file", format!("{:?}", key.to_string()), rule);
+            }
         }
         let map = load_map(&file, &services, &mut v, files);
         let warnings = cross_warnings(&file, &services);
@@ -1266,17 +1325,27 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
         if ratio.round() < 1.0 || (ratio - ratio.round()).abs() > 1e-6 {
             v.push(
                 "thesis.command-period-s",
-                t,
-                format!("must be a whole multiple of thesis.robot.period-s = {tr}"),
+                number(t),
+                format!(
+                    "must be a whole multiple of thesis.robot.period-s = {}",
+                    number(tr)
+                ),
             );
         }
-        if tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
+        // Only III and final release the backlog every T_p; the others never use it.
+        if architecture.is_some_and(Architecture::uses_processing_time)
+            && tp.is_finite()
+            && (tp < tr - 1e-12 || tp >= t)
+        {
             v.push(
                 "thesis.processing-time-s",
-                tp,
+                number(tp),
                 format!(
-                    "must satisfy T_r <= T_p < T: at least thesis.robot.period-s = {tr} and \
-                     less than thesis.command-period-s = {t}"
+                    "must satisfy T_r <= T_p < T: at least thesis.robot.period-s = {} and \
+                     less than thesis.command-period-s = {} (architecture {})",
+                    number(tr),
+                    number(t),
+                    f.stack.architecture
                 ),
             );
         }
@@ -1535,16 +1604,18 @@ fn load_map(
 ) -> Option<Map> {
     let path = f.plant_sim.map.as_ref()?;
     let shown = format!("{:?}", path.display().to_string());
-    let text = match files.read_to_string(path) {
+    let text = match files.read_text(path, "map", MAX_DATA_BYTES) {
         Ok(t) => t,
         Err(e) => {
             // Only an error where the map will be used; elsewhere a stale path is harmless.
             if services.contains(&ServiceKind::PlantSim) {
-                v.push(
-                    "plant-sim.map",
-                    shown,
-                    format!("cannot read: {e}: give the map's path relative to this file"),
-                );
+                let rule = match e {
+                    ReadFileError::NotFound { .. } => {
+                        "no such file: give the map's path relative to this file".to_owned()
+                    }
+                    e => e.reason(),
+                };
+                v.push("plant-sim.map", shown, rule);
             }
             return None;
         }
@@ -1813,11 +1884,50 @@ mod tests {
             assert!(e.contains("[stack] root-path = "), "{e}");
             assert!(e.contains("iceoryx2's path rules"), "{e}");
         }
-        let long = format!("/{}", "a".repeat(MAX_ROOT_PATH_LEN));
+        let long = format!("/tmp/{}", "a".repeat(MAX_ROOT_PATH_LEN));
         let text = MINIMAL.replace("/tmp/yonder-cfg-test", &long);
         assert!(parse(&text).unwrap_err().to_string().contains("root-path"));
         let fits = MINIMAL.replace("/tmp/yonder-cfg-test", &long[..MAX_ROOT_PATH_LEN]);
         parse(&fits).unwrap();
+    }
+
+    /// Issue 14, finding 1: `yonder launch` cleans up under the root path, so `/`, a top-level
+    /// directory, the temporary directory itself or a home directory are refused with a
+    /// suggestion; a directory of the stack's own below them is fine.
+    #[test]
+    fn root_path_that_is_a_shared_directory_is_refused() {
+        let tmp = std::env::temp_dir().display().to_string();
+        for (bad, what) in [
+            ("/", "the file-system root"),
+            ("/tmp/..", "the file-system root"),
+            ("/var", "a top-level system directory"),
+            ("/home/", "a top-level system directory"),
+            (tmp.as_str(), "the system's temporary directory"),
+            ("/var/tmp", "a directory that other programs share"),
+            ("/dev/shm", "a directory that other programs share"),
+            ("/home/someone", "a home directory"),
+        ] {
+            let text = MINIMAL.replace("/tmp/yonder-cfg-test", bad);
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!(
+                    "[stack] root-path = {:?}: is {what}: the stack needs a directory of its own \
+                     (yonder launch removes what the stack creates there), e.g. \"/tmp/yonder/t\"",
+                    resolve(Path::new("/"), Path::new(bad))
+                        .display()
+                        .to_string()
+                )),
+                "{bad}: {e}"
+            );
+        }
+        for good in [
+            "/tmp/yonder",
+            "/var/tmp/yonder-bus",
+            "/home/someone/yonder",
+            "/srv/robot/ipc",
+        ] {
+            parse(&MINIMAL.replace("/tmp/yonder-cfg-test", good)).unwrap();
+        }
     }
 
     #[test]
@@ -1866,6 +1976,38 @@ mod tests {
         }
         // The bounds themselves: T_p = T_r is allowed.
         parse(&format!("{MINIMAL}[thesis]\nprocessing-time-s = 0.05\n")).unwrap();
+        // Architectures that never use T_p do not care (issue 14, finding 13): T = T_r works.
+        for arch in ["direct", "I", "II"] {
+            let text = MINIMAL.replace(
+                "[stack]\n",
+                &format!("[stack]\narchitecture = \"{arch}\"\n"),
+            );
+            parse(&format!("{text}[thesis]\ncommand-period-s = 0.05\n")).unwrap();
+        }
+        let e = error_of("[thesis]\ncommand-period-s = 0.05\n");
+        assert!(
+            e.contains("[thesis] processing-time-s = 0.05: must satisfy T_r <= T_p < T"),
+            "{e}"
+        );
+    }
+
+    /// Issue 14, finding 9: values are reported as written, however large.
+    #[test]
+    fn huge_values_are_reported_as_written() {
+        // MINIMAL ends inside [stack].
+        let e = error_of("health-period-ms = 18446744073709551615\n");
+        assert!(
+            e.contains(
+                "[stack] health-period-ms = 18446744073709551615: must be between 10 and 60000"
+            ),
+            "{e}"
+        );
+        let e = error_of("[thesis]\ncommand-period-s = 1e300\n");
+        assert!(
+            e.contains("[thesis] command-period-s = 1e300: must be between"),
+            "{e}"
+        );
+        assert!(e.len() < 2000, "{e}");
     }
 
     #[test]
@@ -1993,7 +2135,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("[plant-sim] map = \"/etc/yonder/nowhere.toml\": cannot read: "),
+            e.contains(
+                "[plant-sim] map = \"/etc/yonder/nowhere.toml\": no such file: give the map's \
+                 path relative to this file"
+            ),
             "{e}"
         );
         let map = repo_file("maps/thesis-sim.toml");
@@ -2056,10 +2201,72 @@ mod tests {
         let e = StackConfig::load("/nonexistent/stack.toml")
             .unwrap_err()
             .to_string();
+        assert_eq!(
+            e,
+            "/nonexistent/stack.toml: no such file: give the path of the stack configuration file"
+        );
+    }
+
+    /// Issue 14, finding 2: a map that is a device, a FIFO or a directory is refused at once,
+    /// with what it is; `config check` used to read `/dev/zero` until the kernel killed it.
+    #[test]
+    fn map_that_is_not_a_regular_file_is_refused_at_once() {
+        let dir = std::env::temp_dir().join(format!("rt-config-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("map.fifo");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        let _ = std::fs::remove_file(&fifo);
+        // SAFETY: a valid NUL-terminated path; mkfifo has no other preconditions.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let head = "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+                    services = [\"plant-sim\", \"control\"]\n";
+        for (map, what) in [
+            ("/dev/zero".to_owned(), "is a character device"),
+            (fifo.display().to_string(), "is a named pipe (FIFO)"),
+            (dir.display().to_string(), "is a directory"),
+        ] {
+            let e = parse(&format!("{head}[plant-sim]\nmap = \"{map}\"\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!(
+                    "[plant-sim] map = \"{map}\": {what}, not a regular file: give the path of \
+                     the map file itself"
+                )),
+                "{e}"
+            );
+        }
+        let e = StackConfig::load(&fifo).unwrap_err().to_string();
         assert!(
-            e.starts_with("/nonexistent/stack.toml: cannot read the config file: "),
+            e.ends_with("not a regular file: give the path of the stack configuration file itself"),
             "{e}"
         );
+        let e = StackConfig::load("/dev/zero").unwrap_err().to_string();
+        assert!(e.starts_with("/dev/zero: is a character device"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A gateway key path that is a directory gets the generic message, not the advice to
+    /// create a missing key (which `yonder keygen` would refuse).
+    #[test]
+    fn gateway_key_path_that_is_a_directory_is_not_reported_missing() {
+        let dir = std::env::temp_dir().join(format!("rt-config-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             services = [\"gateway\"]\n[gateway]\nkey-file = \"{}\"\n",
+            dir.display()
+        );
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!(
+                "[gateway] key-file = \"{}\": is a directory, not a regular file: give the \
+                 path of the key file itself",
+                dir.display()
+            )),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

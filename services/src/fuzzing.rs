@@ -390,13 +390,37 @@ impl<'a> Bundle<'a> {
 
 /// A configuration's files (its map, the gateway's key file) from the bundle.
 impl ConfigFiles for &Bundle<'_> {
-    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String> {
-        self.get(&path.to_string_lossy())
-            .map(str::to_owned)
-            .ok_or_else(|| std::io::Error::new(std::io::ErrorKind::NotFound, "not in the input"))
+    fn read_text(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<String, rt_config::ReadFileError> {
+        self.check_regular(path, what, limit)?;
+        Ok(self
+            .get(&path.to_string_lossy())
+            .unwrap_or_default()
+            .to_owned())
     }
-    fn is_file(&mut self, path: &Path) -> bool {
-        self.get(&path.to_string_lossy()).is_some()
+    fn check_regular(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<(), rt_config::ReadFileError> {
+        match self.get(&path.to_string_lossy()) {
+            None => Err(rt_config::ReadFileError::NotFound {
+                path: path.to_path_buf(),
+                what,
+            }),
+            Some(body) if body.len() as u64 > limit => Err(rt_config::ReadFileError::TooLarge {
+                path: path.to_path_buf(),
+                what,
+                size: Some(body.len() as u64),
+                limit,
+            }),
+            Some(_) => Ok(()),
+        }
     }
 }
 
@@ -621,7 +645,15 @@ fn scenario_builds(sc: &Scenario, pick: usize) {
     let mut short = sc.clone();
     short.file.duration_s = short.file.duration_s.min(SIM_DURATION_MAX_S);
     short.file.drain_s = short.file.drain_s.min(SIM_DURATION_MAX_S);
-    let arch = Architecture::ALL[pick % Architecture::ALL.len()];
+    let runnable: Vec<Architecture> = Architecture::ALL
+        .into_iter()
+        .filter(|a| a.violations(&short.file).is_empty())
+        .collect();
+    assert!(
+        runnable.contains(&Architecture::Direct),
+        "direct runs every valid scenario"
+    );
+    let arch = runnable[pick % runnable.len()];
     let trace = teleop::sim::run(&short, arch, f.seed);
     let _ = teleop::sim::Metrics::from_trace(arch.name(), &trace);
 }
