@@ -1,6 +1,9 @@
 //! The experiment plots as SVG: paths over the map, time difference, command number over time
 //! at both sites (Fig. 4.39), the delay in each direction (Fig. 4.40) and the command signal as
 //! sent, received and filtered (Fig. 4.15).
+//!
+//! Time axes count from the run's start ([`run_start_ns`]): a simulation starts at 0, a demo
+//! run at whatever its monotonic clock read then. A legend names only curves that have points.
 
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -41,6 +44,30 @@ fn with_svg(
 
 fn max_or(v: impl Iterator<Item = f64>, floor: f64) -> f64 {
     v.fold(floor, f64::max)
+}
+
+fn min_or(v: impl Iterator<Item = f64>, ceiling: f64) -> f64 {
+    v.fold(ceiling, f64::min)
+}
+
+/// The run's start on the trace's clock: the earliest command issue, control tick or packet.
+/// 0 for a simulation; a demo run's trace carries its monotonic clock, which started long
+/// before.
+pub fn run_start_ns(t: &Trace) -> i64 {
+    let commands = t.commands.iter().map(|c| c.issue_ns);
+    let ticks = t.ticks.iter().map(|k| k.t_ns);
+    let packets = t
+        .local_to_remote
+        .iter()
+        .chain(&t.remote_to_local)
+        .map(|p| p.send_ns);
+    commands.chain(ticks).chain(packets).min().unwrap_or(0)
+}
+
+/// Seconds since the run's start of `t`.
+fn since_start(t: &Trace) -> impl Fn(i64) -> f64 + use<> {
+    let t0 = run_start_ns(t);
+    move |ns| ns_to_s(ns - t0)
 }
 
 /// Virtual (dashed) and real (solid) paths over the real map, with the supervisor's cells.
@@ -184,16 +211,18 @@ pub fn time_difference(traces: &[(Architecture, Trace)]) -> Result<String> {
     let series: Vec<(Architecture, Vec<(f64, f64)>)> = traces
         .iter()
         .map(|(a, t)| {
+            let s = since_start(t);
             let pts = t
                 .commands
                 .iter()
-                .filter_map(|c| Some((ns_to_s(c.issue_ns), ns_to_s(c.start_ns? - c.issue_ns))))
+                .filter_map(|c| Some((s(c.issue_ns), ns_to_s(c.start_ns? - c.issue_ns))))
                 .collect();
             (*a, pts)
         })
         .collect();
     let x_max = max_or(series.iter().flat_map(|(_, p)| p.iter().map(|q| q.0)), 1.0);
     let y_max = max_or(series.iter().flat_map(|(_, p)| p.iter().map(|q| q.1)), 0.5) * 1.1;
+    let y_min = min_or(series.iter().flat_map(|(_, p)| p.iter().map(|q| q.1)), 0.0) * 1.1;
     with_svg(900, 450, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
@@ -203,15 +232,15 @@ pub fn time_difference(traces: &[(Architecture, Trace)]) -> Result<String> {
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(50)
-            .build_cartesian_2d(0.0..x_max, 0.0..y_max)
+            .build_cartesian_2d(0.0..x_max, y_min..y_max)
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("command issue time kT (s)")
+            .x_desc("command issue time kT since the run's start (s)")
             .y_desc("start at robot − kT (s)")
             .draw()
             .map_err(err)?;
-        for (a, pts) in series {
+        for (a, pts) in series.into_iter().filter(|(_, p)| !p.is_empty()) {
             let c = arch_color(a);
             chart
                 .draw_series(LineSeries::new(pts, c.stroke_width(2)))
@@ -234,18 +263,32 @@ pub fn time_difference(traces: &[(Architecture, Trace)]) -> Result<String> {
 
 /// Command number over time at the local site (issue) and at the robot (start), Fig. 4.39.
 pub fn command_number(traces: &[(Architecture, Trace)]) -> Result<String> {
-    let x_max = max_or(
-        traces
+    let issued: Vec<(f64, f64)> = traces.first().map_or_else(Vec::new, |(_, t)| {
+        let s = since_start(t);
+        t.commands
             .iter()
-            .flat_map(|(_, t)| t.commands.iter().filter_map(|c| c.start_ns.map(ns_to_s))),
-        1.0,
-    );
-    let y_max = max_or(
-        traces
+            .map(|c| (s(c.issue_ns), c.k as f64))
+            .collect()
+    });
+    let started: Vec<(Architecture, Vec<(f64, f64)>)> = traces
+        .iter()
+        .map(|(a, t)| {
+            let s = since_start(t);
+            let pts = t
+                .commands
+                .iter()
+                .filter_map(|r| Some((s(r.start_ns?), r.k as f64)))
+                .collect();
+            (*a, pts)
+        })
+        .collect();
+    let all = || {
+        issued
             .iter()
-            .flat_map(|(_, t)| t.commands.iter().map(|c| c.k as f64)),
-        1.0,
-    ) + 1.0;
+            .chain(started.iter().flat_map(|(_, p)| p.iter()))
+    };
+    let x_max = max_or(all().map(|p| p.0), 1.0);
+    let y_max = max_or(all().map(|p| p.1), 1.0) + 1.0;
     with_svg(900, 500, |root| {
         let mut chart = ChartBuilder::on(root)
             .caption(
@@ -259,14 +302,14 @@ pub fn command_number(traces: &[(Architecture, Trace)]) -> Result<String> {
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("time (s)")
+            .x_desc("time since the run's start (s)")
             .y_desc("command number")
             .draw()
             .map_err(err)?;
-        if let Some((_, t)) = traces.first() {
+        if !issued.is_empty() {
             chart
                 .draw_series(LineSeries::new(
-                    t.commands.iter().map(|c| (ns_to_s(c.issue_ns), c.k as f64)),
+                    issued.iter().copied(),
                     BLACK.stroke_width(2),
                 ))
                 .map_err(err)?
@@ -275,15 +318,10 @@ pub fn command_number(traces: &[(Architecture, Trace)]) -> Result<String> {
                     PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2))
                 });
         }
-        for (a, t) in traces {
+        for (a, pts) in started.iter().filter(|(_, p)| !p.is_empty()) {
             let c = arch_color(*a);
-            let pts: Vec<(f64, f64)> = t
-                .commands
-                .iter()
-                .filter_map(|r| Some((ns_to_s(r.start_ns?), r.k as f64)))
-                .collect();
             chart
-                .draw_series(LineSeries::new(pts, c.stroke_width(1)))
+                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(1)))
                 .map_err(err)?
                 .label(format!("robot, {a}"))
                 .legend(move |(x, y)| {
@@ -302,10 +340,14 @@ pub fn command_number(traces: &[(Architecture, Trace)]) -> Result<String> {
 }
 
 /// One-way delay of every packet in each direction over its send time, Fig. 4.40.
+///
+/// A direction whose arrivals the trace does not know (a demo run's operator sees when the
+/// robot started a command, not when it arrived) has no curve and no legend entry.
 pub fn delays(t: &Trace) -> Result<String> {
+    let s = since_start(t);
     let pts = |list: &[teleop::sim::PacketRecord]| -> Vec<(f64, f64)> {
         list.iter()
-            .filter_map(|p| Some((ns_to_s(p.send_ns), ns_to_s(p.arrival_ns? - p.send_ns) * 1e3)))
+            .filter_map(|p| Some((s(p.send_ns), ns_to_s(p.arrival_ns? - p.send_ns) * 1e3)))
             .collect()
     };
     let lr = pts(&t.local_to_remote);
@@ -322,24 +364,24 @@ pub fn delays(t: &Trace) -> Result<String> {
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("send time (s)")
+            .x_desc("send time since the run's start (s)")
             .y_desc("delay (ms)")
             .draw()
             .map_err(err)?;
         let red = RGBColor(214, 39, 40);
         let blue = RGBColor(31, 119, 180);
-        chart
-            .draw_series(LineSeries::new(lr, red.stroke_width(1)))
-            .map_err(err)?
-            .label("local → remote")
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], red.stroke_width(2)));
-        chart
-            .draw_series(LineSeries::new(rl, blue.stroke_width(1)))
-            .map_err(err)?
-            .label("remote → local")
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 18, y)], blue.stroke_width(2))
-            });
+        for (pts, name, color) in [(lr, "local → remote", red), (rl, "remote → local", blue)] {
+            if pts.is_empty() {
+                continue;
+            }
+            chart
+                .draw_series(LineSeries::new(pts, color.stroke_width(1)))
+                .map_err(err)?
+                .label(name)
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], color.stroke_width(2))
+                });
+        }
         chart
             .configure_series_labels()
             .background_style(WHITE.mix(0.85))
@@ -356,11 +398,12 @@ pub fn signal(traces: &[(Architecture, Trace)]) -> Result<String> {
     let Some((_, first)) = traces.first() else {
         return with_svg(10, 10, |_| Ok(()));
     };
+    let s0 = since_start(first);
     let sent: Vec<(f64, f64)> = first
         .commands
         .iter()
         .flat_map(|c| {
-            let t = ns_to_s(c.issue_ns);
+            let t = s0(c.issue_ns);
             [
                 (t, c.twist.v),
                 (t + ns_to_s(first.local_period_ns), c.twist.v),
@@ -370,7 +413,7 @@ pub fn signal(traces: &[(Architecture, Trace)]) -> Result<String> {
     let x_max = max_or(
         traces
             .iter()
-            .flat_map(|(_, t)| t.ticks.last().map(|k| ns_to_s(k.t_ns))),
+            .flat_map(|(_, t)| t.ticks.last().map(|k| since_start(t)(k.t_ns))),
         1.0,
     );
     let y_max = max_or(first.commands.iter().map(|c| c.twist.v), 1.0) * 1.15;
@@ -388,23 +431,28 @@ pub fn signal(traces: &[(Architecture, Trace)]) -> Result<String> {
             .map_err(err)?;
         chart
             .configure_mesh()
-            .x_desc("time (s)")
+            .x_desc("time since the run's start (s)")
             .y_desc("v command (cm/s)")
             .draw()
             .map_err(err)?;
-        chart
-            .draw_series(LineSeries::new(sent, BLACK.stroke_width(2)))
-            .map_err(err)?
-            .label("sent by the operator")
-            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2)));
-        for (a, t) in traces {
+        if !sent.is_empty() {
+            chart
+                .draw_series(LineSeries::new(sent, BLACK.stroke_width(2)))
+                .map_err(err)?
+                .label("sent by the operator")
+                .legend(|(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 18, y)], BLACK.stroke_width(2))
+                });
+        }
+        for (a, t) in traces.iter().filter(|(_, t)| !t.ticks.is_empty()) {
             let c = arch_color(*a);
+            let s = since_start(t);
             let pts: Vec<(f64, f64)> = t
                 .ticks
                 .iter()
                 .map(|k| {
                     (
-                        ns_to_s(k.t_ns),
+                        s(k.t_ns),
                         k.active
                             .and_then(|i| t.commands.get(i as usize))
                             .map_or(0.0, |r| r.twist.v),
@@ -427,4 +475,111 @@ pub fn signal(traces: &[(Architecture, Trace)]) -> Result<String> {
             .map_err(err)?;
         Ok(())
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::scenario_io::load_scenario;
+    use std::path::Path;
+
+    fn thesis_sim_trace(arch: Architecture) -> Trace {
+        let sc = load_scenario(
+            &Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/thesis-sim.toml"),
+        )
+        .unwrap();
+        teleop::sim::run(&sc, arch, sc.file.seed)
+    }
+
+    /// The trace as a demo run records it: every stamp on a monotonic clock that read 213 s at
+    /// the start.
+    fn on_a_clock_at(t: &Trace, offset_ns: i64) -> Trace {
+        let mut t = t.clone();
+        for c in &mut t.commands {
+            c.issue_ns += offset_ns;
+            c.arrival_ns = c.arrival_ns.map(|a| a + offset_ns);
+            c.emit_ns = c.emit_ns.map(|a| a + offset_ns);
+            c.start_ns = c.start_ns.map(|a| a + offset_ns);
+        }
+        for k in &mut t.ticks {
+            k.t_ns += offset_ns;
+        }
+        for p in t.local_to_remote.iter_mut().chain(&mut t.remote_to_local) {
+            p.send_ns += offset_ns;
+            p.arrival_ns = p.arrival_ns.map(|a| a + offset_ns);
+        }
+        t
+    }
+
+    /// The x coordinates (pixels) of every polyline in an SVG: where the curves are drawn.
+    fn polyline_xs(svg: &str) -> Vec<f64> {
+        svg.split("<polyline")
+            .skip(1)
+            .filter_map(|el| el.split("points=\"").nth(1)?.split('"').next())
+            .flat_map(|pts| {
+                pts.split_whitespace()
+                    .filter_map(|p| p.split(',').next()?.parse().ok())
+            })
+            .collect()
+    }
+
+    /// Issue 14, finding 14: a demo run's stamps start at ~213 s of its clock; the time axes
+    /// start at the run's start, so the plots of that run equal those of the same run on a
+    /// clock that started at 0, and the curves use the plot's width.
+    #[test]
+    fn time_axes_start_at_the_run_start_whatever_the_clock() {
+        let sim = thesis_sim_trace(Architecture::III);
+        let demo = on_a_clock_at(&sim, 213_000_000_000);
+        assert_eq!(run_start_ns(&sim), 0);
+        assert_eq!(run_start_ns(&demo), 213_000_000_000);
+        let one = |t: &Trace| vec![(Architecture::III, t.clone())];
+        assert_eq!(
+            time_difference(&one(&demo)).unwrap(),
+            time_difference(&one(&sim)).unwrap()
+        );
+        assert_eq!(
+            command_number(&one(&demo)).unwrap(),
+            command_number(&one(&sim)).unwrap()
+        );
+        assert_eq!(signal(&one(&demo)).unwrap(), signal(&one(&sim)).unwrap());
+        let svg = delays(&demo).unwrap();
+        assert_eq!(svg, delays(&sim).unwrap());
+        // The curves span the plot (900 px wide, axes from about 60 px): not the right eighth.
+        let xs = polyline_xs(&svg);
+        let (lo, hi) = (
+            min_or(xs.iter().copied(), f64::MAX),
+            max_or(xs.iter().copied(), 0.0),
+        );
+        assert!(lo < 120.0 && hi > 800.0, "curves span {lo}..{hi} px");
+    }
+
+    /// Issue 14, finding 14: the legend names only curves that are drawn. A demo run's trace
+    /// has no uplink arrivals (the operator cannot see them), so `delays.svg` shows and names
+    /// the downlink only.
+    #[test]
+    fn delays_legend_names_only_the_directions_drawn() {
+        // A curve and its legend mark are each a polyline in the direction's colour.
+        let lines_in = |svg: &str, rgb: &str| {
+            let stroke = format!("stroke=\"{rgb}\"");
+            svg.split("<polyline")
+                .skip(1)
+                .filter(|el| el.split('>').next().unwrap_or("").contains(&stroke))
+                .count()
+        };
+        let (red, blue) = ("#D62728", "#1F77B4");
+        let mut t = thesis_sim_trace(Architecture::II);
+        let both = delays(&t).unwrap();
+        assert!(both.contains("local → remote") && both.contains("remote → local"));
+        assert_eq!((lines_in(&both, red), lines_in(&both, blue)), (2, 2));
+        for p in &mut t.local_to_remote {
+            p.arrival_ns = None;
+        }
+        let down = delays(&t).unwrap();
+        assert!(
+            !down.contains("local → remote"),
+            "names a curve it does not draw"
+        );
+        assert!(down.contains("remote → local"));
+        assert_eq!((lines_in(&down, red), lines_in(&down, blue)), (0, 2));
+    }
 }
