@@ -2,7 +2,6 @@
 //! link key, the scenario that names the maps, the operator and the local site's parameters,
 //! and how to drive (the scenario's operator, or the keyboard).
 
-use anyhow::Context;
 use rt_config::link::{ClockSyncParams, ReceiverParams};
 use serde::{Deserialize, Serialize};
 use std::net::SocketAddr;
@@ -102,8 +101,11 @@ pub struct OperatorConfig {
 
 impl OperatorConfig {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("{}: cannot read the operator config", path.display()))?;
+        let text = rt_config::files::read_text(
+            path,
+            "operator configuration",
+            rt_config::files::MAX_CONFIG_BYTES,
+        )?;
         Self::parse(path, &text)
     }
 

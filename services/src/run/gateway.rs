@@ -450,9 +450,11 @@ impl GatewayCore {
 }
 
 fn read_floor(path: Option<&Path>) -> u64 {
-    path.and_then(|p| std::fs::read_to_string(p).ok())
-        .and_then(|t| t.trim().parse().ok())
-        .unwrap_or(0)
+    path.and_then(|p| {
+        rt_config::files::read_text(p, "session floor", rt_config::files::MAX_CONFIG_BYTES).ok()
+    })
+    .and_then(|t| t.trim().parse().ok())
+    .unwrap_or(0)
 }
 
 fn write_floor(path: Option<&Path>, floor: u64) {

@@ -222,8 +222,7 @@ impl PlantCore {
 
 /// Loads a map file, naming it in every error.
 pub fn load_map(path: &Path) -> anyhow::Result<Map> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read the map", path.display()))?;
+    let text = rt_config::files::read_text(path, "map", rt_config::files::MAX_DATA_BYTES)?;
     Map::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
@@ -295,7 +294,8 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
 
 /// The posture in a resume file (`x-cm y-cm theta-rad`), if it is sound and free in `map`.
 pub fn read_resume_file(path: &Path, map: &Map, body_cm: f64) -> anyhow::Result<Pose> {
-    let text = std::fs::read_to_string(path).context("cannot read it")?;
+    let text = rt_config::files::read_text(path, "resume", rt_config::files::MAX_CONFIG_BYTES)
+        .map_err(|e| anyhow::anyhow!(e.reason()))?;
     let v: Vec<f64> = text
         .split_whitespace()
         .map(str::parse)
@@ -754,7 +754,7 @@ mod tests {
         }
         std::fs::remove_file(&file).unwrap();
         let e = read_resume_file(&file, &map, 7.5).unwrap_err().to_string();
-        assert!(e.contains("cannot read"), "{e}");
+        assert!(e.contains("no such file"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
