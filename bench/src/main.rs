@@ -78,7 +78,7 @@ pub struct OutArgs {
 /// the JSON and plots `out` asks for. (Progress lines go to stderr while cases run.)
 pub fn write_outputs(report: &Report, out: &OutArgs) -> anyhow::Result<()> {
     for line in report.lines() {
-        println!("{line}");
+        services::outln!("{line}");
     }
     let json = report.to_json()?;
     if let Some(path) = &out.json {
@@ -117,7 +117,7 @@ fn main() -> anyhow::Result<()> {
                 let path = dir.join("report.md");
                 std::fs::write(&path, soak::markdown(&report, &machine))
                     .with_context(|| format!("writing {}", path.display()))?;
-                println!("{} written", path.display());
+                services::outln!("{} written", path.display());
             }
             Ok(())
         }

@@ -328,7 +328,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
     };
     let machine = machine_info();
     for (k, v) in &machine.rows {
-        println!("{k}: {v}");
+        services::outln!("{k}: {v}");
     }
     let mut reports = Vec::new();
     let mut failures = Vec::new();
@@ -336,7 +336,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
         if !args.only.is_empty() && !args.only.iter().any(|o| o == part.name) {
             continue;
         }
-        println!("\n=== {} ===", part.name);
+        services::outln!("\n=== {} ===", part.name);
         match (part.run)(&ctx) {
             Ok(report) => {
                 write_outputs(
@@ -358,7 +358,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
     let md = markdown(args.quick, elapsed, &machine, &reports, &failures);
     let path = args.out.join("report.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
-    println!("\n{} written ({elapsed:.0} s)", path.display());
+    services::outln!("\n{} written ({elapsed:.0} s)", path.display());
     if !failures.is_empty() {
         anyhow::bail!("{} part(s) failed: see {}", failures.len(), path.display());
     }

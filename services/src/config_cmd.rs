@@ -30,20 +30,20 @@ fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
     match StackConfig::load(file) {
         Ok(cfg) => {
             for w in cfg.rendered_warnings() {
-                eprintln!("{w}");
+                crate::errln!("{w}");
             }
             let text = cfg.to_toml().map_err(|e| {
                 anyhow::anyhow!("{}: valid, but printing it failed: {e}", file.display())
             })?;
-            println!(
+            crate::outln!(
                 "# {}: valid. Resolved values: defaults filled in, paths absolute.",
                 file.display()
             );
-            print!("{text}");
+            crate::output::write(crate::output::Stream::Stdout, format_args!("{text}"));
             Ok(ExitCode::SUCCESS)
         }
         Err(e) => {
-            eprintln!("{e}");
+            crate::errln!("{e}");
             Ok(ExitCode::FAILURE)
         }
     }

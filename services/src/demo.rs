@@ -337,7 +337,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let work = std::env::temp_dir().join(format!("yonder-demo-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
     let mut results = Vec::new();
-    for arch in args.arch.list() {
+    for arch in crate::experiment::runnable(&args.scenario, &scenario, &args.arch)? {
         if shutdown.is_requested() {
             break;
         }
@@ -363,10 +363,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         results,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_summary(&report);
-        println!("reports, CSV and plots: {}", args.out.display());
+        crate::outln!("reports, CSV and plots: {}", args.out.display());
     }
     if args.keep {
         tracing::info!("working directory kept at {}", work.display());
@@ -392,9 +392,9 @@ fn print_result(r: &DemoResult) {
         clock_offset_ns: None,
         command_epochs: Vec::new(),
     });
-    println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
+    crate::outln!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {
-        println!(
+        crate::outln!(
             "    {:<18} at {:<16} {:>6.1} Hz  p50 {:>9.3} ms  p99 {:>9.3} ms  max {:>9.3} ms",
             t.name,
             t.service,
@@ -407,21 +407,32 @@ fn print_result(r: &DemoResult) {
 }
 
 fn print_summary(report: &DemoReport) {
-    println!(
+    crate::outln!(
         "\nscenario {} (seed {}): real processes and sockets beside the deterministic simulation",
-        report.scenario, report.seed
+        report.scenario,
+        report.seed
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "arch", "err rms cm", "err max cm", "Δt final s", "Δt max s", "executed"
+        "arch",
+        "err rms cm",
+        "err max cm",
+        "Δt final s",
+        "Δt max s",
+        "executed"
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "", "demo / sim", "demo / sim", "demo / sim", "demo / sim", ""
+        "",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        ""
     );
     for r in &report.results {
         let (m, s) = (&r.metrics, &r.simulated);
-        println!(
+        crate::outln!(
             "{:<7} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>10}",
             m.arch,
             m.path_error_rms_cm,

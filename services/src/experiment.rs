@@ -7,7 +7,6 @@ use crate::scenario_io::load_scenario;
 use anyhow::Context;
 use serde::Serialize;
 use std::fmt::Write as _;
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use teleop::scenario::Scenario;
 use teleop::sim::{self, Architecture, Metrics, Trace};
@@ -80,7 +79,7 @@ pub struct OptionRow {
 pub fn run(args: &ExperimentArgs) -> anyhow::Result<()> {
     let scenario = load_scenario(&args.scenario)?;
     let seed = args.seed.unwrap_or(scenario.file.seed);
-    let archs = args.arch.list();
+    let archs = runnable(&args.scenario, &scenario, &args.arch)?;
     let traces: Vec<(Architecture, Trace)> = archs
         .iter()
         .map(|&a| (a, sim::run(&scenario, a, seed)))
@@ -89,41 +88,65 @@ pub fn run(args: &ExperimentArgs) -> anyhow::Result<()> {
         .iter()
         .map(|(a, t)| Metrics::from_trace(a.name(), t))
         .collect();
-    let path_follower_options = if args.arch == ArchSelection::All {
-        sim::path_follower_variants(&scenario)
-            .into_iter()
-            .map(|(name, s)| OptionRow {
-                option: name.to_string(),
-                metrics: Metrics::from_trace("III", &sim::run(&s, Architecture::III, seed)),
-            })
-            .collect()
-    } else {
-        Vec::new()
-    };
+    let path_follower_options =
+        if args.arch == ArchSelection::All && archs.contains(&Architecture::III) {
+            sim::path_follower_variants(&scenario)
+                .into_iter()
+                .map(|(name, s)| OptionRow {
+                    option: name.to_string(),
+                    metrics: Metrics::from_trace("III", &sim::run(&s, Architecture::III, seed)),
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
     let report = Report {
         scenario: scenario.file.name.clone(),
         seed,
         results,
         path_follower_options,
     };
-    let mut stdout = std::io::stdout().lock();
+    // A closed stdout (`| head`) drops the rest of the text; the files are still written.
     if args.json {
-        serde_json::to_writer_pretty(&mut stdout, &report)?;
-        writeln!(stdout)?;
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
-        write!(stdout, "{}", table(&scenario, &report))?;
+        crate::output::write(
+            crate::output::Stream::Stdout,
+            format_args!("{}", table(&scenario, &report)),
+        );
     }
     if let Some(dir) = &args.out {
         write_outputs(dir, &scenario, &traces, &report)?;
         if !args.json {
-            writeln!(
-                stdout,
-                "\nwrote CSV, JSON and SVG plots to {}",
-                dir.display()
-            )?;
+            crate::outln!("\nwrote CSV, JSON and SVG plots to {}", dir.display());
         }
     }
     Ok(())
+}
+
+/// The architectures of `selection` that can run `scenario` (`Architecture::violations`): with
+/// `all`, the others are skipped with a warning; an architecture named explicitly that cannot
+/// run it is an error naming the rule.
+pub fn runnable(
+    path: &Path,
+    scenario: &Scenario,
+    selection: &ArchSelection,
+) -> anyhow::Result<Vec<Architecture>> {
+    let mut archs = Vec::new();
+    for arch in selection.list() {
+        let v = arch.violations(&scenario.file);
+        if v.is_empty() {
+            archs.push(arch);
+        } else if *selection == ArchSelection::All {
+            tracing::warn!("{}: architecture {arch} not run: {v}", path.display());
+        } else {
+            anyhow::bail!(
+                "{}: architecture {arch} cannot run this scenario:\n{v}",
+                path.display()
+            );
+        }
+    }
+    Ok(archs)
 }
 
 fn opt_bool(b: Option<bool>) -> &'static str {

@@ -7,7 +7,8 @@
 //! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
-//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]). The checks of the
+//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]); what they print goes
+//! through [`output`], so a closed pipe never fails them. The checks of the
 //! fuzz targets and the hostile-input test ([`fuzzing`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
@@ -34,6 +35,7 @@ pub mod link;
 pub mod logging;
 pub mod netem;
 pub mod operator;
+pub mod output;
 pub mod plot;
 pub mod run;
 pub mod scenario_io;

@@ -40,10 +40,22 @@ enum Command {
     Version,
 }
 
-fn main() -> anyhow::Result<ExitCode> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
     services::logging::init(process_name(&cli.command));
-    match cli.command {
+    match dispatch(cli.command) {
+        Ok(code) => code,
+        Err(e) => {
+            // Every cause on one line, for a person (no backtrace), and no panic when stderr is
+            // closed.
+            services::errln!("Error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Demo(a) => services::demo::run(&a)?,
         Command::Experiment(a) => services::experiment::run(&a)?,
         Command::Run(a) => services::run::run(&a)?,
@@ -56,9 +68,9 @@ fn main() -> anyhow::Result<ExitCode> {
         Command::Keygen(a) => services::keygen::run(&a)?,
         Command::Netem(a) => services::netem::run(&a)?,
         Command::Version => {
-            println!("yonder {}", env!("CARGO_PKG_VERSION"));
+            services::outln!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {
-                println!("  {name}");
+                services::outln!("  {name}");
             }
         }
     }

@@ -820,7 +820,7 @@ pub fn run(args: &NetemArgs) -> anyhow::Result<()> {
             .context("cannot install the Ctrl-C handler")?;
     }
     let describe = |s: &LinkSpec| serde_json::to_string(s).unwrap_or_else(|_| format!("{s:?}"));
-    println!(
+    crate::outln!(
         "netem: {} -> {} seed {}\n  local->remote: {}\n  remote->local: {}",
         config.listen,
         config.forward,
@@ -840,7 +840,7 @@ pub fn run(args: &NetemArgs) -> anyhow::Result<()> {
         });
     }
     let stats = netem.run(&stop)?;
-    print!("{stats}");
+    crate::output::write(crate::output::Stream::Stdout, format_args!("{stats}"));
     if let Some(path) = &args.stats_json {
         let json = serde_json::to_string_pretty(&stats)?;
         std::fs::write(path, json + "\n")

@@ -447,7 +447,7 @@ pub struct EchoArgs {
 /// Prints the ready line the parent waits for.
 pub fn announce_ready(info: &str, rt: &str) {
     use std::io::Write;
-    println!("ready\t{info}\t{rt}");
+    services::outln!("ready\t{info}\t{rt}");
     let _ = std::io::stdout().flush();
 }
 

@@ -21,7 +21,6 @@ use anyhow::Context;
 use config::{Input, OperatorConfig};
 use hdrhistogram::Histogram;
 use keyboard::{KeyParser, KeyboardOperator, RawTerminal};
-use std::io::Write as _;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::Path;
 use teleop::local::{FeedbackIn, LocalSite, LocalStep, Outgoing};
@@ -528,7 +527,7 @@ pub fn run_with_clock(
     };
     let mut parser = KeyParser::default();
     if keyboard {
-        eprintln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
+        crate::errln!("operator: arrow keys change speed and turn rate, space stops, q ends\r");
     }
     let period_ns = s_to_ns(scenario.file.local.period_s);
     let start = monotonic_ns();
@@ -596,11 +595,14 @@ pub fn run_with_clock(
             core.update_status(now);
             if tty {
                 next_status = now + 250_000_000;
-                eprint!("\r{}\x1b[K", status_line(&core.status));
-                let _ = std::io::stderr().flush();
+                // A closed stderr drops the status line; the operator keeps driving.
+                crate::output::write(
+                    crate::output::Stream::Stderr,
+                    format_args!("\r{}\x1b[K", status_line(&core.status)),
+                );
             } else {
                 next_status = now + 5_000_000_000;
-                eprintln!("operator: {}", status_line(&core.status));
+                crate::errln!("operator: {}", status_line(&core.status));
             }
         }
         let wake = if issuing {
@@ -617,9 +619,9 @@ pub fn run_with_clock(
     core.update_status(monotonic_ns());
     if s.status {
         if tty {
-            eprintln!("\r{}\x1b[K", status_line(&core.status));
+            crate::errln!("\r{}\x1b[K", status_line(&core.status));
         } else {
-            eprintln!("operator: {}", status_line(&core.status));
+            crate::errln!("operator: {}", status_line(&core.status));
         }
     }
     let trace = core.trace(&scenario);
@@ -656,7 +658,7 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
     print_report(&r);
     if let Some(dir) = &cfg.section.out_dir {
         write_report(dir, &cfg.section.scenario, cfg.architecture, &r)?;
-        println!("wrote the run report, CSV and plots to {}", dir.display());
+        crate::outln!("wrote the run report, CSV and plots to {}", dir.display());
     }
     Ok(())
 }
@@ -664,7 +666,7 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
 /// The run report on stdout.
 pub fn print_report(r: &OperatorRun) {
     let m = &r.metrics;
-    println!(
+    crate::outln!(
         "run report ({}): path error rms {:.2} cm max {:.2} cm; time difference final {:.2} s max {:.2} s; \
          {}/{} commands executed; {} resyncs; {} notices; {} datagrams dropped",
         m.arch,
@@ -679,9 +681,10 @@ pub fn print_report(r: &OperatorRun) {
         r.dropped_datagrams
     );
     if r.clock.steps > 0 || r.schedule_jumps > 0 {
-        println!(
+        crate::outln!(
             "clock: {} step(s) of the robot's clock offset detected; the issue schedule followed {} jump(s) of this PC's clock",
-            r.clock.steps, r.schedule_jumps
+            r.clock.steps,
+            r.schedule_jumps
         );
     }
 }

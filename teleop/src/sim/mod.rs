@@ -309,6 +309,9 @@ struct PendingEntry {
 }
 
 /// Runs `scenario` under `arch` with `seed`.
+///
+/// # Panics
+/// When `arch.violations(&scenario.file)` is not empty: the caller checks it first.
 pub fn run(scenario: &Scenario, arch: Architecture, seed: u64) -> Trace {
     Simulation::new(scenario, arch, seed).run()
 }
@@ -350,6 +353,11 @@ struct Simulation<'a> {
 impl<'a> Simulation<'a> {
     fn new(sc: &'a Scenario, arch: Architecture, seed: u64) -> Self {
         let f = &sc.file;
+        let v = arch.violations(f);
+        assert!(
+            v.is_empty(),
+            "architecture {arch} cannot run this scenario (check Architecture::violations first):\n{v}"
+        );
         let start = sc.start();
         let local_period_ns = s_to_ns(f.local.period_s);
         let remote_period_ns = s_to_ns(f.remote.robot.period_s);
