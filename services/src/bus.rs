@@ -137,14 +137,33 @@ impl BusConfig {
     }
 }
 
+/// What [`BusConfig::remove_domain_with`] does with the root path once the domain's files and
+/// iceoryx2's own directories are gone.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RootPath {
+    /// Remove it if it is then empty: it was made for this domain (an isolated test bus, or a
+    /// root path the launcher created).
+    RemoveIfEmpty,
+    /// Leave it: it existed before the stack used it.
+    Keep,
+}
+
 impl BusConfig {
+    /// [`BusConfig::remove_domain_with`] removing the root path too when it is left empty.
+    pub fn remove_domain(&self) -> Result<DomainRemoval, BusError> {
+        self.remove_domain_with(RootPath::RemoveIfEmpty)
+    }
+
     /// Removes what a bus domain keeps after every process has left it, and refuses while a
     /// process is still on it. iceoryx2 removes a node's files when the node is dropped, but
     /// keeps one 16-byte shared-memory segment per domain (`/dev/shm/{prefix}_…global_mgmt`,
-    /// its node-id counter) by design, and leaves the root path's empty directories. Stale
-    /// resources of crashed (dead) nodes are removed too. For launchers and tests, after the
-    /// whole stack has stopped; never while a service may still start.
-    pub fn remove_domain(&self) -> Result<DomainRemoval, BusError> {
+    /// its node-id counter) by design, and leaves its empty directories (`nodes/…`,
+    /// `services/` under the root path). Stale resources of crashed (dead) nodes are removed
+    /// too. Only iceoryx2's own directories are removed, and only when empty: whatever else is
+    /// under the root path (a user's empty directory, another stack's files, histogram logs)
+    /// stays. For launchers and tests, after the whole stack has stopped; never while a
+    /// service may still start.
+    pub fn remove_domain_with(&self, root: RootPath) -> Result<DomainRemoval, BusError> {
         let iceoryx = self.iceoryx_config()?;
         let mut out = DomainRemoval::default();
         if self.root_path.exists() {
@@ -181,8 +200,49 @@ impl BusConfig {
         out.segment_removed =
             unsafe { iceoryx2::testing::remove_global_mgmt_segment::<ipc::Service>(&iceoryx) }
                 .unwrap_or(false);
-        out.dirs_removed = remove_empty_dirs(&self.root_path);
+        for own in [
+            &iceoryx.global.node.directory,
+            &iceoryx.global.service.directory,
+        ] {
+            let dir = self.root_path.join(own.to_string());
+            out.dirs_removed += remove_empty_dirs(&dir);
+        }
+        if root == RootPath::RemoveIfEmpty && std::fs::remove_dir(&self.root_path).is_ok() {
+            out.dirs_removed += 1;
+        }
         Ok(out)
+    }
+
+    /// Live nodes on this bus, found without creating anything (no node, no directory, no
+    /// shared memory): `(node name, pid)` of each. An absent root path has none.
+    pub fn live_nodes(&self) -> Result<Vec<(String, u32)>, BusError> {
+        let iceoryx = self.iceoryx_config()?;
+        let mut nodes = Vec::new();
+        if !self
+            .root_path
+            .join(iceoryx.global.node.directory.to_string())
+            .is_dir()
+        {
+            return Ok(nodes);
+        }
+        Node::<ipc::Service>::list(&iceoryx, |state| {
+            if let NodeState::Alive(view) = &state {
+                let (name, pid) = view.details().as_ref().map_or((String::new(), 0), |d| {
+                    (
+                        d.name().as_str().to_owned(),
+                        u32::try_from(d.process_id().value()).unwrap_or(0),
+                    )
+                });
+                nodes.push((name, pid));
+            }
+            CallbackProgression::Continue
+        })
+        .map_err(|source| BusError::NodeList {
+            service: String::new(),
+            root: self.root_path.display().to_string(),
+            source,
+        })?;
+        Ok(nodes)
     }
 }
 
@@ -193,7 +253,7 @@ pub struct DomainRemoval {
     pub dead_nodes_cleaned: u64,
     /// The domain's node-id segment existed and was removed.
     pub segment_removed: bool,
-    /// Empty directories removed (the root path included).
+    /// Empty directories removed (iceoryx2's own, and the root path when asked).
     pub dirs_removed: usize,
 }
 
@@ -1184,6 +1244,54 @@ mod tests {
         assert!(removal.dirs_removed >= 1);
         assert_eq!(shm_entries(&t.cfg.file_prefix()), Vec::<PathBuf>::new());
         assert!(!t.cfg.root_path.exists());
+    }
+
+    /// Issue 14, finding 1: removing a domain used to delete every empty directory under the
+    /// root path. Only iceoryx2's own directories go; a user's empty directories stay, and a
+    /// root path that existed before stays with `RootPath::Keep`.
+    #[test]
+    fn remove_domain_removes_only_what_iceoryx2_created() {
+        let t = TestBus::new();
+        let root = &t.cfg.root_path;
+        std::fs::create_dir_all(root.join("keep-empty")).unwrap();
+        std::fs::create_dir_all(root.join("p/build/cache")).unwrap();
+        {
+            let bus = Bus::open("tidy", &t.cfg).unwrap();
+            let _p = bus.publisher_on(VISION_POSE_TOPIC).unwrap();
+            assert!(root.join("nodes").is_dir() && root.join("services").is_dir());
+        }
+        t.cfg.remove_domain_with(RootPath::Keep).unwrap();
+        assert!(root.join("keep-empty").is_dir());
+        assert!(root.join("p/build/cache").is_dir());
+        assert!(!root.join("nodes").exists() && !root.join("services").exists());
+        // Not empty: kept even when asked to remove an empty root.
+        t.cfg.remove_domain().unwrap();
+        assert!(root.join("keep-empty").is_dir());
+        std::fs::remove_dir_all(root.join("keep-empty")).unwrap();
+        std::fs::remove_dir_all(root.join("p")).unwrap();
+        // Empty and kept on request.
+        t.cfg.remove_domain_with(RootPath::Keep).unwrap();
+        assert!(root.is_dir());
+        t.cfg.remove_domain().unwrap();
+        assert!(!root.exists());
+    }
+
+    /// `live_nodes` looks without touching: on a bus nobody opened it finds nothing and creates
+    /// neither the root path nor a shared-memory segment.
+    #[test]
+    fn live_nodes_creates_nothing() {
+        let t = TestBus::new();
+        assert_eq!(t.cfg.live_nodes().unwrap(), Vec::new());
+        assert!(!t.cfg.root_path.exists());
+        assert_eq!(shm_entries(&t.cfg.file_prefix()), Vec::<PathBuf>::new());
+        let bus = Bus::open("seen", &t.cfg).unwrap();
+        assert_eq!(
+            t.cfg.live_nodes().unwrap(),
+            vec![("seen".to_owned(), std::process::id())]
+        );
+        drop(bus);
+        assert_eq!(t.cfg.live_nodes().unwrap(), Vec::new());
+        t.cfg.remove_domain().unwrap();
     }
 
     #[test]

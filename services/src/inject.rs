@@ -55,6 +55,13 @@ pub struct InjectSummary {
 pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
     let scenario = load_scenario(&args.scenario)?;
     let cfg = StackConfig::load(&args.config)?;
+    // The commands go to the Command Filter: without it nothing would run, and opening the bus
+    // would leave its root path and a shared-memory segment behind.
+    crate::stats::require_running(
+        &cfg,
+        &args.config,
+        Some(rt_config::ServiceKind::CommandFilter),
+    )?;
     let arch: Architecture = cfg.architecture();
     let shutdown =
         Shutdown::install_signal_handlers().context("inject: installing signal handlers")?;

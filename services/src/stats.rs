@@ -568,9 +568,46 @@ impl Observer {
     }
 }
 
+/// Fails, creating nothing, unless a service of the stack runs on its bus (`service`: that one).
+/// For the tools that need a running stack (`yonder stats`, `yonder inject`).
+pub fn require_running(
+    cfg: &StackConfig,
+    config: &std::path::Path,
+    service: Option<ServiceKind>,
+) -> anyhow::Result<()> {
+    let bus = crate::stack::bus_config(cfg);
+    let live = bus
+        .live_nodes()
+        .with_context(|| format!("{}: looking at the bus", config.display()))?;
+    let runs = |kind: ServiceKind| live.iter().any(|(name, _)| name == kind.name());
+    let found = match service {
+        Some(kind) => runs(kind),
+        None => live
+            .iter()
+            .any(|(name, _)| name.parse::<ServiceKind>().is_ok()),
+    };
+    if !found {
+        anyhow::bail!(
+            "{}: {} on bus {} at {}: start the stack first (`yonder launch --config {}`)",
+            config.display(),
+            match service {
+                Some(kind) => format!("no {kind} runs"),
+                None => "no service of the stack runs".to_owned(),
+            },
+            bus.prefix,
+            bus.root_path.display(),
+            config.display()
+        );
+    }
+    Ok(())
+}
+
 /// `yonder stats`.
 pub fn run(args: &StatsArgs) -> anyhow::Result<ExitCode> {
     let cfg = StackConfig::load(&args.config)?;
+    // Opening the bus creates its root path and a shared-memory segment: look first, and
+    // leave nothing behind when there is nothing to observe.
+    require_running(&cfg, &args.config, None)?;
     let shutdown =
         Shutdown::install_signal_handlers().context("installing the shutdown handlers")?;
     let mut obs = Observer::open(&cfg)?;
