@@ -796,6 +796,10 @@ pub struct LaunchSection {
     pub restart_max_ms: u64,
     /// After SIGTERM, how long to wait before SIGKILL (ms). Default 3000.
     pub stop_timeout_ms: u64,
+    /// Failures in a row, each within `restart-max-ms` of the start, after which the launcher
+    /// gives a service up instead of restarting it again. Default 10 (about 30 s of
+    /// restarts with the default delays).
+    pub restart_limit: u32,
 }
 
 impl Default for LaunchSection {
@@ -804,6 +808,7 @@ impl Default for LaunchSection {
             restart_initial_ms: 200,
             restart_max_ms: 5000,
             stop_timeout_ms: 3000,
+            restart_limit: 10,
         }
     }
 }
@@ -819,6 +824,7 @@ impl LaunchSection {
         );
         v.range_int(prefix, "restart-max-ms", self.restart_max_ms, 1, 600_000);
         v.range_int(prefix, "stop-timeout-ms", self.stop_timeout_ms, 1, 600_000);
+        v.range_int(prefix, "restart-limit", self.restart_limit, 1, 1000);
     }
 }
 

@@ -1,27 +1,33 @@
-//! `yonder launch`: the development supervisor. Starts every configured service as a child
-//! process (`yonder run <service> --config FILE`), prefixes each output line with
-//! `[service] `, restarts a child that exits without being asked to (exponential backoff,
-//! restart count in `YONDER_RESTARTS`), and on SIGINT/SIGTERM stops them all (SIGTERM, then
-//! SIGKILL after the stop timeout) and removes the stack's iceoryx2 domain.
+//! `yonder launch`: the development supervisor. Claims the stack (`crate::stack_claim`: a
+//! second launcher of the same stack, or services already on its bus, are refused at once),
+//! starts every configured service as a child process (`yonder run <service> --config
+//! SNAPSHOT`, the configuration as the launcher validated it, so editing the file under a
+//! running launcher changes nothing), prefixes each output line with `[service] `, restarts a
+//! child that exits without being asked to (exponential backoff, restart count in
+//! `YONDER_RESTARTS`), gives a service up after `[launch] restart-limit` quick failures in a
+//! row, and on SIGINT/SIGTERM stops them all (SIGTERM, then SIGKILL after the stop timeout) and
+//! removes the stack's iceoryx2 domain and what the launcher created.
 //!
 //! The supervisor itself ([`Supervisor`]) takes the command builder, the output sink and the
 //! [`Shutdown`] handle as arguments, so tests drive it with `sh -c` scripts instead of the
 //! real services.
 //!
 //! Children run in their own process group, so a Ctrl-C in the terminal reaches only the
-//! launcher, which then stops them in order; each child also gets SIGTERM if the launcher dies
-//! (`PR_SET_PDEATHSIG`), so no service outlives a killed launcher.
+//! launcher, which then stops them in order; each child also gets SIGHUP if the launcher dies
+//! (`PR_SET_PDEATHSIG`), so no service outlives a killed launcher, and the last of them to stop
+//! cleans up the domain (`stack_claim::clean_up_after_launcher`).
 //!
 //! This module must never open the bus while children run (only after they all stopped, to
 //! remove the domain), and never blocks on a child: it polls.
 
 use crate::health::RESTARTS_ENV;
 use crate::shutdown::Shutdown;
+use crate::stack_claim::StackClaim;
 use anyhow::Context;
 use rt_config::config::LaunchSection;
 use rt_config::{ServiceKind, StackConfig};
 use std::fmt;
-use std::io::{BufRead, BufReader, Read, Write};
+use std::io::{BufRead, BufReader, Read};
 use std::os::unix::process::{CommandExt, ExitStatusExt};
 use std::path::PathBuf;
 use std::process::{Child, Command, ExitCode, ExitStatus, Stdio};
@@ -60,6 +66,9 @@ pub struct SupervisorSettings {
     pub stop_timeout: Duration,
     /// How often children are polled.
     pub poll: Duration,
+    /// Quick failures in a row (each within `restart_max` of the start, or a failed spawn)
+    /// after which a service is given up.
+    pub restart_limit: u32,
 }
 
 impl From<&LaunchSection> for SupervisorSettings {
@@ -69,6 +78,7 @@ impl From<&LaunchSection> for SupervisorSettings {
             restart_max: Duration::from_millis(s.restart_max_ms),
             stop_timeout: Duration::from_millis(s.stop_timeout_ms),
             poll: Duration::from_millis(20),
+            restart_limit: s.restart_limit,
         }
     }
 }
@@ -124,6 +134,18 @@ pub enum LaunchEvent {
         /// How long it ran.
         ran: Duration,
     },
+    /// A service failed `failures` times in a row, each soon after its start: it is not
+    /// restarted again.
+    GaveUp {
+        /// Service name.
+        service: String,
+        /// Quick failures in a row.
+        failures: u32,
+        /// How the last one ended.
+        last: String,
+        /// What counts as soon: `restart_max`.
+        within: Duration,
+    },
     /// A restart is due after `delay`.
     RestartScheduled {
         /// Service name.
@@ -177,6 +199,18 @@ impl fmt::Display for LaunchEvent {
                 "{service} (pid {pid}) {} after {:.1} s",
                 describe(*status),
                 ran.as_secs_f64()
+            ),
+            Self::GaveUp {
+                service,
+                failures,
+                last,
+                within,
+            } => write!(
+                f,
+                "{service} failed {failures} times in a row, each within {:.1} s of its start \
+                 (last: {last}): not restarting it. Its own messages above say why; fix that \
+                 and launch again",
+                within.as_secs_f64()
             ),
             Self::RestartScheduled {
                 service,
@@ -241,12 +275,13 @@ pub struct ConsoleOutput;
 
 impl LaunchOutput for ConsoleOutput {
     fn line(&self, stream: Stream, line: &str) {
-        // The std handles lock per call; a failed write (closed terminal) is not the
-        // children's problem, so it is dropped.
-        let _ = match stream {
-            Stream::Stdout => writeln!(std::io::stdout().lock(), "{line}"),
-            Stream::Stderr => writeln!(std::io::stderr().lock(), "{line}"),
+        // Whole lines; a closed terminal or pipe (`| head`) drops them: not the children's
+        // problem, and the launcher keeps supervising.
+        let stream = match stream {
+            Stream::Stdout => crate::output::Stream::Stdout,
+            Stream::Stderr => crate::output::Stream::Stderr,
         };
+        crate::output::write(stream, format_args!("{line}\n"));
     }
 }
 
@@ -263,6 +298,8 @@ pub struct ServiceReport {
     pub delays: Vec<Duration>,
     /// It had to be SIGKILLed at shutdown.
     pub killed: bool,
+    /// It failed `restart_limit` times in a row and was given up.
+    pub gave_up: bool,
 }
 
 /// What a [`Supervisor::run`] did, per service in start order.
@@ -280,7 +317,7 @@ enum SlotState {
 
 struct Slot {
     state: SlotState,
-    /// Quick failures in a row (backoff exponent).
+    /// Quick failures in a row (the backoff exponent is one less).
     consecutive: u32,
     readers: Vec<JoinHandle<()>>,
     report: ServiceReport,
@@ -325,8 +362,9 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
         }
     }
 
-    /// Runs until `shutdown` is requested, then stops every child and returns. Never
-    /// returns early: a child that cannot be started is retried with backoff.
+    /// Runs until `shutdown` is requested, then stops every child and returns. A child that
+    /// fails soon after its start (or cannot be started) is retried with backoff, up to
+    /// `restart_limit` times in a row; returns early only when every service was given up.
     pub fn run(&mut self, shutdown: &Shutdown) -> LaunchReport {
         let mut slots: Vec<Slot> = self
             .services
@@ -346,6 +384,9 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
         while !shutdown.is_requested() {
             for slot in &mut slots {
                 self.step(slot, Instant::now());
+            }
+            if slots.iter().all(|s| s.report.gave_up) {
+                break;
             }
             std::thread::sleep(self.settings.poll);
         }
@@ -373,19 +414,38 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
                     status,
                     ran,
                 });
-                if ran >= self.settings.restart_max {
-                    slot.consecutive = 0;
-                }
-                self.schedule_restart(slot, now);
+                let quick = ran < self.settings.restart_max;
+                self.failed(slot, now, quick, describe(status));
             }
             SlotState::Waiting { until } if now >= *until => self.spawn(slot, now),
             SlotState::Waiting { .. } | SlotState::Done => {}
         }
     }
 
+    /// A child ended (or could not start): give it up after `restart_limit` quick failures in
+    /// a row, otherwise schedule its restart. A failure after a long run starts a new count.
+    fn failed(&mut self, slot: &mut Slot, now: Instant, quick: bool, how: String) {
+        slot.consecutive = if quick {
+            slot.consecutive.saturating_add(1)
+        } else {
+            0
+        };
+        if slot.consecutive >= self.settings.restart_limit {
+            slot.report.gave_up = true;
+            slot.state = SlotState::Done;
+            self.output.event(&LaunchEvent::GaveUp {
+                service: slot.report.name.clone(),
+                failures: slot.consecutive,
+                last: how,
+                within: self.settings.restart_max,
+            });
+            return;
+        }
+        self.schedule_restart(slot, now);
+    }
+
     fn schedule_restart(&mut self, slot: &mut Slot, now: Instant) {
-        let delay = self.settings.backoff(slot.consecutive);
-        slot.consecutive = slot.consecutive.saturating_add(1);
+        let delay = self.settings.backoff(slot.consecutive.saturating_sub(1));
         slot.report.restarts = slot.report.restarts.saturating_add(1);
         slot.report.delays.push(delay);
         self.output.event(&LaunchEvent::RestartScheduled {
@@ -399,6 +459,8 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
     fn spawn(&mut self, slot: &mut Slot, now: Instant) {
         let name = slot.report.name.clone();
         let mut cmd = (self.build)(&name);
+        // SAFETY: getpid has no preconditions.
+        let launcher = unsafe { libc::getpid() };
         cmd.env(RESTARTS_ENV, slot.report.restarts.to_string())
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -406,12 +468,17 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
             // Own group: a terminal's Ctrl-C reaches only the launcher, which stops
             // children in order and knows the stop was requested.
             .process_group(0);
-        // SAFETY: the closure runs between fork and exec and calls only prctl, which is
-        // async-signal-safe, and allocates nothing.
+        // SAFETY: the closure runs between fork and exec and calls only prctl, getppid and
+        // _exit, which are async-signal-safe, and allocates nothing.
         unsafe {
-            cmd.pre_exec(|| {
-                // The launcher's death (even SIGKILL) sends the child SIGTERM.
-                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+            cmd.pre_exec(move || {
+                // The launcher's death (even SIGKILL) sends the child SIGHUP, a shutdown
+                // request that may come more than once (see `crate::shutdown`).
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGHUP);
+                // It may have died before that took effect: then nobody supervises this child.
+                if libc::getppid() != launcher {
+                    libc::_exit(0);
+                }
                 Ok(())
             });
         }
@@ -437,11 +504,12 @@ impl<B: FnMut(&str) -> Command> Supervisor<B> {
                 };
             }
             Err(e) => {
+                let error = e.to_string();
                 self.output.event(&LaunchEvent::SpawnFailed {
                     service: name,
-                    error: e.to_string(),
+                    error: error.clone(),
                 });
-                self.schedule_restart(slot, now);
+                self.failed(slot, now, true, format!("cannot start: {error}"));
             }
         }
     }
@@ -596,44 +664,75 @@ pub fn run(args: &LaunchArgs) -> anyhow::Result<ExitCode> {
         v
     };
     let exe = std::env::current_exe().context("cannot locate the yonder binary")?;
-    let config = std::path::absolute(&args.config)
-        .with_context(|| format!("{}: cannot make it absolute", args.config.display()))?;
     let shutdown =
         Shutdown::install_signal_handlers().context("installing the shutdown handlers")?;
+    let claim = StackClaim::take(&cfg, &args.config)
+        .with_context(|| format!("{}: cannot launch", args.config.display()))?;
     let output: Arc<dyn LaunchOutput> = Arc::new(ConsoleOutput);
+    let snapshot = claim.config_path();
     output.line(
         Stream::Stderr,
         &format!(
-            "[launch] stack {}: bus {} at {}, services {}",
+            "[launch] stack {}: bus {} at {}, services {}; they run with the configuration as \
+             loaded now, copied to {}",
             cfg.name(),
             cfg.bus_prefix(),
             cfg.bus_root_path().display(),
-            services.join(", ")
+            services.join(", "),
+            snapshot.display()
         ),
     );
+    let env = claim.child_env();
     let build = move |service: &str| {
         let mut c = Command::new(&exe);
-        c.arg("run").arg(service).arg("--config").arg(&config);
+        c.arg("run")
+            .arg(service)
+            .arg("--config")
+            .arg(&snapshot)
+            .envs(env.iter().map(|(k, v)| (k, v)));
         c
     };
     let mut supervisor = Supervisor::new(
         services,
         SupervisorSettings::from(cfg.launch()),
         build,
-        output,
+        Arc::clone(&output),
     );
-    supervisor.run(&shutdown);
+    let report = supervisor.run(&shutdown);
 
-    let bus = crate::stack::bus_config(&cfg);
-    match bus.remove_domain() {
-        Ok(r) => eprintln!(
-            "[launch] stopped; bus domain {} removed ({} dead node(s) cleaned)",
-            bus.prefix, r.dead_nodes_cleaned
+    let prefix = cfg.bus_prefix();
+    match claim.release() {
+        Ok(r) => output.line(
+            Stream::Stderr,
+            &format!(
+                "[launch] stopped; bus domain {prefix} removed ({} dead node(s) cleaned)",
+                r.dead_nodes_cleaned
+            ),
         ),
         // Another process (e.g. `yonder stats`) still uses the bus: its files are its own.
-        Err(e) => eprintln!("[launch] stopped; bus domain kept: {e}"),
+        Err(e) => output.line(
+            Stream::Stderr,
+            &format!("[launch] stopped; bus domain kept: {e}"),
+        ),
     }
-    Ok(ExitCode::SUCCESS)
+    let gave_up: Vec<&str> = report
+        .services
+        .iter()
+        .filter(|s| s.gave_up)
+        .map(|s| s.name.as_str())
+        .collect();
+    if gave_up.is_empty() {
+        Ok(ExitCode::SUCCESS)
+    } else {
+        output.line(
+            Stream::Stderr,
+            &format!(
+                "[launch] gave up on {}: see their messages above",
+                gave_up.join(", ")
+            ),
+        );
+        Ok(ExitCode::FAILURE)
+    }
 }
 
 #[cfg(test)]
@@ -677,6 +776,7 @@ mod tests {
             restart_max: Duration::from_millis(max_ms),
             stop_timeout: Duration::from_millis(stop_ms),
             poll: Duration::from_millis(5),
+            restart_limit: 1000,
         }
     }
 
@@ -918,6 +1018,107 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// Issue 14, finding 6: a service that fails at every start was restarted for ever. It is
+    /// given up after `restart_limit` quick failures in a row, with growing delays between
+    /// them, while a healthy service beside it keeps running.
+    #[test]
+    fn supervisor_gives_up_a_service_that_fails_every_start() {
+        let mut s = settings(10, 5000, 500);
+        s.restart_limit = 4;
+        let (report, out) = supervise(
+            &[
+                ("broken", "echo try $YONDER_RESTARTS; exit 7"),
+                ("healthy", "echo up; exec sleep 30"),
+            ],
+            s,
+            |o| {
+                o.events()
+                    .iter()
+                    .any(|e| matches!(e, LaunchEvent::GaveUp { .. }))
+            },
+        );
+        let broken = &report.services[0];
+        assert!(broken.gave_up);
+        assert_eq!((broken.starts, broken.restarts), (4, 3));
+        let ms: Vec<u128> = broken.delays.iter().map(|d| d.as_millis()).collect();
+        assert_eq!(ms, vec![10, 20, 40]);
+        let healthy = &report.services[1];
+        assert!(!healthy.gave_up);
+        assert_eq!(healthy.starts, 1);
+        let gave_up = out
+            .events()
+            .into_iter()
+            .find(|e| matches!(e, LaunchEvent::GaveUp { .. }))
+            .unwrap();
+        assert_eq!(
+            gave_up.to_string(),
+            "broken failed 4 times in a row, each within 5.0 s of its start (last: exited \
+             with status 7): not restarting it. Its own messages above say why; fix that and \
+             launch again"
+        );
+        // No fifth start after giving up.
+        assert_eq!(started_pids(&out, "broken").len(), 4);
+    }
+
+    /// When every service was given up there is nothing left to supervise: `run` returns
+    /// without a shutdown request.
+    #[test]
+    fn supervisor_returns_when_every_service_was_given_up() {
+        let mut s = settings(5, 5000, 100);
+        s.restart_limit = 3;
+        let out = Arc::new(Collect::default());
+        let handle = {
+            let out: Arc<dyn LaunchOutput> = out.clone();
+            std::thread::spawn(move || {
+                Supervisor::new(
+                    vec!["a".to_owned(), "b".to_owned()],
+                    s,
+                    |svc: &str| {
+                        let mut c = Command::new("sh");
+                        c.arg("-c").arg(format!("echo {svc}; exit 1"));
+                        c
+                    },
+                    out,
+                )
+                .run(&Shutdown::new())
+            })
+        };
+        let t0 = Instant::now();
+        while !handle.is_finished() {
+            assert!(t0.elapsed() < Duration::from_secs(60), "{:?}", out.events());
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let report = handle.join().unwrap();
+        assert!(report.services.iter().all(|r| r.gave_up && r.starts == 3));
+    }
+
+    /// A failure after a run longer than `restart_max` starts a new count: a service that
+    /// crashes now and then, but only after running a while, is never given up.
+    #[test]
+    fn supervisor_keeps_restarting_a_service_that_runs_a_while_each_time() {
+        let mut s = settings(5, 50, 500);
+        s.restart_limit = 2;
+        let (report, out) = supervise(
+            &[("sometimes", "echo run $YONDER_RESTARTS; sleep 0.2; exit 1")],
+            s,
+            |o| o.lines_of(Stream::Stdout).len() >= 4,
+        );
+        let r = &report.services[0];
+        assert!(!r.gave_up);
+        assert!(r.starts >= 4);
+        assert!(
+            !out.events()
+                .iter()
+                .any(|e| matches!(e, LaunchEvent::GaveUp { .. }))
+        );
+        // Each restart waits the initial delay again.
+        assert!(
+            r.delays.iter().all(|d| *d == Duration::from_millis(5)),
+            "{:?}",
+            r.delays
+        );
     }
 
     #[test]

@@ -43,6 +43,7 @@ pub mod sd_notify;
 pub mod serial;
 pub mod shutdown;
 pub mod stack;
+pub mod stack_claim;
 pub mod stats;
 
 pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};

@@ -16,6 +16,11 @@
 //! A second SIGINT/SIGTERM while shutdown is already requested exits the process at once with
 //! status 130 (SIGINT) or 143 (SIGTERM), for a loop that is stuck.
 //!
+//! SIGHUP requests shutdown too, but any number of them only sets the flag: it is what a
+//! launcher's child gets when the launcher dies (`PR_SET_PDEATHSIG`), and Linux sends that
+//! signal again each time the child is handed to another of the dying launcher's threads, so a
+//! "second one exits at once" rule would cut every clean shutdown short.
+//!
 //! This module must never do more inside a signal handler than store to an atomic flag.
 
 use std::sync::Arc;
@@ -47,7 +52,8 @@ impl Shutdown {
         Self::default()
     }
 
-    /// A handle set by SIGINT and SIGTERM. Call once, in `main`, before opening the bus.
+    /// A handle set by SIGINT, SIGTERM and SIGHUP. Call once, in `main`, before opening the
+    /// bus.
     pub fn install_signal_handlers() -> Result<Self, ShutdownError> {
         // Initialise iceoryx2's signal singleton now, so that it cannot later overwrite the
         // handlers registered below (see the module documentation). The returned value (a
@@ -68,6 +74,12 @@ impl Shutdown {
                 .map_err(err)?;
             signal_hook::flag::register(signal, Arc::clone(&s.flag)).map_err(err)?;
         }
+        signal_hook::flag::register(signal_hook::consts::SIGHUP, Arc::clone(&s.flag)).map_err(
+            |source| ShutdownError::Register {
+                signal: "SIGHUP",
+                source,
+            },
+        )?;
         Ok(s)
     }
 

@@ -188,6 +188,19 @@ impl Map {
         self.name.as_deref()
     }
 
+    /// The map in its file format (`docs/map-format.md`): [`Map::from_toml_str`] reads it back
+    /// to an equal map.
+    pub fn to_toml_string(&self) -> Result<String, toml::ser::Error> {
+        toml::to_string(&MapFile {
+            name: self.name.clone(),
+            width_cm: self.width_cm,
+            height_cm: self.height_cm,
+            rect: self.rects.clone(),
+            circle: self.circles.clone(),
+            segment: self.segments.clone(),
+        })
+    }
+
     /// E_x (cm).
     pub fn width_cm(&self) -> f64 {
         self.width_cm
@@ -1087,6 +1100,22 @@ mod tests {
         let mut m2 = thesis_like();
         m2.name = Some("thesis-sim".into());
         assert_eq!(m, m2);
+    }
+
+    #[test]
+    fn map_round_trips_through_its_file_format() {
+        let m = thesis_like();
+        let back = Map::from_toml_str(&m.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back, m);
+        let odd = Map::builder(100.0, 80.0)
+            .name("odd")
+            .circle(0.1 + 0.2, 1.0 / 3.0, 1e-2)
+            .build()
+            .unwrap();
+        assert_eq!(
+            Map::from_toml_str(&odd.to_toml_string().unwrap()).unwrap(),
+            odd
+        );
     }
 
     #[test]

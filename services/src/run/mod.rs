@@ -55,15 +55,18 @@ pub fn run(args: &RunArgs) -> anyhow::Result<()> {
     if args.serial && args.service != RunTarget::Stack(ServiceKind::PlantSim) {
         anyhow::bail!("--serial is a plant-sim option");
     }
-    match args.service {
-        RunTarget::Operator => crate::operator::run(config, &args.operator),
+    let result = match args.service {
+        RunTarget::Operator => return crate::operator::run(config, &args.operator),
         RunTarget::Stack(ServiceKind::PlantSim) => plant_sim::run(config, args.serial),
         RunTarget::Stack(ServiceKind::Acquisition) => acquisition::run(config),
         RunTarget::Stack(ServiceKind::CommandFilter) => command_filter::run(config),
         RunTarget::Stack(ServiceKind::Control) => control::run(config),
         RunTarget::Stack(ServiceKind::SupervisorFeed) => supervisor_feed::run(config),
         RunTarget::Stack(ServiceKind::Gateway) => gateway::run(config),
-    }
+    };
+    // The service dropped its node: if its launcher was killed, the last one out cleans up.
+    crate::stack_claim::clean_up_after_launcher();
+    result
 }
 
 /// What each service's four health counters (`HealthV1::counters`) mean, for `yonder stats`;
