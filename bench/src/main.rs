@@ -11,6 +11,7 @@ mod gateway;
 mod hog;
 mod ipc;
 mod lateness;
+mod netem;
 mod plot;
 mod report;
 mod run_all;
@@ -47,6 +48,8 @@ enum Command {
     E2e(e2e::E2eArgs),
     /// Gateway: authenticated round trip vs a raw UDP echo, highest rate with no loss.
     Gateway(gateway::GatewayArgs),
+    /// Link emulator: measured − model delay per datagram vs the direct loopback path.
+    Netem(netem::NetemArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
     /// Soak: the whole stack for ten minutes through the link emulator; memory per process,
@@ -108,6 +111,7 @@ fn main() -> anyhow::Result<()> {
         Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
+        Command::Netem(a) => write_outputs(&netem::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
         Command::Soak(a) => {
             let machine = run_all::machine_info();

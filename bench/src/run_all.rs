@@ -66,6 +66,10 @@ pub const PARTS: &[Part] = &[
         name: "gateway",
         run: gateway_part,
     },
+    Part {
+        name: "netem",
+        run: netem_part,
+    },
 ];
 
 /// Part 1: every transport, mode and payload; 100k round trips per case (10k quick).
@@ -136,6 +140,15 @@ fn sim_part(ctx: &Ctx) -> anyhow::Result<Report> {
         scenario,
         iterations: None,
         planner_iterations: None,
+        quick: ctx.quick,
+        out: OutArgs::default(),
+    })
+}
+
+/// The link emulator's accuracy, 5000 datagrams per case (2000 quick).
+fn netem_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::netem::run(&crate::netem::NetemArgs {
+        datagrams: None,
         quick: ctx.quick,
         out: OutArgs::default(),
     })
