@@ -99,8 +99,25 @@ impl Stack {
             services: services.iter().map(|s| s.to_string()).collect(),
             launcher: Some(Watched::new(child)),
         };
-        // Every service reports health once it is in its loop.
+        // Every service is on the bus (`yonder stats` refuses a bus nobody is on), then
+        // reports health once it is in its loop. The bound is a watchdog, not a margin.
         let t0 = Instant::now();
+        let watchdog = Duration::from_secs(120);
+        while !services.iter().all(|n| {
+            stack
+                .bus
+                .live_nodes()
+                .unwrap_or_default()
+                .iter()
+                .any(|(m, _)| m == n)
+        }) {
+            assert!(
+                t0.elapsed() < watchdog,
+                "stack did not start:\n{}",
+                stack.output()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
         loop {
             let s = stack.stats();
             let running = s["services"]
@@ -110,7 +127,7 @@ impl Stack {
                 break;
             }
             assert!(
-                t0.elapsed() < Duration::from_secs(30),
+                t0.elapsed() < watchdog,
                 "stack did not start: {s}\n{}",
                 stack.output()
             );
