@@ -316,8 +316,8 @@ impl StackClaim {
         ]
     }
 
-    /// Removes the stack's domain and the claim after every service stopped; see
-    /// [`clean_up`].
+    /// Removes the stack's domain (kept if another process still uses it), the claim's files
+    /// and what the launcher created, after every service stopped.
     pub fn release(self) -> Result<crate::bus::DomainRemoval, BusError> {
         let bus = BusConfig {
             root_path: self.record.root.clone(),

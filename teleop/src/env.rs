@@ -265,8 +265,8 @@ impl Map {
 
     /// True when the point is on or outside the boundary, inside a rectangle or circle, or
     /// exactly on a segment. Non-finite points are blocked. Looks only at the obstacles whose
-    /// bounding box touches the point's bucket (see [`PointIndex`]), so a grid planner can
-    /// sample millions of points of a map with thousands of obstacles.
+    /// bounding box touches the point's bucket (a grid built with the map), so a grid planner
+    /// can sample millions of points of a map with thousands of obstacles.
     pub fn point_blocked(&self, x_cm: f64, y_cm: f64) -> bool {
         if !(x_cm > 0.0 && x_cm < self.width_cm && y_cm > 0.0 && y_cm < self.height_cm) {
             return true;
