@@ -117,8 +117,11 @@ fn stack_file(
     t.sensors = f.remote.sensors;
     file.control.period_ms = (f.remote.robot.period_s * 1000.0).round() as u64;
     let real_map = dir.join("real-map.toml");
-    std::fs::write(&real_map, map_toml(&scenario.real_map))
-        .context("demo: writing the real map")?;
+    let text = scenario
+        .real_map
+        .to_toml_string()
+        .context("demo: the real map as TOML")?;
+    std::fs::write(&real_map, text).context("demo: writing the real map")?;
     file.plant_sim = PlantSimSection {
         map: Some(real_map),
         start: f.start,
@@ -129,38 +132,6 @@ fn stack_file(
     file.gateway.listen = gateway.to_string();
     file.gateway.key_file = dir.join("link.key");
     Ok(file)
-}
-
-/// A map as TOML again (the stack reads its map from a file).
-fn map_toml(m: &teleop::env::Map) -> String {
-    use std::fmt::Write as _;
-    let mut s = format!(
-        "width-cm = {}\nheight-cm = {}\n",
-        m.width_cm(),
-        m.height_cm()
-    );
-    for r in m.rects() {
-        let _ = write!(
-            s,
-            "[[rect]]\nx-cm = {}\ny-cm = {}\nw-cm = {}\nh-cm = {}\n",
-            r.x_cm, r.y_cm, r.w_cm, r.h_cm
-        );
-    }
-    for c in m.circles() {
-        let _ = write!(
-            s,
-            "[[circle]]\nx-cm = {}\ny-cm = {}\nr-cm = {}\n",
-            c.x_cm, c.y_cm, c.r_cm
-        );
-    }
-    for g in m.segments() {
-        let _ = write!(
-            s,
-            "[[segment]]\nx1-cm = {}\ny1-cm = {}\nx2-cm = {}\ny2-cm = {}\n",
-            g.x1_cm, g.y1_cm, g.x2_cm, g.y2_cm
-        );
-    }
-    s
 }
 
 fn yonder(args: &[&str]) -> Command {
