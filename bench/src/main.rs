@@ -5,6 +5,7 @@
 //!
 //! Benchmarks never assert timing: they report numbers and evaluate goals in the report.
 
+mod console;
 mod cyclictest;
 mod e2e;
 mod gateway;
@@ -13,6 +14,7 @@ mod ipc;
 mod lateness;
 mod netem;
 mod plot;
+mod record;
 mod report;
 mod run_all;
 mod sim;
@@ -50,6 +52,11 @@ enum Command {
     Gateway(gateway::GatewayArgs),
     /// Link emulator: measured − model delay per datagram vs the direct loopback path.
     Netem(netem::NetemArgs),
+    /// The operator's T-loop with and without the browser console (0 and 5 tabs): issue-time
+    /// jitter, the state rate and the page's frame rate in headless Chromium.
+    Console(console::ConsoleArgs),
+    /// The recorder's cost: control-loop lateness without and with `yonder record`, its CPU.
+    Record(record::RecordArgs),
     /// Every benchmark, with report.md, JSON and plots in --out.
     RunAll(run_all::RunAllArgs),
     /// Soak: the whole stack for ten minutes through the link emulator; memory per process,
@@ -112,6 +119,8 @@ fn main() -> anyhow::Result<()> {
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
         Command::Netem(a) => write_outputs(&netem::run(&a)?, &a.out),
+        Command::Console(a) => write_outputs(&console::run(&a)?, &a.out),
+        Command::Record(a) => write_outputs(&record::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
         Command::Soak(a) => {
             let machine = run_all::machine_info();

@@ -70,7 +70,28 @@ pub const PARTS: &[Part] = &[
         name: "netem",
         run: netem_part,
     },
+    Part {
+        name: "console",
+        run: console_part,
+    },
+    Part {
+        name: "record",
+        run: record_part,
+    },
 ];
+
+/// Part 7: the recorder's cost, 30 s per phase (8 s quick).
+fn record_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::record::run(&crate::record::RecordArgs {
+        seconds: None,
+        quick: ctx.quick,
+        policy: PolicyArg::Fifo,
+        priority: 80,
+        cpus: vec![1, 0],
+        yonder: None,
+        out: OutArgs::default(),
+    })
+}
 
 /// Part 1: every transport, mode and payload; 100k round trips per case (10k quick).
 fn ipc_part(ctx: &Ctx) -> anyhow::Result<Report> {
@@ -164,6 +185,18 @@ fn e2e_part(ctx: &Ctx) -> anyhow::Result<Report> {
         policy: PolicyArg::Fifo,
         priority: 80,
         cpus: vec![1, 0],
+        yonder: None,
+        out: OutArgs::default(),
+    })
+}
+
+/// Part 5: the operator's T-loop with and without the browser console, two rounds of 30 s per
+/// case (one of 15 s quick).
+fn console_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::console::run(&crate::console::ConsoleArgs {
+        seconds: None,
+        rounds: None,
+        quick: ctx.quick,
         yonder: None,
         out: OutArgs::default(),
     })

@@ -7,9 +7,11 @@
 //! ([`stack`]); systemd readiness and watchdog ([`sd_notify`]).
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
-//! launch` ([`launch`]) and the live monitor `yonder stats` ([`stats`]); what they print goes
-//! through [`output`], so a closed pipe never fails them. The checks of the
-//! fuzz targets and the hostile-input test ([`fuzzing`]).
+//! launch` ([`launch`]), the live monitor `yonder stats` ([`stats`]), and recording, replay and
+//! the live Foxglove view ([`recording`]); what they print goes through [`output`], so a closed
+//! pipe never fails them. The checks of the fuzz targets and the hostile-input test
+//! ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
+//! ([`browser`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
 //! record timing. Everything that can allocate or fail for configuration reasons happens at
@@ -21,6 +23,7 @@
 //! This library must never contain a service's algorithm (that is `teleop`), and never turns
 //! configuration into OS settings itself (that is `rt-config`).
 
+pub mod browser;
 pub mod bus;
 pub mod clock;
 pub mod config_cmd;
@@ -37,6 +40,7 @@ pub mod netem;
 pub mod operator;
 pub mod output;
 pub mod plot;
+pub mod recording;
 pub mod run;
 pub mod scenario_io;
 pub mod sd_notify;
