@@ -234,6 +234,16 @@ pub fn read_text(path: &Path, what: &'static str, limit: u64) -> Result<String, 
     })
 }
 
+/// Opens `path` for reading without blocking and checks that it is a regular file of at most
+/// `limit` bytes, for a reader that parses the file itself (a recording); returns the file.
+pub fn open_regular_file(
+    path: &Path,
+    what: &'static str,
+    limit: u64,
+) -> Result<File, ReadFileError> {
+    open_regular(path, what, limit).map(|(file, _)| file)
+}
+
 /// Checks, without reading it, that `path` is a regular file of at most `limit` bytes (for a
 /// file another component reads later, such as the gateway's key).
 pub fn check_regular(path: &Path, what: &'static str, limit: u64) -> Result<(), ReadFileError> {

@@ -535,7 +535,8 @@ fn stats_and_inject_without_a_stack_exit_1_and_create_nothing() {
 // ------------------------------------------------- finding 2: files that are not files
 
 /// Every file named on the command line or in a config is a regular file of bounded size:
-/// `/dev/zero`, a FIFO and a directory are refused at once with what they are.
+/// `/dev/zero`, a FIFO and a directory are refused at once with what they are (a recording to
+/// replay too: a FIFO used to hang `yonder replay` in its open).
 #[test]
 fn tools_refuse_devices_fifos_and_directories_at_once() {
     let dir = TempDir::new("careless-files");
@@ -550,7 +551,10 @@ fn tools_refuse_devices_fifos_and_directories_at_once() {
         &["plant-sim", "control"],
         "[plant-sim]\nmap = \"/dev/zero\"\n",
     );
-    let cases: [(Vec<&str>, &str); 5] = [
+    // replay loads its config before the recording: one without the bad map.
+    let plain_dir = TempDir::new("careless-files-plain");
+    let plain = write_config(&plain_dir, &bus, &["control"], "");
+    let cases: [(Vec<&str>, &str); 7] = [
         (
             vec!["config", "check", config.to_str().unwrap()],
             "[plant-sim] map = \"/dev/zero\": is a character device, not a regular file",
@@ -571,6 +575,24 @@ fn tools_refuse_devices_fifos_and_directories_at_once() {
         (
             vec!["inject", "/dev/zero", "--config", config.to_str().unwrap()],
             "/dev/zero: is a character device, not a regular file",
+        ),
+        (
+            vec![
+                "replay",
+                fifo.to_str().unwrap(),
+                "--config",
+                plain.to_str().unwrap(),
+            ],
+            "is a named pipe (FIFO), not a regular file: give the path of the recording file",
+        ),
+        (
+            vec![
+                "replay",
+                dir.0.to_str().unwrap(),
+                "--config",
+                plain.to_str().unwrap(),
+            ],
+            "is a directory, not a regular file: give the path of the recording file",
         ),
     ];
     for (args, message) in cases {

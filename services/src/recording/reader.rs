@@ -55,14 +55,10 @@ impl ReadOutcome {
 /// Failures of [`read_file`] before a single record could be read.
 #[derive(Debug, thiserror::Error)]
 pub enum ReadError {
-    /// The file could not be opened.
-    #[error("{}: cannot open the recording: {source}", path.display())]
-    Open {
-        /// The file.
-        path: std::path::PathBuf,
-        /// The OS error.
-        source: std::io::Error,
-    },
+    /// The file could not be opened, or is not a regular file (a directory, a FIFO,
+    /// `/dev/zero`).
+    #[error("{0}")]
+    Open(#[from] rt_config::files::ReadFileError),
     /// Not an MCAP file at all.
     #[error("{}: not an MCAP file: {detail}", path.display())]
     NotMcap {
@@ -76,10 +72,9 @@ pub enum ReadError {
 /// Reads every message of `path` (see the module documentation). At most `limit` messages
 /// are kept, bounding memory for a file that is larger than expected.
 pub fn read_file_limited(path: &Path, limit: usize) -> Result<ReadOutcome, ReadError> {
-    let file = std::fs::File::open(path).map_err(|source| ReadError::Open {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    // A recording has no size limit of its own (`limit` bounds what is kept); what matters
+    // is that it is a regular file: a FIFO must not hang the reader, a device not feed it.
+    let file = rt_config::files::open_regular_file(path, "recording", u64::MAX)?;
     let mut out = ReadOutcome::default();
     let reader = mcap::io::MessageReader::new_with_options(
         BufReader::new(file),

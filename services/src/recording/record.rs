@@ -713,12 +713,16 @@ fn file_thread(
 }
 
 fn print_summary(topics: &[String], c: &[TopicCounters], files: &FileResult) {
-    println!(
+    crate::outln!(
         "{:<24} {:>10} {:>8} {:>10} {:>10}",
-        "TOPIC", "RECEIVED", "MISSED", "QUEUE FULL", "WRITTEN"
+        "TOPIC",
+        "RECEIVED",
+        "MISSED",
+        "QUEUE FULL",
+        "WRITTEN"
     );
     for (t, c) in topics.iter().zip(c) {
-        println!(
+        crate::outln!(
             "{:<24} {:>10} {:>8} {:>10} {:>10}",
             t,
             c.received.load(Ordering::Relaxed),
@@ -729,7 +733,7 @@ fn print_summary(topics: &[String], c: &[TopicCounters], files: &FileResult) {
     }
     if let Ok(files) = files {
         for f in files {
-            println!("wrote {} ({} messages)", f.path.display(), f.messages);
+            crate::outln!("wrote {} ({} messages)", f.path.display(), f.messages);
         }
     }
 }

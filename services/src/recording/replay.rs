@@ -398,10 +398,10 @@ pub fn run(args: &ReplayArgs) -> anyhow::Result<ReplaySummary> {
     }
     summary.published = topic_names.into_iter().zip(counts).collect();
     for (t, n) in &summary.published {
-        println!("replayed {n:>8} {t}");
+        crate::outln!("replayed {n:>8} {t}");
     }
     if summary.epochs_rebased > 0 {
-        println!(
+        crate::outln!(
             "replayed operator/command in the live controller's epoch ({} rebased)",
             summary.epochs_rebased
         );
