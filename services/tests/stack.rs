@@ -132,7 +132,25 @@ fn control_killed_plant_stops_launcher_restarts_robot_resumes() {
     );
     let truth = TruthRecorder::start(&stack.bus);
     let mut inject = stack.inject(14.0);
-    std::thread::sleep(Duration::from_secs(5));
+    // Killed once the robot drives (> 5 cm in its last second), however long the inject's
+    // start takes on a busy machine; the bound is a watchdog.
+    let t0 = Instant::now();
+    std::thread::sleep(Duration::from_secs(3));
+    loop {
+        let s = truth.samples();
+        let driving = s.last().is_some_and(|&(t, p)| {
+            t.duration_since(s[0].0) > Duration::from_secs(1)
+                && pose_at(&s, t - Duration::from_secs(1)).distance(p) > 5.0
+        });
+        if driving {
+            break;
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "the robot never drove"
+        );
+        std::thread::sleep(Duration::from_millis(50));
+    }
     let pid = stack.stats()["services"]
         .as_array()
         .unwrap()
