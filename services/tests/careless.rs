@@ -306,6 +306,35 @@ fn launch_killed_with_sigkill_leaves_nothing_and_its_services_keep_their_logs() 
     );
     let mut l = launch(&config, "");
     wait_for_nodes(&bus, &services);
+    // A node can be up before the launcher's line about it has been read, and before the
+    // service is in its loop: the claim is about services that run (each has reported health).
+    wait_until("the launcher's started lines", || {
+        started(&l.stderr()).len() == services.len()
+    });
+    wait_until("every service in its loop", || {
+        let (status, out, _) = run_yonder(
+            &[
+                "stats",
+                "--config",
+                config.to_str().unwrap(),
+                "--once",
+                "--json",
+            ],
+            WATCHDOG,
+        );
+        let Ok(s) = serde_json::from_str::<serde_json::Value>(&out) else {
+            return false;
+        };
+        status.success()
+            && services.iter().all(|n| {
+                s["services"].as_array().is_some_and(|a| {
+                    a.iter().any(|r| {
+                        r["name"] == *n
+                            && matches!(r["state"].as_str(), Some("running" | "degraded"))
+                    })
+                })
+            })
+    });
     let pids = started(&l.stderr());
     assert_eq!(pids.len(), services.len(), "{}", l.stderr());
     l.signal(libc::SIGKILL);
@@ -318,7 +347,8 @@ fn launch_killed_with_sigkill_leaves_nothing_and_its_services_keep_their_logs() 
         });
         assert!(
             libc::WIFEXITED(status) && libc::WEXITSTATUS(status) == 0,
-            "{name} ended with wait status {status:#x}"
+            "{name} ended with wait status {status:#x}:\n{}",
+            l.stderr()
         );
     }
     let mut written: Vec<String> = std::fs::read_dir(&logs)

@@ -755,6 +755,7 @@ fn hog(
     priority: i32,
     busy: Duration,
     period: Duration,
+    start: Instant,
     stop: Arc<AtomicBool>,
 ) -> std::thread::JoinHandle<bool> {
     std::thread::spawn(move || {
@@ -770,14 +771,17 @@ fn hog(
                 libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0
             }
         };
+        // Busy in the windows [start + k period, start + k period + busy) of a schedule all
+        // hogs share, so that every core is taken at once however late a thread starts (the
+        // bursts of hogs started one after the other on a busy machine never overlapped, and
+        // control, not pinned, ran on the free core).
         while !stop.load(Ordering::Relaxed) {
-            let t0 = Instant::now();
-            while t0.elapsed() < busy {
+            let k = (start.elapsed().as_nanos() / period.as_nanos()) as u32;
+            let from = start + period * k;
+            while from.elapsed() < busy {
                 std::hint::spin_loop();
             }
-            if let Some(rest) = period.checked_sub(busy) {
-                std::thread::sleep(rest);
-            }
+            std::thread::sleep((from + period).saturating_duration_since(Instant::now()));
         }
         applied
     })
@@ -812,6 +816,7 @@ fn cpu_hog_on_both_cores_overruns_are_counted_and_the_robot_stays_safe() {
 
     // A normal-priority hog on every core: the real-time loop does not notice.
     let stop = Arc::new(AtomicBool::new(false));
+    let start = Instant::now();
     let hogs: Vec<_> = (0..cpus)
         .map(|c| {
             hog(
@@ -819,6 +824,7 @@ fn cpu_hog_on_both_cores_overruns_are_counted_and_the_robot_stays_safe() {
                 0,
                 Duration::from_secs(1),
                 Duration::from_secs(1),
+                start,
                 stop.clone(),
             )
         })
@@ -836,6 +842,7 @@ fn cpu_hog_on_both_cores_overruns_are_counted_and_the_robot_stays_safe() {
     // A real-time hog above control, 150 ms of every 500 ms on every core: ticks are missed,
     // counted and reported, and the robot stays safe.
     let stop = Arc::new(AtomicBool::new(false));
+    let start = Instant::now();
     let hogs: Vec<_> = (0..cpus)
         .map(|c| {
             hog(
@@ -843,6 +850,7 @@ fn cpu_hog_on_both_cores_overruns_are_counted_and_the_robot_stays_safe() {
                 90,
                 Duration::from_millis(150),
                 Duration::from_millis(500),
+                start,
                 stop.clone(),
             )
         })
