@@ -1630,6 +1630,36 @@ mod tests {
         }
     }
 
+    /// Issue 14, finding 12: the waypoint planner samples every cell of a 30 × 30 m map (9 M
+    /// points) and each sample tested all 1 000 circles of the map (76 s). Through the index a
+    /// sample examines only a handful: the work per sample no longer grows with the map's
+    /// obstacles (counted, not timed; the time is `yonder-bench sim`'s planner case).
+    #[test]
+    fn point_queries_on_a_large_map_examine_only_nearby_obstacles() {
+        let mut rng = rand_pcg::Pcg64Mcg::new(12);
+        let mut b = Map::builder(3000.0, 3000.0);
+        for _ in 0..1000 {
+            let (x, y) = (
+                rng.random_range(30.0..2970.0),
+                rng.random_range(30.0..2970.0),
+            );
+            b = b.circle(x, y, rng.random_range(2.0..20.0));
+        }
+        let m = b.build().unwrap();
+        let mut worst = 0;
+        for i in 0..300 {
+            for j in 0..300 {
+                let (x, y) = (5.0 + 10.0 * f64::from(i), 5.0 + 10.0 * f64::from(j));
+                worst = worst.max(m.index.candidates(x, y).len() + m.index.everywhere.len());
+            }
+        }
+        assert!(
+            worst <= 16,
+            "a point query examines up to {worst} of 1000 obstacles: {:?}",
+            m.index
+        );
+    }
+
     proptest! {
         #![proptest_config(ProptestConfig::with_cases(400))]
 
