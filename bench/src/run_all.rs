@@ -67,6 +67,10 @@ pub const PARTS: &[Part] = &[
         run: gateway_part,
     },
     Part {
+        name: "netem",
+        run: netem_part,
+    },
+    Part {
         name: "console",
         run: console_part,
     },
@@ -156,6 +160,16 @@ fn sim_part(ctx: &Ctx) -> anyhow::Result<Report> {
     crate::sim::run(&crate::sim::SimArgs {
         scenario,
         iterations: None,
+        planner_iterations: None,
+        quick: ctx.quick,
+        out: OutArgs::default(),
+    })
+}
+
+/// The link emulator's accuracy, 5000 datagrams per case (2000 quick).
+fn netem_part(ctx: &Ctx) -> anyhow::Result<Report> {
+    crate::netem::run(&crate::netem::NetemArgs {
+        datagrams: None,
         quick: ctx.quick,
         out: OutArgs::default(),
     })
@@ -360,7 +374,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
     };
     let machine = machine_info();
     for (k, v) in &machine.rows {
-        println!("{k}: {v}");
+        services::outln!("{k}: {v}");
     }
     let mut reports = Vec::new();
     let mut failures = Vec::new();
@@ -368,7 +382,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
         if !args.only.is_empty() && !args.only.iter().any(|o| o == part.name) {
             continue;
         }
-        println!("\n=== {} ===", part.name);
+        services::outln!("\n=== {} ===", part.name);
         match (part.run)(&ctx) {
             Ok(report) => {
                 write_outputs(
@@ -390,7 +404,7 @@ pub fn run(args: &RunAllArgs) -> anyhow::Result<()> {
     let md = markdown(args.quick, elapsed, &machine, &reports, &failures);
     let path = args.out.join("report.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
-    println!("\n{} written ({elapsed:.0} s)", path.display());
+    services::outln!("\n{} written ({elapsed:.0} s)", path.display());
     if !failures.is_empty() {
         anyhow::bail!("{} part(s) failed: see {}", failures.len(), path.display());
     }

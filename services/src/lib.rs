@@ -8,8 +8,9 @@
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
 //! launch` ([`launch`]), the live monitor `yonder stats` ([`stats`]), and recording, replay and
-//! the live Foxglove view ([`recording`]). The checks of the fuzz targets and the hostile-input
-//! test ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
+//! the live Foxglove view ([`recording`]); what they print goes through [`output`], so a closed
+//! pipe never fails them. The checks of the fuzz targets and the hostile-input test
+//! ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
 //! ([`browser`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
@@ -36,6 +37,7 @@ pub mod launch;
 pub mod logging;
 pub mod netem;
 pub mod operator;
+pub mod output;
 pub mod plot;
 pub mod recording;
 pub mod run;
@@ -44,6 +46,7 @@ pub mod sd_notify;
 pub mod serial;
 pub mod shutdown;
 pub mod stack;
+pub mod stack_claim;
 pub mod stats;
 #[cfg(test)]
 pub(crate) mod test_support;

@@ -353,6 +353,8 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     };
     let o = operator("console-keys", 120.0);
     let cmds = Recorder::start(&o.stack.bus, FILTER_COMMAND_TOPIC);
+    let ops = Recorder::start(&o.stack.bus, OPERATOR_COMMAND_TOPIC);
+    let wheels = Recorder::start(&o.stack.bus, ROBOT_WHEEL_CMD_TOPIC);
     let truth = TruthRecorder::start(&o.stack.bus);
     let tab = open(&mut b, &o.url);
     wait(&mut b, &tab, "yonder.state.link.up === true", 30);
@@ -380,6 +382,7 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     save(&mut b, &tab, "2-keys.png");
 
     // STOP, clicked where it is drawn.
+    let clicked = Instant::now();
     click_id(&mut b, &tab, "stop");
     // Sent at once, resent until the robot acknowledges it: the page says so.
     wait(
@@ -421,6 +424,22 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     assert!(drift < 0.5, "the stopped robot moved {drift:.2} cm");
     let s = eval(&mut b, &tab, "yonder.state.stop");
     assert_eq!(s["state"], "acknowledged", "{s}");
+    // The robot carried the page's stop out within 3 control periods of its arrival at the
+    // gateway (by the stamps on the bus), and held still since.
+    let held_until = services::clock::monotonic_ns() as u64;
+    let stop = ops
+        .samples()
+        .into_iter()
+        .find(|(t, c)| *t > clicked && c.kind() == Some(CommandKind::Stop))
+        .expect("the page's stop on operator/command")
+        .1;
+    let (ticks, still) = ticks_to_stop(&wheels.samples(), stop.arrival_ns, held_until);
+    println!("the page's stop: executed {ticks} control tick(s) after its arrival");
+    assert!(
+        ticks <= 3,
+        "the stop took {ticks} control periods after its arrival"
+    );
+    assert!(still, "the robot moved while the stop held");
     save(&mut b, &tab, "3-stopped.png");
     // Driving again releases it.
     arrow(&mut b, &tab, "ArrowUp");

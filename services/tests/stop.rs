@@ -15,9 +15,7 @@ mod common;
 
 use common::stack::*;
 use common::{YONDER, repo};
-use ipc_types::{
-    CommandKind, OPERATOR_COMMAND_TOPIC, OperatorCommandV2, ROBOT_WHEEL_CMD_TOPIC, WheelCmdV2,
-};
+use ipc_types::{CommandKind, OPERATOR_COMMAND_TOPIC, OperatorCommandV2, ROBOT_WHEEL_CMD_TOPIC};
 use services::netem::{DropLength, Netem, NetemConfig, OutageDirection};
 use services::operator::Driver;
 use services::operator::config::OperatorConfig;
@@ -33,33 +31,6 @@ use teleop::{Pose, Twist};
 
 /// The control period of the test stack (ns).
 const PERIOD_NS: u64 = 50_000_000;
-
-/// Control ticks (`robot/wheel_cmd`, by their tick stamp) from the stop's arrival until the
-/// one that carried it out (a re-synchronisation for an operator stop, standing still),
-/// counting that one; and whether the robot then stood still until `until` (stamp, ns).
-fn ticks_to_stop(
-    wheels: &[(Instant, WheelCmdV2)],
-    arrival_ns: u64,
-    until_ns: u64,
-) -> (usize, bool) {
-    let after: Vec<&WheelCmdV2> = wheels
-        .iter()
-        .map(|(_, w)| w)
-        .filter(|w| w.header.origin_ns >= arrival_ns && w.tick != u64::MAX)
-        .collect();
-    let at = after
-        .iter()
-        .position(|w| w.flags & WheelCmdV2::RESYNC != 0 && w.resync_reason == 1)
-        .unwrap_or_else(|| panic!("no stop executed after {arrival_ns}: {after:?}"));
-    assert_eq!((after[at].v_cm_s, after[at].omega_rad_s), (0.0, 0.0));
-    let still = after[at..]
-        .iter()
-        .filter(|w| w.header.origin_ns < until_ns)
-        .all(|w| {
-            w.v_cm_s == 0.0 && w.omega_rad_s == 0.0 && w.flags & WheelCmdV2::STOP_LATCHED != 0
-        });
-    (at + 1, still)
-}
 
 fn first_stop(commands: &[(Instant, OperatorCommandV2)]) -> &OperatorCommandV2 {
     &commands

@@ -6,7 +6,7 @@
 //! [`OperatorConfig::load`] and [`OperatorConfig::load_keys`] are what the operator runs and
 //! what `yonder config check` runs: "valid" means the operator will accept it.
 
-use crate::link::keys::{self, Psk, PublicKey, SecretKey, read_regular_file};
+use crate::link::keys::{self, Psk, PublicKey, SecretKey};
 use anyhow::Context;
 use rt_config::link::{ClockSyncParams, LinkParams, Validate as _};
 use serde::{Deserialize, Serialize};
@@ -125,10 +125,11 @@ pub const CONFIG_MAX_LEN: u64 = 1 << 20;
 
 impl OperatorConfig {
     pub fn load(path: &Path) -> anyhow::Result<Self> {
-        let (bytes, _) =
-            read_regular_file(path, CONFIG_MAX_LEN).context("reading the operator config")?;
-        let text = String::from_utf8(bytes)
-            .map_err(|e| anyhow::anyhow!("{}: not UTF-8 text ({e})", path.display()))?;
+        let text = rt_config::files::read_text(
+            path,
+            "operator configuration",
+            rt_config::files::MAX_CONFIG_BYTES,
+        )?;
         Self::parse(path, &text)
     }
 

@@ -147,12 +147,17 @@ impl PlantCore {
         if dt <= 0.0 || self.twist == Twist::ZERO {
             return;
         }
-        let next = self.pose.advance(self.twist, dt);
-        if self.map.collides(next, self.body_cm) {
+        // The whole motion since the last step (a stalled process makes it long), so that a
+        // fast robot cannot pass through a thin wall between two steps.
+        let sweep = self
+            .map
+            .sweep(self.pose, self.twist, dt, self.body_cm, false);
+        if sweep.collided {
+            // The wheels stop where the robot stood, as before the step.
             self.collisions += 1;
             self.twist = Twist::ZERO;
         } else {
-            self.pose = next;
+            self.pose = sweep.end;
             let w = WheelSpeeds::from_twist(self.twist, self.wheel_separation_cm);
             self.wheel_travel_cm.0 += w.left_cm_s * dt;
             self.wheel_travel_cm.1 += w.right_cm_s * dt;
@@ -217,8 +222,7 @@ impl PlantCore {
 
 /// Loads a map file, naming it in every error.
 pub fn load_map(path: &Path) -> anyhow::Result<Map> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read the map", path.display()))?;
+    let text = rt_config::files::read_text(path, "map", rt_config::files::MAX_DATA_BYTES)?;
     Map::from_toml_str(&text).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))
 }
 
@@ -290,7 +294,8 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
 
 /// The posture in a resume file (`x-cm y-cm theta-rad`), if it is sound and free in `map`.
 pub fn read_resume_file(path: &Path, map: &Map, body_cm: f64) -> anyhow::Result<Pose> {
-    let text = std::fs::read_to_string(path).context("cannot read it")?;
+    let text = rt_config::files::read_text(path, "resume", rt_config::files::MAX_CONFIG_BYTES)
+        .map_err(|e| anyhow::anyhow!(e.reason()))?;
     let v: Vec<f64> = text
         .split_whitespace()
         .map(str::parse)
@@ -749,7 +754,7 @@ mod tests {
         }
         std::fs::remove_file(&file).unwrap();
         let e = read_resume_file(&file, &map, 7.5).unwrap_err().to_string();
-        assert!(e.contains("cannot read"), "{e}");
+        assert!(e.contains("no such file"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
@@ -799,6 +804,32 @@ mod tests {
         let x = p.pose().x;
         p.step(500_000_000);
         assert_eq!(p.pose().x, x);
+    }
+
+    /// Issue 14, finding 11: a stalled plant-sim (100 ms between two steps) at 200 cm/s moves
+    /// 20 cm in one step, past a thin wall 8 cm ahead; the step tests the whole motion.
+    #[test]
+    fn plant_never_passes_through_a_thin_wall_in_one_long_step() {
+        let map = Map::builder(300.0, 150.0)
+            .segment(62.0, 10.0, 62.0, 140.0)
+            .build()
+            .unwrap();
+        let mut p = PlantCore::new(
+            map,
+            RangeSensorParams::default(),
+            NoiseSpec::default(),
+            7.5,
+            7.0,
+            150_000_000,
+            Pose::new(50.0, 75.0, 0.0),
+            1,
+        );
+        p.step(0);
+        p.on_wheel_cmd(&forward(200.0), 0);
+        p.step(100_000_000);
+        assert_eq!(p.collisions, 1);
+        assert_eq!(p.twist(), Twist::ZERO);
+        assert!(p.pose().x + 3.75 < 62.0, "{:?}", p.pose());
     }
 
     #[test]

@@ -138,8 +138,25 @@ impl Stack {
             wrap: wrap.to_vec(),
             launcher: Some(Watched::new(child)),
         };
-        // Every service reports health once it is in its loop.
+        // Every service is on the bus (`yonder stats` refuses a bus nobody is on), then
+        // reports health once it is in its loop. The bound is a watchdog, not a margin.
         let t0 = Instant::now();
+        let watchdog = Duration::from_secs(120);
+        while !services.iter().all(|n| {
+            stack
+                .bus
+                .live_nodes()
+                .unwrap_or_default()
+                .iter()
+                .any(|(m, _)| m == n)
+        }) {
+            assert!(
+                t0.elapsed() < watchdog,
+                "stack did not start:\n{}",
+                stack.output()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
         loop {
             let s = stack.stats();
             let running = s["services"]
@@ -149,7 +166,7 @@ impl Stack {
                 break;
             }
             assert!(
-                t0.elapsed() < Duration::from_secs(30),
+                t0.elapsed() < watchdog,
                 "stack did not start: {s}\n{}",
                 stack.output()
             );
@@ -692,4 +709,31 @@ impl LinkClient {
         }
         out
     }
+}
+
+/// Control ticks (`robot/wheel_cmd`, by their tick stamp) from the stop's arrival until the
+/// one that carried it out (a re-synchronisation for an operator stop, standing still),
+/// counting that one; and whether the robot then stood still until `until` (stamp, ns).
+pub fn ticks_to_stop(
+    wheels: &[(Instant, WheelCmdV2)],
+    arrival_ns: u64,
+    until_ns: u64,
+) -> (usize, bool) {
+    let after: Vec<&WheelCmdV2> = wheels
+        .iter()
+        .map(|(_, w)| w)
+        .filter(|w| w.header.origin_ns >= arrival_ns && w.tick != u64::MAX)
+        .collect();
+    let at = after
+        .iter()
+        .position(|w| w.flags & WheelCmdV2::RESYNC != 0 && w.resync_reason == 1)
+        .unwrap_or_else(|| panic!("no stop executed after {arrival_ns}: {after:?}"));
+    assert_eq!((after[at].v_cm_s, after[at].omega_rad_s), (0.0, 0.0));
+    let still = after[at..]
+        .iter()
+        .filter(|w| w.header.origin_ns < until_ns)
+        .all(|w| {
+            w.v_cm_s == 0.0 && w.omega_rad_s == 0.0 && w.flags & WheelCmdV2::STOP_LATCHED != 0
+        });
+    (at + 1, still)
 }

@@ -206,6 +206,9 @@ struct PendingEntry {
 /// // The determinism contract: the same scenario, architecture and seed, the same trace.
 /// assert_eq!(trace.hash(), sim::run(&sc, Architecture::III, 1).hash());
 /// ```
+///
+/// # Panics
+/// When `arch.violations(&scenario.file)` is not empty: the caller checks it first.
 pub fn run(scenario: &Scenario, arch: Architecture, seed: u64) -> Trace {
     Simulation::new(scenario, arch, seed).run()
 }
@@ -248,6 +251,11 @@ struct Simulation<'a> {
 impl<'a> Simulation<'a> {
     fn new(sc: &'a Scenario, arch: Architecture, seed: u64) -> Self {
         let f = &sc.file;
+        let v = arch.violations(f);
+        assert!(
+            v.is_empty(),
+            "architecture {arch} cannot run this scenario (check Architecture::violations first):\n{v}"
+        );
         let start = sc.start();
         let local_period_ns = s_to_ns(f.local.period_s);
         let remote_period_ns = s_to_ns(f.remote.robot.period_s);
@@ -661,7 +669,7 @@ impl<'a> Simulation<'a> {
         let tick = self.remote.tick(now, &mut |e| events.push(e));
         let out = tick.output.expect("a fresh posture at every tick");
         if !self.arch.uses_path_follower() {
-            for &k in out.started.as_slice() {
+            for k in out.started.iter() {
                 self.record_start(k, now, truth);
             }
         }
@@ -679,11 +687,20 @@ impl<'a> Simulation<'a> {
             out.lateral_error_cm,
         );
         let prev = truth;
-        let next = self.robot.step(target, cap);
+        self.robot.step(target, cap);
         let body = self.robot.params().body_cm;
-        let hit = self.sc.real_map.collides(next, body);
+        // The whole motion of the tick, not only its end: a fast robot must not pass through a
+        // thin wall between two tick poses.
+        let sweep = self.sc.real_map.sweep(
+            prev,
+            self.robot.twist(),
+            self.robot.params().period_s,
+            body,
+            true,
+        );
+        let hit = sweep.collided;
         if hit {
-            self.robot.set_pose(prev);
+            self.robot.set_pose(sweep.end);
             self.robot.halt();
             if !self.colliding {
                 self.trace.collisions += 1;
@@ -696,10 +713,9 @@ impl<'a> Simulation<'a> {
         {
             self.next_goal_real += 1;
         }
-        self.trace.min_clearance_cm = self
-            .trace
-            .min_clearance_cm
-            .min(self.sc.real_map.clearance_cm(pose, body));
+        // Measured along the motion, before a collision puts the robot back: a tick that
+        // touched an obstacle had zero clearance.
+        self.trace.min_clearance_cm = self.trace.min_clearance_cm.min(sweep.min_clearance_cm);
         self.last_true = Some((now, truth));
         self.trace.ticks.push(TickRecord {
             t_ns: now,
