@@ -144,7 +144,7 @@ fn launch_refuses_a_second_launcher_and_services_already_running() {
     assert!(
         err.contains(&format!(
             "another `yonder launch` (pid {}, config {}) runs this stack (bus {} at {})",
-            first.pid(),
+            first.id(),
             config.display(),
             bus.prefix,
             bus.root_path.display()
@@ -179,7 +179,7 @@ fn launch_refuses_a_second_launcher_and_services_already_running() {
             "services already run on bus {} at {}: command-filter (pid {})",
             bus.prefix,
             bus.root_path.display(),
-            by_hand.pid()
+            by_hand.id()
         )),
         "{err}"
     );
@@ -466,15 +466,14 @@ fn services_keep_running_and_stop_cleanly_when_their_output_readers_are_gone() {
     bus.remove_domain().unwrap();
 }
 
-/// The operator's status line to a closed stderr: it drives as it would with a terminal and
-/// exits with the same status (no panic).
+/// The operator's messages to a closed stderr: it runs as it would with a terminal and exits
+/// with the same status (no panic).
 #[test]
 fn operator_with_a_closed_stderr_exits_as_with_an_open_one() {
     let dir = TempDir::new("careless-op");
-    let key = dir.0.join("link.key");
-    let (s, _, err) = run_yonder(&["keygen", "--out", key.to_str().unwrap()], WATCHDOG);
-    assert!(s.success(), "{err}");
-    // Nobody listens at the gateway address: the link stays down, the status line is printed.
+    let keys = services::keygen::LocalKeys::create(&dir.0).unwrap();
+    // Nobody listens at the gateway address: no session comes up, the operator says so every
+    // time it gives up waiting, and exits with an error.
     let gateway = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
     let addr = gateway.local_addr().unwrap();
     drop(gateway);
@@ -482,16 +481,21 @@ fn operator_with_a_closed_stderr_exits_as_with_an_open_one() {
     std::fs::write(
         &config,
         format!(
-            "[operator]\ngateway = \"{addr}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\n\
-             scenario = \"{}\"\narchitecture = \"final\"\nduration-s = 1.0\ndrain-s = 0.5\n\
-             status = true\n",
+            "[operator]\ngateway = \"{addr}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\n\
+             robot-public-key = \"{}\"\nscenario = \"{}\"\narchitecture = \"final\"\n\
+             duration-s = 1.0\ndrain-s = 0.5\nstatus = true\nlink-timeout-ms = 300\n",
+            keys.robot_public,
             repo("scenarios/thesis-sim.toml").display()
         ),
     )
     .unwrap();
     let args = ["run", "operator", "--config", config.to_str().unwrap()];
     let (open, _, open_err) = run_yonder(&args, WATCHDOG);
-    assert!(open_err.contains("operator: link DOWN"), "{open_err}");
+    assert!(
+        open_err.contains("no session with the robot was ever established"),
+        "{open_err}"
+    );
+    assert_eq!(open.code(), Some(1), "{open_err}");
     let mut child = spawn_into_closing_pipe(&args);
     drop(child.stdout.take());
     drop(child.stderr.take());

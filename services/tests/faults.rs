@@ -307,8 +307,10 @@ fn each_service_killed_in_turn_the_stack_recovers_and_the_robot_stays_safe() {
     );
     let truth = Recorder::start(&stack.bus, SIM_TRUTH_TOPIC);
     let wheels = Recorder::start(&stack.bus, ROBOT_WHEEL_CMD_TOPIC);
-    // Circling in the open: whatever the faults do to the path, no wall blocks the robot.
-    let mut inject = stack.inject_scenario(&circling_scenario(stack.dir(), 32.0, false), 32.0);
+    // Circling in the open: whatever the faults do to the path, no wall blocks the robot. The
+    // operator drives for longer than the four kills can take on a busy machine; it is
+    // interrupted once the robot has shown that it drives again after the last restart.
+    let mut inject = stack.inject_scenario(&circling_scenario(stack.dir(), 120.0, false), 120.0);
     std::thread::sleep(Duration::from_secs(4));
     let mut kills = Vec::new();
     for name in ["command-filter", "supervisor-feed", "plant-sim", "control"] {
@@ -321,6 +323,22 @@ fn each_service_killed_in_turn_the_stack_recovers_and_the_robot_stays_safe() {
         std::thread::sleep(Duration::from_secs(3));
     }
     let control_back = Instant::now();
+    let since_back = |truth: &Recorder<VisionPoseV1>| {
+        let s = truth.samples();
+        let back = truth_at(&s, control_back);
+        s.last().map_or(0.0, |(_, p)| back.distance(pose(p)))
+    };
+    let resumed = Instant::now();
+    while since_back(&truth) <= 10.0 && resumed.elapsed() < Duration::from_secs(30) {
+        assert_eq!(
+            inject.try_status(),
+            None,
+            "the operator finished before the last restart"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+    // Ctrl-C: the operator stops issuing and exits as a finished run does.
+    inject.signal(libc::SIGINT);
     let status = inject.wait(Duration::from_secs(60));
     assert!(status.success(), "inject failed: {}", inject.stderr());
     let stats = stack.stats();
