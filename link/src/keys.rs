@@ -251,8 +251,16 @@ pub enum KeyTextError {
     #[error("holds {0} characters; a key is exactly 64 hex digits (32 bytes)")]
     Length(usize),
     /// A character that is not a hex digit (reported by position, never echoed).
-    #[error("character {0} is not a hex digit (0-9, a-f); a key is exactly 64 hex digits")]
+    #[error(
+        "character {0} is not a hex digit (0-9, a-f or A-F); a key is exactly 64 hex digits"
+    )]
     Hex(usize),
+    /// A space or a line break inside the text: two keys, or a key split over lines.
+    #[error(
+        "character {0} is a space or a line break: a key file holds one key, 64 hex digits on \
+         one line"
+    )]
+    Whitespace(usize),
     /// All zeros: a placeholder, not a key.
     #[error("the key is all zeros: a placeholder, not a key")]
     AllZero,
@@ -395,7 +403,11 @@ fn parse_key(text: &[u8]) -> Result<[u8; KEY_LEN], KeyTextError> {
     let trimmed = text.trim_ascii();
     // A stray character is reported by position, never echoed: it may be next to key material.
     if let Some(i) = trimmed.iter().position(|c| hex_value(*c).is_none()) {
-        return Err(KeyTextError::Hex(i + 1));
+        return Err(if trimmed[i].is_ascii_whitespace() {
+            KeyTextError::Whitespace(i + 1)
+        } else {
+            KeyTextError::Hex(i + 1)
+        });
     }
     if trimmed.len() != 2 * KEY_LEN {
         return Err(KeyTextError::Length(trimmed.len()));
@@ -566,6 +578,10 @@ pub(crate) mod tests {
         }
     }
 
+    fn e_has_both_cases() -> bool {
+        KeyTextError::Hex(1).to_string().contains("a-f or A-F")
+    }
+
     #[test]
     fn load_malformed_key_names_the_problem_and_never_echoes_it() {
         let good = "00112233445566778899aabbccddeeff00112233445566778899AABBCCDDEEFF";
@@ -588,6 +604,16 @@ pub(crate) mod tests {
             "no key material: {e}"
         );
         assert_eq!(text_error(e), KeyTextError::Hex(10));
+        assert!(e_has_both_cases(), "the message names the case it accepts");
+        // Two keys in one file: the line break is named, not reported as a stray character.
+        let two = format!("{good}\n{good}\n");
+        let e = load_text(two.as_bytes());
+        assert!(e.to_string().contains("one key, 64 hex digits on one line"), "{e}");
+        assert_eq!(text_error(e), KeyTextError::Whitespace(65));
+        assert_eq!(
+            text_error(load_text(format!("{} {}", &good[..32], &good[32..]).as_bytes())),
+            KeyTextError::Whitespace(33)
+        );
         assert_eq!(
             text_error(load_text("0".repeat(64).as_bytes())),
             KeyTextError::AllZero

@@ -75,8 +75,10 @@ fn save(b: &mut Browser, tab: &Tab, name: &str) -> Vec<u8> {
 
 /// Waits for the operator's "console at URL" line.
 fn console_url(w: &Watched) -> String {
+    // The whole line: the pipe may have delivered only part of it yet.
     w.wait_for_stderr(Duration::from_secs(60), |e| {
-        e.contains("operator: console at ")
+        e.split_once("operator: console at ")
+            .is_some_and(|(_, rest)| rest.contains('\n'))
     });
     let err = w.stderr();
     let line = err
@@ -647,7 +649,7 @@ fn addr_of(url: &str) -> SocketAddr {
         .next()
         .unwrap()
         .parse()
-        .unwrap()
+        .unwrap_or_else(|e| panic!("{url:?}: not http://ADDRESS:PORT/ ({e})"))
 }
 
 #[test]
