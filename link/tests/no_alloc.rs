@@ -1,7 +1,7 @@
 //! The per-datagram path allocates nothing once a session is up: opening and sealing
 //! transport datagrams at both ends, and dropping junk. (A handshake allocates: snow's state;
-//! handshakes are rare and bounded by the handshake budget.) A counting global allocator, per
-//! thread, proves it.
+//! handshakes are rare and bounded by the handshake budget.) The counting global allocator
+//! (`testkit`), per thread, proves it.
 
 #![allow(clippy::unwrap_used)]
 
@@ -10,51 +10,11 @@ use link::wire::{self, Command, INIT_LEN, MAX_DATAGRAM_LEN, Ping};
 use link::{
     LinkParams, Message, OperatorEntry, OperatorEvent, OperatorLink, RobotEvent, RobotLink,
 };
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
 use std::net::SocketAddr;
-
-struct Counting;
-
-thread_local! {
-    static ALLOCS: Cell<u64> = const { Cell::new(0) };
-}
-
-fn bump() {
-    // `try_with`: allocations during thread teardown must not panic.
-    let _ = ALLOCS.try_with(|c| c.set(c.get() + 1));
-}
-
-// SAFETY: every method forwards to the system allocator with the caller's arguments; the
-// counter is a const-initialised thread-local Cell, which itself never allocates.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        bump();
-        // SAFETY: the caller upholds `GlobalAlloc::alloc`'s contract; forwarded unchanged.
-        unsafe { System.alloc(layout) }
-    }
-    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
-        bump();
-        // SAFETY: as for `alloc`.
-        unsafe { System.alloc_zeroed(layout) }
-    }
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System` through this allocator with this layout.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        bump();
-        // SAFETY: as for `dealloc`; the caller upholds `realloc`'s contract.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use testkit::allocations;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn allocations() -> u64 {
-    ALLOCS.with(|c| c.get())
-}
+static ALLOCATOR: testkit::CountingAllocator = testkit::CountingAllocator;
 
 #[test]
 fn both_ends_open_and_seal_and_drop_junk_without_allocating() {

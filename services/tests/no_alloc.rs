@@ -17,59 +17,10 @@ use ipc_types::*;
 use services::bus::{Bus, BusConfig};
 use services::clock::monotonic_ns;
 use services::health::{HealthConfig, HealthReporter, LoopStats};
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-
-struct Counting;
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-    static ALLOCATIONS: Cell<u64> = const { Cell::new(0) };
-    static MAX_SIZE: Cell<u64> = const { Cell::new(0) };
-}
-
-fn note(size: usize) {
-    // `try_with`: allocations during thread teardown must not panic.
-    let _ = COUNTING.try_with(|c| {
-        if c.get() {
-            let _ = ALLOCATIONS.try_with(|a| a.set(a.get() + 1));
-            let _ = MAX_SIZE.try_with(|m| m.set(m.get().max(size as u64)));
-        }
-    });
-}
-
-// SAFETY: forwards every call to the system allocator; counting touches only const-initialised
-// thread-locals, which never allocate.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        note(layout.size());
-        // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-
-    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
-        note(new_size);
-        // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
-    }
-}
+use testkit::counted;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> (R, u64) {
-    ALLOCATIONS.with(|a| a.set(0));
-    MAX_SIZE.with(|m| m.set(0));
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (r, ALLOCATIONS.with(Cell::get))
-}
+static ALLOCATOR: testkit::CountingAllocator = testkit::CountingAllocator;
 
 /// Removes the test's bus domain even when an assertion fails.
 struct DomainGuard(BusConfig);
@@ -133,7 +84,7 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
         for k in 0..5 {
             tick(k, t0, &mut health);
         }
-        let (reports, allocs) = counted(|| {
+        let (reports, allocs) = testkit::measure(|| {
             let mut reports = 0;
             for k in 5..2005 {
                 // The last iterations are past t0 + 1 s: one report is due among them.
@@ -146,11 +97,11 @@ fn tick_path_allocates_only_iceoryx2s_per_loan_block() {
         // 2000 iterations × 2 publishes + 1 health report.
         let publishes = 2000 * 2 + 1;
         assert_eq!(
-            allocs, publishes,
+            allocs.count, publishes,
             "expected exactly one iceoryx2 loan block per publish"
         );
         assert!(
-            MAX_SIZE.with(Cell::get) <= 64,
+            allocs.largest_bytes <= 64,
             "an allocation larger than 64 bytes"
         );
     }

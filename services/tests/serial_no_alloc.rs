@@ -1,6 +1,6 @@
 //! Proves that the serial hot paths allocate nothing once constructed: the streaming decoder
 //! (valid frames, garbage, oversize runs), message encoding, the paced line and the noise
-//! injector. A counting global allocator counts allocations made by this test's thread only.
+//! injector. The counting global allocator (`testkit`) counts this test's thread only.
 
 #![allow(clippy::unwrap_used)]
 
@@ -8,45 +8,11 @@ use services::serial::frame::{FrameDecoder, MAX_ENCODED_LEN, WireMessage};
 use services::serial::robot_link::{HostToRobot, RobotTelemetry, RobotToHost, WheelSetpoint};
 use services::serial::sim_devices::{NoiseInjector, NoiseParams, PacedLine};
 use services::serial::vision::VisionPose;
-use std::alloc::{GlobalAlloc, Layout, System};
-use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::{Duration, Instant};
-
-struct Counting;
-
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
-thread_local! {
-    static COUNTING: Cell<bool> = const { Cell::new(false) };
-}
-
-// SAFETY: forwards every call unchanged to the system allocator; it only adds a counter.
-unsafe impl GlobalAlloc for Counting {
-    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if COUNTING.with(Cell::get) {
-            ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
-        }
-        // SAFETY: the caller upholds `alloc`'s contract, which we pass on as is.
-        unsafe { System.alloc(layout) }
-    }
-
-    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
-        // SAFETY: `ptr` came from `System.alloc` with this layout, via `alloc` above.
-        unsafe { System.dealloc(ptr, layout) }
-    }
-}
+use testkit::counted;
 
 #[global_allocator]
-static GLOBAL: Counting = Counting;
-
-fn counted<R>(f: impl FnOnce() -> R) -> (R, usize) {
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
-    COUNTING.with(|c| c.set(true));
-    let r = f();
-    COUNTING.with(|c| c.set(false));
-    (r, ALLOCATIONS.load(Ordering::Relaxed) - before)
-}
+static ALLOCATOR: testkit::CountingAllocator = testkit::CountingAllocator;
 
 #[test]
 fn serial_hot_paths_allocate_nothing() {

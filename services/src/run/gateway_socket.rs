@@ -346,7 +346,7 @@ mod tests {
 
     #[test]
     fn recv_allocates_nothing() {
-        use crate::test_support::alloc_count::allocations;
+        use testkit::allocations;
         let (rx, tx) = pair();
         let mut r = BatchReceiver::new(&rx).unwrap();
         let to = rx.local_addr().unwrap();
