@@ -111,6 +111,13 @@ impl CommandQueue {
         }
     }
 
+    /// Back to the state [`CommandQueue::new`] builds, keeping the FIFO's buffer.
+    fn reset(&mut self) {
+        self.fifo.clear();
+        self.status = Status::Free;
+        self.refused = 0;
+    }
+
     /// n: the number of queued commands.
     pub fn len(&self) -> usize {
         self.fifo.len()
@@ -256,6 +263,17 @@ impl CommandFilterModel {
             now_ns: start_ns,
             emitted: 0,
         }
+    }
+
+    /// Back to the state `new(params, start_ns)` builds, keeping the queue's buffer: a flush
+    /// happens inside the control loop (an operator stop, a new epoch) and must not allocate.
+    fn reset(&mut self, params: &FilterParams, start_ns: i64) {
+        self.queue.reset();
+        self.generator = CommandGenerator::new(crate::time::s_to_ns(params.generator_period_s));
+        self.queue_t = EventTimes::new(&self.queue, start_ns);
+        self.generator_t = EventTimes::new(&self.generator, start_ns);
+        self.now_ns = start_ns;
+        self.emitted = 0;
     }
 
     pub fn queue(&self) -> &CommandQueue {
@@ -441,8 +459,7 @@ impl CommandFilter {
     pub fn flush(&mut self, now_ns: i64) {
         self.time_moves_forward(now_ns);
         let params = self.params;
-        self.sim
-            .reset_with(now_ns, |m| *m = CommandFilterModel::new(&params, now_ns));
+        self.sim.reset_with(now_ns, |m| m.reset(&params, now_ns));
     }
 }
 
