@@ -29,9 +29,9 @@ use crate::stack::{BenchStack, StackSpec, applied_rt, free_udp_port, yonder_bina
 use anyhow::{Context, bail};
 use hdrhistogram::Histogram;
 use ipc_types::{HEALTH_QOS, HealthV1, health_topic};
-use rt_config::GatewaySection;
 use rt_config::RtSettings;
 use rt_config::link::{LinkParams, RateLimitParams};
+use rt_config::{GatewaySection, GatewaySettings};
 use services::bus::Bus;
 use services::clock::{monotonic_ns, sleep_until_ns};
 use services::health::new_histogram;
@@ -268,7 +268,7 @@ pub fn run_echo(a: &EchoArgs) -> anyhow::Result<()> {
         load_secret_key(&a.key)?,
         None,
         &unlimited_section(&operator),
-        0,
+        &GatewaySettings::default(),
     )?;
     let s = UdpSocket::bind("127.0.0.1:0").context("binding UDP 127.0.0.1:0")?;
     set_mode(&s, a.mode, ECHO_IDLE_TIMEOUT)?;
@@ -403,7 +403,7 @@ fn ping_round(
             load_secret_key(&keys.robot_key)?,
             None,
             &unlimited_section(&keys.operator_public),
-            0,
+            &GatewaySettings::default(),
         )?;
         handshake_in_process(&mut op, &mut local)?;
     }
@@ -449,7 +449,7 @@ fn core_case(
         load_secret_key(&keys.robot_key)?,
         None,
         &unlimited_section(&keys.operator_public),
-        0,
+        &GatewaySettings::default(),
     )?;
     let mut op = operator_link(keys)?;
     handshake_in_process(&mut op, &mut core)?;
@@ -1221,7 +1221,7 @@ mod tests {
             load_secret_key(&keys.robot_key).unwrap(),
             None,
             &unlimited_section(&keys.operator_public),
-            0,
+            &GatewaySettings::default(),
         )
         .unwrap();
         handshake_in_process(&mut op, &mut core).unwrap();

@@ -16,6 +16,7 @@ use crate::files::{MAX_CONFIG_BYTES, MAX_DATA_BYTES, ReadFileError};
 use crate::link::Validate as _;
 use crate::rt::{RtSettings, SchedPolicy};
 use crate::serial::{Lm629Scale, NoiseParams, PortParams};
+use crate::settings::Settings;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::{Component, Path, PathBuf};
@@ -680,18 +681,6 @@ pub enum OnLinkSilence {
     StopAfterMs(u64),
 }
 
-impl OnLinkSilence {
-    /// The controller's policy.
-    pub fn policy(self) -> teleop::control::LinkSilence {
-        match self {
-            OnLinkSilence::FinishPath => teleop::control::LinkSilence::FinishPath,
-            OnLinkSilence::StopAfterMs(ms) => teleop::control::LinkSilence::StopAfter {
-                after_ns: int(ms).saturating_mul(NS_PER_MS),
-            },
-        }
-    }
-}
-
 impl Default for ControlSection {
     fn default() -> Self {
         Self {
@@ -1213,6 +1202,7 @@ pub struct StackConfig {
     services: Vec<ServiceKind>,
     map: Option<Map>,
     warnings: Violations,
+    settings: Settings,
 }
 
 impl StackConfig {
@@ -1347,6 +1337,8 @@ impl StackConfig {
             // cross_checks pushes a violation whenever it returns no architecture.
             Some(architecture) if v.is_empty() => Ok(Self {
                 source: path.to_path_buf(),
+                // Only now: every range holds, so no conversion can fail.
+                settings: Settings::resolve(&file),
                 file,
                 architecture,
                 services,
@@ -1358,6 +1350,11 @@ impl StackConfig {
                 violations: v,
             }),
         }
+    }
+
+    /// Every service's settings, resolved once: durations in ns, rates as periods.
+    pub fn settings(&self) -> &Settings {
+        &self.settings
     }
 
     /// The config file as given to [`StackConfig::load`].
@@ -1429,7 +1426,7 @@ impl StackConfig {
 
     /// The health report period, ns.
     pub fn health_period_ns(&self) -> i64 {
-        int(self.file.stack.health_period_ms).saturating_mul(NS_PER_MS)
+        self.settings.stack.health_period_ns
     }
 
     /// What `yonder launch` starts, in order; known and distinct.
@@ -1465,7 +1462,7 @@ impl StackConfig {
 
     /// The plant's wheel watchdog: `watchdog-periods` × the control period, ns.
     pub fn plant_watchdog_ns(&self) -> i64 {
-        i64::from(self.file.plant_sim.watchdog_periods).saturating_mul(self.control_period_ns())
+        self.settings.plant_sim.watchdog_ns
     }
 
     /// `[acquisition]`.
@@ -1485,7 +1482,7 @@ impl StackConfig {
 
     /// The control period (= T_r), ns.
     pub fn control_period_ns(&self) -> i64 {
-        int(self.file.control.period_ms).saturating_mul(NS_PER_MS)
+        self.settings.control.period_ns
     }
 
     /// `[gateway]`.
@@ -2194,7 +2191,7 @@ mod tests {
             OnLinkSilence::StopAfterMs(1500)
         );
         assert_eq!(
-            c.control().on_link_silence.policy(),
+            c.settings().control.link_silence,
             teleop::control::LinkSilence::StopAfter {
                 after_ns: 1_500_000_000
             }

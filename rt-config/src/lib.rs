@@ -4,8 +4,10 @@
 //! affinity, locked memory, `/dev/cpu_dma_latency`) and verifies each by reading it back.
 //! [`config`] is the stack-wide TOML configuration: one file for every service, validated
 //! into a [`StackConfig`] that cannot be built otherwise; [`link`] and [`serial`] hold the
-//! parameter types of the internet link and of the robot PC's serial links. [`files`] reads
-//! every file a configuration or a command line names: regular files only, size-limited.
+//! parameter types of the internet link and of the robot PC's serial links. [`settings`] is
+//! the validated configuration resolved once into each service's settings, every duration in
+//! ns. [`files`] reads every file a configuration or a command line names: regular files
+//! only, size-limited.
 //!
 //! This crate must never run a service loop or talk to another process; it only reads
 //! configuration files and configures the calling thread and process.
@@ -15,10 +17,15 @@ pub mod files;
 pub mod link;
 pub mod rt;
 pub mod serial;
+pub mod settings;
 
 pub use config::{
     AcquisitionSection, ConfigError, ConfigFiles, DiskFiles, GatewaySection, RecordSection,
     ServiceKind, StackConfig, StackFile,
+};
+pub use settings::{
+    AcquisitionSettings, CommandFilterSettings, ControlSettings, GatewaySettings, PlantSimSettings,
+    PortSettings, Settings, StackSettings, SupervisorFeedSettings,
 };
 
 pub use files::{FileKind, ReadFileError, read_text};

@@ -251,7 +251,12 @@ pub fn stack_config(data: &[u8]) -> Verdict {
         panic!("a valid configuration's controller is refused: {e}");
     }
     let _ = FilterCore::new(&crate::stack::remote_params(&cfg), 0);
-    if let Err(e) = GatewayCore::new(crate::link::fuzz::fuzz_key(0x40), None, cfg.gateway(), 0) {
+    if let Err(e) = GatewayCore::new(
+        crate::link::fuzz::fuzz_key(0x40),
+        None,
+        cfg.gateway(),
+        &cfg.settings().gateway,
+    ) {
         panic!("a valid configuration's gateway is refused: {e:#}");
     }
     Verdict::Accepted

@@ -28,11 +28,9 @@ pub fn health_config(cfg: &StackConfig) -> HealthConfig {
     }
 }
 
-/// The remote site's parameters: `[thesis]`, the architecture and `[control] pose-timeout-ms`
-/// (validated to 1..=60 000 ms, so the product cannot overflow).
+/// The remote site's parameters: `[thesis]`, the architecture and `[control] pose-timeout-ms`.
 pub fn remote_params(cfg: &StackConfig) -> RemoteParams {
     let t = cfg.thesis();
-    let pose_timeout_ms = i64::try_from(cfg.control().pose_timeout_ms).unwrap_or(i64::MAX);
     RemoteParams {
         architecture: cfg.architecture(),
         command_period_s: t.command_period_s,
@@ -42,7 +40,7 @@ pub fn remote_params(cfg: &StackConfig) -> RemoteParams {
         robot: t.robot,
         path: t.path,
         guard: t.guard,
-        pose_timeout_ns: pose_timeout_ms.saturating_mul(1_000_000),
+        pose_timeout_ns: cfg.settings().control.pose_timeout_ns,
     }
 }
 

@@ -34,7 +34,7 @@ use anyhow::Context;
 use crossbeam_channel::{Receiver, RecvTimeoutError, Sender, TryRecvError, TrySendError};
 use ipc_types::*;
 use rt_config::serial::{Lm629Scale, POSE_FRAME_LEN, PortParams, TELEMETRY_FRAME_LEN};
-use rt_config::{AcquisitionSection, ServiceKind};
+use rt_config::{AcquisitionSection, PortSettings, ServiceKind};
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -194,9 +194,10 @@ fn send_event(tx: &Sender<PortEvent>, ev: PortEvent, status: &mut LinkStatus) {
 /// The vision port's thread: reads pose frames until `stop` is set. Blocks at most
 /// `read-timeout-ms` per read, so `stop` is seen within that.
 pub fn run_vision_port(params: PortParams, tx: Sender<PortEvent>, stop: Arc<AtomicBool>) {
+    let timings = PortSettings::resolve(&params);
     let mut port = ReconnectingPort::new(params.clone());
     let mut decoder = FrameDecoder::<VisionPose>::new();
-    let mut silence = SilenceCounter::new(ms_to_ns(params.read_timeout_ms));
+    let mut silence = SilenceCounter::new(timings.read_timeout_ns);
     let mut status = LinkStatus::default();
     let mut reporter = StatusSender {
         link: Link::Vision,
@@ -243,13 +244,15 @@ pub fn run_robot_port(
     tx: Sender<PortEvent>,
     stop: Arc<AtomicBool>,
 ) {
+    let timings = PortSettings::resolve(&params);
+    // The port waits whole milliseconds (serialport's unit), at least one.
     let poll_ms = u64::try_from(poll.as_millis()).unwrap_or(1).max(1);
     let mut port = ReconnectingPort::new(PortParams {
         read_timeout_ms: poll_ms,
         ..params.clone()
     });
     let mut decoder = FrameDecoder::<RobotToHost>::new();
-    let mut silence = SilenceCounter::new(ms_to_ns(params.read_timeout_ms));
+    let mut silence = SilenceCounter::new(timings.read_timeout_ns);
     let mut status = LinkStatus::default();
     let mut reporter = StatusSender {
         link: Link::Robot,
@@ -303,10 +306,6 @@ pub fn run_robot_port(
     send_newest(&mut port, &mut status);
     status.port = port.stats();
     let _ = tx.try_send(PortEvent::Status(Link::Robot, status));
-}
-
-fn ms_to_ns(ms: u64) -> i64 {
-    i64::try_from(ms).unwrap_or(i64::MAX / 1_000_000) * 1_000_000
 }
 
 /// `vision/pose` for a pose frame whose last byte arrived at `end_ns`: the capture is the
@@ -522,12 +521,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let cfg = &svc.cfg;
     let a: AcquisitionSection = cfg.acquisition().clone();
     let max_range_cm = cfg.thesis().sensors.max_range_cm;
-    let poll_ns = i64::try_from(a.poll_us)? * 1_000;
-    let mut downlink = Downlink::new(
-        a.scale,
-        ms_to_ns(a.keepalive_ms),
-        ms_to_ns(a.command_timeout_ms),
-    );
+    let s = cfg.settings().acquisition;
+    let poll_ns = s.poll_ns;
+    let mut downlink = Downlink::new(a.scale, s.keepalive_ns, s.command_timeout_ns);
     let pose_wire_ns = a.vision_port.wire_time_ns(POSE_FRAME_LEN);
     let telemetry_wire_ns = a.robot_port.wire_time_ns(TELEMETRY_FRAME_LEN);
     let paths = [a.vision_port.path.clone(), a.robot_port.path.clone()];
@@ -564,7 +560,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     };
     let robot_thread = {
         let (params, tx, stop) = (a.robot_port.clone(), ev_tx, stop.clone());
-        let poll = Duration::from_micros(a.poll_us);
+        let poll = Duration::from_nanos(poll_ns.unsigned_abs());
         std::thread::Builder::new()
             .name("acq-robot".into())
             .spawn(move || run_robot_port(params, poll, cmd_rx, tx, stop))
@@ -654,7 +650,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
                 links.set(link, s);
             }
         };
-        let wait = Duration::from_nanos(u64::try_from(poll_ns).unwrap_or(1_000_000));
+        let wait = Duration::from_nanos(poll_ns.unsigned_abs());
         let first = ev_rx.recv_timeout(wait);
         // Compute time: from the wake-up (an event, or the poll period) to the health report.
         let t0 = monotonic_ns();
@@ -699,13 +695,12 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
 
         let counters = links.counters();
         *health.counters_mut() = counters;
-        let fresh = |t: Option<i64>, p: &PortParams| {
-            t.is_some_and(|t| now - t <= ms_to_ns(p.read_timeout_ms))
-        };
+        let fresh =
+            |t: Option<i64>, p: &PortSettings| t.is_some_and(|t| now - t <= p.read_timeout_ns);
         let up = links.vision.connected
             && links.robot.connected
-            && fresh(links.vision_frame_ns, &a.vision_port)
-            && fresh(links.robot_frame_ns, &a.robot_port);
+            && fresh(links.vision_frame_ns, &s.vision_port)
+            && fresh(links.robot_frame_ns, &s.robot_port);
         health.set_state(if up {
             ServiceState::Running
         } else {

@@ -74,7 +74,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut output = svc.bus.publisher_on(FILTER_COMMAND_TOPIC)?;
     let mut stats = LoopStats::new("command-filter");
     let mut health = svc.health(monotonic_ns())?;
-    let poll_ns = i64::try_from(cfg.command_filter().poll_us)? * 1_000;
+    let poll_ns = cfg.settings().command_filter.poll_ns;
     let mut errors = 0u64;
     svc.ready()?;
     while !svc.shutdown.is_requested() {

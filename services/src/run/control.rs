@@ -41,7 +41,7 @@ impl ControlCore {
     /// The controller a stack configuration describes: what `yonder run control` runs.
     pub fn from_config(cfg: &StackConfig) -> anyhow::Result<Self> {
         let mut core = Self::new(&remote_params(cfg), cfg.plant_sim().start.pose())?;
-        core.set_link_silence(cfg.control().on_link_silence.policy());
+        core.set_link_silence(cfg.settings().control.link_silence);
         Ok(core)
     }
 
@@ -103,7 +103,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut wheel = svc.bus.publisher_on(ROBOT_WHEEL_CMD_TOPIC)?;
     let mut stats = LoopStats::new("control");
     let mut health = svc.health(monotonic_ns())?;
-    let period_ns = cfg.control_period_ns();
+    let period_ns = cfg.settings().control.period_ns;
     let mut timer = PeriodicTimer::new(period_ns, monotonic_ns() + period_ns);
     let mut publish_errors = 0u64;
     let mut first_publish_error: Option<String> = None;

@@ -25,8 +25,8 @@ use crate::link::{LinkParams, OperatorEvent, OperatorLink};
 use ipc_types::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
-use rt_config::GatewaySection;
 use rt_config::config::AllowedOperator;
+use rt_config::{GatewaySection, GatewaySettings};
 use std::net::SocketAddr;
 use teleop::control::ResyncReason;
 use teleop::remote::{
@@ -101,8 +101,15 @@ fn gateway_section(operator: &SecretKey) -> GatewaySection {
     g.link.rate_limit.burst = 1e6;
     g.link.rate_limit.handshake_rate_per_s = 1e6;
     g.link.rate_limit.handshake_burst = 1e6;
-    g.link_timeout_ms = 3_600_000;
     g
+}
+
+/// The gateway's timers: the link never times out.
+fn gateway_settings() -> GatewaySettings {
+    GatewaySettings {
+        link_timeout_ns: 3_600 * teleop::time::NS_PER_S,
+        ..GatewaySettings::default()
+    }
 }
 
 /// The operator's end of a new run.
@@ -122,7 +129,7 @@ impl Services {
         let key = fuzz_key(0x10);
         let g = gateway_section(&key);
         Self {
-            gateway: GatewayCore::new(fuzz_key(0x40), None, &g, 0).unwrap(),
+            gateway: GatewayCore::new(fuzz_key(0x40), None, &g, &gateway_settings()).unwrap(),
             filter: FilterCore::new(params, START_NS),
             control: ControlCore::new(params, Pose::default()).unwrap(),
             feed: FeedCore::default(),

@@ -27,7 +27,7 @@ use crate::link::wire::{self, Drive, Message, NoticeReason};
 use crate::link::{ClockSync, ClockSyncParams, DropReason, PeerId, RobotEvent, RobotLink};
 use anyhow::Context;
 use ipc_types::*;
-use rt_config::{GatewaySection, ServiceKind, StackConfig};
+use rt_config::{GatewaySection, GatewaySettings, ServiceKind, StackConfig};
 use std::net::{IpAddr, SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use teleop::remote::EpochGate;
@@ -100,7 +100,7 @@ pub struct GatewayCore {
     session_started: Option<u32>,
     link_timeout_ns: i64,
     ping_period_ns: i64,
-    /// `[control] on-link-silence` as the operator is shown it: 0 = finish the path.
+    /// `[control] on-link-silence` as the operator is shown it (ms): 0 = finish the path.
     silence_stop_ms: u32,
     /// The driver's stops the robot executed, from the feedback.
     stop_ack: u32,
@@ -113,14 +113,13 @@ pub struct GatewayCore {
 }
 
 impl GatewayCore {
-    /// The gateway with the robot's key, the optional pre-shared key, and the configuration's
-    /// allow list and timers; `silence_stop_ms` is `[control] on-link-silence` (0: finish the
-    /// path).
+    /// The gateway with the robot's key, the optional pre-shared key, the configuration's
+    /// allow list and link parameters, and its resolved timers (`StackConfig::settings`).
     pub fn new(
         secret: SecretKey,
         psk: Option<Psk>,
         cfg: &GatewaySection,
-        silence_stop_ms: u32,
+        settings: &GatewaySettings,
     ) -> anyhow::Result<Self> {
         let link = RobotLink::new(secret, psk, &cfg.allowed_operators(), cfg.link)
             .context("gateway: setting up the link")?;
@@ -132,9 +131,9 @@ impl GatewayCore {
             runs: 0,
             gate: EpochGate::new(),
             session_started: None,
-            link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
-            ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
-            silence_stop_ms,
+            link_timeout_ns: settings.link_timeout_ns,
+            ping_period_ns: settings.ping_period_ns,
+            silence_stop_ms: settings.silence_stop_ms,
             stop_ack: 0,
             kernel_dropped: 0,
             send_failures: 0,
@@ -764,13 +763,6 @@ impl ConfigWatch {
     }
 }
 
-fn silence_stop_ms(cfg: &StackConfig) -> u32 {
-    match cfg.control().on_link_silence {
-        rt_config::config::OnLinkSilence::FinishPath => 0,
-        rt_config::config::OnLinkSilence::StopAfterMs(ms) => u32::try_from(ms).unwrap_or(u32::MAX),
-    }
-}
-
 pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut svc = Service::start(ServiceKind::Gateway, config)?;
     let cfg = &svc.cfg;
@@ -778,7 +770,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let (secret, psk) = load_keys(&g)?;
     let public = secret.public();
     let floor_path = g.session_floor_file.as_deref();
-    let mut core = GatewayCore::new(secret, psk, &g, silence_stop_ms(cfg))?;
+    let settings = cfg.settings().gateway;
+    let mut core = GatewayCore::new(secret, psk, &g, &settings)?;
     if let Some(p) = floor_path {
         core.link.restore_timestamps(&read_floor(p));
     }
@@ -844,8 +837,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     if limited {
         health.count_warning();
     }
-    let poll_ns = i64::try_from(g.poll_us)? * 1_000;
-    let summary_ns = i64::try_from(g.summary_period_ms)? * 1_000_000;
+    let poll_ns = settings.poll_ns;
+    let summary_ns = settings.summary_period_ns;
     let mut next_summary = monotonic_ns();
     let mut next_link_state = monotonic_ns();
     let mut last_link_state = i64::MIN / 2;
@@ -1043,7 +1036,13 @@ mod tests {
     }
 
     fn core(operators: &[(&str, &SecretKey)]) -> GatewayCore {
-        GatewayCore::new(fuzz_key(0x40), None, &section(operators), 0).unwrap()
+        GatewayCore::new(
+            fuzz_key(0x40),
+            None,
+            &section(operators),
+            &GatewaySettings::default(),
+        )
+        .unwrap()
     }
 
     struct Op {

@@ -280,7 +280,7 @@ pub fn run(config: &Path, serial: bool) -> anyhow::Result<()> {
         if p.serial {
             i64::MAX
         } else {
-            cfg.plant_watchdog_ns()
+            cfg.settings().plant_sim.watchdog_ns
         },
         start,
         p.seed,
@@ -367,16 +367,14 @@ fn run_bus(
     mut core: PlantCore,
     mut keeper: Option<PoseKeeper>,
 ) -> anyhow::Result<()> {
-    let p = svc.cfg.plant_sim();
     let mut wheel = svc.bus.subscriber_on(ROBOT_WHEEL_CMD_TOPIC)?;
     let mut vision = svc.bus.publisher_on(VISION_POSE_TOPIC)?;
     let mut ranges = svc.bus.publisher_on(ROBOT_RANGES_TOPIC)?;
     let mut truth = svc.bus.publisher_on(SIM_TRUTH_TOPIC)?;
     let mut stats = LoopStats::new("plant-sim");
     let mut health = svc.health(monotonic_ns())?;
-    let step_ns = i64::try_from(p.step_ms)? * 1_000_000;
-    let vision_ns = (1e9 / p.vision_hz).round() as i64;
-    let ranges_ns = (1e9 / p.ranges_hz).round() as i64;
+    let s = svc.cfg.settings().plant_sim;
+    let (step_ns, vision_ns, ranges_ns) = (s.step_ns, s.vision_period_ns, s.ranges_period_ns);
     let start = monotonic_ns();
     let mut timer = PeriodicTimer::new(step_ns, start + step_ns);
     let (mut next_vision, mut next_ranges) = (start + step_ns, start + step_ns);
@@ -639,8 +637,8 @@ fn run_serial(
     let mut truth = svc.bus.publisher_on(SIM_TRUTH_TOPIC)?;
     let mut stats = LoopStats::new("plant-sim");
     let mut health = svc.health(monotonic_ns())?;
-    let step_ns = i64::try_from(p.step_ms)? * 1_000_000;
-    let truth_ns = (1e9 / p.vision_hz).round() as i64;
+    let s = cfg.settings().plant_sim;
+    let (step_ns, truth_ns) = (s.step_ns, s.vision_period_ns);
     let start = clock.ns(Instant::now());
     let (mut next_step, mut next_truth, mut next_check) = (start + step_ns, start, start);
     svc.ready()?;

@@ -44,7 +44,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut feedback = svc.bus.publisher_on(REMOTE_FEEDBACK_TOPIC)?;
     let mut stats = LoopStats::new("supervisor-feed");
     let mut health = svc.health(monotonic_ns())?;
-    let poll_ns = i64::try_from(cfg.supervisor_feed().poll_us)? * 1_000;
+    let poll_ns = cfg.settings().supervisor_feed.poll_ns;
     let mut errors = 0u64;
     svc.ready()?;
     while !svc.shutdown.is_requested() {
