@@ -297,12 +297,11 @@ impl<T: Copy> Wire<T> {
         }
     }
 
+    /// What has arrived by `now_ns`, in arrival order.
     fn due(&mut self, now_ns: i64) -> Vec<T> {
-        let (due, later) = self.in_flight.iter().partition(|(at, _)| *at <= now_ns);
-        self.in_flight = later;
-        let mut due: Vec<(i64, T)> = due;
-        due.sort_by_key(|(at, _)| *at);
-        due.into_iter().map(|(_, m)| m).collect()
+        self.in_flight.sort_by_key(|(at, _)| *at);
+        let n = self.in_flight.partition_point(|(at, _)| *at <= now_ns);
+        self.in_flight.drain(..n).map(|(_, m)| m).collect()
     }
 }
 
