@@ -1136,9 +1136,11 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
     let gw = service(last, "gateway");
     let gw_counter = |k: &str| gw.map_or(0, |g| u64_at(&g["counters"], k));
     let op_rx_dropped = run.op.rx.dropped_total();
+    // Read by the operator: transport datagrams (accepted or dropped), handshake responses
+    // (each one a session) and datagrams from another address.
     let rl = DatagramBalance::of(
         &run.netem.remote_to_local,
-        run.op.rx.accepted + op_rx_dropped + run.op.foreign,
+        run.op.rx.accepted + run.op.rx.handshakes + op_rx_dropped + run.op.foreign,
     );
     let lr = DatagramBalance::of(
         &run.netem.local_to_remote,

@@ -191,9 +191,13 @@ fn run_all_writes_report_md_json_and_names_the_machine() {
     }
     let r = read_json(&dir.0.join("sim.json"));
     assert_eq!(r["benchmark"], "sim");
-    // Five architectures, each but direct against direct, and all five together.
+    // Five architectures, each but direct against direct, and all five together; then the
+    // planner's start-up and plan on an empty and on a crowded 30 × 30 m map.
     let cases = r["cases"].as_array().unwrap();
-    assert_eq!(cases.len(), 6);
+    assert_eq!(cases.len(), 10);
+    for c in &cases[6..] {
+        assert!(c["name"].as_str().unwrap().starts_with("planner "), "{c:#}");
+    }
     assert!(cases[0]["baseline"].is_null());
     for c in &cases[1..5] {
         assert!(
@@ -354,7 +358,7 @@ fn gateway_minimal_run_reports_both_echoes_the_core_and_the_sweep() {
         "{notes}"
     );
     assert!(
-        notes.contains("100 datagrams/s per sender address"),
+        notes.contains("100 authenticated datagrams/s per session"),
         "{notes}"
     );
     assert!(stdout.contains("rate sweep"), "{stdout}");

@@ -251,9 +251,7 @@ pub enum KeyTextError {
     #[error("holds {0} characters; a key is exactly 64 hex digits (32 bytes)")]
     Length(usize),
     /// A character that is not a hex digit (reported by position, never echoed).
-    #[error(
-        "character {0} is not a hex digit (0-9, a-f or A-F); a key is exactly 64 hex digits"
-    )]
+    #[error("character {0} is not a hex digit (0-9, a-f or A-F); a key is exactly 64 hex digits")]
     Hex(usize),
     /// A space or a line break inside the text: two keys, or a key split over lines.
     #[error(
@@ -608,10 +606,15 @@ pub(crate) mod tests {
         // Two keys in one file: the line break is named, not reported as a stray character.
         let two = format!("{good}\n{good}\n");
         let e = load_text(two.as_bytes());
-        assert!(e.to_string().contains("one key, 64 hex digits on one line"), "{e}");
+        assert!(
+            e.to_string().contains("one key, 64 hex digits on one line"),
+            "{e}"
+        );
         assert_eq!(text_error(e), KeyTextError::Whitespace(65));
         assert_eq!(
-            text_error(load_text(format!("{} {}", &good[..32], &good[32..]).as_bytes())),
+            text_error(load_text(
+                format!("{} {}", &good[..32], &good[32..]).as_bytes()
+            )),
             KeyTextError::Whitespace(33)
         );
         assert_eq!(

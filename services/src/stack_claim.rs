@@ -32,6 +32,10 @@ use std::time::{Duration, Instant};
 pub const CLAIM_ENV: &str = "YONDER_LAUNCH_CLAIM";
 /// The pid of the launcher that started this service.
 pub const LAUNCHER_PID_ENV: &str = "YONDER_LAUNCHER_PID";
+/// The configuration file the launcher was given (absolute), which its services run a snapshot
+/// of: the gateway re-reads its allow list from it, the one setting that changes under a
+/// running stack.
+pub const SOURCE_ENV: &str = "YONDER_LAUNCH_SOURCE";
 
 /// How long a service that outlived its launcher waits for the others' turn at the lock.
 const CLEANUP_LOCK_WAIT: Duration = Duration::from_secs(10);
@@ -141,6 +145,8 @@ pub struct StackClaim {
     dir: PathBuf,
     lock: File,
     record: Record,
+    /// The configuration file as given, absolute.
+    source: PathBuf,
 }
 
 /// `{root-path}/{prefix}_launch`.
@@ -248,8 +254,20 @@ impl StackClaim {
             }),
             config: config.display().to_string(),
         };
-        let claim = Self { dir, lock, record };
-        let live = bus.live_nodes()?;
+        let source = std::path::absolute(config).unwrap_or_else(|_| config.to_path_buf());
+        let claim = Self {
+            dir,
+            lock,
+            record,
+            source,
+        };
+        // Services (nodes named as a service kind): a tool or an observer on the bus (stats, a
+        // benchmark waiting for the stack's health) does not make the stack run.
+        let live: Vec<(String, u32)> = bus
+            .live_nodes()?
+            .into_iter()
+            .filter(|(name, _)| name.parse::<rt_config::ServiceKind>().is_ok())
+            .collect();
         if !live.is_empty() {
             let running: Vec<String> = live
                 .iter()
@@ -309,10 +327,11 @@ impl StackClaim {
 
     /// The environment a service of this launcher gets, so that it can clean up after the
     /// launcher if the launcher is killed.
-    pub fn child_env(&self) -> [(&'static str, std::ffi::OsString); 2] {
+    pub fn child_env(&self) -> [(&'static str, std::ffi::OsString); 3] {
         [
             (CLAIM_ENV, self.dir.clone().into_os_string()),
             (LAUNCHER_PID_ENV, self.record.pid.to_string().into()),
+            (SOURCE_ENV, self.source.clone().into_os_string()),
         ]
     }
 

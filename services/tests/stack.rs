@@ -42,8 +42,16 @@ fn stack_drives_the_scripted_path_at_configured_rates_and_leaves_nothing() {
     );
     let status = inject.wait(Duration::from_secs(60));
     assert!(status.success(), "inject failed: {}", inject.stderr());
-    let late = stack.stats();
+    // The recorded window ends here; the deadlines missed in it reach `stats` with the health
+    // reports after it (one per second), so they are read two periods later.
     let samples = truth.finish();
+    let (poses, ranges, wheels) = (
+        headers(poses.finish()),
+        headers(ranges.finish()),
+        headers(wheels.finish()),
+    );
+    std::thread::sleep(Duration::from_millis(2500));
+    let late = stack.stats();
 
     // Each topic at its configured rate, counted by the publishers' sequence numbers over what
     // the test recorded: never faster than the schedule, and slower only by the deadlines the
@@ -78,9 +86,9 @@ fn stack_drives_the_scripted_path_at_configured_rates_and_leaves_nothing() {
             "{name}: {published} in {slots} slots of {hz} Hz, only {missed} deadlines missed"
         );
     };
-    check("vision/pose", headers(poses.finish()), 30.0, "plant-sim");
-    check("robot/ranges", headers(ranges.finish()), 20.0, "plant-sim");
-    check("robot/wheel_cmd", headers(wheels.finish()), 20.0, "control");
+    check("vision/pose", poses, 30.0, "plant-sim");
+    check("robot/ranges", ranges, 20.0, "plant-sim");
+    check("robot/wheel_cmd", wheels, 20.0, "control");
     // Every control tick is accounted for: executed or counted as missed, since its start.
     let control = late["loops"]
         .as_array()

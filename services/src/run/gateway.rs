@@ -10,8 +10,9 @@
 //! the driver's commands run, the others get a notice. Replies go only to the address that
 //! completed each operator's handshake.
 //!
-//! The allow list is re-read when the configuration file changes: an operator removed from it
-//! loses its session at once and is refused at its next handshake.
+//! The allow list is re-read when the configuration file changes (under `yonder launch`, the
+//! file the launcher was given, not its snapshot): an operator removed from it loses its
+//! session at once and is refused at its next handshake.
 //!
 //! Under a flood it reads the socket in batches and, while datagrams keep coming faster than one
 //! pass reads, goes round again without sleeping, servicing the topics between passes; the
@@ -27,7 +28,7 @@ use crate::link::wire::{self, Drive, Message, NoticeReason};
 use crate::link::{ClockSync, ClockSyncParams, DropReason, PeerId, RobotEvent, RobotLink};
 use anyhow::Context;
 use ipc_types::*;
-use rt_config::{GatewaySection, ServiceKind, StackConfig};
+use rt_config::{GatewaySection, GatewaySettings, ServiceKind, StackConfig};
 use std::net::{IpAddr, SocketAddr, UdpSocket};
 use std::path::{Path, PathBuf};
 use teleop::remote::EpochGate;
@@ -100,7 +101,7 @@ pub struct GatewayCore {
     session_started: Option<u32>,
     link_timeout_ns: i64,
     ping_period_ns: i64,
-    /// `[control] on-link-silence` as the operator is shown it: 0 = finish the path.
+    /// `[control] on-link-silence` as the operator is shown it (ms): 0 = finish the path.
     silence_stop_ms: u32,
     /// The driver's stops the robot executed, from the feedback.
     stop_ack: u32,
@@ -113,14 +114,13 @@ pub struct GatewayCore {
 }
 
 impl GatewayCore {
-    /// The gateway with the robot's key, the optional pre-shared key, and the configuration's
-    /// allow list and timers; `silence_stop_ms` is `[control] on-link-silence` (0: finish the
-    /// path).
+    /// The gateway with the robot's key, the optional pre-shared key, the configuration's
+    /// allow list and link parameters, and its resolved timers (`StackConfig::settings`).
     pub fn new(
         secret: SecretKey,
         psk: Option<Psk>,
         cfg: &GatewaySection,
-        silence_stop_ms: u32,
+        settings: &GatewaySettings,
     ) -> anyhow::Result<Self> {
         let link = RobotLink::new(secret, psk, &cfg.allowed_operators(), cfg.link)
             .context("gateway: setting up the link")?;
@@ -132,9 +132,9 @@ impl GatewayCore {
             runs: 0,
             gate: EpochGate::new(),
             session_started: None,
-            link_timeout_ns: i64::try_from(cfg.link_timeout_ms).unwrap_or(i64::MAX / 2) * 1_000_000,
-            ping_period_ns: i64::try_from(cfg.ping_period_ms).unwrap_or(1000) * 1_000_000,
-            silence_stop_ms,
+            link_timeout_ns: settings.link_timeout_ns,
+            ping_period_ns: settings.ping_period_ns,
+            silence_stop_ms: settings.silence_stop_ms,
             stop_ack: 0,
             kernel_dropped: 0,
             send_failures: 0,
@@ -764,13 +764,6 @@ impl ConfigWatch {
     }
 }
 
-fn silence_stop_ms(cfg: &StackConfig) -> u32 {
-    match cfg.control().on_link_silence {
-        rt_config::config::OnLinkSilence::FinishPath => 0,
-        rt_config::config::OnLinkSilence::StopAfterMs(ms) => u32::try_from(ms).unwrap_or(u32::MAX),
-    }
-}
-
 pub fn run(config: &Path) -> anyhow::Result<()> {
     let mut svc = Service::start(ServiceKind::Gateway, config)?;
     let cfg = &svc.cfg;
@@ -778,7 +771,8 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let (secret, psk) = load_keys(&g)?;
     let public = secret.public();
     let floor_path = g.session_floor_file.as_deref();
-    let mut core = GatewayCore::new(secret, psk, &g, silence_stop_ms(cfg))?;
+    let settings = cfg.settings().gateway;
+    let mut core = GatewayCore::new(secret, psk, &g, &settings)?;
     if let Some(p) = floor_path {
         core.link.restore_timestamps(&read_floor(p));
     }
@@ -844,14 +838,19 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     if limited {
         health.count_warning();
     }
-    let poll_ns = i64::try_from(g.poll_us)? * 1_000;
-    let summary_ns = i64::try_from(g.summary_period_ms)? * 1_000_000;
+    let poll_ns = settings.poll_ns;
+    let summary_ns = settings.summary_period_ns;
     let mut next_summary = monotonic_ns();
     let mut next_link_state = monotonic_ns();
     let mut last_link_state = i64::MIN / 2;
     let mut published_rx = 0u64;
     let mut next_config_check = monotonic_ns() + 1_000_000_000;
-    let mut watch = ConfigWatch::new(config);
+    // Under a launcher the services run its snapshot of the configuration; the allow list is
+    // the exception, re-read from the file the launcher was given, so that removing a line
+    // revokes without a restart.
+    let allow_source = std::env::var_os(crate::stack_claim::SOURCE_ENV)
+        .map_or_else(|| config.to_path_buf(), PathBuf::from);
+    let mut watch = ConfigWatch::new(&allow_source);
     let mut was_up = false;
     let mut floor = core.link.timestamps();
     let mut out = [0u8; SEND_BUF];
@@ -971,11 +970,11 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
             if watch.changed() {
                 // Only the allow list changes under a running gateway; everything else needs a
                 // restart.
-                match StackConfig::load(config) {
+                match StackConfig::load(&allow_source) {
                     Ok(new) => match core.set_operators(new.gateway()) {
                         Ok(()) => tracing::info!(
                             "{}: [gateway] operators re-read: {} operator(s) allowed",
-                            config.display(),
+                            allow_source.display(),
                             new.gateway().operators.len()
                         ),
                         Err(e) => {
@@ -1043,7 +1042,13 @@ mod tests {
     }
 
     fn core(operators: &[(&str, &SecretKey)]) -> GatewayCore {
-        GatewayCore::new(fuzz_key(0x40), None, &section(operators), 0).unwrap()
+        GatewayCore::new(
+            fuzz_key(0x40),
+            None,
+            &section(operators),
+            &GatewaySettings::default(),
+        )
+        .unwrap()
     }
 
     struct Op {
