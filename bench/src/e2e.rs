@@ -355,11 +355,11 @@ fn run_stack(
             .map_err(|_| anyhow::anyhow!("the operator thread panicked"))??;
         let m = &run.metrics;
         rec.operator = format!(
-            "{}/{} commands executed, {} resyncs, path error rms {:.2} cm, {} datagrams dropped",
+            "{}/{} commands executed, {} resyncs, path error rms {} cm, {} datagrams dropped",
             m.commands_executed,
             m.commands_issued,
             m.resyncs,
-            m.path_error_rms_cm,
+            teleop::sim::fmt_opt(m.path_error_rms_cm, 2),
             run.dropped_datagrams
         );
         rec.missed = wheel.lost() + commands.lost() + filtered.lost();

@@ -1517,8 +1517,8 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
                     .join(", ")
             )
         },
-        num(m.path_error_rms_cm),
-        num(m.path_error_max_cm)
+        m.path_error_rms_cm.map_or("-".into(), num),
+        m.path_error_max_cm.map_or("-".into(), num)
     ));
     report.notes.push(format!(
         "accounting: feedback sent = remote/feedback samples without the resync flag published \

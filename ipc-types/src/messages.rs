@@ -87,6 +87,8 @@ message! {
         /// Control tick number.
         pub tick: u64,
         /// The measured posture the tick used, x (cm): P_r for the feedback of started commands.
+        /// When commands started at this tick on a path, the posture where the first of them
+        /// started, interpolated between this tick and the previous one.
         pub pose_x_cm: f64,
         /// The measured posture's y (cm).
         pub pose_y_cm: f64,

@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use teleop::scenario::Scenario;
-use teleop::sim::{self, Architecture, Metrics};
+use teleop::sim::{self, Architecture, Metrics, fmt_opt};
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
@@ -449,16 +449,16 @@ fn print_summary(report: &DemoReport) {
     for r in &report.results {
         let (m, s) = (&r.metrics, &r.simulated);
         println!(
-            "{:<7} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>10}",
+            "{:<7} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>10}",
             m.arch,
-            m.path_error_rms_cm,
-            s.path_error_rms_cm,
-            m.path_error_max_cm,
-            s.path_error_max_cm,
-            m.time_diff_final_s,
-            s.time_diff_final_s,
-            m.time_diff_max_s,
-            s.time_diff_max_s,
+            fmt_opt(m.path_error_rms_cm, 2),
+            fmt_opt(s.path_error_rms_cm, 2),
+            fmt_opt(m.path_error_max_cm, 2),
+            fmt_opt(s.path_error_max_cm, 2),
+            fmt_opt(m.time_diff_final_s, 2),
+            fmt_opt(s.time_diff_final_s, 2),
+            fmt_opt(m.time_diff_max_s, 2),
+            fmt_opt(s.time_diff_max_s, 2),
             format!("{}/{}", m.commands_executed, m.commands_issued)
         );
     }

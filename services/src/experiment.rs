@@ -10,7 +10,7 @@ use std::fmt::Write as _;
 use std::io::Write as _;
 use std::path::{Path, PathBuf};
 use teleop::scenario::Scenario;
-use teleop::sim::{self, Architecture, Metrics, Trace};
+use teleop::sim::{self, Architecture, Metrics, Trace, fmt_opt};
 use teleop::time::ns_to_s;
 
 /// Which architectures to run: `all`, one name, or a comma-separated list (`I,II,final`).
@@ -163,10 +163,11 @@ pub fn table(scenario: &Scenario, report: &Report) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
+        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
         "arch",
         "err rms",
         "err max",
+        "Δt moving",
         "Δt final",
         "Δt max",
         "dur err",
@@ -178,19 +179,20 @@ pub fn table(scenario: &Scenario, report: &Report) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
-        "", "cm", "cm", "s", "s", "s", "", "", "cm", "", ""
+        "{:<7} {:>9} {:>9} {:>10} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9} {:>6} {:>7}",
+        "", "cm", "cm", "s", "s", "s", "s", "", "", "cm", "", ""
     );
     for m in &report.results {
         let _ = writeln!(
             s,
-            "{:<7} {:>9.2} {:>9.2} {:>10.2} {:>10.2} {:>9.3} {:>9} {:>6} {:>9.1} {:>6} {:>7}",
+            "{:<7} {:>9} {:>9} {:>10} {:>10} {:>10} {:>9} {:>9} {:>6} {:>9.1} {:>6} {:>7}",
             m.arch,
-            m.path_error_rms_cm,
-            m.path_error_max_cm,
-            m.time_diff_final_s,
-            m.time_diff_max_s,
-            m.duration_error_rms_s,
+            fmt_opt(m.path_error_rms_cm, 2),
+            fmt_opt(m.path_error_max_cm, 2),
+            fmt_opt(m.time_diff_last_moving_s, 2),
+            fmt_opt(m.time_diff_final_s, 2),
+            fmt_opt(m.time_diff_max_s, 2),
+            fmt_opt(m.duration_error_rms_s, 3),
             format!("{}/{}", m.commands_executed, m.commands_issued),
             m.collisions,
             m.min_clearance_cm,
@@ -202,25 +204,26 @@ pub fn table(scenario: &Scenario, report: &Report) -> String {
         let _ = writeln!(s, "\npath follower options (spec §8.6), architecture III:");
         let _ = writeln!(
             s,
-            "{:<24} {:>9} {:>9} {:>11} {:>11} {:>10}",
-            "option", "err rms", "err max", "lateral rms", "v ripple", "Δt final"
+            "{:<24} {:>9} {:>9} {:>11} {:>11} {:>10} {:>10}",
+            "option", "err rms", "err max", "lateral rms", "v ripple", "Δt moving", "Δt final"
         );
         let _ = writeln!(
             s,
-            "{:<24} {:>9} {:>9} {:>11} {:>11} {:>10}",
-            "", "cm", "cm", "cm", "cm/s", "s"
+            "{:<24} {:>9} {:>9} {:>11} {:>11} {:>10} {:>10}",
+            "", "cm", "cm", "cm", "cm/s", "s", "s"
         );
         for r in &report.path_follower_options {
             let m = &r.metrics;
             let _ = writeln!(
                 s,
-                "{:<24} {:>9.2} {:>9.2} {:>11.2} {:>11.2} {:>10.2}",
+                "{:<24} {:>9} {:>9} {:>11} {:>11} {:>10} {:>10}",
                 r.option,
-                m.path_error_rms_cm,
-                m.path_error_max_cm,
-                m.lateral_error_rms_cm,
-                m.speed_ripple_cm_s,
-                m.time_diff_final_s
+                fmt_opt(m.path_error_rms_cm, 2),
+                fmt_opt(m.path_error_max_cm, 2),
+                fmt_opt(m.lateral_error_rms_cm, 2),
+                fmt_opt(m.speed_ripple_cm_s, 2),
+                fmt_opt(m.time_diff_last_moving_s, 2),
+                fmt_opt(m.time_diff_final_s, 2)
             );
         }
     }

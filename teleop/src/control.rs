@@ -147,6 +147,10 @@ pub struct ControlOutput {
     pub forward_cap_cm_s: f64,
     /// Commands that started this tick: send feedback (k, P_r, d_r) for each.
     pub started: Started,
+    /// The posture at which the first of `started` started, when the path follower
+    /// interpolated it (see [`crate::path::FollowerOutput::entry_pose`]); the feedback carries it
+    /// instead of the tick's posture.
+    pub entry_pose: Option<Pose>,
     /// The command being executed (or whose path segment is active).
     pub active: Option<u32>,
     /// Path follower's lateral error (0 when not following a path).
@@ -435,6 +439,7 @@ impl Controller {
             target: Twist::ZERO,
             forward_cap_cm_s: cap,
             started: Started::default(),
+            entry_pose: None,
             active: None,
             lateral_error_cm: 0.0,
             resync: None,
@@ -484,6 +489,7 @@ impl Controller {
                         out.started.push(k);
                     }
                 }
+                out.entry_pose = f.entry_pose;
                 out.target = f.target;
                 out.active = f.active_command;
                 out.lateral_error_cm = f.lateral_error_cm;

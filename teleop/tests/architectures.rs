@@ -42,7 +42,7 @@ fn thesis_sim_architecture_ii_time_difference_is_running_max_delay_plus_t() {
         max_delay > 1_000_000_000,
         "the burst delays commands by more than 1 s"
     );
-    assert!((m.time_diff_final_s - ns_to_s(max_delay + t)).abs() < ns_to_s(trace.remote_period_ns));
+    assert!((m.time_diff_final_s.unwrap() - ns_to_s(max_delay + t)).abs() < ns_to_s(trace.remote_period_ns));
 }
 
 /// Architecture III releases the backlog faster (T_p < T) and recovers the time difference.
@@ -51,13 +51,13 @@ fn thesis_sim_architecture_iii_recovers_the_time_difference() {
     let (ii, _) = metrics("thesis-sim", Architecture::II);
     let (iii, _) = metrics("thesis-sim", Architecture::III);
     assert!(
-        iii.time_diff_final_s < ii.time_diff_final_s - 0.5,
+        iii.time_diff_final_s.unwrap() < ii.time_diff_final_s.unwrap() - 0.5,
         "III {} vs II {}",
-        iii.time_diff_final_s,
-        ii.time_diff_final_s
+        iii.time_diff_final_s.unwrap(),
+        ii.time_diff_final_s.unwrap()
     );
-    assert!(iii.time_diff_max_s > 1.0, "III still felt the burst");
-    assert!(iii.time_diff_final_s < 0.6);
+    assert!(iii.time_diff_max_s.unwrap() > 1.0, "III still felt the burst");
+    assert!(iii.time_diff_final_s.unwrap() < 0.6);
 }
 
 /// The final architecture's path error RMS is at most 1/5 of architecture I's.
@@ -66,10 +66,10 @@ fn thesis_sim_final_path_error_is_at_most_a_fifth_of_architecture_i() {
     let (i, _) = metrics("thesis-sim", Architecture::I);
     let (fin, _) = metrics("thesis-sim", Architecture::Final);
     assert!(
-        fin.path_error_rms_cm * 5.0 <= i.path_error_rms_cm,
+        fin.path_error_rms_cm.unwrap() * 5.0 <= i.path_error_rms_cm.unwrap(),
         "final {} vs I {}",
-        fin.path_error_rms_cm,
-        i.path_error_rms_cm
+        fin.path_error_rms_cm.unwrap(),
+        i.path_error_rms_cm.unwrap()
     );
     assert_eq!(fin.collisions, 0);
     assert_eq!(fin.commands_executed, fin.commands_issued);
@@ -80,7 +80,7 @@ fn thesis_sim_final_path_error_is_at_most_a_fifth_of_architecture_i() {
 fn thesis_sim_architectures_order_by_path_error() {
     let rms: Vec<f64> = Architecture::ALL
         .iter()
-        .map(|&a| metrics("thesis-sim", a).0.path_error_rms_cm)
+        .map(|&a| metrics("thesis-sim", a).0.path_error_rms_cm.unwrap())
         .collect();
     for w in rms.windows(2) {
         assert!(
@@ -144,10 +144,10 @@ fn sine_command_filter_removes_duration_distortion() {
     let (i, _) = metrics("sine", Architecture::I);
     let (ii, _) = metrics("sine", Architecture::II);
     assert!(
-        ii.duration_error_rms_s * 2.0 < i.duration_error_rms_s,
+        ii.duration_error_rms_s.unwrap() * 2.0 < i.duration_error_rms_s.unwrap(),
         "II {} vs I {}",
-        ii.duration_error_rms_s,
-        i.duration_error_rms_s
+        ii.duration_error_rms_s.unwrap(),
+        i.duration_error_rms_s.unwrap()
     );
 }
 
@@ -183,9 +183,9 @@ fn thesis_sim_path_follower_options_show_their_effect() {
         .collect();
     let get = |n: &str| &rows.iter().find(|(name, _)| *name == n).unwrap().1;
     let thesis = get("thesis law");
-    assert!(get("progressive release").speed_ripple_cm_s < thesis.speed_ripple_cm_s);
-    assert!(get("speed feed-forward").speed_ripple_cm_s < thesis.speed_ripple_cm_s);
-    assert!(get("curvature feed-forward").lateral_error_rms_cm < thesis.lateral_error_rms_cm);
+    assert!(get("progressive release").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap());
+    assert!(get("speed feed-forward").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap());
+    assert!(get("curvature feed-forward").lateral_error_rms_cm.unwrap() < thesis.lateral_error_rms_cm.unwrap());
     for (name, m) in &rows {
         assert_eq!(m.collisions, 0, "{name}");
     }

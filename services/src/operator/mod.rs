@@ -32,7 +32,7 @@ use teleop::operator::{Operator, OperatorAction, OperatorView};
 use teleop::scenario::Scenario;
 use teleop::sim::{
     Architecture, CommandRecord, LocalRecord, Metrics, PacketRecord, ScenarioOperator, TickRecord,
-    Trace,
+    Trace, fmt_opt,
 };
 use teleop::time::Clock;
 use teleop::time::s_to_ns;
@@ -845,13 +845,13 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
 pub fn print_report(r: &OperatorRun) {
     let m = &r.metrics;
     println!(
-        "run report ({}): path error rms {:.2} cm max {:.2} cm; time difference final {:.2} s max {:.2} s; \
+        "run report ({}): path error rms {} cm max {} cm; time difference final {} s max {} s; \
          {}/{} commands executed; {} resyncs; {} notices; {} datagrams dropped",
         m.arch,
-        m.path_error_rms_cm,
-        m.path_error_max_cm,
-        m.time_diff_final_s,
-        m.time_diff_max_s,
+        fmt_opt(m.path_error_rms_cm, 2),
+        fmt_opt(m.path_error_max_cm, 2),
+        fmt_opt(m.time_diff_final_s, 2),
+        fmt_opt(m.time_diff_max_s, 2),
         m.commands_executed,
         m.commands_issued,
         m.resyncs,

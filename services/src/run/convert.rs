@@ -146,17 +146,17 @@ pub fn wheel_message(t: &ControlTick) -> WheelCmdV1 {
         forward_cap_cm_s: f64::INFINITY,
         ..WheelCmdV1::default()
     };
-    let (Some((pose, pose_ns)), Some(out)) = (t.pose, t.output) else {
+    let (Some((_, pose_ns)), Some(out)) = (t.pose, t.output) else {
         // No usable pose: the robot is held.
         cmd.flags = WheelCmdV1::NO_POSE | WheelCmdV1::STOP;
         return cmd;
     };
-    cmd.pose_origin_ns = stamp_u64(pose_ns);
-    cmd.pose_x_cm = pose.x;
-    cmd.pose_y_cm = pose.y;
-    cmd.pose_theta_rad = pose.theta;
-    cmd.forward_cap_cm_s = out.forward_cap_cm_s;
     let report = t.report();
+    cmd.pose_origin_ns = stamp_u64(pose_ns);
+    cmd.pose_x_cm = report.pose.x;
+    cmd.pose_y_cm = report.pose.y;
+    cmd.pose_theta_rad = report.pose.theta;
+    cmd.forward_cap_cm_s = out.forward_cap_cm_s;
     cmd.started_first = report.started_first;
     cmd.started_count = report.started_count;
     if let Some(k) = out.active {

@@ -108,6 +108,12 @@ pub struct FollowerOutput {
     /// Commands whose first segment became active this tick, in order: send feedback
     /// (k, P_r) for each. More than one when short or zero segments were passed.
     pub started_commands: Option<CommandSpan>,
+    /// Where the first of `started_commands` started: the crossing of the line through its
+    /// start vertex (normal to the segment before it), interpolated between the previous
+    /// tick's posture and this one, as the metric of spec §15 interpolates segment entry. The
+    /// posture of this tick when there is nothing to interpolate (the robot was already past
+    /// the line when the command was released, a rotation in place, the first tick).
+    pub entry_pose: Option<Pose>,
     /// Signed lateral error e of (4.8) on the active segment, left of travel positive (cm).
     pub lateral_error_cm: f64,
     /// θ_e = wrap(θ_f − θ_c) on a line; the remaining rotation when rotating in place (rad).
@@ -177,6 +183,8 @@ pub struct PathFollower {
     /// `released_end` of the path when the robot finished it.
     finished_at: Option<u64>,
     stop: StopCache,
+    /// The previous tick's posture and the released end then, for the entry crossing.
+    previous: Option<(Pose, u64)>,
 }
 
 impl PathFollower {
@@ -202,6 +210,7 @@ impl PathFollower {
                 next: 0,
                 stop: None,
             },
+            previous: None,
         }
     }
 
@@ -211,6 +220,7 @@ impl PathFollower {
         self.last_started = None;
         self.finished_at = None;
         self.stop.epoch = u64::MAX;
+        self.previous = None;
     }
 
     pub fn params(&self) -> &PathParams {
@@ -268,23 +278,58 @@ impl PathFollower {
                 ..FollowerOutput::default()
             };
         }
+        let previous = self.previous.replace((pr, path.released_end()));
         let first = path.active();
         if path.released(first + 1).is_none() {
             return FollowerOutput::default();
         }
         // Step 2: advance the active segment, never backwards, reporting each command entered.
         let mut started = None;
+        let mut entry_pose = None;
         let mut n = first;
         self.enter(path, n, &mut started);
+        if started.is_some() {
+            entry_pose = Some(pr);
+        }
         while path.released(n + 2).is_some() && self.should_advance(path, n, pr) {
             n += 1;
+            let before = started;
             self.enter(path, n, &mut started);
+            if entry_pose.is_none() && started != before {
+                entry_pose = Some(Self::crossing(path, n, pr, previous));
+            }
         }
         path.set_active(n);
 
         let mut out = self.control(path, n, pr, forward_cap_cm_s);
         out.started_commands = started;
+        out.entry_pose = entry_pose;
         out
+    }
+
+    /// Where the robot crossed into segment n: the line through its start vertex normal to
+    /// segment n − 1, between the previous posture and `pr`, if segment n − 1 has a length,
+    /// segment n existed at the previous tick and the crossing happened in between.
+    fn crossing(path: &PathGenerator, n: u64, pr: Pose, previous: Option<(Pose, u64)>) -> Pose {
+        let (Some((prev, released_then)), Some(a)) = (previous, path.released(n)) else {
+            return pr;
+        };
+        let seg = a.segment;
+        let travels = matches!(seg.kind, SegmentKind::Forward | SegmentKind::Reverse);
+        if !travels || n + 2 > released_then || !prev.is_finite() {
+            return pr;
+        }
+        let (tau1, _) = project(pr, a.vertex.pose, seg.direction_rad);
+        let (tau0, _) = project(prev, a.vertex.pose, seg.direction_rad);
+        if !(tau0 < 0.0 && tau1 >= 0.0) {
+            return pr;
+        }
+        let f = -tau0 / (tau1 - tau0);
+        Pose::new(
+            prev.x + (pr.x - prev.x) * f,
+            prev.y + (pr.y - prev.y) * f,
+            wrap_angle(prev.theta + wrap_angle(pr.theta - prev.theta) * f),
+        )
     }
 
     fn enter(&mut self, path: &PathGenerator, n: u64, started: &mut Option<CommandSpan>) {
@@ -1138,6 +1183,41 @@ mod tests {
 
     /// started_commands reports every command once, in order, at its first segment's start,
     /// for every release and speed-law option.
+    #[test]
+    fn entry_pose_is_the_interpolated_crossing_of_the_start_line() {
+        // 8 cm per command on the x axis, pushed faster than driven: every start of k ≥ 1 is
+        // a crossing of the line x = 8k between two ticks.
+        let cmds = straight(20.0, 10);
+        let start = Pose::default();
+        let trace = simulate(
+            &PathParams::default(),
+            &table(),
+            start,
+            &spaced(&cmds, 0.2),
+            10.0,
+            f64::INFINITY,
+        );
+        let mut checked = 0;
+        for (i, o) in trace.outs.iter().enumerate() {
+            let Some(s) = o.started_commands else {
+                continue;
+            };
+            let entry = o.entry_pose.expect("a start reports where it happened");
+            let pr = if i == 0 { start } else { trace.poses[i - 1] };
+            if s.first == 0 {
+                assert_eq!(entry, pr);
+                continue;
+            }
+            let prev = if i < 2 { start } else { trace.poses[i - 2] };
+            let line = 8.0 * s.first as f64;
+            assert!(prev.x < line && pr.x >= line, "tick {i}: {prev:?} {pr:?}");
+            assert!((entry.x - line).abs() < 1e-9, "tick {i}: {entry:?}");
+            assert!(entry.x < pr.x || pr.x == line);
+            checked += 1;
+        }
+        assert_eq!(checked, 9);
+    }
+
     #[test]
     fn started_commands_are_reported_once_in_order() {
         let cmds = mixed_path(20.0);

@@ -103,6 +103,7 @@ impl ControlTick {
             if let Some(&first) = started.first() {
                 r.started_first = first;
                 r.started_count = started.len() as u32;
+                r.pose = out.entry_pose.unwrap_or(pose);
             }
             r.safety_stop = out.safety_stop;
             r.resync = out.resync;

@@ -61,7 +61,9 @@ pub enum Uplink {
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TickReport {
     pub epoch: u32,
-    /// The measured posture the tick used (zero without one) and its capture stamp.
+    /// The measured posture the tick used (zero without one) and its capture stamp; when
+    /// commands started, the posture at which the first of them started (interpolated by the
+    /// path follower between this tick and the previous one).
     pub pose: Pose,
     pub pose_ns: i64,
     /// The commands `started_first ..` (`started_count` of them) started at this tick.

@@ -2,34 +2,45 @@
 //! time difference, command durations at the robot, delays, collisions and clearance.
 
 use super::trace::Trace;
+use crate::kinematics::Twist;
 use crate::time::ns_to_s;
 use serde::Serialize;
 
 /// One row of the experiment table. Field names are the JSON names of `yonder experiment`.
+///
+/// A metric over something that never happened (no command executed, no tick on a path) is
+/// `None`: `null` in JSON and "-" in the text table ([`fmt_opt`]), never a 0 that reads as a
+/// perfect result.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Metrics {
     pub arch: String,
     /// RMS over executed commands of ‖p_e(k) − p_r(k)‖: virtual posture at issue vs real
     /// posture at the start of the same command (cm).
-    pub path_error_rms_cm: f64,
-    pub path_error_max_cm: f64,
-    /// t_remote_start(k) − kT of the last executed command (s).
-    pub time_diff_final_s: f64,
-    pub time_diff_max_s: f64,
+    pub path_error_rms_cm: Option<f64>,
+    pub path_error_max_cm: Option<f64>,
+    /// t_remote_start(k) − kT of the last executed command (s). When a script ends with stop
+    /// commands this is taken at the last of them, so it depends on how many there are; see
+    /// [`Metrics::time_diff_last_moving_s`].
+    pub time_diff_final_s: Option<f64>,
+    /// t_remote_start(k) − kT of the last executed command with a non-zero twist (s): how far
+    /// behind the robot was when it last did what the operator asked.
+    pub time_diff_last_moving_s: Option<f64>,
+    pub time_diff_max_s: Option<f64>,
     pub commands_issued: u32,
     pub commands_executed: u32,
     /// RMS of (d_k − T) over the executed commands, d_k the time between the robot starting
-    /// command k and command k + 1: the input distortion of the sine experiment (s).
-    pub duration_error_rms_s: f64,
+    /// command k and command k + 1: the input distortion of the sine experiment (s). `None`
+    /// without two consecutive executed commands.
+    pub duration_error_rms_s: Option<f64>,
     pub collisions: u32,
     pub min_clearance_cm: f64,
     /// Waypoint operators: whether every goal was reached. None for scripts.
     pub goal_reached: Option<bool>,
     /// RMS lateral error of the path follower over ticks that follow a path (cm).
-    pub lateral_error_rms_cm: f64,
+    pub lateral_error_rms_cm: Option<f64>,
     /// RMS of (executed v − commanded v of the active command) over ticks with an active
     /// command: the speed ripple of §8.6 (cm/s).
-    pub speed_ripple_cm_s: f64,
+    pub speed_ripple_cm_s: Option<f64>,
     /// Mean and max one-way delay of delivered packets, local→remote and remote→local (s).
     pub delay_lr_mean_s: f64,
     pub delay_lr_max_s: f64,
@@ -46,13 +57,24 @@ pub struct Metrics {
     pub run_s: f64,
 }
 
-fn rms(xs: impl Iterator<Item = f64>) -> f64 {
+/// A metric for a table cell: `prec` decimals, or "-" when it is undefined.
+pub fn fmt_opt(x: Option<f64>, prec: usize) -> String {
+    x.map_or_else(|| "-".to_string(), |x| format!("{x:.prec$}"))
+}
+
+/// RMS, `None` over nothing.
+fn rms(xs: impl Iterator<Item = f64>) -> Option<f64> {
     let (mut n, mut sum) = (0usize, 0.0);
     for x in xs {
         n += 1;
         sum += x * x;
     }
-    if n == 0 { 0.0 } else { (sum / n as f64).sqrt() }
+    (n > 0).then(|| (sum / n as f64).sqrt())
+}
+
+/// Maximum, `None` over nothing.
+fn max(xs: impl Iterator<Item = f64>) -> Option<f64> {
+    xs.reduce(f64::max)
 }
 
 fn delay_stats(packets: &[super::trace::PacketRecord]) -> (f64, f64, u32) {
@@ -93,9 +115,14 @@ impl Metrics {
         Metrics {
             arch: arch.to_string(),
             path_error_rms_cm: rms(errors()),
-            path_error_max_cm: errors().fold(0.0, f64::max),
-            time_diff_final_s: diffs().next_back().unwrap_or(0.0),
-            time_diff_max_s: diffs().fold(0.0, f64::max),
+            path_error_max_cm: max(errors()),
+            time_diff_final_s: diffs().next_back(),
+            time_diff_last_moving_s: executed
+                .iter()
+                .rev()
+                .find(|(c, _, _)| c.twist != Twist::ZERO)
+                .map(|(c, s, _)| ns_to_s(s - c.issue_ns)),
+            time_diff_max_s: max(diffs()),
             commands_issued: trace.commands.len() as u32,
             commands_executed: executed.len() as u32,
             duration_error_rms_s: rms(durations),
@@ -130,13 +157,13 @@ impl Metrics {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::kinematics::{Pose, Twist};
+    use crate::kinematics::Pose;
     use crate::sim::trace::CommandRecord;
 
     fn cmd(k: u32, issue_s: f64, start_s: Option<f64>, vx: f64, rx: f64) -> CommandRecord {
         CommandRecord {
             k,
-            twist: Twist::ZERO,
+            twist: Twist::new(10.0, 0.0),
             issue_ns: crate::time::s_to_ns(issue_s),
             virtual_pose: Pose::new(vx, 0.0, 0.0),
             arrival_ns: None,
@@ -160,12 +187,64 @@ mod tests {
         };
         let m = Metrics::from_trace("II", &trace);
         assert_eq!(m.commands_executed, 2);
-        assert!((m.path_error_rms_cm - (12.5f64).sqrt()).abs() < 1e-12);
-        assert_eq!(m.path_error_max_cm, 4.0);
-        assert!((m.time_diff_final_s - 0.6).abs() < 1e-12);
-        assert!((m.time_diff_max_s - 0.6).abs() < 1e-12);
+        assert!((m.path_error_rms_cm.unwrap() - (12.5f64).sqrt()).abs() < 1e-12);
+        assert_eq!(m.path_error_max_cm, Some(4.0));
+        assert!((m.time_diff_final_s.unwrap() - 0.6).abs() < 1e-12);
+        assert!((m.time_diff_max_s.unwrap() - 0.6).abs() < 1e-12);
         // One duration, 0.5 s against T = 0.4 s.
-        assert!((m.duration_error_rms_s - 0.1).abs() < 1e-12);
+        assert!((m.duration_error_rms_s.unwrap() - 0.1).abs() < 1e-12);
         assert_eq!(m.goal_reached, None);
+    }
+
+    #[test]
+    fn time_difference_at_the_last_moving_command_ignores_trailing_stops() {
+        let stop = |k, issue_s, start_s| CommandRecord {
+            twist: Twist::ZERO,
+            ..cmd(k, issue_s, Some(start_s), 0.0, 0.0)
+        };
+        let trace = Trace {
+            commands: vec![
+                cmd(0, 0.0, Some(0.3), 0.0, 0.0),
+                cmd(1, 0.4, Some(0.73), 0.0, 0.0),
+                stop(2, 0.8, 1.9),
+                stop(3, 1.2, 2.35),
+            ],
+            local_period_ns: 400_000_000,
+            remote_period_ns: 50_000_000,
+            ..Trace::default()
+        };
+        let m = Metrics::from_trace("III", &trace);
+        assert!((m.time_diff_last_moving_s.unwrap() - 0.33).abs() < 1e-9);
+        assert!((m.time_diff_final_s.unwrap() - 1.15).abs() < 1e-9);
+        assert!((m.time_diff_max_s.unwrap() - 1.15).abs() < 1e-9);
+    }
+
+    #[test]
+    fn nothing_executed_gives_no_number_not_zero() {
+        let trace = Trace {
+            commands: vec![cmd(0, 0.0, None, 0.0, 0.0)],
+            local_period_ns: 400_000_000,
+            remote_period_ns: 50_000_000,
+            ..Trace::default()
+        };
+        let m = Metrics::from_trace("III", &trace);
+        assert_eq!(m.commands_executed, 0);
+        for (name, x) in [
+            ("path_error_rms_cm", m.path_error_rms_cm),
+            ("path_error_max_cm", m.path_error_max_cm),
+            ("time_diff_final_s", m.time_diff_final_s),
+            ("time_diff_last_moving_s", m.time_diff_last_moving_s),
+            ("time_diff_max_s", m.time_diff_max_s),
+            ("duration_error_rms_s", m.duration_error_rms_s),
+            ("lateral_error_rms_cm", m.lateral_error_rms_cm),
+            ("speed_ripple_cm_s", m.speed_ripple_cm_s),
+        ] {
+            assert_eq!(x, None, "{name}");
+        }
+        let json = serde_json::to_value(&m).unwrap();
+        assert!(json["path_error_rms_cm"].is_null(), "{json}");
+        assert!(json["time_diff_final_s"].is_null(), "{json}");
+        assert_eq!(fmt_opt(m.path_error_rms_cm, 2), "-");
+        assert_eq!(fmt_opt(Some(0.0), 2), "0.00");
     }
 }

@@ -19,7 +19,7 @@ pub mod trace;
 
 /// The architectures live in [`crate::arch`]; the simulation runs each of them.
 pub use crate::arch::{Architecture, UnknownArchitecture};
-pub use metrics::Metrics;
+pub use metrics::{Metrics, fmt_opt};
 pub use trace::{
     AnnouncementRecord, CommandRecord, LocalRecord, PacketRecord, StaleRecord, TickRecord, Trace,
 };
