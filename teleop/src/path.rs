@@ -30,7 +30,6 @@ use serde::{Deserialize, Serialize};
 pub enum SpeedLaw {
     /// v = K_v·Δs, the thesis's law. Each released command appends its M vertices at
     /// once, so Δs is a saw-tooth and v ripples by about ±50 % of v_c at K_v = 1/T.
-    #[default]
     Thesis,
     /// v = |v_c| + K_v·(Δs − Δs_ref) with Δs_ref = |v_c|/K_v + L_undue, clamped ≥ 0, where
     /// L_undue is the part of the newest released command that the virtual robot had not yet
@@ -39,6 +38,17 @@ pub enum SpeedLaw {
     /// saw-tooth removed. A backlog (older commands) still counts fully, so catch-up at v_max is
     /// kept. (With Δs_ref = |v_c|/K_v alone the law would be identical to [`SpeedLaw::Thesis`].)
     FeedForward,
+    /// Time scaling within the robot's limits (not in the thesis): v = |v_c| + K_v·(Δs_due −
+    /// |v_c|·T_r), Δs_due the length to the point the virtual robot had reached (Δs less the
+    /// undue part of the newest command, as [`SpeedLaw::FeedForward`]), so the robot runs one
+    /// T_r behind the virtual robot instead of the 1/K_v of the thesis's law, and catches up a
+    /// backlog at v_max. It is then capped by what the robot can do: braking at a_max to stop
+    /// at the end of the run (√(2·a·Δs)), and a look-ahead over the next braking distance of
+    /// the path where |ω_c/v_c| asks for more than ω_max·[`PathParams::turn_margin`]
+    /// (v ≤ √(v_κ² + 2·a·d) at distance d). Rotations in place get the same treatment:
+    /// ω = min(ω_max, √(2·α·|Θ|)) on the remaining rotation Θ instead of K_w√|Θ|. The default.
+    #[default]
+    TimeScaled,
 }
 
 /// When generated vertices become visible to the follower.
@@ -89,12 +99,17 @@ pub struct PathParams {
     /// Curvature feed-forward (not in the thesis): ω += v·ω_c/v_c of the active segment. Cuts
     /// the corner-cutting of a catch-up at v_max (§8.6). Faded out by cos(θ_c − θ_d) and by
     /// 1 − |κe| (κ = ω_c/|v_c|) so that it acts only near the path; the plain term drives a robot
-    /// that has lost a tight curve in circles (see `follower::curvature_turn_rate`).
+    /// that has lost a tight curve in circles (see `follower::curvature_turn_rate`). On by
+    /// default, off in [`PathParams::thesis`].
     pub curvature_feed_forward: bool,
-    /// Speed law, [`SpeedLaw::Thesis`] by default.
+    /// Speed law, [`SpeedLaw::TimeScaled`] by default; the thesis's is [`SpeedLaw::Thesis`]
+    ///
     pub speed_law: SpeedLaw,
     /// Vertex release, [`PathRelease::AllAtOnce`] by default (the thesis).
     pub release: PathRelease,
+    /// [`SpeedLaw::TimeScaled`]: the fraction of a_max, α_max and ω_max the time scaling plans
+    /// with, the rest kept for the feedback terms and the discrete rate limits.
+    pub turn_margin: f64,
     /// Generator motion model, [`GeneratorModel::Ideal`] by default.
     pub generator_model: GeneratorModel,
     /// The robot stops (mode Finished) when Δs to the end of the path falls below this (cm); it
@@ -112,7 +127,22 @@ pub struct PathParams {
 }
 
 impl Default for PathParams {
+    /// The best follower of the experiment in README.md ("Path follower options"): the
+    /// thesis's parameters with [`SpeedLaw::TimeScaled`] and the curvature feed-forward.
+    /// [`PathParams::thesis`] is the thesis's law as reconstructed.
     fn default() -> Self {
+        Self {
+            curvature_feed_forward: true,
+            speed_law: SpeedLaw::TimeScaled,
+            ..Self::thesis()
+        }
+    }
+}
+
+impl PathParams {
+    /// The thesis's follower (§8.4, §8.6, §11.3): v = K_v·Δs, the field (4.8) and the
+    /// law (4.9) without feed-forward of the path's curvature, all vertices at once.
+    pub const fn thesis() -> Self {
         Self {
             k_v_per_s: 2.5,
             k_w: 1.5,
@@ -124,15 +154,14 @@ impl Default for PathParams {
             curvature_feed_forward: false,
             speed_law: SpeedLaw::Thesis,
             release: PathRelease::AllAtOnce,
+            turn_margin: 0.7,
             generator_model: GeneratorModel::Ideal,
             end_tolerance_cm: 0.25,
             zero_length_cm: 1e-3,
             capacity_vertices: 8192,
         }
     }
-}
 
-impl PathParams {
     pub fn validate(&self, prefix: &str, v: &mut Violations) {
         v.range_open_low(prefix, "k-v-per-s", self.k_v_per_s, 0.0, 100.0);
         v.range_open_low(prefix, "k-w", self.k_w, 0.0, 100.0);
@@ -140,6 +169,7 @@ impl PathParams {
         v.range(prefix, "c", self.c, 1.0, 20.0);
         v.range_open_low(prefix, "eps-e-cm", self.eps_e_cm, 0.0, 10.0);
         v.range_open_low(prefix, "eps-theta-rad", self.eps_theta_rad, 0.0, 1.0);
+        v.range_open_low(prefix, "turn-margin", self.turn_margin, 0.0, 1.0);
         v.range_open_low(prefix, "end-tolerance-cm", self.end_tolerance_cm, 0.0, 10.0);
         v.range_open_low(prefix, "zero-length-cm", self.zero_length_cm, 0.0, 1.0);
         v.range_int(
@@ -337,8 +367,21 @@ mod tests {
 
     #[test]
     fn params_defaults_validate_and_match_spec() {
-        let p = PathParams::default();
+        let best = PathParams::default();
         let mut v = Violations::new();
+        best.validate("path", &mut v);
+        assert!(v.is_empty(), "{v}");
+        assert_eq!(best.speed_law, SpeedLaw::TimeScaled);
+        assert!(best.curvature_feed_forward);
+        assert_eq!(
+            PathParams {
+                speed_law: SpeedLaw::Thesis,
+                curvature_feed_forward: false,
+                ..best
+            },
+            PathParams::thesis()
+        );
+        let p = PathParams::thesis();
         p.validate("path", &mut v);
         assert!(v.is_empty(), "{v}");
         assert_eq!((p.k_v_per_s, p.k_w, p.g, p.c), (2.5, 1.5, 1.0, 2.0));
@@ -374,7 +417,7 @@ mod tests {
             k_w: 0.0,
             capacity_vertices: 3,
             eps_e_cm: f64::NAN,
-            ..PathParams::default()
+            ..PathParams::thesis()
         };
         let mut v = Violations::new();
         p.validate("path", &mut v);
@@ -393,7 +436,7 @@ mod tests {
     #[test]
     fn tracker_reset_restarts_path_and_reporting() {
         let robot = RobotParams::table_4_4();
-        let mut tr = PathTracker::new(&PathParams::default(), &robot, 0.4, Pose::default());
+        let mut tr = PathTracker::new(&PathParams::thesis(), &robot, 0.4, Pose::default());
         tr.push(0, Twist::new(20.0, 0.0)).unwrap();
         let out = tr.step(Pose::default(), f64::INFINITY);
         assert_eq!(

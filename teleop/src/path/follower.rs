@@ -177,6 +177,8 @@ pub struct PathFollower {
     period_s: f64,
     v_max_cm_s: f64,
     omega_max_rad_s: f64,
+    a_max_cm_s2: f64,
+    alpha_max_rad_s2: f64,
     epoch: u64,
     tick: u64,
     last_started: Option<u32>,
@@ -199,6 +201,8 @@ impl PathFollower {
             period_s: robot.period_s,
             v_max_cm_s: robot.v_max_cm_s,
             omega_max_rad_s: robot.omega_max_rad_s,
+            a_max_cm_s2: robot.a_max_cm_s2,
+            alpha_max_rad_s2: robot.alpha_max_rad_s2,
             epoch: 0,
             tick: 0,
             last_started: None,
@@ -428,6 +432,65 @@ impl PathFollower {
         (hi - lo).max(0.0)
     }
 
+    /// The forward speed of [`SpeedLaw::TimeScaled`] on the segment n of a run ending at
+    /// vertex `end`, before the caps v_lim ≥ 0.
+    fn time_scaled_speed(
+        &self,
+        path: &PathGenerator,
+        n: u64,
+        s_robot: f64,
+        end: u64,
+        v_lim: f64,
+    ) -> f64 {
+        let s_end = path.s_at(end);
+        let ds = s_end - s_robot;
+        let lead = ds - self.undue_length(path, s_robot, s_end);
+        let v_c = path.released(n + 1).map_or(0.0, |b| b.vertex.twist.v.abs());
+        let mut v = v_c + self.params.k_v_per_s * (lead - v_c * self.period_s);
+        // Stop at the end of the run: braking within the planned deceleration, and never more
+        // than reaches it in one tick.
+        let a = self.params.turn_margin * self.a_max_cm_s2;
+        let to_stop = (ds - self.params.end_tolerance_cm).max(0.0);
+        v = v.min((2.0 * a * to_stop).sqrt()).min(ds / self.period_s);
+        // Curvature look-ahead over the braking distance from v_lim.
+        let w_plan = self.params.turn_margin * self.omega_max_rad_s;
+        let horizon = v_lim * v_lim / (2.0 * a) + v_lim * self.period_s;
+        let mut j = n;
+        while j < end {
+            let Some(node) = path.released(j + 1) else {
+                break;
+            };
+            let d = (path.s_at(j) - s_robot).max(0.0);
+            if d > horizon {
+                break;
+            }
+            let u = node.vertex.twist;
+            if u.v.abs() > 1e-9 && u.omega.abs() > 1e-9 {
+                let radius = u.v.abs() / u.omega.abs();
+                // The commanded speed always; faster (a catch-up) only within ω and the
+                // centripetal acceleration the plan allows.
+                let v_kappa = (w_plan * radius)
+                    .min((a * radius).sqrt())
+                    .max(u.v.abs().min(w_plan * radius));
+                v = v.min((v_kappa * v_kappa + 2.0 * a * d).sqrt());
+            }
+            j += 1;
+        }
+        v
+    }
+
+    /// The rotation of [`SpeedLaw::TimeScaled`] on the remaining rotation Θ: as fast as ω_max
+    /// and braking at α allow, never past Θ in one tick.
+    fn rotation_profile(&self, remaining: f64) -> f64 {
+        let a = remaining.abs();
+        let alpha = self.params.turn_margin * self.alpha_max_rad_s2;
+        let w = (2.0 * alpha * a)
+            .sqrt()
+            .min(a / self.period_s)
+            .min(self.omega_max_rad_s);
+        sgn(remaining) * w
+    }
+
     fn saturate(&self, w: f64) -> (f64, bool) {
         let w_max = self.omega_max_rad_s;
         (w.max(-w_max).min(w_max), w.abs() > w_max)
@@ -477,12 +540,15 @@ impl PathFollower {
                 if !has_next && th_e.abs() < self.params.eps_theta_rad {
                     return self.finished(path, out);
                 }
-                let w = heading_feedback(
-                    remaining,
-                    self.params.k_w,
-                    self.params.anti_chatter,
-                    self.period_s,
-                );
+                let w = match self.params.speed_law {
+                    SpeedLaw::TimeScaled => self.rotation_profile(remaining),
+                    SpeedLaw::Thesis | SpeedLaw::FeedForward => heading_feedback(
+                        remaining,
+                        self.params.k_w,
+                        self.params.anti_chatter,
+                        self.period_s,
+                    ),
+                };
                 let (w, sat) = self.saturate(w);
                 out.target = Twist::new(0.0, w);
                 out.omega_saturated = sat;
@@ -512,16 +578,21 @@ impl PathFollower {
                     return self.finished(path, out);
                 }
                 // Step 5.
-                let ds_speed = match self.params.speed_law {
-                    SpeedLaw::Thesis => ds,
-                    SpeedLaw::FeedForward => ds - self.undue_length(path, s_robot, path.s_at(end)),
-                };
                 let v_lim = if reverse {
                     self.v_max_cm_s
                 } else {
                     self.v_max_cm_s.min(forward_cap_cm_s.max(0.0))
                 };
-                let v_travel = (self.params.k_v_per_s * ds_speed).max(0.0).min(v_lim);
+                let v_travel = match self.params.speed_law {
+                    SpeedLaw::Thesis => self.params.k_v_per_s * ds,
+                    SpeedLaw::FeedForward => {
+                        self.params.k_v_per_s
+                            * (ds - self.undue_length(path, s_robot, path.s_at(end)))
+                    }
+                    SpeedLaw::TimeScaled => self.time_scaled_speed(path, n, s_robot, end, v_lim),
+                }
+                .max(0.0)
+                .min(v_lim);
                 let v = if reverse { -v_travel } else { v_travel };
                 // Step 6: (4.9), plus the optional curvature feed-forward.
                 let mut w = heading_feedback(
@@ -830,7 +901,7 @@ mod tests {
                 k_w: 4.0,
                 eps_theta_rad: 1e-7,
                 anti_chatter,
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let trace = simulate(
                 &params,
@@ -870,7 +941,7 @@ mod tests {
     #[test]
     fn p17_straight_path_offset_converges_for_every_spacing() {
         let robot = table();
-        let params = PathParams::default();
+        let params = PathParams::thesis();
         let cmds = straight(10.0, 40);
         for t_p in [0.05, 0.1, 0.2, 0.3] {
             let trace = simulate_from(
@@ -909,7 +980,7 @@ mod tests {
         let run = |curvature_feed_forward: bool| {
             let params = PathParams {
                 curvature_feed_forward,
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let cmds = spaced(&mixed_path(20.0), T_S);
             let trace = simulate(
@@ -960,7 +1031,7 @@ mod tests {
         let run = |ff: bool| {
             let params = PathParams {
                 curvature_feed_forward: ff,
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let trace = simulate(
                 &params,
@@ -994,7 +1065,7 @@ mod tests {
         cmds.extend([Twist::new(0.0, 2.0); 2]);
         cmds.extend(straight(20.0, 3));
         let trace = simulate(
-            &PathParams::default(),
+            &PathParams::thesis(),
             &table(),
             Pose::default(),
             &spaced(&cmds, T_S),
@@ -1044,7 +1115,7 @@ mod tests {
                 spaced(&cmds, T_S)
             };
             let trace = simulate(
-                &PathParams::default(),
+                &PathParams::thesis(),
                 &table(),
                 Pose::default(),
                 &timed,
@@ -1069,7 +1140,7 @@ mod tests {
         cmds.extend(straight(-10.0, 4));
         cmds.extend([Twist::new(-10.0, 1.0); 2]);
         let trace = simulate(
-            &PathParams::default(),
+            &PathParams::thesis(),
             &table(),
             Pose::default(),
             &spaced(&cmds, T_S),
@@ -1104,7 +1175,7 @@ mod tests {
         let mut timed = spaced(&straight(20.0, 5), T_S);
         timed.extend((0..3).map(|k| (6.0 + k as f64 * T_S, Twist::new(20.0, 0.0))));
         let trace = simulate(
-            &PathParams::default(),
+            &PathParams::thesis(),
             &table(),
             Pose::default(),
             &timed,
@@ -1151,7 +1222,7 @@ mod tests {
         cmds.extend(straight(20.0, 3));
         let all_at_once: Vec<_> = cmds.iter().map(|&u| (0.0, u)).collect();
         let trace = simulate(
-            &PathParams::default(),
+            &PathParams::thesis(),
             &table(),
             Pose::default(),
             &all_at_once,
@@ -1190,7 +1261,7 @@ mod tests {
         let cmds = straight(20.0, 10);
         let start = Pose::default();
         let trace = simulate(
-            &PathParams::default(),
+            &PathParams::thesis(),
             &table(),
             start,
             &spaced(&cmds, 0.2),
@@ -1226,7 +1297,7 @@ mod tests {
                 let params = PathParams {
                     release,
                     speed_law,
-                    ..PathParams::default()
+                    ..PathParams::thesis()
                 };
                 let trace = simulate(
                     &params,
@@ -1275,14 +1346,14 @@ mod tests {
             let mean = executed.iter().sum::<f64>() / executed.len() as f64;
             (std_dev(&target), std_dev(&executed), spread, mean)
         };
-        let all = window(PathParams::default());
+        let all = window(PathParams::thesis());
         let prog = window(PathParams {
             release: PathRelease::Progressive,
-            ..PathParams::default()
+            ..PathParams::thesis()
         });
         let ff = window(PathParams {
             speed_law: SpeedLaw::FeedForward,
-            ..PathParams::default()
+            ..PathParams::thesis()
         });
         let report = format!(
             "(target std, executed std, target spread, mean) all {all:?}, progressive {prog:?}, ff {ff:?}"
@@ -1303,7 +1374,7 @@ mod tests {
         for release in [PathRelease::AllAtOnce, PathRelease::Progressive] {
             let params = PathParams {
                 release,
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let all: Vec<_> = straight(10.0, 20).into_iter().map(|u| (0.0, u)).collect();
             let trace = simulate(&params, &table(), Pose::default(), &all, 8.0, f64::INFINITY);
@@ -1335,7 +1406,7 @@ mod tests {
             let params = PathParams {
                 generator_model: GeneratorModel::RateLimited,
                 curvature_feed_forward,
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let trace = simulate(
                 &params,
@@ -1372,7 +1443,7 @@ mod tests {
     fn full_buffer_refuses_commands_without_panicking() {
         let params = PathParams {
             capacity_vertices: 64,
-            ..PathParams::default()
+            ..PathParams::thesis()
         };
         let all: Vec<_> = straight(20.0, 20).into_iter().map(|u| (0.0, u)).collect();
         let trace = simulate(&params, &table(), Pose::default(), &all, 5.0, f64::INFINITY);
@@ -1402,7 +1473,7 @@ mod tests {
         let mut tr = PathTracker::new(
             &PathParams {
                 capacity_vertices: 200,
-                ..PathParams::default()
+                ..PathParams::thesis()
             },
             &table(),
             T_S,
@@ -1429,7 +1500,7 @@ mod tests {
     /// the same tick the new commands arrive).
     #[test]
     fn run_end_is_rescanned_after_jumping_past_unscanned_segments() {
-        let mut tr = PathTracker::new(&PathParams::default(), &table(), T_S, Pose::default());
+        let mut tr = PathTracker::new(&PathParams::thesis(), &table(), T_S, Pose::default());
         tr.push(0, Twist::new(20.0, 0.0)).unwrap();
         assert_eq!(tr.step(Pose::default(), f64::INFINITY).target.v, 20.0);
         tr.push(1, Twist::new(0.0, 0.1)).unwrap();
@@ -1446,7 +1517,7 @@ mod tests {
 
     #[test]
     fn invalid_posture_stops_without_touching_path() {
-        let mut tr = PathTracker::new(&PathParams::default(), &table(), T_S, Pose::default());
+        let mut tr = PathTracker::new(&PathParams::thesis(), &table(), T_S, Pose::default());
         tr.push(0, Twist::new(20.0, 0.0)).unwrap();
         let out = tr.step(Pose::new(f64::NAN, 0.0, 0.0), f64::INFINITY);
         assert_eq!(
@@ -1463,7 +1534,7 @@ mod tests {
 
     #[test]
     fn forward_cap_limits_the_target_speed() {
-        let mut tr = PathTracker::new(&PathParams::default(), &table(), T_S, Pose::default());
+        let mut tr = PathTracker::new(&PathParams::thesis(), &table(), T_S, Pose::default());
         tr.push(0, Twist::new(20.0, 0.0)).unwrap();
         assert_eq!(tr.step(Pose::default(), 10.0).target.v, 10.0);
         assert_eq!(tr.step(Pose::default(), f64::NAN).target.v, 0.0);
@@ -1482,15 +1553,19 @@ mod tests {
         #[test]
         fn any_forward_commands_give_bounded_targets(
             cmds in proptest::collection::vec(twist_strategy(0.0), 1..25),
-            opts in 0u8..32,
+            opts in 0u8..64,
         ) {
             let params = PathParams {
                 anti_chatter: opts & 1 != 0,
                 curvature_feed_forward: opts & 2 != 0,
-                speed_law: if opts & 4 != 0 { SpeedLaw::FeedForward } else { SpeedLaw::Thesis },
+                speed_law: match (opts & 4 != 0, opts & 32 != 0) {
+                    (_, true) => SpeedLaw::TimeScaled,
+                    (true, false) => SpeedLaw::FeedForward,
+                    (false, false) => SpeedLaw::Thesis,
+                },
                 release: if opts & 8 != 0 { PathRelease::Progressive } else { PathRelease::AllAtOnce },
                 generator_model: if opts & 16 != 0 { GeneratorModel::RateLimited } else { GeneratorModel::Ideal },
-                ..PathParams::default()
+                ..PathParams::thesis()
             };
             let robot = table();
             let mut t = 0.0;
@@ -1511,11 +1586,13 @@ mod tests {
             let robot = table();
             let mut t = 0.0;
             let timed: Vec<_> = cmds.iter().map(|&(v, w, gap)| { t += gap as f64 * TR; (t, Twist::new(v, w)) }).collect();
-            let trace = simulate(&PathParams::default(), &robot, Pose::default(), &timed, t + 20.0, f64::INFINITY);
-            for o in &trace.outs {
-                prop_assert!(o.target.is_finite());
-                prop_assert!(o.target.omega.abs() <= robot.omega_max_rad_s);
-                prop_assert!(o.target.v.abs() <= robot.v_max_cm_s);
+            for params in [PathParams::thesis(), PathParams::default()] {
+                let trace = simulate(&params, &robot, Pose::default(), &timed, t + 20.0, f64::INFINITY);
+                for o in &trace.outs {
+                    prop_assert!(o.target.is_finite());
+                    prop_assert!(o.target.omega.abs() <= robot.omega_max_rad_s);
+                    prop_assert!(o.target.v.abs() <= robot.v_max_cm_s);
+                }
             }
         }
     }

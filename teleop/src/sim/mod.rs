@@ -43,16 +43,22 @@ use std::cmp::Reverse;
 use std::collections::BinaryHeap;
 
 /// The path follower's options of spec §8.6 as scenario variants, thesis law first, so that an
-/// experiment can show the effect of each on the same delays.
+/// experiment can show the effect of each on the same delays. Each variant switches off the
+/// release, speed law and curvature options of the scenario's path parameters and sets those it
+/// names; the last one, "time scaling + curvature", is the default (`PathParams::default`).
 pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> {
     use crate::path::{PathRelease, SpeedLaw};
     let with = |f: &dyn Fn(&mut crate::path::PathParams)| {
         let mut s = base.clone();
-        f(&mut s.file.remote.path);
+        let p = &mut s.file.remote.path;
+        p.release = PathRelease::AllAtOnce;
+        p.speed_law = SpeedLaw::Thesis;
+        p.curvature_feed_forward = false;
+        f(p);
         s
     };
     vec![
-        ("thesis law", base.clone()),
+        ("thesis law", with(&|_| {})),
         (
             "progressive release",
             with(&|p| p.release = PathRelease::Progressive),
@@ -70,6 +76,17 @@ pub fn path_follower_variants(base: &Scenario) -> Vec<(&'static str, Scenario)> 
             with(&|p| {
                 p.release = PathRelease::Progressive;
                 p.speed_law = SpeedLaw::FeedForward;
+                p.curvature_feed_forward = true;
+            }),
+        ),
+        (
+            "time scaling",
+            with(&|p| p.speed_law = SpeedLaw::TimeScaled),
+        ),
+        (
+            "time scaling + curvature",
+            with(&|p| {
+                p.speed_law = SpeedLaw::TimeScaled;
                 p.curvature_feed_forward = true;
             }),
         ),
