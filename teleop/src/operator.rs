@@ -226,6 +226,10 @@ pub struct WaypointParams {
     /// Default: the body half-diagonal 5.3 cm plus 0.7 cm. It only acts when an obstacle is
     /// reported inside the inflation, e.g. right in front of the robot.
     pub stop_clearance_cm: f64,
+    /// Re-plans for one goal after which the operator gives it up
+    /// ([`GiveUpReason::TooManyReplans`]) and goes on to the next: in a narrow room, cells the
+    /// supervisor keeps marking can make every new plan run into the next one. 0: no bound.
+    pub give_up_after_replans: u32,
     /// How many times the goal list is driven, in order: after the last goal the operator
     /// drives to the first again (a long run that loops around the map). 1: once.
     pub laps: u32,
@@ -250,6 +254,7 @@ impl Default for WaypointParams {
             replan_period_s: 4.0,
             give_up_after_s: 20.0,
             stop_clearance_cm: 6.0,
+            give_up_after_replans: 60,
             laps: 1,
             planner: PlannerParams::default(),
         }
@@ -310,6 +315,13 @@ impl WaypointParams {
             0.0,
             100.0,
         );
+        v.range_int(
+            prefix,
+            "give-up-after-replans",
+            i64::from(self.give_up_after_replans),
+            0,
+            100_000,
+        );
         v.range_int(prefix, "laps", i64::from(self.laps), 1, MAX_LAPS);
         self.planner.validate(&join(prefix, "planner"), v);
     }
@@ -339,6 +351,24 @@ pub enum ReplanReason {
     Periodic,
 }
 
+/// Why the operator gave up a goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GiveUpReason {
+    /// No plan existed for `give-up-after-s`.
+    NoPlan,
+    /// `give-up-after-replans` re-plans did not get there.
+    TooManyReplans,
+}
+
+impl std::fmt::Display for GiveUpReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            GiveUpReason::NoPlan => "no plan to the goal for give-up-after-s",
+            GiveUpReason::TooManyReplans => "give-up-after-replans re-plans did not reach the goal",
+        })
+    }
+}
+
 /// Counters of what the operator did, for tests and reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct OperatorStats {
@@ -358,6 +388,9 @@ pub struct OperatorStats {
     pub stops: u32,
     /// Stops sent because the pursuit arc would have closed in on an obstacle.
     pub safety_stops: u32,
+    /// Steps held in place (turning towards a new plan, no Stop) because the pursuit arc
+    /// would have closed in on an obstacle.
+    pub safety_holds: u32,
     /// Commands that turned in place.
     pub turn_in_place_steps: u32,
 }
@@ -396,6 +429,12 @@ pub struct WaypointOperator {
     done: bool,
     last_reason: Option<ReplanReason>,
     last_plan_error: Option<PlanError>,
+    last_give_up: Option<GiveUpReason>,
+    /// Plans made for the current goal.
+    goal_plans: u32,
+    /// A safety stop was sent and the operator has not driven forward since: the next unsafe
+    /// arc is held in place instead of stopped again.
+    safety_stopped: bool,
     stats: OperatorStats,
 }
 
@@ -437,6 +476,9 @@ impl WaypointOperator {
             done: false,
             last_reason: None,
             last_plan_error: None,
+            last_give_up: None,
+            goal_plans: 0,
+            safety_stopped: false,
             stats: OperatorStats::default(),
         })
     }
@@ -496,6 +538,21 @@ impl WaypointOperator {
 
     pub fn last_plan_error(&self) -> Option<PlanError> {
         self.last_plan_error
+    }
+
+    /// Why the operator last gave a goal up.
+    pub fn last_give_up(&self) -> Option<GiveUpReason> {
+        self.last_give_up
+    }
+
+    /// Skips the current goal for `reason`.
+    fn give_up(&mut self, reason: GiveUpReason) {
+        self.skipped += 1;
+        self.next_goal += 1;
+        self.failing_steps = 0;
+        self.goal_plans = 0;
+        self.has_plan = false;
+        self.last_give_up = Some(reason);
     }
 
     /// True while the last command was a turn in place.
@@ -619,6 +676,7 @@ impl Operator for WaypointOperator {
                 self.next_goal += 1;
                 self.has_plan = false;
                 self.failing_steps = 0;
+                self.goal_plans = 0;
                 continue;
             }
             break goal;
@@ -653,6 +711,12 @@ impl Operator for WaypointOperator {
                 ReplanReason::OffPath => self.stats.replans_off_path += 1,
                 ReplanReason::Periodic => self.stats.replans_periodic += 1,
             }
+            let bound = self.params.give_up_after_replans;
+            if bound > 0 && self.goal_plans >= bound {
+                self.give_up(GiveUpReason::TooManyReplans);
+                return self.stop();
+            }
+            self.goal_plans += 1;
             self.stats.plans += 1;
             self.steps_since_plan = 0;
             match self.planner.try_plan(here, goal) {
@@ -669,9 +733,7 @@ impl Operator for WaypointOperator {
                     self.last_plan_error = other.err();
                     self.failing_steps += 1;
                     if self.failing_steps >= self.params.steps(self.params.give_up_after_s) {
-                        self.skipped += 1;
-                        self.next_goal += 1;
-                        self.failing_steps = 0;
+                        self.give_up(GiveUpReason::NoPlan);
                     }
                     return self.stop();
                 }
@@ -684,13 +746,36 @@ impl Operator for WaypointOperator {
         let remaining = remaining_length(wps, self.seg, self.seg_t);
         let twist = self.pursue(pe, look, remaining);
         if !self.arc_is_safe(pe, twist) {
-            // A person who sees an obstacle right ahead stops first, then plans a way out.
-            self.stats.safety_stops += 1;
             self.has_plan = false;
-            return self.stop();
+            if !self.safety_stopped {
+                // A person who sees an obstacle right ahead stops first, then plans a way out.
+                self.safety_stopped = true;
+                self.stats.safety_stops += 1;
+                return self.stop();
+            }
+            // Already stopped for it (the guard may hold the real robot there too): another
+            // Stop would only start another epoch and resync. Turn in place towards the plan
+            // and plan again from there.
+            self.stats.safety_holds += 1;
+            self.prev_v = 0.0;
+            self.turning = true;
+            let omega = (bearing(pe, look) / self.params.period_s)
+                .clamp(-self.params.max_omega_rad_s, self.params.max_omega_rad_s);
+            return OperatorAction::Drive(Twist::new(0.0, omega));
+        }
+        if twist.v > 0.0 {
+            self.safety_stopped = false;
         }
         OperatorAction::Drive(twist)
     }
+}
+
+/// Bearing of `look` from `pe`, in the body frame (rad).
+fn bearing(pe: Pose, look: (f64, f64)) -> f64 {
+    let (s, c) = pe.theta.sin_cos();
+    let (dx, dy) = (look.0 - pe.x, look.1 - pe.y);
+    let (bx, by) = (c * dx + s * dy, -s * dx + c * dy);
+    if bx.hypot(by) > 1e-9 { by.atan2(bx) } else { 0.0 }
 }
 
 fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
