@@ -21,7 +21,6 @@ use crate::stack::{BenchStack, StackSpec, free_udp_port, repo_path, yonder_binar
 use anyhow::Context;
 use services::browser::{Browser, find_chromium};
 use services::clock::MonotonicClock;
-use services::link::keys::generate_key;
 use services::operator::config::OperatorConfig;
 use services::operator::{ConsoleOptions, OperatorRun, run_operator};
 use services::shutdown::Shutdown;
@@ -157,6 +156,7 @@ fn clients(addr: SocketAddr, stop: Arc<AtomicBool>) -> Vec<std::thread::JoinHand
 /// One operator run of `seconds` under `load`.
 fn run_case(
     stack_dir: &std::path::Path,
+    robot: &services::link::PublicKey,
     gateway_port: u16,
     seconds: f64,
     load: Load,
@@ -166,8 +166,9 @@ fn run_case(
     std::fs::write(
         &op_path,
         format!(
-            "[operator]\ngateway = \"127.0.0.1:{gateway_port}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\n\
-             scenario = \"{}\"\narchitecture = \"final\"\nduration-s = {seconds}\ndrain-s = 1.0\nstatus = false\n",
+            "[operator]\ngateway = \"127.0.0.1:{gateway_port}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\n\
+             robot-public-key = \"{robot}\"\nscenario = \"{}\"\narchitecture = \"final\"\nduration-s = {seconds}\n\
+             drain-s = 1.0\nstatus = false\n",
             repo_path("scenarios/soak.toml").display()
         ),
     )?;
@@ -276,7 +277,7 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
         .to_vec(),
         architecture: "final".into(),
         health_period_ms: 1000,
-        key: Some(generate_key()?),
+        keys: true,
         sections: stack_sections_for(&placement, &PlantSpec::thesis_sim(), port),
     };
     eprintln!("console: starting the stack");
@@ -331,7 +332,17 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
     for round in 1..=args.rounds() {
         for (k, &load) in loads.iter().enumerate() {
             eprintln!("console: round {round}: {} for {seconds} s", load.name());
-            let (run, seen) = run_case(&stack.dir, port, seconds, load, chromium.as_deref())?;
+            let (run, seen) = run_case(
+                &stack.dir,
+                stack
+                    .robot_public
+                    .as_ref()
+                    .context("the console stack has keys")?,
+                port,
+                seconds,
+                load,
+                chromium.as_deref(),
+            )?;
             issue[k].add(&run.issue_lateness)?;
             wake[k].add(&run.wake_lateness)?;
             seen_last[k] = seen;

@@ -12,6 +12,7 @@ mod gateway;
 mod hog;
 mod ipc;
 mod lateness;
+mod netem;
 mod plot;
 mod record;
 mod report;
@@ -49,6 +50,8 @@ enum Command {
     E2e(e2e::E2eArgs),
     /// Gateway: authenticated round trip vs a raw UDP echo, highest rate with no loss.
     Gateway(gateway::GatewayArgs),
+    /// Link emulator: measured − model delay per datagram vs the direct loopback path.
+    Netem(netem::NetemArgs),
     /// The operator's T-loop with and without the browser console (0 and 5 tabs): issue-time
     /// jitter, the state rate and the page's frame rate in headless Chromium.
     Console(console::ConsoleArgs),
@@ -85,7 +88,7 @@ pub struct OutArgs {
 /// the JSON and plots `out` asks for. (Progress lines go to stderr while cases run.)
 pub fn write_outputs(report: &Report, out: &OutArgs) -> anyhow::Result<()> {
     for line in report.lines() {
-        println!("{line}");
+        services::outln!("{line}");
     }
     let json = report.to_json()?;
     if let Some(path) = &out.json {
@@ -115,6 +118,7 @@ fn main() -> anyhow::Result<()> {
         Command::Loop(a) => write_outputs(&lateness::run(&a)?, &a.out),
         Command::E2e(a) => write_outputs(&e2e::run(&a)?, &a.out),
         Command::Gateway(a) => write_outputs(&gateway::run(&a)?, &a.out),
+        Command::Netem(a) => write_outputs(&netem::run(&a)?, &a.out),
         Command::Console(a) => write_outputs(&console::run(&a)?, &a.out),
         Command::Record(a) => write_outputs(&record::run(&a)?, &a.out),
         Command::RunAll(a) => run_all::run(&a),
@@ -126,7 +130,7 @@ fn main() -> anyhow::Result<()> {
                 let path = dir.join("report.md");
                 std::fs::write(&path, soak::markdown(&report, &machine))
                     .with_context(|| format!("writing {}", path.display()))?;
-                println!("{} written", path.display());
+                services::outln!("{} written", path.display());
             }
             Ok(())
         }

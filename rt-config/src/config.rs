@@ -12,6 +12,8 @@
 //! and looking whether the key file exists ([`ConfigFiles`], which tests replace):
 //! turning settings into OS state is [`crate::rt`], running loops is the services' job.
 
+use crate::files::{MAX_CONFIG_BYTES, MAX_DATA_BYTES, ReadFileError};
+use crate::link::Validate as _;
 use crate::rt::{RtSettings, SchedPolicy};
 use crate::serial::{Lm629Scale, NoiseParams, PortParams};
 use serde::{Deserialize, Serialize};
@@ -25,7 +27,7 @@ use teleop::robot::RobotParams;
 use teleop::scenario::{NoiseSpec, StartPose};
 use teleop::sim::Architecture;
 use teleop::supervisor::ObstacleGuardParams;
-use teleop::validate::{Violations, join};
+use teleop::validate::{Violations, join, number};
 
 /// Longest bus prefix: it is part of every file name iceoryx2 creates (same rule as the
 /// services' `BusConfig`, which this crate cannot import).
@@ -42,6 +44,62 @@ pub fn is_bus_root_path(p: &str) -> bool {
     p.len() <= MAX_ROOT_PATH_LEN
         && p.bytes()
             .all(|b| (b' '..=b'~').contains(&b) && !b"<>\"|?*".contains(&b))
+}
+
+/// Why `dir` (absolute, normalised) cannot be a stack's own root path: the file-system root, a
+/// top-level directory, the temporary directory, a home directory or another directory that
+/// other programs share; `None` when it can be.
+pub fn shared_directory(dir: &Path) -> Option<&'static str> {
+    let depth = dir
+        .components()
+        .filter(|c| matches!(c, Component::Normal(_)))
+        .count();
+    if depth == 0 {
+        return Some("the file-system root");
+    }
+    let same = |other: &Path| other.is_absolute() && resolve(Path::new("/"), other) == dir;
+    if same(&std::env::temp_dir()) {
+        return Some("the system's temporary directory");
+    }
+    for (var, what) in [
+        ("HOME", "the home directory"),
+        ("XDG_RUNTIME_DIR", "the user's runtime directory"),
+    ] {
+        if let Some(v) = std::env::var_os(var)
+            && !v.is_empty()
+            && same(Path::new(&v))
+        {
+            return Some(what);
+        }
+    }
+    if depth == 1 {
+        return Some("a top-level system directory");
+    }
+    const SHARED: [&str; 16] = [
+        "/var/tmp",
+        "/var/lib",
+        "/var/log",
+        "/var/cache",
+        "/var/run",
+        "/var/lock",
+        "/var/spool",
+        "/run/user",
+        "/run/lock",
+        "/run/shm",
+        "/dev/shm",
+        "/dev/mqueue",
+        "/usr/local",
+        "/usr/share",
+        "/usr/lib",
+        "/usr/bin",
+    ];
+    if SHARED.iter().any(|s| Path::new(s) == dir) {
+        return Some("a directory that other programs share");
+    }
+    if depth == 2 && dir.starts_with("/home") {
+        return Some("a home directory");
+    }
+    None
 }
 
 const NS_PER_MS: i64 = 1_000_000;
@@ -253,12 +311,28 @@ impl StackSection {
                      without any of < > \" | ? * (iceoryx2's path rules)"
                 ),
             ),
-            Some(_) => {}
+            Some(p) => {
+                if let Some(what) = shared_directory(Path::new(p)) {
+                    v.push(
+                        join(prefix, "root-path"),
+                        format!("{p:?}"),
+                        format!(
+                            "is {what}: the stack needs a directory of its own (yonder launch \
+                             removes what the stack creates there), e.g. \"/tmp/yonder/{}\"",
+                            if self.name.trim().is_empty() {
+                                "sim"
+                            } else {
+                                self.name.trim()
+                            }
+                        ),
+                    );
+                }
+            }
         }
         v.range_int(
             prefix,
             "health-period-ms",
-            int(self.health_period_ms),
+            self.health_period_ms,
             10,
             60_000,
         );
@@ -339,13 +413,7 @@ impl ThesisSection {
             0.001,
             60.0,
         );
-        v.range_int(
-            prefix,
-            "queue-capacity",
-            int(self.queue_capacity),
-            1,
-            1 << 20,
-        );
+        v.range_int(prefix, "queue-capacity", self.queue_capacity, 1, 1 << 20);
         self.robot.validate(&join(prefix, "robot"), v);
         self.path.validate(&join(prefix, "path"), v);
         self.guard.validate(&join(prefix, "guard"), v);
@@ -444,7 +512,7 @@ impl Default for PlantSimSection {
 
 impl PlantSimSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "step-ms", int(self.step_ms), 1, 100);
+        v.range_int(prefix, "step-ms", self.step_ms, 1, 100);
         v.range(prefix, "vision-hz", self.vision_hz, 0.1, 1000.0);
         v.range(prefix, "ranges-hz", self.ranges_hz, 0.1, 1000.0);
         let start = join(prefix, "start");
@@ -545,15 +613,15 @@ impl AcquisitionSection {
         self.robot_port.validate(&join(prefix, "robot-port"), v);
         self.vision_port.validate(&join(prefix, "vision-port"), v);
         self.scale.validate(&join(prefix, "scale"), v);
-        v.range_int(prefix, "keepalive-ms", int(self.keepalive_ms), 1, 10_000);
+        v.range_int(prefix, "keepalive-ms", self.keepalive_ms, 1, 10_000);
         v.range_int(
             prefix,
             "command-timeout-ms",
-            int(self.command_timeout_ms),
+            self.command_timeout_ms,
             1,
             60_000,
         );
-        v.range_int(prefix, "poll-us", int(self.poll_us), 100, 100_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 100, 100_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -579,7 +647,7 @@ impl Default for CommandFilterSection {
 
 impl CommandFilterSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -593,8 +661,35 @@ pub struct ControlSection {
     /// No fresh `vision/pose` for this long: hold the robot (ms). Default 200, an own choice:
     /// six camera frames.
     pub pose_timeout_ms: u64,
+    /// What the robot does when nothing comes from the operator: `"finish-path"` (default,
+    /// the thesis's behaviour: it finishes the path it has and stops) or
+    /// `{ stop-after-ms = N }` (it stops after N ms of silence). Shown to the operator.
+    pub on_link_silence: OnLinkSilence,
     /// `[control.rt]`.
     pub rt: RtSettings,
+}
+
+/// `[control] on-link-silence`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OnLinkSilence {
+    /// Finish the path received, then stop (Δs → 0).
+    #[default]
+    FinishPath,
+    /// Stop after this many ms without a datagram from the operator.
+    StopAfterMs(u64),
+}
+
+impl OnLinkSilence {
+    /// The controller's policy.
+    pub fn policy(self) -> teleop::control::LinkSilence {
+        match self {
+            OnLinkSilence::FinishPath => teleop::control::LinkSilence::FinishPath,
+            OnLinkSilence::StopAfterMs(ms) => teleop::control::LinkSilence::StopAfter {
+                after_ns: int(ms).saturating_mul(NS_PER_MS),
+            },
+        }
+    }
 }
 
 impl Default for ControlSection {
@@ -602,6 +697,7 @@ impl Default for ControlSection {
         Self {
             period_ms: 50,
             pose_timeout_ms: 200,
+            on_link_silence: OnLinkSilence::FinishPath,
             rt: RtSettings::default(),
         }
     }
@@ -609,14 +705,19 @@ impl Default for ControlSection {
 
 impl ControlSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "period-ms", int(self.period_ms), 1, 1000);
-        v.range_int(
-            prefix,
-            "pose-timeout-ms",
-            int(self.pose_timeout_ms),
-            1,
-            60_000,
-        );
+        v.range_int(prefix, "period-ms", self.period_ms, 1, 1000);
+        v.range_int(prefix, "pose-timeout-ms", self.pose_timeout_ms, 1, 60_000);
+        if let OnLinkSilence::StopAfterMs(ms) = self.on_link_silence {
+            // The gateway reports the link at most every 100 ms: a shorter silence cannot be
+            // told from the reporting delay.
+            v.range_int(
+                &join(prefix, "on-link-silence"),
+                "stop-after-ms",
+                ms,
+                200,
+                600_000,
+            );
+        }
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -642,7 +743,7 @@ impl Default for SupervisorFeedSection {
 
 impl SupervisorFeedSection {
     fn validate(&self, prefix: &str, v: &mut Violations) {
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
         self.rt.validate(&join(prefix, "rt"), v);
     }
 }
@@ -653,8 +754,16 @@ impl SupervisorFeedSection {
 pub struct GatewaySection {
     /// UDP address to listen on. Default `0.0.0.0:7700`.
     pub listen: String,
-    /// The link's pre-shared key (`yonder keygen`), relative to this file. Default `link.key`.
+    /// The robot's private key (`yonder keygen --out robot.key`, mode 0600), relative to this
+    /// file. Default `robot.key`. Its public key goes into each operator's config.
     pub key_file: PathBuf,
+    /// An optional pre-shared key (`yonder keygen --psk --out link.psk`), a second secret every
+    /// operator must hold too; relative to this file.
+    pub psk_file: Option<PathBuf>,
+    /// The operators allowed to connect, by name and public key (`yonder keygen` prints the
+    /// line to paste). Removing one revokes it: its session ends and its next handshake is
+    /// refused (the gateway re-reads this list when the file changes).
+    pub operators: Vec<AllowedOperator>,
     /// No authenticated datagram from the operator for this long: the link is down (ms).
     /// Default 1000. The robot then finishes the path it has and stops.
     pub link_timeout_ms: u64,
@@ -670,11 +779,13 @@ pub struct GatewaySection {
     /// overflows, instead of the kernel default's 2 ms. Above `net.core.rmem_max` it needs
     /// CAP_NET_ADMIN; without, the gateway warns and runs with what it got.
     pub recv_buffer_kb: u64,
-    /// Where the lowest operator session still accepted is kept across restarts, so that a
-    /// restarted gateway refuses captures of older sessions. Optional, relative to this file.
+    /// Where the newest handshake time of each operator is kept across restarts, so that a
+    /// restarted gateway refuses replays of handshakes it answered before (they can never
+    /// complete a session: new keys every handshake; this only saves the work). Optional,
+    /// relative to this file.
     pub session_floor_file: Option<PathBuf>,
-    /// `[gateway.link]`: session policy and rate limits.
-    pub link: crate::link::ReceiverParams,
+    /// `[gateway.link]`: session lifetimes and rate limits.
+    pub link: crate::link::LinkParams,
     /// `[gateway.clock]`: the four-stamp clock filter.
     pub clock: crate::link::ClockSyncParams,
     /// `[gateway.rt]`.
@@ -685,22 +796,96 @@ impl Default for GatewaySection {
     fn default() -> Self {
         Self {
             listen: "0.0.0.0:7700".to_owned(),
-            key_file: PathBuf::from("link.key"),
+            key_file: PathBuf::from("robot.key"),
+            psk_file: None,
+            operators: Vec::new(),
             link_timeout_ms: 1000,
             ping_period_ms: 500,
             summary_period_ms: 1000,
             poll_us: 500,
             recv_buffer_kb: 16384,
             session_floor_file: None,
-            link: crate::link::ReceiverParams::default(),
+            link: crate::link::LinkParams::default(),
             clock: crate::link::ClockSyncParams::default(),
             rt: RtSettings::default(),
         }
     }
 }
 
+/// One line of `[gateway] operators`.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct AllowedOperator {
+    /// Shown in `yonder stats` and the gateway's log: 1 to 32 letters, digits, `.`, `_`, `-`.
+    pub name: String,
+    /// Its public key: 64 hex digits (`yonder keygen` prints it).
+    pub public_key: String,
+}
+
 impl GatewaySection {
+    /// The allow list, parsed (the config is valid, so every key parses).
+    pub fn allowed_operators(&self) -> Vec<link::OperatorEntry> {
+        self.operators
+            .iter()
+            .filter_map(|o| {
+                Some(link::OperatorEntry {
+                    name: o.name.clone(),
+                    public_key: link::PublicKey::parse(&o.public_key).ok()?,
+                })
+            })
+            .collect()
+    }
+
+    fn validate_operators(&self, prefix: &str, v: &mut Violations) {
+        if self.operators.len() > link::robot::MAX_OPERATORS {
+            v.push(
+                join(prefix, "operators"),
+                format!("{} entries", self.operators.len()),
+                format!("at most {} operators", link::robot::MAX_OPERATORS),
+            );
+        }
+        let mut keys = Vec::new();
+        for (i, o) in self.operators.iter().enumerate() {
+            let at = format!("{prefix}.operators[{i}]");
+            let name_ok = !o.name.is_empty()
+                && o.name.len() <= 32
+                && o.name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'));
+            if !name_ok {
+                v.push(
+                    join(&at, "name"),
+                    format!("{:?}", o.name),
+                    "must be 1 to 32 letters, digits, '.', '_' or '-'",
+                );
+            } else if self.operators[..i].iter().any(|p| p.name == o.name) {
+                v.push(
+                    join(&at, "name"),
+                    format!("{:?}", o.name),
+                    "is used twice; every operator needs a name of its own",
+                );
+            }
+            match link::PublicKey::parse(&o.public_key) {
+                Ok(k) if keys.contains(&k) => v.push(
+                    join(&at, "public-key"),
+                    format!("{:?}", o.public_key),
+                    "is listed twice; every operator needs a key pair of its own",
+                ),
+                Ok(k) => keys.push(k),
+                // The key is public: echoing it is fine.
+                Err(e) => v.push(
+                    join(&at, "public-key"),
+                    format!("{:?}", o.public_key),
+                    format!(
+                        "{e}: paste the public key `yonder keygen` printed on that operator's PC"
+                    ),
+                ),
+            }
+        }
+    }
+
     fn validate(&self, prefix: &str, v: &mut Violations) {
+        self.validate_operators(prefix, v);
         if self.listen.parse::<std::net::SocketAddr>().is_err() {
             v.push(
                 join(prefix, "listen"),
@@ -708,35 +893,17 @@ impl GatewaySection {
                 "must be an address:port such as 0.0.0.0:7700",
             );
         }
-        v.range_int(
-            prefix,
-            "link-timeout-ms",
-            int(self.link_timeout_ms),
-            50,
-            600_000,
-        );
-        v.range_int(
-            prefix,
-            "ping-period-ms",
-            int(self.ping_period_ms),
-            10,
-            60_000,
-        );
+        v.range_int(prefix, "link-timeout-ms", self.link_timeout_ms, 50, 600_000);
+        v.range_int(prefix, "ping-period-ms", self.ping_period_ms, 10, 60_000);
         v.range_int(
             prefix,
             "summary-period-ms",
-            int(self.summary_period_ms),
+            self.summary_period_ms,
             100,
             60_000,
         );
-        v.range_int(prefix, "poll-us", int(self.poll_us), 10, 1_000_000);
-        v.range_int(
-            prefix,
-            "recv-buffer-kb",
-            int(self.recv_buffer_kb),
-            16,
-            1_048_576,
-        );
+        v.range_int(prefix, "poll-us", self.poll_us, 10, 1_000_000);
+        v.range_int(prefix, "recv-buffer-kb", self.recv_buffer_kb, 16, 1_048_576);
         self.link.validate(&join(prefix, "link"), v);
         self.clock.validate(&join(prefix, "clock"), v);
         self.rt.validate(&join(prefix, "rt"), v);
@@ -891,6 +1058,10 @@ pub struct LaunchSection {
     pub restart_max_ms: u64,
     /// After SIGTERM, how long to wait before SIGKILL (ms). Default 3000.
     pub stop_timeout_ms: u64,
+    /// Failures in a row, each within `restart-max-ms` of the start, after which the launcher
+    /// gives a service up instead of restarting it again. Default 10 (about 30 s of
+    /// restarts with the default delays).
+    pub restart_limit: u32,
 }
 
 impl Default for LaunchSection {
@@ -899,6 +1070,7 @@ impl Default for LaunchSection {
             restart_initial_ms: 200,
             restart_max_ms: 5000,
             stop_timeout_ms: 3000,
+            restart_limit: 10,
         }
     }
 }
@@ -908,24 +1080,13 @@ impl LaunchSection {
         v.range_int(
             prefix,
             "restart-initial-ms",
-            int(self.restart_initial_ms),
+            self.restart_initial_ms,
             1,
             60_000,
         );
-        v.range_int(
-            prefix,
-            "restart-max-ms",
-            int(self.restart_max_ms),
-            1,
-            600_000,
-        );
-        v.range_int(
-            prefix,
-            "stop-timeout-ms",
-            int(self.stop_timeout_ms),
-            1,
-            600_000,
-        );
+        v.range_int(prefix, "restart-max-ms", self.restart_max_ms, 1, 600_000);
+        v.range_int(prefix, "stop-timeout-ms", self.stop_timeout_ms, 1, 600_000);
+        v.range_int(prefix, "restart-limit", self.restart_limit, 1, 1000);
     }
 }
 
@@ -938,13 +1099,13 @@ fn int<T: TryInto<i64>>(x: T) -> i64 {
 /// Why a stack configuration could not be loaded. Every message starts with the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
-    /// The config file could not be read.
-    #[error("{}: cannot read the config file: {source}", file.display())]
+    /// The config file could not be read: missing, not a regular file, too large, not text.
+    #[error("{source}")]
     Read {
         /// The file as given.
         file: PathBuf,
-        /// The I/O error.
-        source: std::io::Error,
+        /// What was wrong with it.
+        source: ReadFileError,
     },
     /// Not TOML of the stack schema: a syntax error, an unknown key, a missing field or a
     /// wrong type. The message keeps toml's line and column and names the key.
@@ -1000,10 +1161,21 @@ fn render_one(file: &Path, x: &teleop::validate::Violation, tag: &str) -> String
 /// The files a configuration names, as [`StackConfig::parse_with_files`] sees them: always
 /// by their resolved, absolute path.
 pub trait ConfigFiles {
-    /// The contents of a text file (the plant-sim map).
-    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String>;
-    /// Whether a regular file exists there (the gateway's key file).
-    fn is_file(&mut self, path: &Path) -> bool;
+    /// The contents of a text file (the plant-sim map), read as [`crate::files::read_text`]
+    /// does: a regular file of at most `limit` bytes.
+    fn read_text(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<String, ReadFileError>;
+    /// Whether a regular file of at most `limit` bytes is there (the gateway's key file).
+    fn check_regular(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<(), ReadFileError>;
 }
 
 /// The real file system: what [`StackConfig::load`] and [`StackConfig::parse`] use.
@@ -1011,11 +1183,21 @@ pub trait ConfigFiles {
 pub struct DiskFiles;
 
 impl ConfigFiles for DiskFiles {
-    fn read_to_string(&mut self, path: &Path) -> std::io::Result<String> {
-        std::fs::read_to_string(path)
+    fn read_text(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<String, ReadFileError> {
+        crate::files::read_text(path, what, limit)
     }
-    fn is_file(&mut self, path: &Path) -> bool {
-        path.is_file()
+    fn check_regular(
+        &mut self,
+        path: &Path,
+        what: &'static str,
+        limit: u64,
+    ) -> Result<(), ReadFileError> {
+        crate::files::check_regular(path, what, limit)
     }
 }
 
@@ -1047,10 +1229,12 @@ impl StackConfig {
         edit: impl FnOnce(&mut StackFile),
     ) -> Result<Self, ConfigError> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
-            file: path.to_path_buf(),
-            source,
-        })?;
+        let text = crate::files::read_text(path, "stack configuration", MAX_CONFIG_BYTES).map_err(
+            |source| ConfigError::Read {
+                file: path.to_path_buf(),
+                source,
+            },
+        )?;
         Self::parse_with(path, &text, edit)
     }
 
@@ -1096,6 +1280,7 @@ impl StackConfig {
         a.vision_port.path = resolve(&base, &a.vision_port.path);
         file.gateway.key_file = resolve(&base, &file.gateway.key_file);
         file.record.out = resolve(&base, &file.record.out);
+        file.gateway.psk_file = file.gateway.psk_file.as_deref().map(|p| resolve(&base, p));
         file.gateway.session_floor_file = file
             .gateway
             .session_floor_file
@@ -1114,14 +1299,47 @@ impl StackConfig {
         file.record.validate("record", &mut v);
         file.launch.validate("launch", &mut v);
         let (architecture, services) = cross_checks(&file, &mut v);
-        // The gateway needs its key before it starts.
-        if services.contains(&ServiceKind::Gateway) && !files.is_file(&file.gateway.key_file) {
-            let key = file.gateway.key_file.display();
-            v.push(
-                "gateway.key-file",
-                format!("{:?}", key.to_string()),
-                format!("does not exist: create it with `yonder keygen --out {key}`"),
-            );
+        // The gateway needs its key and someone to let in before it starts. (Whether the key
+        // files are private and well-formed is the gateway's own loader's check, which `yonder
+        // config check` runs too.)
+        if services.contains(&ServiceKind::Gateway) {
+            let g = &file.gateway;
+            // `create`: what makes the file, e.g. "the robot's key pair with `yonder keygen`".
+            let mut check = |path: &std::path::Path, what: &'static str, create: &str| match files
+                .check_regular(path, what, MAX_CONFIG_BYTES)
+            {
+                Ok(()) => None,
+                Err(ReadFileError::NotFound { .. }) => Some(format!(
+                    "does not exist: create {create} --out {}`",
+                    path.display()
+                )),
+                Err(e) => Some(e.reason()),
+            };
+            if let Some(rule) = check(
+                &g.key_file,
+                "key",
+                "the robot's key pair with `yonder keygen",
+            ) {
+                let key = g.key_file.display();
+                v.push("gateway.key-file", format!("{:?}", key.to_string()), rule);
+            }
+            if let Some(psk) = &g.psk_file
+                && let Some(rule) = check(psk, "pre-shared key", "it with `yonder keygen --psk")
+            {
+                v.push(
+                    "gateway.psk-file",
+                    format!("{:?}", psk.display().to_string()),
+                    rule,
+                );
+            }
+            if g.operators.is_empty() {
+                v.push(
+                    "gateway.operators",
+                    "[]",
+                    "lists no operator, so nobody could drive: run `yonder keygen --out \
+                     operator.key` on the operator's PC and add the line it prints",
+                );
+            }
         }
         let map = load_map(&file, &services, &mut v, files);
         let warnings = cross_warnings(&file, &services);
@@ -1416,17 +1634,27 @@ pub fn cross_checks(f: &StackFile, v: &mut Violations) -> (Option<Architecture>,
         if ratio.round() < 1.0 || (ratio - ratio.round()).abs() > 1e-6 {
             v.push(
                 "thesis.command-period-s",
-                t,
-                format!("must be a whole multiple of thesis.robot.period-s = {tr}"),
+                number(t),
+                format!(
+                    "must be a whole multiple of thesis.robot.period-s = {}",
+                    number(tr)
+                ),
             );
         }
-        if tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
+        // Only III and final release the backlog every T_p; the others never use it.
+        if architecture.is_some_and(Architecture::uses_processing_time)
+            && tp.is_finite()
+            && (tp < tr - 1e-12 || tp >= t)
+        {
             v.push(
                 "thesis.processing-time-s",
-                tp,
+                number(tp),
                 format!(
-                    "must satisfy T_r <= T_p < T: at least thesis.robot.period-s = {tr} and \
-                     less than thesis.command-period-s = {t}"
+                    "must satisfy T_r <= T_p < T: at least thesis.robot.period-s = {} and \
+                     less than thesis.command-period-s = {} (architecture {})",
+                    number(tr),
+                    number(t),
+                    f.stack.architecture
                 ),
             );
         }
@@ -1685,16 +1913,18 @@ fn load_map(
 ) -> Option<Map> {
     let path = f.plant_sim.map.as_ref()?;
     let shown = format!("{:?}", path.display().to_string());
-    let text = match files.read_to_string(path) {
+    let text = match files.read_text(path, "map", MAX_DATA_BYTES) {
         Ok(t) => t,
         Err(e) => {
             // Only an error where the map will be used; elsewhere a stale path is harmless.
             if services.contains(&ServiceKind::PlantSim) {
-                v.push(
-                    "plant-sim.map",
-                    shown,
-                    format!("cannot read: {e}: give the map's path relative to this file"),
-                );
+                let rule = match e {
+                    ReadFileError::NotFound { .. } => {
+                        "no such file: give the map's path relative to this file".to_owned()
+                    }
+                    e => e.reason(),
+                };
+                v.push("plant-sim.map", shown, rule);
             }
             return None;
         }
@@ -1897,6 +2127,104 @@ mod tests {
         );
     }
 
+    const KEY_A: &str = "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a";
+    const KEY_B: &str = "de9edb7d7b7dc1b4d35b61c2ece435373f8343c85b78674dadfc7e146f882b4f";
+
+    #[test]
+    fn gateway_operators_are_checked_line_by_line() {
+        let e = error_of(&format!(
+            "[gateway]\noperators = [\n  {{ name = \"alice\", public-key = \"{KEY_A}\" }},\n  \
+             {{ name = \"alice\", public-key = \"{KEY_B}\" }},\n  \
+             {{ name = \"bob smith\", public-key = \"{KEY_A}\" }},\n  \
+             {{ name = \"carol\", public-key = \"abc\" }},\n]\n"
+        ));
+        for expect in [
+            "[gateway.operators[1]] name = \"alice\": is used twice",
+            "[gateway.operators[2]] name = \"bob smith\": must be 1 to 32 letters",
+            "[gateway.operators[2]] public-key",
+            "is listed twice",
+            "[gateway.operators[3]] public-key = \"abc\": holds 3 characters",
+        ] {
+            assert!(e.contains(expect), "{expect}\n{e}");
+        }
+        let ok = parse(&format!(
+            "{MINIMAL}[gateway]\noperators = [{{ name = \"alice\", public-key = \"{KEY_A}\" }}]\n"
+        ))
+        .unwrap();
+        let list = ok.gateway().allowed_operators();
+        assert_eq!(list.len(), 1);
+        assert_eq!(list[0].public_key.to_hex(), KEY_A);
+    }
+
+    #[test]
+    fn a_gateway_in_the_stack_needs_its_key_and_an_operator() {
+        // MINIMAL has no gateway: the section alone passes there.
+        assert!(
+            parse(&format!(
+                "{MINIMAL}[gateway]\nkey-file = \"/nonexistent/robot.key\"\npsk-file = \"/nonexistent/link.psk\"\n"
+            ))
+            .is_ok()
+        );
+        let with = parse(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/yonder-cfg-test\"\nprefix = \"cfgtest\"\n\
+             services = [\"command-filter\", \"control\", \"gateway\"]\n\
+             [gateway]\nkey-file = \"/nonexistent/robot.key\"\npsk-file = \"/nonexistent/link.psk\"\n"
+        )
+        .unwrap_err()
+        .to_string();
+        for expect in [
+            "[gateway] key-file = \"/nonexistent/robot.key\": does not exist: create the robot's key pair with `yonder keygen --out /nonexistent/robot.key`",
+            "[gateway] psk-file = \"/nonexistent/link.psk\": does not exist",
+            "[gateway] operators = []: lists no operator",
+        ] {
+            assert!(with.contains(expect), "{expect}\n{with}");
+        }
+    }
+
+    #[test]
+    fn on_link_silence_is_finish_path_or_stop_after_ms() {
+        let c = parse(MINIMAL).unwrap();
+        assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"
+        ))
+        .unwrap();
+        assert_eq!(
+            c.control().on_link_silence,
+            OnLinkSilence::StopAfterMs(1500)
+        );
+        assert_eq!(
+            c.control().on_link_silence.policy(),
+            teleop::control::LinkSilence::StopAfter {
+                after_ns: 1_500_000_000
+            }
+        );
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = \"finish-path\"\n"
+        ))
+        .unwrap();
+        assert_eq!(c.control().on_link_silence, OnLinkSilence::FinishPath);
+        let e = error_of("[control]\non-link-silence = { stop-after-ms = 50 }\n");
+        assert!(
+            e.contains(
+                "[control.on-link-silence] stop-after-ms = 50: must be between 200 and 600000"
+            ),
+            "{e}"
+        );
+        let e = error_of("[control]\non-link-silence = \"stop\"\n");
+        assert!(e.contains("on-link-silence"), "{e}");
+        // The resolved config prints and parses back.
+        let c = parse(&format!(
+            "{MINIMAL}[control]\non-link-silence = {{ stop-after-ms = 1500 }}\n"
+        ))
+        .unwrap();
+        let again = parse(&c.to_toml().unwrap()).unwrap();
+        assert_eq!(
+            again.control().on_link_silence,
+            OnLinkSilence::StopAfterMs(1500)
+        );
+    }
+
     #[test]
     fn record_section_is_validated_field_by_field() {
         let e = error_of(
@@ -2001,11 +2329,50 @@ mod tests {
             assert!(e.contains("[stack] root-path = "), "{e}");
             assert!(e.contains("iceoryx2's path rules"), "{e}");
         }
-        let long = format!("/{}", "a".repeat(MAX_ROOT_PATH_LEN));
+        let long = format!("/tmp/{}", "a".repeat(MAX_ROOT_PATH_LEN));
         let text = MINIMAL.replace("/tmp/yonder-cfg-test", &long);
         assert!(parse(&text).unwrap_err().to_string().contains("root-path"));
         let fits = MINIMAL.replace("/tmp/yonder-cfg-test", &long[..MAX_ROOT_PATH_LEN]);
         parse(&fits).unwrap();
+    }
+
+    /// Issue 14, finding 1: `yonder launch` cleans up under the root path, so `/`, a top-level
+    /// directory, the temporary directory itself or a home directory are refused with a
+    /// suggestion; a directory of the stack's own below them is fine.
+    #[test]
+    fn root_path_that_is_a_shared_directory_is_refused() {
+        let tmp = std::env::temp_dir().display().to_string();
+        for (bad, what) in [
+            ("/", "the file-system root"),
+            ("/tmp/..", "the file-system root"),
+            ("/var", "a top-level system directory"),
+            ("/home/", "a top-level system directory"),
+            (tmp.as_str(), "the system's temporary directory"),
+            ("/var/tmp", "a directory that other programs share"),
+            ("/dev/shm", "a directory that other programs share"),
+            ("/home/someone", "a home directory"),
+        ] {
+            let text = MINIMAL.replace("/tmp/yonder-cfg-test", bad);
+            let e = parse(&text).unwrap_err().to_string();
+            assert!(
+                e.contains(&format!(
+                    "[stack] root-path = {:?}: is {what}: the stack needs a directory of its own \
+                     (yonder launch removes what the stack creates there), e.g. \"/tmp/yonder/t\"",
+                    resolve(Path::new("/"), Path::new(bad))
+                        .display()
+                        .to_string()
+                )),
+                "{bad}: {e}"
+            );
+        }
+        for good in [
+            "/tmp/yonder",
+            "/var/tmp/yonder-bus",
+            "/home/someone/yonder",
+            "/srv/robot/ipc",
+        ] {
+            parse(&MINIMAL.replace("/tmp/yonder-cfg-test", good)).unwrap();
+        }
     }
 
     #[test]
@@ -2054,6 +2421,38 @@ mod tests {
         }
         // The bounds themselves: T_p = T_r is allowed.
         parse(&format!("{MINIMAL}[thesis]\nprocessing-time-s = 0.05\n")).unwrap();
+        // Architectures that never use T_p do not care (issue 14, finding 13): T = T_r works.
+        for arch in ["direct", "I", "II"] {
+            let text = MINIMAL.replace(
+                "[stack]\n",
+                &format!("[stack]\narchitecture = \"{arch}\"\n"),
+            );
+            parse(&format!("{text}[thesis]\ncommand-period-s = 0.05\n")).unwrap();
+        }
+        let e = error_of("[thesis]\ncommand-period-s = 0.05\n");
+        assert!(
+            e.contains("[thesis] processing-time-s = 0.05: must satisfy T_r <= T_p < T"),
+            "{e}"
+        );
+    }
+
+    /// Issue 14, finding 9: values are reported as written, however large.
+    #[test]
+    fn huge_values_are_reported_as_written() {
+        // MINIMAL ends inside [stack].
+        let e = error_of("health-period-ms = 18446744073709551615\n");
+        assert!(
+            e.contains(
+                "[stack] health-period-ms = 18446744073709551615: must be between 10 and 60000"
+            ),
+            "{e}"
+        );
+        let e = error_of("[thesis]\ncommand-period-s = 1e300\n");
+        assert!(
+            e.contains("[thesis] command-period-s = 1e300: must be between"),
+            "{e}"
+        );
+        assert!(e.len() < 2000, "{e}");
     }
 
     #[test]
@@ -2181,7 +2580,10 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(
-            e.contains("[plant-sim] map = \"/etc/yonder/nowhere.toml\": cannot read: "),
+            e.contains(
+                "[plant-sim] map = \"/etc/yonder/nowhere.toml\": no such file: give the map's \
+                 path relative to this file"
+            ),
             "{e}"
         );
         let map = repo_file("maps/thesis-sim.toml");
@@ -2244,10 +2646,72 @@ mod tests {
         let e = StackConfig::load("/nonexistent/stack.toml")
             .unwrap_err()
             .to_string();
+        assert_eq!(
+            e,
+            "/nonexistent/stack.toml: no such file: give the path of the stack configuration file"
+        );
+    }
+
+    /// Issue 14, finding 2: a map that is a device, a FIFO or a directory is refused at once,
+    /// with what it is; `config check` used to read `/dev/zero` until the kernel killed it.
+    #[test]
+    fn map_that_is_not_a_regular_file_is_refused_at_once() {
+        let dir = std::env::temp_dir().join(format!("rt-config-map-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let fifo = dir.join("map.fifo");
+        let c = std::ffi::CString::new(fifo.to_str().unwrap()).unwrap();
+        let _ = std::fs::remove_file(&fifo);
+        // SAFETY: a valid NUL-terminated path; mkfifo has no other preconditions.
+        assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o600) }, 0);
+        let head = "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+                    services = [\"plant-sim\", \"control\"]\n";
+        for (map, what) in [
+            ("/dev/zero".to_owned(), "is a character device"),
+            (fifo.display().to_string(), "is a named pipe (FIFO)"),
+            (dir.display().to_string(), "is a directory"),
+        ] {
+            let e = parse(&format!("{head}[plant-sim]\nmap = \"{map}\"\n"))
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains(&format!(
+                    "[plant-sim] map = \"{map}\": {what}, not a regular file: give the path of \
+                     the map file itself"
+                )),
+                "{e}"
+            );
+        }
+        let e = StackConfig::load(&fifo).unwrap_err().to_string();
         assert!(
-            e.starts_with("/nonexistent/stack.toml: cannot read the config file: "),
+            e.ends_with("not a regular file: give the path of the stack configuration file itself"),
             "{e}"
         );
+        let e = StackConfig::load("/dev/zero").unwrap_err().to_string();
+        assert!(e.starts_with("/dev/zero: is a character device"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    /// A gateway key path that is a directory gets the generic message, not the advice to
+    /// create a missing key (which `yonder keygen` would refuse).
+    #[test]
+    fn gateway_key_path_that_is_a_directory_is_not_reported_missing() {
+        let dir = std::env::temp_dir().join(format!("rt-config-key-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let text = format!(
+            "[stack]\nname = \"t\"\nroot-path = \"/tmp/x\"\nprefix = \"p\"\n\
+             services = [\"gateway\"]\n[gateway]\nkey-file = \"{}\"\n",
+            dir.display()
+        );
+        let e = parse(&text).unwrap_err().to_string();
+        assert!(
+            e.contains(&format!(
+                "[gateway] key-file = \"{}\": is a directory, not a regular file: give the \
+                 path of the key file itself",
+                dir.display()
+            )),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -1,8 +1,11 @@
 //! `yonder config check FILE`: loads and validates a stack configuration and prints either
 //! the resolved configuration (every default filled in, every path absolute; warnings on
-//! stderr) or every violation, one per line, exiting with status 1. `yonder config iox2
-//! --config FILE` prints (or writes) the `iceoryx2.toml` of the stack's bus, so that the stock
-//! `iox2` tools see the stack's services.
+//! stderr) or every violation, one per line, exiting with status 1. With the gateway among the
+//! services it also loads the robot's key files exactly as the gateway does. An operator's
+//! configuration (a file with an `[operator]` table) is checked the way the operator loads
+//! it: the file, its keys and its scenario. `yonder config iox2 --config FILE` prints (or
+//! writes) the `iceoryx2.toml` of the stack's bus, so that the stock `iox2` tools see the
+//! stack's services.
 //!
 //! This module must never start a service or touch the bus.
 
@@ -14,9 +17,11 @@ use std::process::ExitCode;
 /// `yonder config …`.
 #[derive(Debug, Subcommand)]
 pub enum ConfigCommand {
-    /// Validate a stack configuration; print it resolved, or every error (exit status 1).
+    /// Validate a stack or operator configuration as the services load it; print it
+    /// resolved, or every error (exit status 1).
     Check {
-        /// The stack configuration file (e.g. config/sim.toml).
+        /// The stack configuration file (e.g. config/sim.toml) or an operator's
+        /// (config/operator.toml).
         file: PathBuf,
     },
     /// Print the iceoryx2 configuration of the stack's bus (root path, prefix) for the stock
@@ -79,24 +84,77 @@ fn iox2(config: &std::path::Path, out: Option<&std::path::Path>) -> anyhow::Resu
     Ok(ExitCode::SUCCESS)
 }
 
+/// Whether `file` is an operator's configuration (its top-level table is `[operator]`).
+fn is_operator_config(file: &std::path::Path) -> bool {
+    crate::link::keys::read_regular_file(file, crate::operator::config::CONFIG_MAX_LEN)
+        .ok()
+        .and_then(|(bytes, _)| String::from_utf8(bytes).ok())
+        .and_then(|text| text.parse::<toml::Table>().ok())
+        .is_some_and(|t| t.contains_key("operator") && !t.contains_key("stack"))
+}
+
+fn check_operator(file: &std::path::Path) -> anyhow::Result<ExitCode> {
+    use crate::operator::config::OperatorConfig;
+    let checked = OperatorConfig::load(file).and_then(|cfg| {
+        let (secret, _) = cfg.load_keys()?;
+        crate::scenario_io::load_scenario(&cfg.section.scenario)?;
+        Ok((cfg, secret.public()))
+    });
+    match checked {
+        Ok((cfg, public)) => {
+            println!(
+                "# {}: valid operator configuration. This operator's public key is {public} \
+                 (fingerprint {}); it expects the robot key with fingerprint {}.",
+                file.display(),
+                public.fingerprint(),
+                cfg.robot_key.fingerprint()
+            );
+            print!(
+                "{}",
+                toml::to_string_pretty(&crate::operator::config::OperatorFile {
+                    operator: cfg.section
+                })?
+            );
+            Ok(ExitCode::SUCCESS)
+        }
+        Err(e) => {
+            eprintln!("{e:#}");
+            Ok(ExitCode::FAILURE)
+        }
+    }
+}
+
 fn check(file: &std::path::Path) -> anyhow::Result<ExitCode> {
-    match StackConfig::load(file) {
+    if is_operator_config(file) {
+        return check_operator(file);
+    }
+    let loaded = StackConfig::load(file)
+        .map_err(anyhow::Error::from)
+        .and_then(|cfg| {
+            // The gateway's own loader: readable, private, well-formed key files.
+            if cfg.services().contains(&rt_config::ServiceKind::Gateway) {
+                crate::run::gateway::load_keys(cfg.gateway())
+                    .map_err(|e| anyhow::anyhow!("{}: {e:#}", file.display()))?;
+            }
+            Ok(cfg)
+        });
+    match loaded {
         Ok(cfg) => {
             for w in cfg.rendered_warnings() {
-                eprintln!("{w}");
+                crate::errln!("{w}");
             }
             let text = cfg.to_toml().map_err(|e| {
                 anyhow::anyhow!("{}: valid, but printing it failed: {e}", file.display())
             })?;
-            println!(
+            crate::outln!(
                 "# {}: valid. Resolved values: defaults filled in, paths absolute.",
                 file.display()
             );
-            print!("{text}");
+            crate::output::write(crate::output::Stream::Stdout, format_args!("{text}"));
             Ok(ExitCode::SUCCESS)
         }
         Err(e) => {
-            eprintln!("{e}");
+            crate::errln!("{e}");
             Ok(ExitCode::FAILURE)
         }
     }

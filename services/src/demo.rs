@@ -5,7 +5,7 @@
 //! simulation of the same scenario, with the per-topic latency percentiles of the stack.
 
 use crate::experiment::ArchSelection;
-use crate::link::keys::{generate_key, write_key_file};
+use crate::keygen::LocalKeys;
 use crate::netem::{Netem, NetemConfig};
 use crate::operator::config::{Input, OperatorConfig, OperatorSection};
 use crate::operator::{OperatorRun, print_report, write_report};
@@ -92,6 +92,7 @@ fn stack_file(
     arch: Architecture,
     gateway: SocketAddr,
     tag: &str,
+    keys: &LocalKeys,
 ) -> anyhow::Result<StackFile> {
     let f = &scenario.file;
     let mut stack = StackSection::new(
@@ -122,8 +123,11 @@ fn stack_file(
     t.sensors = f.remote.sensors;
     file.control.period_ms = (f.remote.robot.period_s * 1000.0).round() as u64;
     let real_map = dir.join("real-map.toml");
-    std::fs::write(&real_map, map_toml(&scenario.real_map))
-        .context("demo: writing the real map")?;
+    let text = scenario
+        .real_map
+        .to_toml_string()
+        .context("demo: the real map as TOML")?;
+    std::fs::write(&real_map, text).context("demo: writing the real map")?;
     file.plant_sim = PlantSimSection {
         map: Some(real_map),
         start: f.start,
@@ -132,40 +136,9 @@ fn stack_file(
         ..PlantSimSection::default()
     };
     file.gateway.listen = gateway.to_string();
-    file.gateway.key_file = dir.join("link.key");
+    file.gateway.key_file = keys.robot_key.clone();
+    file.gateway.operators = vec![keys.allowed("demo")];
     Ok(file)
-}
-
-/// A map as TOML again (the stack reads its map from a file).
-fn map_toml(m: &teleop::env::Map) -> String {
-    use std::fmt::Write as _;
-    let mut s = format!(
-        "width-cm = {}\nheight-cm = {}\n",
-        m.width_cm(),
-        m.height_cm()
-    );
-    for r in m.rects() {
-        let _ = write!(
-            s,
-            "[[rect]]\nx-cm = {}\ny-cm = {}\nw-cm = {}\nh-cm = {}\n",
-            r.x_cm, r.y_cm, r.w_cm, r.h_cm
-        );
-    }
-    for c in m.circles() {
-        let _ = write!(
-            s,
-            "[[circle]]\nx-cm = {}\ny-cm = {}\nr-cm = {}\n",
-            c.x_cm, c.y_cm, c.r_cm
-        );
-    }
-    for g in m.segments() {
-        let _ = write!(
-            s,
-            "[[segment]]\nx1-cm = {}\ny1-cm = {}\nx2-cm = {}\ny2-cm = {}\n",
-            g.x1_cm, g.y1_cm, g.x2_cm, g.y2_cm
-        );
-    }
-    s
 }
 
 fn yonder(args: &[&str]) -> Command {
@@ -221,10 +194,10 @@ fn run_one(
 ) -> anyhow::Result<DemoResult> {
     let dir = work.join(arch.name());
     std::fs::create_dir_all(&dir)?;
-    let key = dir.join("link.key");
-    write_key_file(&key, &generate_key()?, true)?;
+    let keys =
+        LocalKeys::create(&dir).context("demo: making the robot's and the operator's keys")?;
     let gateway: SocketAddr = format!("127.0.0.1:{}", free_udp_port()?).parse()?;
-    let file = stack_file(&dir, scenario, arch, gateway, arch.name())?;
+    let file = stack_file(&dir, scenario, arch, gateway, arch.name(), &keys)?;
     let config = dir.join("stack.toml");
     std::fs::write(&config, toml::to_string_pretty(&file)?)?;
     // Refuse early, with the stack's own message, if the generated config is not valid.
@@ -270,7 +243,9 @@ fn run_one(
     let section = OperatorSection {
         gateway: front.to_string(),
         bind: "127.0.0.1:0".into(),
-        key_file: key.clone(),
+        key_file: keys.operator_key.clone(),
+        robot_public_key: keys.robot_public.to_hex(),
+        psk_file: None,
         scenario: args.scenario.canonicalize()?,
         architecture: arch.name().into(),
         input: Input::Scenario,
@@ -362,7 +337,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let work = std::env::temp_dir().join(format!("yonder-demo-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
     let mut results = Vec::new();
-    for arch in args.arch.list() {
+    for arch in crate::experiment::runnable(&args.scenario, &scenario, &args.arch)? {
         if shutdown.is_requested() {
             break;
         }
@@ -388,10 +363,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         results,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_summary(&report);
-        println!("reports, CSV and plots: {}", args.out.display());
+        crate::outln!("reports, CSV and plots: {}", args.out.display());
     }
     if args.keep {
         tracing::info!("working directory kept at {}", work.display());
@@ -408,6 +383,10 @@ fn print_result(r: &DemoResult) {
         notices: Vec::new(),
         pings: Vec::new(),
         dropped_datagrams: r.dropped_datagrams,
+        stop_sends: Vec::new(),
+        stop_acks: Vec::new(),
+        initiations: 0,
+        sessions: 0,
         clock: Default::default(),
         schedule_jumps: 0,
         rx: Default::default(),
@@ -419,9 +398,9 @@ fn print_result(r: &DemoResult) {
         issue_lateness: crate::health::new_histogram(),
         wake_lateness: crate::health::new_histogram(),
     });
-    println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
+    crate::outln!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {
-        println!(
+        crate::outln!(
             "    {:<18} at {:<16} {:>6.1} Hz  p50 {:>9.3} ms  p99 {:>9.3} ms  max {:>9.3} ms",
             t.name,
             t.service,
@@ -434,21 +413,32 @@ fn print_result(r: &DemoResult) {
 }
 
 fn print_summary(report: &DemoReport) {
-    println!(
+    crate::outln!(
         "\nscenario {} (seed {}): real processes and sockets beside the deterministic simulation",
-        report.scenario, report.seed
+        report.scenario,
+        report.seed
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "arch", "err rms cm", "err max cm", "Δt final s", "Δt max s", "executed"
+        "arch",
+        "err rms cm",
+        "err max cm",
+        "Δt final s",
+        "Δt max s",
+        "executed"
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "", "demo / sim", "demo / sim", "demo / sim", "demo / sim", ""
+        "",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        ""
     );
     for r in &report.results {
         let (m, s) = (&r.metrics, &r.simulated);
-        println!(
+        crate::outln!(
             "{:<7} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>10}",
             m.arch,
             fmt_opt(m.path_error_rms_cm, 2),

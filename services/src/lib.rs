@@ -8,8 +8,9 @@
 //!
 //! The tools: `yonder config check` ([`config_cmd`]), the supervising launcher `yonder
 //! launch` ([`launch`]), the live monitor `yonder stats` ([`stats`]), and recording, replay and
-//! the live Foxglove view ([`recording`]). The checks of the fuzz targets and the hostile-input
-//! test ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
+//! the live Foxglove view ([`recording`]); what they print goes through [`output`], so a closed
+//! pipe never fails them. The checks of the fuzz targets and the hostile-input test
+//! ([`fuzzing`]); headless Chromium for the browser console's tests and benchmark
 //! ([`browser`]).
 //!
 //! Services are thin: read inputs from the bus, call a pure `teleop` step, publish outputs,
@@ -33,10 +34,10 @@ pub mod health;
 pub mod inject;
 pub mod keygen;
 pub mod launch;
-pub mod link;
 pub mod logging;
 pub mod netem;
 pub mod operator;
+pub mod output;
 pub mod plot;
 pub mod recording;
 pub mod run;
@@ -45,7 +46,13 @@ pub mod sd_notify;
 pub mod serial;
 pub mod shutdown;
 pub mod stack;
+pub mod stack_claim;
 pub mod stats;
+#[cfg(test)]
+pub(crate) mod test_support;
+
+/// The internet link's protocol (the `link` crate), under the name the services always used.
+pub use ::link;
 
 pub use bus::{Bus, BusConfig, BusError, PortError, Pub, PublishError, Sub};
 pub use clock::{MonotonicClock, PeriodicTimer, Tick, monotonic_ns, sleep_until_ns};

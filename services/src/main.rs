@@ -32,7 +32,7 @@ enum Command {
     Launch(services::launch::LaunchArgs),
     /// Live rates, latencies, loop timing and liveness of a running stack.
     Stats(services::stats::StatsArgs),
-    /// Create the link's pre-shared key (a file only the operator PC and the robot PC hold).
+    /// Make a key pair for the robot or an operator (or the optional pre-shared key).
     Keygen(services::keygen::KeygenArgs),
     /// The link emulator: a UDP proxy that applies the delay models in each direction.
     Netem(services::netem::NetemArgs),
@@ -44,10 +44,22 @@ enum Command {
     Version,
 }
 
-fn main() -> anyhow::Result<ExitCode> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
     services::logging::init(process_name(&cli.command));
-    match cli.command {
+    match dispatch(cli.command) {
+        Ok(code) => code,
+        Err(e) => {
+            // Every cause on one line, for a person (no backtrace), and no panic when stderr is
+            // closed.
+            services::errln!("Error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Demo(a) => services::demo::run(&a)?,
         Command::Experiment(a) => services::experiment::run(&a)?,
         Command::Run(a) => services::run::run(&a)?,
@@ -64,10 +76,11 @@ fn main() -> anyhow::Result<ExitCode> {
             services::recording::replay::run(&a)?;
         }
         Command::Version => {
-            println!("yonder {}", env!("CARGO_PKG_VERSION"));
+            services::outln!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {
-                println!("  {name}");
+                services::outln!("  {name}");
             }
+            println!("  link wire version {}", services::link::wire::VERSION);
         }
     }
     Ok(ExitCode::SUCCESS)
@@ -101,11 +114,11 @@ fn message_versions() -> [&'static str; 8] {
     [
         VisionPoseV1::TYPE_NAME,
         RobotRangesV1::TYPE_NAME,
-        WheelCmdV1::TYPE_NAME,
-        OperatorCommandV1::TYPE_NAME,
-        FilterCommandV1::TYPE_NAME,
-        RemoteFeedbackV1::TYPE_NAME,
+        WheelCmdV2::TYPE_NAME,
+        OperatorCommandV2::TYPE_NAME,
+        FilterCommandV2::TYPE_NAME,
+        RemoteFeedbackV2::TYPE_NAME,
         HealthV1::TYPE_NAME,
-        LinkStateV1::TYPE_NAME,
+        LinkStateV2::TYPE_NAME,
     ]
 }

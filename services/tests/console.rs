@@ -171,7 +171,7 @@ fn take_control(b: &mut Browser, tab: &Tab) {
 }
 
 /// filter/command samples after `t`.
-fn commands_after(rec: &Recorder<FilterCommandV1>, t: Instant) -> Vec<FilterCommandV1> {
+fn commands_after(rec: &Recorder<FilterCommandV2>, t: Instant) -> Vec<FilterCommandV2> {
     rec.samples()
         .into_iter()
         .filter(|(s, _)| *s > t)
@@ -353,6 +353,8 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     };
     let o = operator("console-keys", 120.0);
     let cmds = Recorder::start(&o.stack.bus, FILTER_COMMAND_TOPIC);
+    let ops = Recorder::start(&o.stack.bus, OPERATOR_COMMAND_TOPIC);
+    let wheels = Recorder::start(&o.stack.bus, ROBOT_WHEEL_CMD_TOPIC);
     let truth = TruthRecorder::start(&o.stack.bus);
     let tab = open(&mut b, &o.url);
     wait(&mut b, &tab, "yonder.state.link.up === true", 30);
@@ -380,8 +382,15 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     save(&mut b, &tab, "2-keys.png");
 
     // STOP, clicked where it is drawn.
+    let clicked = Instant::now();
     click_id(&mut b, &tab, "stop");
-    wait(&mut b, &tab, "yonder.state.stop.state === 'sent'", 10);
+    // Sent at once, resent until the robot acknowledges it: the page says so.
+    wait(
+        &mut b,
+        &tab,
+        "yonder.state.stop.state === 'acknowledged'",
+        20,
+    );
     let stopped_at = Instant::now();
     // The robot comes to rest: no motion over the last second of truth samples.
     wait_until("the real robot at rest", 30, || {
@@ -393,12 +402,17 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
             .collect();
         window.len() > 10 && window.iter().all(|(_, p)| p.distance(last) < 0.2)
     });
-    // It stays stopped while the console sends its zero commands: over the next 12 commands
-    // the robot does not move, and every command it gets is zero.
+    // It stays stopped while the console stands still: over the next 12 steps the robot does
+    // not move, and nothing that reaches the controller would move it (the local site sends
+    // nothing while a stop holds; a resent stop is zero).
+    let step_at_rest = eval(&mut b, &tab, "yonder.state.step").as_u64().unwrap();
     let at_rest = Instant::now();
-    wait_until("12 commands after the stop", 60, || {
-        commands_after(&cmds, at_rest).len() >= 12
-    });
+    wait(
+        &mut b,
+        &tab,
+        &format!("yonder.state.step >= {}", step_at_rest + 12),
+        60,
+    );
     let after: Vec<_> = commands_after(&cmds, at_rest);
     assert!(
         after
@@ -409,7 +423,23 @@ fn keys_in_the_page_reach_filter_command_and_stop_stops_the_robot_until_it_drive
     let drift = moved(&truth, at_rest);
     assert!(drift < 0.5, "the stopped robot moved {drift:.2} cm");
     let s = eval(&mut b, &tab, "yonder.state.stop");
-    assert_eq!(s["state"], "sent", "{s}");
+    assert_eq!(s["state"], "acknowledged", "{s}");
+    // The robot carried the page's stop out within 3 control periods of its arrival at the
+    // gateway (by the stamps on the bus), and held still since.
+    let held_until = services::clock::monotonic_ns() as u64;
+    let stop = ops
+        .samples()
+        .into_iter()
+        .find(|(t, c)| *t > clicked && c.kind() == Some(CommandKind::Stop))
+        .expect("the page's stop on operator/command")
+        .1;
+    let (ticks, still) = ticks_to_stop(&wheels.samples(), stop.arrival_ns, held_until);
+    println!("the page's stop: executed {ticks} control tick(s) after its arrival");
+    assert!(
+        ticks <= 3,
+        "the stop took {ticks} control periods after its arrival"
+    );
+    assert!(still, "the robot moved while the stop held");
     save(&mut b, &tab, "3-stopped.png");
     // Driving again releases it.
     arrow(&mut b, &tab, "ArrowUp");
@@ -732,12 +762,7 @@ fn ws_request(addr: SocketAddr, host: &str, origin: &str, path: &str) -> String 
 fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
     let _t = turn();
     let dir = TempDir::new("console-attack");
-    services::link::keys::write_key_file(
-        &dir.0.join("link.key"),
-        &services::link::keys::generate_key().unwrap(),
-        false,
-    )
-    .unwrap();
+    let keys = services::keygen::LocalKeys::create(&dir.0).unwrap();
     let start = |web: &str| {
         let cfg = dir
             .0
@@ -745,7 +770,8 @@ fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
         std::fs::write(
             &cfg,
             format!(
-                "[operator]\ngateway = \"127.0.0.1:9\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\nstatus = false\nweb = \"{web}\"\n",
+                "[operator]\ngateway = \"127.0.0.1:9\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\nrobot-public-key = \"{}\"\nscenario = \"{}\"\nstatus = false\nweb = \"{web}\"\n",
+                keys.robot_public,
                 repo("scenarios/thesis-sim.toml").display()
             ),
         )
@@ -789,7 +815,7 @@ fn the_console_refuses_other_origins_foreign_hosts_missing_tokens_and_junk() {
         page.starts_with("HTTP/1.1 200") && page.contains("Content-Security-Policy"),
         "{page}"
     );
-    assert!(!page.contains("link.key"));
+    assert!(!page.contains("operator.key"));
     for junk in [
         "\r\n\r\n",
         "GET\r\n\r\n",
@@ -965,7 +991,7 @@ fn wasd_the_joystick_a_gamepad_and_a_click_on_the_map_drive_the_robot() {
         &tab,
         "window.__pad.axes = [0, 0]; window.__pad.buttons[0].pressed = true; true",
     );
-    wait(&mut b, &tab, "yonder.state.stop.state === 'sent'", 20);
+    wait(&mut b, &tab, "yonder.state.stop.state !== 'driving'", 20);
     eval(
         &mut b,
         &tab,

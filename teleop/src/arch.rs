@@ -17,7 +17,9 @@
 //! ```
 
 use crate::control::ExecutionMode;
+use crate::scenario::ScenarioFile;
 use crate::supervisor::ObstacleGuardParams;
+use crate::validate::{Violations, number};
 use std::fmt;
 use std::str::FromStr;
 
@@ -106,6 +108,40 @@ impl Architecture {
     /// The obstacle guard's parameters where the architecture has one.
     pub fn guard(self, params: ObstacleGuardParams) -> Option<ObstacleGuardParams> {
         self.uses_guard().then_some(params)
+    }
+
+    /// The Command Filter releases the backlog every T_p (III and final), so T_r ≤ T_p < T must
+    /// hold; the other architectures never use T_p.
+    pub fn uses_processing_time(self) -> bool {
+        matches!(self, Architecture::III | Architecture::Final)
+    }
+
+    /// The rules `file` must satisfy for this architecture on top of
+    /// [`ScenarioFile::validate`]: T_r ≤ T_p < T where T_p is used. A scenario whose T equals
+    /// T_r is valid, and runs in direct, I and II only.
+    pub fn violations(self, file: &ScenarioFile) -> Violations {
+        let mut v = Violations::new();
+        let (t, tr) = (file.local.period_s, file.remote.robot.period_s);
+        let tp = file.remote.filter.processing_time_s;
+        if self.uses_processing_time() && tp.is_finite() && (tp < tr - 1e-12 || tp >= t) {
+            v.push(
+                "remote.filter.processing-time-s",
+                number(tp),
+                format!(
+                    "architecture {self} needs T_r <= T_p < T, i.e. at least \
+                     remote.robot.period-s = {} and less than local.period-s = {}{}",
+                    number(tr),
+                    number(t),
+                    if t <= tr {
+                        ": no T_p fits when T = T_r; run direct, I or II, or make local.period-s \
+                         a larger multiple of remote.robot.period-s"
+                    } else {
+                        ""
+                    }
+                ),
+            );
+        }
+        v
     }
 }
 

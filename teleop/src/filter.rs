@@ -17,7 +17,9 @@ pub struct QueuedCommand {
     /// The operator's command index i.
     pub index: u32,
     /// The link epoch the command was issued in (carried through unchanged).
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The operator stop it was issued after (carried through unchanged).
+    pub after_stop: u32,
     pub twist: Twist,
     /// The operator's issue time on this site's clock (carried through unchanged).
     pub issue_ns: i64,
@@ -29,7 +31,8 @@ pub struct QueuedCommand {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FilteredCommand {
     pub index: u32,
-    pub epoch: u32,
+    pub epoch: u64,
+    pub after_stop: u32,
     pub twist: Twist,
     pub issue_ns: i64,
     pub arrival_ns: i64,
@@ -71,13 +74,7 @@ impl FilterParams {
             0.001,
             60.0,
         );
-        v.range_int(
-            prefix,
-            "queue-capacity",
-            self.queue_capacity as i64,
-            1,
-            1 << 20,
-        );
+        v.range_int(prefix, "queue-capacity", self.queue_capacity, 1, 1 << 20);
     }
 }
 
@@ -311,6 +308,7 @@ impl Atomic for CommandFilterModel {
                     .map(|(c, accept_ns)| FilteredCommand {
                         index: c.index,
                         epoch: c.epoch,
+                        after_stop: c.after_stop,
                         twist: c.twist,
                         issue_ns: c.issue_ns,
                         arrival_ns: c.arrival_ns,
@@ -368,7 +366,7 @@ impl Atomic for CommandFilterModel {
 /// let mut out = Vec::new();
 /// // Three commands bunched by the link arrive within 10 ms...
 /// for (index, arrival_ns) in [(0, 1_000_000), (1, 5_000_000), (2, 11_000_000)] {
-///     let c = QueuedCommand { index, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, arrival_ns };
+///     let c = QueuedCommand { index, epoch: 0, after_stop: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0, arrival_ns };
 ///     filter.arrive(c, &mut |e| out.push(e));
 /// }
 /// filter.advance_to(5 * T, &mut |e| out.push(e));
@@ -468,6 +466,7 @@ mod tests {
                 QueuedCommand {
                     index: k as u32,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::new(k as f64, 0.0),
                     issue_ns: 0,
                     arrival_ns: a,
@@ -619,6 +618,7 @@ mod tests {
                 QueuedCommand {
                     index: k,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::ZERO,
                     issue_ns: 0,
                     arrival_ns: 0,
@@ -644,6 +644,7 @@ mod tests {
                 QueuedCommand {
                     index: k,
                     epoch: 0,
+                    after_stop: 0,
                     twist: Twist::ZERO,
                     issue_ns: 0,
                     arrival_ns: 10,
@@ -659,6 +660,7 @@ mod tests {
             QueuedCommand {
                 index: 9,
                 epoch: 0,
+                after_stop: 0,
                 twist: Twist::ZERO,
                 issue_ns: 0,
                 arrival_ns: s_to_ns(11.0),
@@ -685,6 +687,7 @@ mod tests {
         let c = QueuedCommand {
             index: 0,
             epoch: 0,
+            after_stop: 0,
             twist: Twist::new(f64::NAN, 0.0),
             issue_ns: 0,
             arrival_ns: 0,

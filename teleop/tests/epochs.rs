@@ -28,7 +28,7 @@ fn lossy(loss: f64) -> teleop::scenario::Scenario {
 }
 
 /// When an announcement of `epoch` or of a newer one first reached the operator.
-fn first_arrival_of_epoch_at_least(trace: &Trace, epoch: u32) -> Option<i64> {
+fn first_arrival_of_epoch_at_least(trace: &Trace, epoch: u64) -> Option<i64> {
     trace
         .announcements
         .iter()

@@ -85,12 +85,12 @@ pub struct RecordArgs {
 pub enum Sample {
     Pose(VisionPoseV1),
     Ranges(RobotRangesV1),
-    Wheel(WheelCmdV1),
-    Operator(OperatorCommandV1),
-    Filter(FilterCommandV1),
-    Feedback(RemoteFeedbackV1),
+    Wheel(WheelCmdV2),
+    Operator(OperatorCommandV2),
+    Filter(FilterCommandV2),
+    Feedback(RemoteFeedbackV2),
     Health(HealthV1),
-    Link(LinkStateV1),
+    Link(LinkStateV2),
 }
 
 impl Sample {
@@ -713,12 +713,16 @@ fn file_thread(
 }
 
 fn print_summary(topics: &[String], c: &[TopicCounters], files: &FileResult) {
-    println!(
+    crate::outln!(
         "{:<24} {:>10} {:>8} {:>10} {:>10}",
-        "TOPIC", "RECEIVED", "MISSED", "QUEUE FULL", "WRITTEN"
+        "TOPIC",
+        "RECEIVED",
+        "MISSED",
+        "QUEUE FULL",
+        "WRITTEN"
     );
     for (t, c) in topics.iter().zip(c) {
-        println!(
+        crate::outln!(
             "{:<24} {:>10} {:>8} {:>10} {:>10}",
             t,
             c.received.load(Ordering::Relaxed),
@@ -729,7 +733,7 @@ fn print_summary(topics: &[String], c: &[TopicCounters], files: &FileResult) {
     }
     if let Ok(files) = files {
         for f in files {
-            println!("wrote {} ({} messages)", f.path.display(), f.messages);
+            crate::outln!("wrote {} ({} messages)", f.path.display(), f.messages);
         }
     }
 }

@@ -5,6 +5,10 @@
 //!
 //! The loop runs on absolute deadlines, counts overruns, records wake-up lateness and compute
 //! time, and allocates nothing per tick but the one block iceoryx2 boxes per loan.
+//!
+//! The link's policies live in the [`Controller`]: the latched operator stop and the
+//! `[control] on-link-silence` rule; this service only hands it the stop ids, the commands'
+//! `after_stop` and, from `link/state`, when the gateway last heard the driving operator.
 
 use super::common::{Service, finish};
 use super::convert::{control_input, pose_sample, range_sample, wheel_message};
@@ -15,7 +19,7 @@ use ipc_types::*;
 use rt_config::{ServiceKind, StackConfig};
 use std::path::Path;
 use teleop::Pose;
-use teleop::control::Controller;
+use teleop::control::{Controller, LinkSilence};
 use teleop::remote::{RemoteControl, RemoteParams};
 
 /// Everything one control tick computes, without the ports: [`RemoteControl`] between
@@ -36,7 +40,21 @@ impl ControlCore {
 
     /// The controller a stack configuration describes: what `yonder run control` runs.
     pub fn from_config(cfg: &StackConfig) -> anyhow::Result<Self> {
-        Self::new(&remote_params(cfg), cfg.plant_sim().start.pose())
+        let mut core = Self::new(&remote_params(cfg), cfg.plant_sim().start.pose())?;
+        core.set_link_silence(cfg.control().on_link_silence.policy());
+        Ok(core)
+    }
+
+    /// See [`Controller::set_link_silence`].
+    pub fn set_link_silence(&mut self, policy: LinkSilence) {
+        self.control.set_link_silence(policy);
+    }
+
+    /// `link/state`: the gateway last heard the driving operator at `last_rx_ns`.
+    pub fn on_link_state(&mut self, l: &LinkStateV2) {
+        if l.last_rx_ns != 0 {
+            self.control.heard(stamp_i64(l.last_rx_ns));
+        }
     }
 
     pub fn controller(&self) -> &Controller {
@@ -44,12 +62,12 @@ impl ControlCore {
     }
 
     /// See [`Controller::start_unsynchronised`].
-    pub fn start_unsynchronised(&mut self, epoch: u32) {
+    pub fn start_unsynchronised(&mut self, epoch: u64) {
         self.control.start_unsynchronised(epoch);
     }
 
     /// A Command Filter output (or a stop it forwarded). An unknown kind never moves the robot.
-    pub fn on_filter_command(&mut self, c: &FilterCommandV1) {
+    pub fn on_filter_command(&mut self, c: &FilterCommandV2) {
         if let Some(input) = control_input(c) {
             self.control.on_input(&input);
         }
@@ -64,7 +82,7 @@ impl ControlCore {
     }
 
     /// One tick at `now_ns`: the wheel command to publish.
-    pub fn tick(&mut self, now_ns: i64) -> WheelCmdV1 {
+    pub fn tick(&mut self, now_ns: i64) -> WheelCmdV2 {
         wheel_message(&self.control.tick(now_ns))
     }
 }
@@ -74,10 +92,12 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
     let cfg = &svc.cfg;
     let mut core = ControlCore::from_config(cfg)?;
     // A (re)started controller knows nothing of the path the operator drove: it announces a new
-    // epoch at the robot's posture. Milliseconds of the monotonic clock keep epochs increasing
-    // across restarts.
-    core.start_unsynchronised((monotonic_ns() / 1_000_000) as u32);
+    // epoch at the robot's posture. Milliseconds of the monotonic clock, in 64 bits, keep
+    // epochs increasing across restarts for 584 million years of uptime (32 bits wrapped after
+    // 49.7 days, and a restarted control then announced an epoch older than the others knew).
+    core.start_unsynchronised(epoch_base(monotonic_ns()));
     let mut commands = svc.bus.subscriber_on(FILTER_COMMAND_TOPIC)?;
+    let mut link = svc.bus.subscriber_on(LINK_STATE_TOPIC)?;
     let mut poses = svc.bus.subscriber_on(VISION_POSE_TOPIC)?;
     let mut ranges = svc.bus.subscriber_on(ROBOT_RANGES_TOPIC)?;
     let mut wheel = svc.bus.publisher_on(ROBOT_WHEEL_CMD_TOPIC)?;
@@ -94,6 +114,9 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         if svc.watchdog.tick(now).is_err() {
             health.count_error();
         }
+        if let Some(l) = link.latest(now) {
+            core.on_link_state(&l);
+        }
         commands.drain(now, |c| core.on_filter_command(c));
         if let Some(p) = poses.latest(now) {
             core.on_pose(&p);
@@ -103,7 +126,7 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         }
         let cmd = core.tick(now);
         // Without a pose the robot is held: the service is alive but not doing its job.
-        health.set_state(if cmd.flags & WheelCmdV1::NO_POSE != 0 {
+        health.set_state(if cmd.flags & WheelCmdV2::NO_POSE != 0 {
             ServiceState::Degraded
         } else {
             ServiceState::Running
@@ -118,15 +141,21 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         let _ = health.tick(
             monotonic_ns(),
             &mut [&mut stats],
-            &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+            &mut [
+                &mut commands,
+                &mut poses,
+                &mut ranges,
+                &mut wheel,
+                &mut link,
+            ],
         );
     }
     svc.stopping();
     // Leave the plant a stop, so it does not wait for its watchdog.
-    let stop = WheelCmdV1 {
-        flags: WheelCmdV1::STOP,
+    let stop = WheelCmdV2 {
+        flags: WheelCmdV2::STOP,
         tick: u64::MAX,
-        ..WheelCmdV1::default()
+        ..WheelCmdV2::default()
     };
     let _ = wheel.publish(stop, monotonic_ns());
     tracing::info!(
@@ -141,9 +170,20 @@ pub fn run(config: &Path) -> anyhow::Result<()> {
         health,
         monotonic_ns(),
         &mut [&mut stats],
-        &mut [&mut commands, &mut poses, &mut ranges, &mut wheel],
+        &mut [
+            &mut commands,
+            &mut poses,
+            &mut ranges,
+            &mut wheel,
+            &mut link,
+        ],
     );
     Ok(())
+}
+
+/// The first epoch of a control process started at `now_ns` (monotonic): the clock in ms.
+pub fn epoch_base(now_ns: i64) -> u64 {
+    u64::try_from(now_ns / 1_000_000).unwrap_or(0)
 }
 
 #[cfg(test)]
@@ -164,13 +204,13 @@ mod tests {
         }
     }
 
-    fn command(index: u32, v: f64, emit: i64) -> FilterCommandV1 {
-        FilterCommandV1 {
+    fn command(index: u32, v: f64, emit: i64) -> FilterCommandV2 {
+        FilterCommandV2 {
             index,
             v_cm_s: v,
             emit_ns: stamp_u64(emit),
             kind: CommandKind::Command as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         }
     }
 
@@ -179,13 +219,13 @@ mod tests {
         let mut c = core(Architecture::III);
         c.on_filter_command(&command(0, 20.0, 0));
         let cmd = c.tick(50_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::NO_POSE, WheelCmdV1::NO_POSE);
+        assert_eq!(cmd.flags & WheelCmdV2::NO_POSE, WheelCmdV2::NO_POSE);
         assert_eq!(cmd.v_cm_s, 0.0);
         // A stale pose is no pose.
         c.on_pose(&pose(0.0, 0));
         assert_eq!(
-            c.tick(500_000_000).flags & WheelCmdV1::NO_POSE,
-            WheelCmdV1::NO_POSE
+            c.tick(500_000_000).flags & WheelCmdV2::NO_POSE,
+            WheelCmdV2::NO_POSE
         );
     }
 
@@ -197,7 +237,7 @@ mod tests {
         let cmd = c.tick(50_000_000);
         assert_eq!((cmd.started_first, cmd.started_count), (0, 1));
         assert!(cmd.v_cm_s > 0.0);
-        assert_eq!(cmd.flags & WheelCmdV1::ACTIVE, WheelCmdV1::ACTIVE);
+        assert_eq!(cmd.flags & WheelCmdV2::ACTIVE, WheelCmdV2::ACTIVE);
     }
 
     #[test]
@@ -208,7 +248,7 @@ mod tests {
             c.on_pose(&pose(0.0, k * 50_000_000));
             let cmd = c.tick(k * 50_000_000);
             assert!(cmd.v_cm_s <= 0.0);
-            assert_eq!(cmd.flags & WheelCmdV1::SAFETY_STOP, WheelCmdV1::SAFETY_STOP);
+            assert_eq!(cmd.flags & WheelCmdV2::SAFETY_STOP, WheelCmdV2::SAFETY_STOP);
         }
     }
 
@@ -216,14 +256,80 @@ mod tests {
     fn stop_starts_a_new_epoch_and_flags_resync() {
         let mut c = core(Architecture::III);
         c.on_pose(&pose(0.0, 0));
-        c.on_filter_command(&FilterCommandV1 {
+        c.on_filter_command(&FilterCommandV2 {
             kind: CommandKind::Stop as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         });
         let cmd = c.tick(10_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
+        assert_eq!(cmd.flags & WheelCmdV2::RESYNC, WheelCmdV2::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 1));
         assert_eq!(cmd.resync(), Some(ResyncReason::OperatorStop));
+    }
+
+    /// A control restarted after 49.7 days of uptime (the old 32-bit epoch's wrap) announces
+    /// an epoch above its predecessor's, and the commands of that epoch run.
+    #[test]
+    fn epochs_started_across_the_old_32_bit_wrap_keep_growing() {
+        let before_wrap = (u64::from(u32::MAX) - 10_000) as i64 * 1_000_000;
+        let after_wrap = (u64::from(u32::MAX) + 10_000) as i64 * 1_000_000;
+        let mut old = core(Architecture::III);
+        old.start_unsynchronised(epoch_base(before_wrap));
+        old.on_pose(&pose(0.0, before_wrap));
+        let announced_before = old.tick(before_wrap + 1).epoch;
+        let mut restarted = core(Architecture::III);
+        restarted.start_unsynchronised(epoch_base(after_wrap));
+        restarted.on_pose(&pose(0.0, after_wrap));
+        let announced = restarted.tick(after_wrap + 1).epoch;
+        assert!(
+            announced > announced_before,
+            "{announced} <= {announced_before}"
+        );
+        assert!(announced > u64::from(u32::MAX));
+        let mut c = command(0, 20.0, after_wrap + 2);
+        c.epoch = announced;
+        restarted.on_filter_command(&c);
+        restarted.on_pose(&pose(0.0, after_wrap + 50_000_000));
+        let cmd = restarted.tick(after_wrap + 50_000_000);
+        assert_eq!((cmd.started_first, cmd.started_count), (0, 1));
+    }
+
+    #[test]
+    fn a_latched_stop_is_reported_and_released_by_a_later_command() {
+        let mut c = core(Architecture::III);
+        c.on_pose(&pose(0.0, 0));
+        c.on_filter_command(&FilterCommandV2 {
+            kind: CommandKind::Stop as u8,
+            stop_id: 2,
+            ..FilterCommandV2::default()
+        });
+        let cmd = c.tick(10_000_000);
+        assert_eq!((cmd.stop_ack, cmd.resync_reason), (2, 1));
+        assert_ne!(cmd.flags & WheelCmdV2::STOP_LATCHED, 0);
+        let mut drive = command(0, 20.0, 20_000_000);
+        drive.epoch = 1;
+        drive.after_stop = 2;
+        c.on_filter_command(&drive);
+        c.on_pose(&pose(0.0, 40_000_000));
+        let cmd = c.tick(50_000_000);
+        assert_eq!(cmd.flags & WheelCmdV2::STOP_LATCHED, 0);
+        assert!(cmd.v_cm_s > 0.0);
+    }
+
+    #[test]
+    fn link_silence_from_link_state_stops_the_robot_after_the_configured_time() {
+        let mut c = core(Architecture::III);
+        c.set_link_silence(LinkSilence::StopAfter {
+            after_ns: 200_000_000,
+        });
+        c.on_link_state(&LinkStateV2 {
+            last_rx_ns: 1_000_000,
+            ..LinkStateV2::default()
+        });
+        c.on_pose(&pose(0.0, 0));
+        assert_eq!(c.tick(100_000_000).resync_reason, 0);
+        c.on_pose(&pose(0.0, 200_000_000));
+        let cmd = c.tick(201_000_000);
+        assert_eq!(cmd.resync_reason, 7, "{cmd:?}");
     }
 
     #[test]
@@ -232,15 +338,15 @@ mod tests {
         c.on_pose(&pose(0.0, 0));
         c.on_filter_command(&command(0, 10.0, 0));
         c.tick(10_000_000);
-        c.on_filter_command(&FilterCommandV1 {
+        c.on_filter_command(&FilterCommandV2 {
             kind: CommandKind::Resync as u8,
-            ..FilterCommandV1::default()
+            ..FilterCommandV2::default()
         });
         c.on_filter_command(&command(1, 10.0, 20_000_000));
         let cmd = c.tick(60_000_000);
-        assert_eq!(cmd.flags & WheelCmdV1::RESYNC, WheelCmdV1::RESYNC);
+        assert_eq!(cmd.flags & WheelCmdV2::RESYNC, WheelCmdV2::RESYNC);
         assert_eq!((cmd.epoch, cmd.resync_reason), (1, 6));
         assert_eq!(cmd.resync(), Some(ResyncReason::NewSession));
-        assert_eq!(cmd.flags & WheelCmdV1::STOP, WheelCmdV1::STOP, "{cmd:?}");
+        assert_eq!(cmd.flags & WheelCmdV2::STOP, WheelCmdV2::STOP, "{cmd:?}");
     }
 }

@@ -18,12 +18,15 @@ use super::command_filter::FilterCore;
 use super::control::ControlCore;
 use super::gateway::{GatewayCore, Inbound};
 use super::supervisor_feed::FeedCore;
-use crate::link::wire::{self, Direction, Message, NoticeReason};
-use crate::link::{Keys, LinkReceiver, LinkSender, session_id, unix_ms_now};
+use crate::link::fuzz::fuzz_key;
+use crate::link::keys::SecretKey;
+use crate::link::wire::{self, INIT_LEN, Message, NoticeReason};
+use crate::link::{LinkParams, OperatorEvent, OperatorLink};
 use ipc_types::*;
 use rand::{Rng, SeedableRng};
 use rand_pcg::Pcg64;
 use rt_config::GatewaySection;
+use rt_config::config::AllowedOperator;
 use std::net::SocketAddr;
 use teleop::control::ResyncReason;
 use teleop::remote::{
@@ -42,11 +45,13 @@ const TICKS: i64 = 600;
 enum OperatorMsg {
     Command {
         index: u32,
-        epoch: u32,
+        epoch: u64,
+        after_stop: u32,
         twist: Twist,
     },
     Stop {
-        epoch: u32,
+        epoch: u64,
+        stop_id: u32,
     },
     /// The operator restarts: a new session.
     Restart,
@@ -67,11 +72,9 @@ struct Services {
     filter: FilterCore,
     control: ControlCore,
     feed: FeedCore,
-    keys: Keys,
-    operator: LinkSender,
-    sessions: u16,
-    operator_rx: LinkReceiver,
-    unix_ms: u64,
+    /// The operator's key, and its end of the link in the current run.
+    key: SecretKey,
+    operator: OperatorLink,
     from: SocketAddr,
 }
 
@@ -82,44 +85,88 @@ enum Sent {
     Notice(wire::Notice),
 }
 
-const FLAGS_OF_THE_SITE: u32 = wire::FLAG_RESYNC | wire::FLAG_BLOCKED | wire::FLAG_SAFETY_STOP;
+const FLAGS_OF_THE_SITE: u32 =
+    wire::FLAG_RESYNC | wire::FLAG_BLOCKED | wire::FLAG_SAFETY_STOP | wire::FLAG_STOP_LATCHED;
 
-fn gateway_section() -> GatewaySection {
-    let mut g = GatewaySection::default();
+fn gateway_section(operator: &SecretKey) -> GatewaySection {
+    let mut g = GatewaySection {
+        operators: vec![AllowedOperator {
+            name: "operator".into(),
+            public_key: operator.public().to_hex(),
+        }],
+        ..GatewaySection::default()
+    };
     // The link's own rules are not under test: nothing is rate-limited or times out.
     g.link.rate_limit.rate_per_s = 1e6;
     g.link.rate_limit.burst = 1e6;
-    g.link.rate_limit.global_rate_per_s = 1e6;
-    g.link.rate_limit.global_burst = 1e6;
+    g.link.rate_limit.handshake_rate_per_s = 1e6;
+    g.link.rate_limit.handshake_burst = 1e6;
     g.link_timeout_ms = 3_600_000;
     g
 }
 
+/// The operator's end of a new run.
+fn operator_link(key: &SecretKey) -> OperatorLink {
+    OperatorLink::new(
+        key.clone(),
+        fuzz_key(0x40).public(),
+        None,
+        LinkParams::default(),
+        3_600_000_000_000,
+    )
+    .expect("the operator's link")
+}
+
 impl Services {
     fn new(params: &RemoteParams) -> Self {
-        let keys = Keys::from_bytes(&[9u8; 32]);
-        let unix_ms = unix_ms_now();
-        let g = gateway_section();
+        let key = fuzz_key(0x10);
+        let g = gateway_section(&key);
         Self {
-            gateway: GatewayCore::new(keys.clone(), &g, 0, session_id(unix_ms, 7)),
+            gateway: GatewayCore::new(fuzz_key(0x40), None, &g, 0).unwrap(),
             filter: FilterCore::new(params, START_NS),
             control: ControlCore::new(params, Pose::default()).unwrap(),
             feed: FeedCore::default(),
-            operator: LinkSender::new(
-                keys.clone(),
-                Direction::LocalToRemote,
-                session_id(unix_ms, 1),
-            ),
-            sessions: 1,
-            operator_rx: LinkReceiver::new(keys.clone(), Direction::RemoteToLocal, g.link, 0),
-            keys,
-            unix_ms,
+            operator: operator_link(&key),
+            key,
             from: "127.0.0.1:4000".parse().unwrap(),
         }
     }
 
+    /// A new operator run at `t`: the handshake, and the ping that confirms it, through the
+    /// gateway; the run's resync request goes to the filter as the gateway's loop publishes it.
+    fn connect(&mut self, t: i64) {
+        self.operator = operator_link(&self.key);
+        let mut init = [0u8; INIT_LEN];
+        let mut out = [0u8; 2048];
+        // The wall clock of the handshake only has to grow.
+        let unix_ns = 1_800_000_000_000_000_000 + t as u64;
+        assert!(self.operator.poll(t, unix_ns, &mut init).unwrap());
+        let Inbound::Reply { len, .. } = self.gateway.on_datagram(&init, self.from, t, &mut out)
+        else {
+            panic!("the gateway did not answer the handshake")
+        };
+        assert!(matches!(
+            self.operator.receive(&out[..len], t),
+            OperatorEvent::Established { .. }
+        ));
+        let mut buf = [0u8; 2048];
+        let n = self
+            .operator
+            .seal(&Message::Ping(wire::Ping { t1_ns: t }), t, &mut buf)
+            .unwrap();
+        // Its pong is not under test.
+        let _ = self.gateway.on_datagram(&buf[..n], self.from, t, &mut out);
+        let r = self
+            .gateway
+            .take_session_start(t)
+            .expect("a new run asks for a new epoch");
+        let mut msgs = Vec::new();
+        self.filter.on_command(&r, t, &mut |m| msgs.push(m));
+        Self::route(&mut self.control, msgs);
+    }
+
     /// The filter's outputs reach the controller (`filter/command`).
-    fn route(control: &mut ControlCore, msgs: Vec<FilterCommandV1>) {
+    fn route(control: &mut ControlCore, msgs: Vec<FilterCommandV2>) {
         for m in &msgs {
             control.on_filter_command(m);
         }
@@ -138,33 +185,32 @@ impl Services {
             OperatorMsg::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
             } => Message::Command(wire::Command {
                 index,
+                after_stop,
                 epoch,
                 v_cm_s: twist.v,
                 omega_rad_s: twist.omega,
                 issue_ns: t,
             }),
-            OperatorMsg::Stop { epoch } => Message::Stop(wire::Stop { epoch }),
+            OperatorMsg::Stop { epoch, stop_id } => Message::Stop(wire::Stop { epoch, stop_id }),
             OperatorMsg::Restart => {
-                self.sessions += 1;
-                let s = session_id(self.unix_ms, self.sessions);
-                self.operator = LinkSender::new(self.keys.clone(), Direction::LocalToRemote, s);
+                self.connect(t);
                 return false;
             }
         };
         let mut buf = [0u8; 2048];
         let mut out = [0u8; 2048];
         let n = self.operator.seal(&msg, t, &mut buf).unwrap();
-        let inbound = self
-            .gateway
-            .on_datagram(&buf[..n], self.from, t, self.unix_ms, &mut out);
-        // As the gateway's loop: a new session's resync request goes first.
+        let inbound = self.gateway.on_datagram(&buf[..n], self.from, t, &mut out);
         let mut published = Vec::new();
-        if let Some(r) = self.gateway.take_session_start(t) {
-            published.push(r);
-        }
+        assert_eq!(
+            self.gateway.take_session_start(t),
+            None,
+            "a run starts once"
+        );
         let refused = match inbound {
             Inbound::Publish(c) => {
                 published.push(c);
@@ -182,10 +228,9 @@ impl Services {
     }
 
     fn open(&mut self, t: i64, bytes: &[u8], sent: &mut Vec<Sent>) {
-        let rx = self
-            .operator_rx
-            .receive(bytes, self.from, t, self.unix_ms)
-            .unwrap_or_else(|e| panic!("the operator refused the gateway's datagram: {e:?}"));
+        let OperatorEvent::Message(rx) = self.operator.receive(bytes, t) else {
+            panic!("the operator refused the gateway's datagram")
+        };
         match rx.msg {
             Message::Feedback(f) => sent.push(Sent::Feedback(f)),
             Message::Notice(n) => sent.push(Sent::Notice(n)),
@@ -193,7 +238,7 @@ impl Services {
         }
     }
 
-    fn tick(&mut self, t: i64, period: &Period, sent: &mut Vec<Sent>) -> WheelCmdV1 {
+    fn tick(&mut self, t: i64, period: &Period, sent: &mut Vec<Sent>) -> WheelCmdV2 {
         if let Some((x_cm, y_cm, theta_rad, quality, stamp)) = period.pose {
             self.control.on_pose(&VisionPoseV1 {
                 x_cm,
@@ -220,9 +265,9 @@ impl Services {
         let (mut out, mut notice) = ([0u8; 2048], [0u8; 2048]);
         for f in &feedback {
             let (fb, n) = self.gateway.feedback(f, t, &mut out, &mut notice);
-            let len = fb.expect("the gateway sends every feedback to its peer");
+            let (len, _) = fb.expect("the gateway sends every feedback to its peer");
             self.open(t, &out[..len], sent);
-            if let Some(len) = n {
+            if let Some((len, _)) = n {
                 self.open(t, &notice[..len], sent);
             }
         }
@@ -231,7 +276,7 @@ impl Services {
 
     fn announce(&mut self, t: i64, sent: &mut Vec<Sent>) {
         let mut out = [0u8; 2048];
-        if let Some(len) = self.gateway.announce(t, &mut out) {
+        if let Some((len, _)) = self.gateway.announce(t, &mut out) {
             self.open(t, &out[..len], sent);
         }
     }
@@ -250,6 +295,9 @@ fn as_sent(f: &RemoteFeedback, kind: FeedbackKind, sent: &mut Vec<Sent>) {
     if f.safety_stop {
         flags |= wire::FLAG_SAFETY_STOP;
     }
+    if f.stop_latched {
+        flags |= wire::FLAG_STOP_LATCHED;
+    }
     sent.push(Sent::Feedback(wire::Feedback {
         j: f.j,
         epoch: f.epoch,
@@ -259,20 +307,21 @@ fn as_sent(f: &RemoteFeedback, kind: FeedbackKind, sent: &mut Vec<Sent>) {
         ranges_cm: f.ranges,
         pose_ns: f.pose_ns,
         flags,
+        stop_ack: f.stop_ack,
     }));
     let reason = match f.resync {
-        Some(ResyncReason::OperatorStop) => Some(NoticeReason::StopExecuted),
-        Some(ResyncReason::Blocked) => Some(NoticeReason::Blocked),
-        Some(ResyncReason::MissingCommand) => Some(NoticeReason::MissingCommand),
-        Some(ResyncReason::StaleCommand) => Some(NoticeReason::StaleCommand),
+        Some(ResyncReason::OperatorStop) => Some((NoticeReason::StopExecuted, f.stop_ack.into())),
+        Some(ResyncReason::Blocked) => Some((NoticeReason::Blocked, 0)),
+        Some(ResyncReason::MissingCommand) => Some((NoticeReason::MissingCommand, 0)),
+        Some(ResyncReason::StaleCommand) => Some((NoticeReason::StaleCommand, 0)),
         _ => None,
     };
-    if let (FeedbackKind::Announcement, Some(reason)) = (kind, reason) {
+    if let (FeedbackKind::Announcement, Some((reason, detail))) = (kind, reason) {
         sent.push(Sent::Notice(wire::Notice {
             reason,
             index: f.j,
             epoch: f.epoch,
-            detail: 0,
+            detail,
         }));
     }
 }
@@ -288,7 +337,7 @@ fn collect(events: Vec<RemoteEvent>, sent: &mut Vec<Sent>, refused: &mut u32) {
 }
 
 /// The wheel command B published against the tick A computed.
-fn assert_same_tick(a: &ControlTick, b: &WheelCmdV1, what: &str) {
+fn assert_same_tick(a: &ControlTick, b: &WheelCmdV2, what: &str) {
     assert_eq!(b.tick, a.tick, "{what}: tick");
     assert_eq!(b.epoch, a.epoch, "{what}: epoch");
     assert_eq!(
@@ -305,20 +354,20 @@ fn assert_same_tick(a: &ControlTick, b: &WheelCmdV1, what: &str) {
         "{what}: wheels"
     );
     assert_eq!(
-        b.flags & WheelCmdV1::NO_POSE != 0,
+        b.flags & WheelCmdV2::NO_POSE != 0,
         a.pose.is_none(),
         "{what}: no pose"
     );
     assert_eq!(super::convert::tick_report(b), a.report(), "{what}: report");
     if let Some(out) = a.output {
         assert_eq!(
-            b.flags & WheelCmdV1::ACTIVE != 0,
+            b.flags & WheelCmdV2::ACTIVE != 0,
             out.active.is_some(),
             "{what}"
         );
         assert_eq!(b.active_index, out.active.unwrap_or(0), "{what}: active");
         assert_eq!(
-            b.flags & WheelCmdV1::SPEED_LIMITED != 0,
+            b.flags & WheelCmdV2::SPEED_LIMITED != 0,
             out.speed_limited,
             "{what}: speed limited"
         );
@@ -352,10 +401,16 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
     let (mut sent_a, mut sent_b) = (Vec::new(), Vec::new());
     let (mut refused_a, mut refused_b) = (0u32, 0u32);
     let mut events = Vec::new();
-    let (mut index, mut epoch, mut announced) = (0u32, 0u32, 0u32);
+    let (mut index, mut epoch, mut announced) = (0u32, 0u64, 0u64);
+    // The operator's stops in its run: numbered from 1, sometimes resent.
+    let mut stops = 0u32;
     let mut pose = Pose::new(50.0, 50.0, 0.0);
     let mut reasons = Vec::new();
-    let mut session_started = false;
+    // The first run: the gateway asks for a new epoch when it is confirmed.
+    b.connect(START_NS);
+    a.receive(&Uplink::NewSession { epoch: 0 }, START_NS, &mut |e| {
+        events.push(e)
+    });
     // Ticks left with an obstacle right in front of the robot (the guard stops it).
     let mut obstacle = 0u32;
     for k in 1..=TICKS {
@@ -379,7 +434,7 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
         for _ in 0..arrivals {
             let at = t - TR + rng.random_range(1..TR);
             let msg = match rng.random_range(0..1000) {
-                0..8 => Some(OperatorMsg::Stop { epoch }),
+                0..8 => Some(OperatorMsg::Stop { epoch, stop_id: 0 }),
                 8..11 => Some(OperatorMsg::Restart),
                 11..500 => {
                     index += match rng.random_range(0..100) {
@@ -395,6 +450,7 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
                     Some(OperatorMsg::Command {
                         index,
                         epoch: e,
+                        after_stop: 0,
                         twist: Twist::new(
                             rng.random_range(-10.0..30.0),
                             rng.random_range(-3.0..3.0),
@@ -406,6 +462,27 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
             period.events.push((at, msg));
         }
         period.events.sort_by_key(|(at, _)| *at);
+        // Stop ids in send order: mostly a new stop, sometimes a resend of the last; a command
+        // is issued after the newest stop, now and then (hostile) after an older one.
+        for (_, m) in &mut period.events {
+            match m {
+                Some(OperatorMsg::Stop { stop_id, .. }) => {
+                    if stops == 0 || !rng.random_bool(0.3) {
+                        stops += 1;
+                    }
+                    *stop_id = stops;
+                }
+                Some(OperatorMsg::Command { after_stop, .. }) => {
+                    *after_stop = if stops > 0 && rng.random_bool(0.05) {
+                        stops - 1
+                    } else {
+                        stops
+                    };
+                }
+                Some(OperatorMsg::Restart) => stops = 0,
+                None => {}
+            }
+        }
         if rng.random_bool(0.93) {
             let stamp = if rng.random_bool(0.05) {
                 t - 400_000_000
@@ -454,30 +531,33 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
                 Some(OperatorMsg::Command {
                     index,
                     epoch,
+                    after_stop,
                     twist,
                 }) => Some(Uplink::Command {
                     index,
                     epoch,
+                    after_stop,
                     twist,
                     // Without clock sync the gateway dates a command at its arrival.
                     issue_ns: at,
                 }),
-                Some(OperatorMsg::Stop { epoch }) => Some(Uplink::Stop { index: 0, epoch }),
+                Some(OperatorMsg::Stop { epoch, stop_id }) => Some(Uplink::Stop {
+                    index: 0,
+                    epoch,
+                    stop_id,
+                }),
                 Some(OperatorMsg::Restart) => {
                     b.receive(at, OperatorMsg::Restart);
-                    session_started = false;
+                    // A new run's resync request carries no epoch (the gateway forgot the
+                    // last announcement for it).
+                    a.receive(&Uplink::NewSession { epoch: 0 }, at, &mut |e| {
+                        events.push(e)
+                    });
                     None
                 }
                 None => None,
             };
             if let (Some(u), Some(m)) = (u, msg) {
-                if !session_started {
-                    // The gateway sees a new session in its first datagram and asks for a new
-                    // epoch before anything the session sent.
-                    session_started = true;
-                    let epoch = a.gate.epoch().unwrap_or(0);
-                    a.receive(&Uplink::NewSession { epoch }, at, &mut |e| events.push(e));
-                }
                 refused_b += u32::from(b.receive(at, m));
                 a.receive(&u, at, &mut |e| events.push(e));
             }
@@ -520,6 +600,7 @@ fn run_both(arch: Architecture, seed: u64) -> Reached {
                 (Sent::Feedback(x), Sent::Feedback(y)) => {
                     x.j == y.j
                         && x.epoch == y.epoch
+                        && x.stop_ack == y.stop_ack
                         && x.pose_ns == y.pose_ns
                         && x.x_cm.to_bits() == y.x_cm.to_bits()
                         && x.y_cm.to_bits() == y.y_cm.to_bits()

@@ -6,8 +6,8 @@
 use super::*;
 use ipc_types::*;
 use services::bus::{Bus, BusConfig, files_under, shm_entries};
-use services::link::Keys;
-use services::link::keys::{generate_key, write_key_file};
+use services::keygen::LocalKeys;
+use services::link::PublicKey;
 use std::net::{SocketAddr, UdpSocket};
 use std::path::PathBuf;
 use std::process::{Command, Stdio};
@@ -37,7 +37,22 @@ pub struct Stack {
     pub bus: BusConfig,
     pub config: PathBuf,
     pub services: Vec<String>,
+    /// A command the stack's processes run under (e.g. `unshare -T --monotonic=… --fork`),
+    /// `yonder stats` too; empty: none.
+    wrap: Vec<String>,
     launcher: Option<Watched>,
+}
+
+/// `yonder` under `wrap` (see [`Stack::start_wrapped`]).
+fn yonder_command(wrap: &[String]) -> Command {
+    match wrap.split_first() {
+        Some((first, rest)) => {
+            let mut c = Command::new(first);
+            c.args(rest).arg(YONDER);
+            c
+        }
+        None => Command::new(YONDER),
+    }
 }
 
 impl Stack {
@@ -49,23 +64,46 @@ impl Stack {
 
     /// `services`, in this start order; waits until every one reports `running`.
     pub fn start_services(tag: &str, services: &[&str], extra: &str) -> Stack {
-        Self::start_with(tag, Some(services), extra, |_| {})
+        Self::start_with(tag, Some(services), extra, |_| String::new())
+    }
+
+    /// [`Stack::start_with`] with every process of the stack (and `yonder stats`) run under
+    /// `wrap`, e.g. `["unshare", "-T", "--monotonic=N", "--fork"]` for a time namespace.
+    pub fn start_wrapped(
+        tag: &str,
+        services: Option<&[&str]>,
+        extra: &str,
+        prepare: impl FnOnce(&std::path::Path) -> String,
+        wrap: &[String],
+    ) -> Stack {
+        Self::start_inner(tag, services, extra, prepare, wrap)
     }
 
     /// `services` (default: the four of the simulated stack) with `extra` appended to the
-    /// config; `prepare` runs in the stack's directory before the launch (e.g. to write a key
-    /// file). A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
+    /// config; `prepare` runs in the stack's directory before the launch (e.g. to write key
+    /// files) and its text replaces `@PREPARED@` in `extra`. A restarted plant-sim resumes where the robot stood. As on a robot PC, control runs SCHED_FIFO 80 with locked memory and the plant
     /// FIFO 70, so that a busy build machine cannot make the 50 ms loop overrun; where real
     /// time is not permitted they warn and run as normal processes.
     pub fn start_with(
         tag: &str,
         services: Option<&[&str]>,
         extra: &str,
-        prepare: impl FnOnce(&std::path::Path),
+        prepare: impl FnOnce(&std::path::Path) -> String,
+    ) -> Stack {
+        Self::start_inner(tag, services, extra, prepare, &[])
+    }
+
+    fn start_inner(
+        tag: &str,
+        services: Option<&[&str]>,
+        extra: &str,
+        prepare: impl FnOnce(&std::path::Path) -> String,
+        wrap: &[String],
     ) -> Stack {
         let services = services.unwrap_or(&DEFAULT_SERVICES);
         let dir = TempDir::new(tag);
-        prepare(&dir.0);
+        let extra = extra.replace("@PREPARED@", &prepare(&dir.0));
+        let extra = extra.as_str();
         let bus = BusConfig {
             root_path: dir.0.join("iox"),
             prefix: format!("yt{}{tag}", std::process::id()),
@@ -85,7 +123,7 @@ impl Stack {
         );
         let config = dir.0.join("stack.toml");
         std::fs::write(&config, text).unwrap();
-        let child = Command::new(YONDER)
+        let child = yonder_command(wrap)
             .args(["launch", "--config", config.to_str().unwrap()])
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -97,10 +135,28 @@ impl Stack {
             bus,
             config,
             services: services.iter().map(|s| s.to_string()).collect(),
+            wrap: wrap.to_vec(),
             launcher: Some(Watched::new(child)),
         };
-        // Every service reports health once it is in its loop.
+        // Every service is on the bus (`yonder stats` refuses a bus nobody is on), then
+        // reports health once it is in its loop. The bound is a watchdog, not a margin.
         let t0 = Instant::now();
+        let watchdog = Duration::from_secs(120);
+        while !services.iter().all(|n| {
+            stack
+                .bus
+                .live_nodes()
+                .unwrap_or_default()
+                .iter()
+                .any(|(m, _)| m == n)
+        }) {
+            assert!(
+                t0.elapsed() < watchdog,
+                "stack did not start:\n{}",
+                stack.output()
+            );
+            std::thread::sleep(Duration::from_millis(50));
+        }
         loop {
             let s = stack.stats();
             let running = s["services"]
@@ -110,7 +166,7 @@ impl Stack {
                 break;
             }
             assert!(
-                t0.elapsed() < Duration::from_secs(30),
+                t0.elapsed() < watchdog,
                 "stack did not start: {s}\n{}",
                 stack.output()
             );
@@ -119,29 +175,95 @@ impl Stack {
         stack
     }
 
-    /// The simulated stack with the gateway, on a free 127.0.0.1 port with a fresh key (in
-    /// `link.key`); `extra` follows the `[gateway]` section and may open further sections.
-    /// Returns the stack, its key and the gateway's address.
-    pub fn start_with_gateway(tag: &str, extra: &str) -> (Stack, Keys, SocketAddr) {
+    /// The simulated stack with the gateway, on a free 127.0.0.1 port, with fresh key pairs
+    /// for the robot (`robot.key`) and for one operator (`operator.key`, allowed as `op`);
+    /// `extra` follows the `[gateway]` section and may open further sections. Returns the
+    /// stack, the keys and the gateway's address.
+    pub fn start_with_gateway(tag: &str, extra: &str) -> (Stack, LocalKeys, SocketAddr) {
+        Self::start_with_gateway_allowing(tag, extra, &[])
+    }
+
+    /// [`Stack::start_with_gateway`] allowing `others` too (name, public key).
+    pub fn start_with_gateway_allowing(
+        tag: &str,
+        extra: &str,
+        others: &[(&str, PublicKey)],
+    ) -> (Stack, LocalKeys, SocketAddr) {
+        Self::start_with_gateway_wrapped(tag, extra, others, &[])
+    }
+
+    /// [`Stack::start_with_gateway_allowing`] under `wrap` (see [`Stack::start_wrapped`]).
+    pub fn start_with_gateway_wrapped(
+        tag: &str,
+        extra: &str,
+        others: &[(&str, PublicKey)],
+        wrap: &[String],
+    ) -> (Stack, LocalKeys, SocketAddr) {
+        Self::start_with_gateway_services(tag, &GATEWAY_SERVICES, extra, others, wrap)
+    }
+
+    /// [`Stack::start_with_gateway_wrapped`] running `services`.
+    pub fn start_with_gateway_services(
+        tag: &str,
+        services: &[&str],
+        extra: &str,
+        others: &[(&str, PublicKey)],
+        wrap: &[String],
+    ) -> (Stack, LocalKeys, SocketAddr) {
         let port = UdpSocket::bind("127.0.0.1:0")
             .unwrap()
             .local_addr()
             .unwrap()
             .port();
         let gateway: SocketAddr = format!("127.0.0.1:{port}").parse().unwrap();
-        let key = generate_key().unwrap();
-        let stack = Self::start_with(
+        let mut keys = None;
+        let stack = Self::start_inner(
             tag,
-            Some(&GATEWAY_SERVICES),
-            &format!("[gateway]\nlisten = \"{gateway}\"\nkey-file = \"link.key\"\n{extra}"),
-            |dir| write_key_file(&dir.join("link.key"), &key, false).unwrap(),
+            Some(services),
+            &format!(
+                "[gateway]\nlisten = \"{gateway}\"\nkey-file = \"robot.key\"\n@PREPARED@\n{extra}"
+            ),
+            |dir| {
+                // The keys are made in the stack's directory; the allow list names them.
+                let k = LocalKeys::create(dir).unwrap();
+                let mut allowed = vec![format!(
+                    "{{ name = \"op\", public-key = \"{}\" }}",
+                    k.operator_public
+                )];
+                for (name, key) in others {
+                    allowed.push(format!("{{ name = \"{name}\", public-key = \"{key}\" }}"));
+                }
+                keys = Some(k);
+                format!("operators = [{}]", allowed.join(", "))
+            },
+            wrap,
         );
-        (stack, Keys::from_bytes(&key), gateway)
+        (stack, keys.unwrap(), gateway)
+    }
+
+    /// The `[gateway] operators` line of the stack's config, as written.
+    pub fn operators_line(&self) -> String {
+        std::fs::read_to_string(&self.config)
+            .unwrap()
+            .lines()
+            .find(|l| l.starts_with("operators = "))
+            .unwrap()
+            .to_owned()
+    }
+
+    /// Rewrites the stack's config with `line` for `[gateway] operators` (the gateway re-reads
+    /// its allow list when the file changes).
+    pub fn set_operators_line(&self, line: &str) {
+        let text = std::fs::read_to_string(&self.config).unwrap();
+        let old = self.operators_line();
+        let tmp = self.config.with_extension("tmp");
+        std::fs::write(&tmp, text.replace(&old, line)).unwrap();
+        std::fs::rename(&tmp, &self.config).unwrap();
     }
 
     /// Writes the operator config `name` into the stack's directory: `scenario` in the final
-    /// architecture for `seconds` through `gateway` with the stack's `link.key`; `extra` lines
-    /// go into `[operator]`.
+    /// architecture for `seconds` through `gateway` with the stack's `operator.key` and the
+    /// robot's public key; `extra` lines go into `[operator]`.
     pub fn operator_config(
         &self,
         name: &str,
@@ -154,8 +276,10 @@ impl Stack {
         std::fs::write(
             &path,
             format!(
-                "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"link.key\"\nscenario = \"{}\"\n\
+                "[operator]\ngateway = \"{gateway}\"\nbind = \"127.0.0.1:0\"\nkey-file = \"operator.key\"\n\
+                 robot-public-key = \"{}\"\nscenario = \"{}\"\n\
                  architecture = \"final\"\nduration-s = {seconds}\ndrain-s = 2.0\nstatus = false\n{extra}",
+                self.robot_public_key(),
                 scenario.display()
             ),
         )
@@ -168,6 +292,11 @@ impl Stack {
         &self.dir.0
     }
 
+    /// The robot's public key (`robot.key.pub` in the stack's directory).
+    pub fn robot_public_key(&self) -> PublicKey {
+        services::link::keys::load_public_key(&self.dir().join("robot.key.pub")).unwrap()
+    }
+
     /// Everything the launcher printed so far (its services' lines are prefixed `[name]`).
     pub fn output(&self) -> String {
         self.launcher
@@ -176,16 +305,22 @@ impl Stack {
     }
 
     pub fn stats(&self) -> serde_json::Value {
-        let (status, out, err) = run_yonder(
-            &[
+        let child = yonder_command(&self.wrap)
+            .args([
                 "stats",
                 "--config",
                 self.config.to_str().unwrap(),
                 "--once",
                 "--json",
-            ],
-            Duration::from_secs(20),
-        );
+            ])
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut w = Watched::new(child);
+        let status = w.wait(Duration::from_secs(20));
+        let (out, err) = (w.stdout(), w.stderr());
         assert!(status.success(), "stats failed: {err}");
         serde_json::from_str(&out).unwrap_or_else(|e| panic!("stats printed no JSON ({e}): {out}"))
     }
@@ -216,9 +351,30 @@ impl Stack {
 
     /// Ctrl-C to the launcher; checks it exits 0 and that no iceoryx2 file remains. Returns
     /// everything it printed.
+    /// Ctrl-C to `yonder launch` itself (under a wrapper such as `unshare --fork`, to the
+    /// wrapper's child: the wrapper ignores it).
+    fn interrupt_launcher(&self) {
+        let Some(l) = self.launcher.as_ref() else {
+            return;
+        };
+        if self.wrap.is_empty() {
+            l.signal(libc::SIGINT);
+            return;
+        }
+        let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", l.id()))
+            .unwrap_or_default();
+        for pid in children
+            .split_whitespace()
+            .filter_map(|p| p.parse::<libc::pid_t>().ok())
+        {
+            // SAFETY: kill on the child of our own child process (the launcher).
+            unsafe { libc::kill(pid, libc::SIGINT) };
+        }
+    }
+
     pub fn stop(mut self) -> String {
+        self.interrupt_launcher();
         let mut l = self.launcher.take().unwrap();
-        l.signal(libc::SIGINT);
         let status = l.wait(Duration::from_secs(20));
         let out = format!("{}{}", l.stdout(), l.stderr());
         assert!(status.success(), "launcher exit {status:?}:\n{out}");
@@ -238,8 +394,8 @@ impl Stack {
 
 impl Drop for Stack {
     fn drop(&mut self) {
+        self.interrupt_launcher();
         if let Some(l) = self.launcher.as_mut() {
-            l.signal(libc::SIGINT);
             let _ = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
                 l.wait(Duration::from_secs(20))
             }));
@@ -435,4 +591,149 @@ pub fn predicted_path(seconds: f64) -> Vec<Pose> {
         .iter()
         .map(|t| t.pose)
         .collect()
+}
+
+/// An operator's end of the link over a UDP socket of its own, for the tests that talk to a
+/// gateway directly: as the operator would (with its key), or as an attacker would see it.
+pub struct LinkClient {
+    pub socket: UdpSocket,
+    pub link: services::link::OperatorLink,
+    pub gateway: SocketAddr,
+    /// When the client was made (the times passed to the link count from here).
+    t0: Instant,
+}
+
+impl LinkClient {
+    /// A client with the private key in `key_file`, for the robot `robot` at `gateway`, bound
+    /// to 127.0.0.1 on a free port.
+    pub fn new(key_file: &std::path::Path, robot: PublicKey, gateway: SocketAddr) -> LinkClient {
+        let secret = services::link::keys::load_secret_key(key_file).unwrap();
+        let socket = UdpSocket::bind("127.0.0.1:0").unwrap();
+        socket
+            .set_read_timeout(Some(Duration::from_millis(20)))
+            .unwrap();
+        LinkClient {
+            socket,
+            link: services::link::OperatorLink::new(
+                secret,
+                robot,
+                None,
+                services::link::LinkParams::default(),
+                1_000_000_000,
+            )
+            .unwrap(),
+            gateway,
+            t0: Instant::now(),
+        }
+    }
+
+    /// The link's clock (ns since the client was made).
+    pub fn now_ns(&self) -> i64 {
+        self.t0.elapsed().as_nanos() as i64
+    }
+
+    /// Hand-shakes until a session is up (watchdog 10 s), then confirms it with a ping.
+    /// Returns every datagram it sent, in order (a capture of the session's start).
+    pub fn connect(&mut self) -> Vec<Vec<u8>> {
+        let mut sent = Vec::new();
+        let t0 = Instant::now();
+        loop {
+            assert!(
+                t0.elapsed() < Duration::from_secs(10),
+                "no session: {:?}",
+                self.link
+            );
+            let mut init = [0u8; services::link::wire::INIT_LEN];
+            let now = self.now_ns();
+            if self
+                .link
+                .poll(now, services::operator::unix_ns_now(), &mut init)
+                .unwrap()
+            {
+                self.socket.send_to(&init, self.gateway).unwrap();
+                sent.push(init.to_vec());
+            }
+            let mut buf = [0u8; 2048];
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf)
+                && let services::link::OperatorEvent::Established { .. } =
+                    self.link.receive(&buf[..n], self.now_ns())
+            {
+                let ping = self.seal(&services::link::Message::Ping(services::link::wire::Ping {
+                    t1_ns: 1,
+                }));
+                self.send(&ping);
+                sent.push(ping);
+                return sent;
+            }
+        }
+    }
+
+    /// `msg` sealed in the current session.
+    pub fn seal(&mut self, msg: &services::link::Message) -> Vec<u8> {
+        let mut buf = [0u8; 512];
+        let n = self.link.seal(msg, self.now_ns(), &mut buf).unwrap();
+        buf[..n].to_vec()
+    }
+
+    pub fn send(&self, bytes: &[u8]) {
+        self.socket.send_to(bytes, self.gateway).unwrap();
+    }
+
+    /// Waits (watchdog 10 s) for the robot's re-synchronising feedback: its epoch for this
+    /// session. Returns that epoch.
+    pub fn await_resync(&mut self) -> u64 {
+        let t0 = Instant::now();
+        let mut buf = [0u8; 2048];
+        loop {
+            assert!(t0.elapsed() < Duration::from_secs(10), "no resync feedback");
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf)
+                && let services::link::OperatorEvent::Message(d) =
+                    self.link.receive(&buf[..n], self.now_ns())
+                && let services::link::Message::Feedback(f) = d.msg
+                && f.flags & services::link::wire::FLAG_RESYNC != 0
+            {
+                return f.epoch;
+            }
+        }
+    }
+
+    /// Every datagram waiting (for up to `wait`), through the link.
+    pub fn drain(&mut self, wait: Duration) -> Vec<services::link::OperatorEvent> {
+        let mut out = Vec::new();
+        let t0 = Instant::now();
+        let mut buf = [0u8; 2048];
+        while t0.elapsed() < wait {
+            if let Ok((n, _)) = self.socket.recv_from(&mut buf) {
+                out.push(self.link.receive(&buf[..n], self.now_ns()));
+            }
+        }
+        out
+    }
+}
+
+/// Control ticks (`robot/wheel_cmd`, by their tick stamp) from the stop's arrival until the
+/// one that carried it out (a re-synchronisation for an operator stop, standing still),
+/// counting that one; and whether the robot then stood still until `until` (stamp, ns).
+pub fn ticks_to_stop(
+    wheels: &[(Instant, WheelCmdV2)],
+    arrival_ns: u64,
+    until_ns: u64,
+) -> (usize, bool) {
+    let after: Vec<&WheelCmdV2> = wheels
+        .iter()
+        .map(|(_, w)| w)
+        .filter(|w| w.header.origin_ns >= arrival_ns && w.tick != u64::MAX)
+        .collect();
+    let at = after
+        .iter()
+        .position(|w| w.flags & WheelCmdV2::RESYNC != 0 && w.resync_reason == 1)
+        .unwrap_or_else(|| panic!("no stop executed after {arrival_ns}: {after:?}"));
+    assert_eq!((after[at].v_cm_s, after[at].omega_rad_s), (0.0, 0.0));
+    let still = after[at..]
+        .iter()
+        .filter(|w| w.header.origin_ns < until_ns)
+        .all(|w| {
+            w.v_cm_s == 0.0 && w.omega_rad_s == 0.0 && w.flags & WheelCmdV2::STOP_LATCHED != 0
+        });
+    (at + 1, still)
 }

@@ -12,7 +12,7 @@
 //! - The tick that starts a new epoch halts the wheels at once.
 
 use super::{RemoteParams, TickReport};
-use crate::control::{Available, ControlOutput, Controller};
+use crate::control::{Available, ControlOutput, Controller, LinkSilence};
 use crate::env::{N_SENSORS, Ranges};
 use crate::kinematics::{Pose, Twist, WheelSpeeds};
 use crate::robot::{RobotLoop, RobotParams};
@@ -27,8 +27,9 @@ pub const NOTHING_SEEN_CM: f64 = 40.0;
 pub enum ControlInput {
     /// A released command, available from its emission.
     Command(Available),
-    /// An operator stop: halt, and start a new epoch at the next tick.
-    Stop,
+    /// Operator stop `stop_id` (see [`Controller::stop`]): halt, start a new epoch at the
+    /// next tick, and hold until a command issued after it.
+    Stop { stop_id: u32 },
     /// A new operator session: start a new epoch at the next tick.
     NewSession,
 }
@@ -73,7 +74,11 @@ pub struct ControlTick {
     /// Tick number, from 1.
     pub tick: u64,
     /// The epoch executed after this tick.
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The newest operator stop executed in this operator session (0: none).
+    pub stop_ack: u32,
+    /// An operator stop holds the robot.
+    pub stop_latched: bool,
     /// The measured posture the tick used and its capture stamp; `None`: no usable posture,
     /// the robot is held and the controller did not run.
     pub pose: Option<(Pose, i64)>,
@@ -91,6 +96,8 @@ impl ControlTick {
         let (pose, pose_ns) = self.pose.unwrap_or_default();
         let mut r = TickReport {
             epoch: self.epoch,
+            stop_ack: self.stop_ack,
+            stop_latched: self.stop_latched,
             pose,
             pose_ns,
             started_first: 0,
@@ -99,10 +106,9 @@ impl ControlTick {
             resync: None,
         };
         if let Some(out) = &self.output {
-            let started = out.started.as_slice();
-            if let Some(&first) = started.first() {
+            if let Some(first) = out.started.first() {
                 r.started_first = first;
-                r.started_count = started.len() as u32;
+                r.started_count = out.started.len();
                 r.pose = out.entry_pose.unwrap_or(pose);
             }
             r.safety_stop = out.safety_stop;
@@ -130,7 +136,7 @@ pub struct ControlPartCounters {
 ///
 /// let params = RemoteParams::thesis(Architecture::III);
 /// let mut control = RemoteControl::new(&params, Pose::default()).unwrap();
-/// let u = Available { index: 0, epoch: 0, twist: Twist::new(20.0, 0.0), issue_ns: 0, at_ns: 0 };
+/// let u = Available { index: 0, epoch: 0, after_stop: 0, twist: Twist::new(20.0, 0.0), issue_ns: 0, at_ns: 0 };
 /// assert!(control.on_input(&ControlInput::Command(u)));
 /// // No posture measured yet: the robot is held.
 /// assert_eq!(control.tick(50_000_000).pose, None);
@@ -205,16 +211,26 @@ impl RemoteControl {
     }
 
     /// See [`Controller::start_unsynchronised`].
-    pub fn start_unsynchronised(&mut self, epoch: u32) {
+    pub fn start_unsynchronised(&mut self, epoch: u64) {
         self.controller.start_unsynchronised(epoch);
+    }
+
+    /// See [`Controller::set_link_silence`].
+    pub fn set_link_silence(&mut self, policy: LinkSilence) {
+        self.controller.set_link_silence(policy);
+    }
+
+    /// The operator was heard at `at_ns` (see [`Controller::heard`]).
+    pub fn heard(&mut self, at_ns: i64) {
+        self.controller.heard(at_ns);
     }
 
     /// A release of the filter, a stop or a new session. Returns whether it was accepted (a
     /// stop and a new session always are).
     pub fn on_input(&mut self, input: &ControlInput) -> bool {
         match *input {
-            ControlInput::Stop => {
-                self.controller.stop();
+            ControlInput::Stop { stop_id } => {
+                self.controller.stop(stop_id);
                 true
             }
             ControlInput::NewSession => {
@@ -261,6 +277,8 @@ impl RemoteControl {
             return ControlTick {
                 tick: self.tick,
                 epoch: self.controller.epoch(),
+                stop_ack: self.controller.stop_ack(),
+                stop_latched: self.controller.stop_latched(),
                 pose: None,
                 output: None,
                 twist: Twist::ZERO,
@@ -293,6 +311,8 @@ impl RemoteControl {
         ControlTick {
             tick: self.tick,
             epoch: out.epoch,
+            stop_ack: out.stop_ack,
+            stop_latched: out.stop_latched,
             pose: Some((pose, pose_ns)),
             output: Some(out),
             twist,

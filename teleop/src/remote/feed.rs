@@ -15,7 +15,12 @@ pub struct RemoteFeedback {
     /// The command j that started; for an epoch announcement, the last one that started.
     pub j: u32,
     /// The epoch after the tick.
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The newest operator stop executed in this operator session (0: none): the
+    /// acknowledgement the operator waits for.
+    pub stop_ack: u32,
+    /// An operator stop holds the robot.
+    pub stop_latched: bool,
     /// P_r(j): the measured posture at the tick.
     pub pose: Pose,
     /// When that posture was captured, on the remote site's clock.
@@ -46,7 +51,7 @@ impl RemoteFeedback {
 /// let mut feed = RemoteFeed::new();
 /// feed.on_ranges(&[12.0; 5]);
 /// let tick = TickReport {
-///     epoch: 0, pose: Pose::new(3.0, 0.0, 0.0), pose_ns: 7,
+///     epoch: 0, stop_ack: 0, stop_latched: false, pose: Pose::new(3.0, 0.0, 0.0), pose_ns: 7,
 ///     started_first: 4, started_count: 2, safety_stop: false, resync: None,
 /// };
 /// let mut sent = Vec::new();
@@ -91,6 +96,8 @@ impl RemoteFeed {
         let base = RemoteFeedback {
             j: 0,
             epoch: t.epoch,
+            stop_ack: t.stop_ack,
+            stop_latched: t.stop_latched,
             pose: t.pose,
             pose_ns: t.pose_ns,
             // Without a reading, report "nothing seen" so that no cell is invented.

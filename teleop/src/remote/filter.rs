@@ -19,10 +19,15 @@ use crate::filter::{CommandFilter, FilterParams, FilteredCommand, QueuedCommand}
 pub enum FilterOutput {
     /// u_c(k), released at `emit_ns` (on arrival where the architecture has no filter).
     Command(FilteredCommand),
-    /// An operator stop, forwarded when it arrived.
-    Stop { index: u32, epoch: u32, at_ns: i64 },
+    /// Operator stop `stop_id`, forwarded when it arrived.
+    Stop {
+        index: u32,
+        epoch: u64,
+        stop_id: u32,
+        at_ns: i64,
+    },
     /// A new operator session, forwarded when it began.
-    NewSession { epoch: u32, at_ns: i64 },
+    NewSession { epoch: u64, at_ns: i64 },
 }
 
 impl FilterOutput {
@@ -32,11 +37,12 @@ impl FilterOutput {
             FilterOutput::Command(c) => ControlInput::Command(Available {
                 index: c.index,
                 epoch: c.epoch,
+                after_stop: c.after_stop,
                 twist: c.twist,
                 issue_ns: c.issue_ns,
                 at_ns: c.emit_ns,
             }),
-            FilterOutput::Stop { .. } => ControlInput::Stop,
+            FilterOutput::Stop { stop_id, .. } => ControlInput::Stop { stop_id },
             FilterOutput::NewSession { .. } => ControlInput::NewSession,
         }
     }
@@ -63,7 +69,7 @@ pub struct FilterCounters {
 /// let mut filter = RemoteFilter::new(Some(params), 0);
 /// let mut out = Vec::new();
 /// for index in 0..3 {
-///     let c = Uplink::Command { index, epoch: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0 };
+///     let c = Uplink::Command { index, epoch: 0, after_stop: 0, twist: Twist::new(10.0, 0.0), issue_ns: 0 };
 ///     filter.on_uplink(&c, 1_000, &mut |o| out.push(o));
 /// }
 /// filter.advance(2_000_000_000, &mut |o| out.push(o));
@@ -77,15 +83,16 @@ pub struct FilterCounters {
 /// assert_eq!(released, [400_001_000, 800_001_000, 1_200_001_000]);
 ///
 /// // The operator re-synchronised: an older epoch is refused from now on.
-/// filter.on_uplink(&Uplink::Command { index: 9, epoch: 1, twist: Twist::ZERO, issue_ns: 0 }, 3_000_000_000, &mut |_| {});
-/// filter.on_uplink(&Uplink::Command { index: 4, epoch: 0, twist: Twist::ZERO, issue_ns: 0 }, 3_000_000_001, &mut |_| {});
+/// let c = |index, epoch| Uplink::Command { index, epoch, after_stop: 0, twist: Twist::ZERO, issue_ns: 0 };
+/// filter.on_uplink(&c(9, 1), 3_000_000_000, &mut |_| {});
+/// filter.on_uplink(&c(4, 0), 3_000_000_001, &mut |_| {});
 /// assert_eq!(filter.counters().stale_epoch, 1);
 /// ```
 #[derive(Debug, Clone)]
 pub struct RemoteFilter {
     filter: Option<CommandFilter>,
     /// The newest epoch seen.
-    epoch: u32,
+    epoch: u64,
     counters: FilterCounters,
 }
 
@@ -120,18 +127,23 @@ impl RemoteFilter {
     }
 
     /// The newest epoch the operator's commands carried.
-    pub fn epoch(&self) -> u32 {
+    pub fn epoch(&self) -> u64 {
         self.epoch
     }
 
     /// `u` arrived at `now_ns` (non-decreasing); releases go to `out`, in order.
     pub fn on_uplink(&mut self, u: &Uplink, now_ns: i64, out: &mut impl FnMut(FilterOutput)) {
         match *u {
-            Uplink::Stop { index, epoch } => {
+            Uplink::Stop {
+                index,
+                epoch,
+                stop_id,
+            } => {
                 self.flush(now_ns);
                 out(FilterOutput::Stop {
                     index,
                     epoch,
+                    stop_id,
                     at_ns: now_ns,
                 });
             }
@@ -146,6 +158,7 @@ impl RemoteFilter {
             Uplink::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -165,6 +178,7 @@ impl RemoteFilter {
                 let q = QueuedCommand {
                     index,
                     epoch,
+                    after_stop,
                     twist,
                     issue_ns,
                     arrival_ns: now_ns,
@@ -174,6 +188,7 @@ impl RemoteFilter {
                     None => out(FilterOutput::Command(FilteredCommand {
                         index,
                         epoch,
+                        after_stop,
                         twist,
                         issue_ns,
                         arrival_ns: now_ns,

@@ -44,23 +44,35 @@ pub enum Uplink {
     /// u_r(i), to be driven for one period T.
     Command {
         index: u32,
-        epoch: u32,
+        epoch: u64,
+        /// The newest operator stop issued before this command (0: none): a command issued
+        /// after a latched stop releases it.
+        after_stop: u32,
         twist: Twist,
         /// The operator's issue time on this site's clock (for the age rule).
         issue_ns: i64,
     },
-    /// An operator stop: it bypasses the command queue.
-    Stop { index: u32, epoch: u32 },
+    /// Operator stop `stop_id` (numbered per operator session, resent until acknowledged):
+    /// it bypasses the command queue.
+    Stop {
+        index: u32,
+        epoch: u64,
+        stop_id: u32,
+    },
     /// A new operator session (the gateway's request, before the session's first message):
     /// the robot starts a new epoch at its posture then.
-    NewSession { epoch: u32 },
+    NewSession { epoch: u64 },
 }
 
 /// What one control tick tells the feed: the part of `robot/wheel_cmd` that is not for the
 /// wheels.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct TickReport {
-    pub epoch: u32,
+    pub epoch: u64,
+    /// The newest operator stop executed in this operator session (0: none).
+    pub stop_ack: u32,
+    /// An operator stop holds the robot.
+    pub stop_latched: bool,
     /// The measured posture the tick used (zero without one) and its capture stamp; when
     /// commands started, the posture at which the first of them started (interpolated by the
     /// path follower between this tick and the previous one).
@@ -175,8 +187,8 @@ pub enum RemoteEvent {
     /// StaleEpoch notice: the announcement is due again).
     StaleRefused {
         index: u32,
-        epoch: u32,
-        announced_epoch: u32,
+        epoch: u64,
+        announced_epoch: u64,
     },
 }
 
@@ -190,7 +202,7 @@ pub enum RemoteEvent {
 /// let params = RemoteParams::thesis(Architecture::III);
 /// let mut site = RemoteSite::new(&params, Pose::default(), 0).unwrap();
 /// let mut events = Vec::new();
-/// let u = Uplink::Command { index: 0, epoch: 0, twist: Twist::new(20.0, 0.0), issue_ns: 0 };
+/// let u = Uplink::Command { index: 0, epoch: 0, after_stop: 0, twist: Twist::new(20.0, 0.0), issue_ns: 0 };
 /// site.receive(&u, 10_000_000, &mut |e| events.push(e));
 /// site.advance(60_000_000, &mut |e| events.push(e)); // T_p later: released
 /// site.on_pose(&PoseSample { pose: Pose::default(), quality: 100, stamp_ns: 90_000_000 });
@@ -201,12 +213,12 @@ pub enum RemoteEvent {
 /// assert!(matches!(events[1], RemoteEvent::Feedback(f, FeedbackKind::Started) if f.j == 0));
 ///
 /// // An operator stop: a new epoch, announced at once.
-/// site.receive(&Uplink::Stop { index: 1, epoch: 0 }, 110_000_000, &mut |e| events.push(e));
+/// site.receive(&Uplink::Stop { index: 1, epoch: 0, stop_id: 1 }, 110_000_000, &mut |e| events.push(e));
 /// site.on_pose(&PoseSample { pose: Pose::default(), quality: 100, stamp_ns: 140_000_000 });
 /// site.tick(150_000_000, &mut |e| events.push(e));
 /// assert!(matches!(events.last(), Some(RemoteEvent::Feedback(f, FeedbackKind::Announcement)) if f.epoch == 1));
 /// // The operator missed it and drives on in epoch 0: refused, and announced again.
-/// let stale = Uplink::Command { index: 2, epoch: 0, twist: Twist::ZERO, issue_ns: 0 };
+/// let stale = Uplink::Command { index: 2, epoch: 0, after_stop: 1, twist: Twist::ZERO, issue_ns: 0 };
 /// site.receive(&stale, 160_000_000, &mut |e| events.push(e));
 /// site.announce(160_000_000, &mut |e| events.push(e));
 /// assert!(matches!(events.last(), Some(RemoteEvent::Feedback(f, FeedbackKind::Repeat)) if f.epoch == 1));
@@ -217,6 +229,9 @@ pub struct RemoteSite {
     pub filter: RemoteFilter,
     pub control: RemoteControl,
     pub feed: RemoteFeed,
+    /// The stops the robot acknowledged, as the last feedback towards the operator said: a
+    /// repeated announcement carries it.
+    stop_ack: u32,
 }
 
 impl RemoteSite {
@@ -231,6 +246,7 @@ impl RemoteSite {
             filter: RemoteFilter::new(params.filter(), now_ns),
             control: RemoteControl::new(params, start)?,
             feed: RemoteFeed::new(),
+            stop_ack: 0,
         })
     }
 
@@ -255,6 +271,8 @@ impl RemoteSite {
 
     /// `u` arrived from the operator at `now_ns`.
     pub fn receive(&mut self, u: &Uplink, now_ns: i64, events: &mut impl FnMut(RemoteEvent)) {
+        // Anything from the operator counts for the link-silence rule, refused or not.
+        self.control.heard(now_ns);
         match *u {
             Uplink::Command { index, epoch, .. } if !self.gate.admit(epoch, now_ns) => {
                 events(RemoteEvent::StaleRefused {
@@ -264,8 +282,16 @@ impl RemoteSite {
                 });
                 return;
             }
-            // The new operator must learn the epoch.
-            Uplink::NewSession { .. } => self.gate.request(now_ns),
+            // The new operator must learn the epoch of its run; its stops are numbered afresh.
+            Uplink::NewSession { .. } => {
+                self.gate.restart(now_ns);
+                self.stop_ack = 0;
+            }
+            // A stop the robot already executed: its acknowledgement was lost, so it goes
+            // again with the announcement.
+            Uplink::Stop { stop_id, .. } if stop_id <= self.stop_ack => {
+                self.gate.request(now_ns);
+            }
             _ => {}
         }
         let control = &mut self.control;
@@ -295,7 +321,9 @@ impl RemoteSite {
     pub fn tick(&mut self, now_ns: i64, events: &mut impl FnMut(RemoteEvent)) -> ControlTick {
         let t = self.control.tick(now_ns);
         let gate = &mut self.gate;
+        let stop_ack = &mut self.stop_ack;
         self.feed.on_tick(&t.report(), &mut |f| {
+            *stop_ack = f.stop_ack;
             let kind = match f.resync {
                 Some(_) => {
                     gate.on_announcement(f.epoch, f);
@@ -311,6 +339,10 @@ impl RemoteSite {
     /// The announcement again at `now_ns`, if an operator needs it.
     pub fn announce(&mut self, now_ns: i64, events: &mut impl FnMut(RemoteEvent)) {
         if let Some(f) = self.gate.take_due(now_ns) {
+            let f = RemoteFeedback {
+                stop_ack: self.stop_ack,
+                ..f
+            };
             events(RemoteEvent::Feedback(f, FeedbackKind::Repeat));
         }
     }
@@ -346,10 +378,11 @@ mod tests {
         }
     }
 
-    fn drive(index: u32, epoch: u32) -> Uplink {
+    fn drive(index: u32, epoch: u64) -> Uplink {
         Uplink::Command {
             index,
             epoch,
+            after_stop: 0,
             twist: Twist::new(20.0, 0.0),
             issue_ns: 0,
         }
@@ -359,6 +392,7 @@ mod tests {
         ControlInput::Command(Available {
             index,
             epoch: 0,
+            after_stop: 0,
             twist: Twist::new(v, 0.0),
             issue_ns: 0,
             at_ns: 0,
@@ -408,6 +442,7 @@ mod tests {
         let nan = Uplink::Command {
             index: 0,
             epoch: 3,
+            after_stop: 0,
             twist: Twist::new(f64::NAN, 0.0),
             issue_ns: 0,
         };
@@ -509,7 +544,7 @@ mod tests {
             c.tick(k * TR);
         }
         assert!(c.tick(10 * TR).twist.v > 10.0);
-        assert!(c.on_input(&ControlInput::Stop));
+        assert!(c.on_input(&ControlInput::Stop { stop_id: 1 }));
         let t = c.tick(11 * TR);
         assert_eq!(
             t.twist,

@@ -223,6 +223,9 @@ struct PendingEntry {
 /// // The determinism contract: the same scenario, architecture and seed, the same trace.
 /// assert_eq!(trace.hash(), sim::run(&sc, Architecture::III, 1).hash());
 /// ```
+///
+/// # Panics
+/// When `arch.violations(&scenario.file)` is not empty: the caller checks it first.
 pub fn run(scenario: &Scenario, arch: Architecture, seed: u64) -> Trace {
     Simulation::new(scenario, arch, seed).run()
 }
@@ -265,6 +268,11 @@ struct Simulation<'a> {
 impl<'a> Simulation<'a> {
     fn new(sc: &'a Scenario, arch: Architecture, seed: u64) -> Self {
         let f = &sc.file;
+        let v = arch.violations(f);
+        assert!(
+            v.is_empty(),
+            "architecture {arch} cannot run this scenario (check Architecture::violations first):\n{v}"
+        );
         let start = sc.start();
         let local_period_ns = s_to_ns(f.local.period_s);
         let remote_period_ns = s_to_ns(f.remote.robot.period_s);
@@ -399,6 +407,23 @@ impl<'a> Simulation<'a> {
             self.operator_done = true;
             return;
         }
+        // An unacknowledged stop is resent first (it may have been lost).
+        if let Some(Outgoing::Stop {
+            index,
+            epoch,
+            stop_id,
+        }) = self.local.stop_due(now)
+            && let Some(a) = self.uplink.send(now)
+        {
+            self.to_remote.push(
+                a,
+                Uplink::Stop {
+                    index,
+                    epoch,
+                    stop_id,
+                },
+            );
+        }
         let step = self.local.step(now, &mut self.operator);
         self.trace.resyncs += u32::from(step.resynced);
         self.trace.local.push(LocalRecord {
@@ -412,6 +437,7 @@ impl<'a> Simulation<'a> {
             Outgoing::Command {
                 index,
                 epoch,
+                after_stop,
                 twist,
                 issue_ns,
             } => {
@@ -437,17 +463,30 @@ impl<'a> Simulation<'a> {
                         Uplink::Command {
                             index,
                             epoch,
+                            after_stop,
                             twist,
                             issue_ns,
                         },
                     );
                 }
             }
-            Outgoing::Stop { index, epoch } => {
+            Outgoing::Stop {
+                index,
+                epoch,
+                stop_id,
+            } => {
                 if let Some(a) = self.uplink.send(now) {
-                    self.to_remote.push(a, Uplink::Stop { index, epoch });
+                    self.to_remote.push(
+                        a,
+                        Uplink::Stop {
+                            index,
+                            epoch,
+                            stop_id,
+                        },
+                    );
                 }
             }
+            Outgoing::Hold => {}
             Outgoing::Nothing => self.operator_done = true,
         }
     }
@@ -457,6 +496,7 @@ impl<'a> Simulation<'a> {
         let input = FeedbackIn {
             j: fb.j,
             epoch: fb.epoch,
+            stop_ack: fb.stop_ack,
             pose: fb.pose,
             ranges: fb.ranges,
             measured_ns: fb.pose_ns,
@@ -646,7 +686,7 @@ impl<'a> Simulation<'a> {
         let tick = self.remote.tick(now, &mut |e| events.push(e));
         let out = tick.output.expect("a fresh posture at every tick");
         if !self.arch.uses_path_follower() {
-            for &k in out.started.as_slice() {
+            for k in out.started.iter() {
                 self.record_start(k, now, truth);
             }
         }
@@ -664,11 +704,20 @@ impl<'a> Simulation<'a> {
             out.lateral_error_cm,
         );
         let prev = truth;
-        let next = self.robot.step(target, cap);
+        self.robot.step(target, cap);
         let body = self.robot.params().body_cm;
-        let hit = self.sc.real_map.collides(next, body);
+        // The whole motion of the tick, not only its end: a fast robot must not pass through a
+        // thin wall between two tick poses.
+        let sweep = self.sc.real_map.sweep(
+            prev,
+            self.robot.twist(),
+            self.robot.params().period_s,
+            body,
+            true,
+        );
+        let hit = sweep.collided;
         if hit {
-            self.robot.set_pose(prev);
+            self.robot.set_pose(sweep.end);
             self.robot.halt();
             if !self.colliding {
                 self.trace.collisions += 1;
@@ -681,10 +730,9 @@ impl<'a> Simulation<'a> {
         {
             self.next_goal_real += 1;
         }
-        self.trace.min_clearance_cm = self
-            .trace
-            .min_clearance_cm
-            .min(self.sc.real_map.clearance_cm(pose, body));
+        // Measured along the motion, before a collision puts the robot back: a tick that
+        // touched an obstacle had zero clearance.
+        self.trace.min_clearance_cm = self.trace.min_clearance_cm.min(sweep.min_clearance_cm);
         self.last_true = Some((now, truth));
         self.trace.ticks.push(TickRecord {
             t_ns: now,

@@ -76,7 +76,7 @@ pub struct PacketRecord {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
 pub struct AnnouncementRecord {
     /// The epoch the robot started.
-    pub epoch: u32,
+    pub epoch: u64,
     /// Sent again for an operator still in an older epoch (not when the epoch started).
     pub repeat: bool,
     pub send_ns: i64,
@@ -89,9 +89,9 @@ pub struct AnnouncementRecord {
 pub struct StaleRecord {
     /// The command index and the epoch it was issued in.
     pub index: u32,
-    pub epoch: u32,
+    pub epoch: u64,
     /// The epoch the robot had announced.
-    pub announced_epoch: u32,
+    pub announced_epoch: u64,
     /// When it arrived at the robot.
     pub at_ns: i64,
 }
@@ -127,8 +127,8 @@ pub struct Trace {
     /// Commands the robot refused because their epoch was older than the one it announced.
     pub stale_refused: Vec<StaleRecord>,
     /// The operator's epoch and the robot's at the end of the run.
-    pub epoch_local: u32,
-    pub epoch_remote: u32,
+    pub epoch_local: u64,
+    pub epoch_remote: u64,
     /// Remote period T_r and local period T, for consumers of the record.
     pub remote_period_ns: i64,
     pub local_period_ns: i64,
@@ -183,19 +183,19 @@ impl Trace {
         h.u64(self.resyncs as u64);
         h.u64(self.collisions as u64);
         for a in &self.announcements {
-            h.u64(u64::from(a.epoch));
+            h.u64(a.epoch);
             h.u64(u64::from(a.repeat));
             h.i64(a.send_ns);
             h.opt_i64(a.arrival_ns);
         }
         for s in &self.stale_refused {
             h.u64(u64::from(s.index));
-            h.u64(u64::from(s.epoch));
-            h.u64(u64::from(s.announced_epoch));
+            h.u64(s.epoch);
+            h.u64(s.announced_epoch);
             h.i64(s.at_ns);
         }
-        h.u64(u64::from(self.epoch_local));
-        h.u64(u64::from(self.epoch_remote));
+        h.u64(self.epoch_local);
+        h.u64(self.epoch_remote);
         h.0
     }
 }

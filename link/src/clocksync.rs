@@ -21,7 +21,7 @@
 //!
 //! Pure: stamps come from the caller, nothing reads a clock, nothing allocates after `new`.
 
-pub use rt_config::link::{ClockSyncParams, MAX_STEP_CONFIRM, MAX_WINDOW};
+pub use crate::params::{ClockSyncParams, MAX_STEP_CONFIRM, MAX_WINDOW};
 
 /// One exchange, reduced.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -295,7 +295,6 @@ mod tests {
     use rand_pcg::Pcg64Mcg;
     use teleop::Link;
     use teleop::delay::{Delivery, LinkSpec, Profile};
-    use teleop::validate::Violations;
 
     const MS: i64 = 1_000_000;
 
@@ -523,26 +522,5 @@ mod tests {
         c.reset();
         assert_eq!(c.offset_ns(), None);
         assert_eq!(c.counters().accepted, 1);
-    }
-
-    #[test]
-    fn clock_sync_params_validate_names_fields() {
-        let mut v = Violations::new();
-        ClockSyncParams {
-            window: 0,
-            gain: 0.0,
-            step_confirm: 17,
-            ..ClockSyncParams::default()
-        }
-        .validate("operator.clock-sync", &mut v);
-        let fields: Vec<_> = v.list.iter().map(|x| x.field.as_str()).collect();
-        assert_eq!(
-            fields,
-            [
-                "operator.clock-sync.window",
-                "operator.clock-sync.gain",
-                "operator.clock-sync.step-confirm"
-            ]
-        );
     }
 }
