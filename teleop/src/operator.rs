@@ -432,9 +432,9 @@ pub struct WaypointOperator {
     last_give_up: Option<GiveUpReason>,
     /// Plans made for the current goal.
     goal_plans: u32,
-    /// A safety stop was sent and the operator has not driven forward since: the next unsafe
-    /// arc is held in place instead of stopped again.
-    safety_stopped: bool,
+    /// A Stop was sent and the operator has not driven forward since: a further unsafe arc or
+    /// failed plan is held in place instead of stopped again (each Stop starts a new epoch).
+    stopped: bool,
     stats: OperatorStats,
 }
 
@@ -478,7 +478,7 @@ impl WaypointOperator {
             last_plan_error: None,
             last_give_up: None,
             goal_plans: 0,
-            safety_stopped: false,
+            stopped: false,
             stats: OperatorStats::default(),
         })
     }
@@ -588,8 +588,20 @@ impl WaypointOperator {
     fn stop(&mut self) -> OperatorAction {
         self.prev_v = 0.0;
         self.turning = false;
+        self.stopped = true;
         self.stats.stops += 1;
         OperatorAction::Stop
+    }
+
+    /// Stop, unless already stopped since the last forward drive: then stand still without
+    /// a new epoch.
+    fn stop_or_hold(&mut self) -> OperatorAction {
+        if !self.stopped {
+            return self.stop();
+        }
+        self.prev_v = 0.0;
+        self.turning = false;
+        OperatorAction::Drive(Twist::ZERO)
     }
 
     /// False when driving `twist` for T would bring the centre within `stop-clearance-cm` of
@@ -714,7 +726,7 @@ impl Operator for WaypointOperator {
             let bound = self.params.give_up_after_replans;
             if bound > 0 && self.goal_plans >= bound {
                 self.give_up(GiveUpReason::TooManyReplans);
-                return self.stop();
+                return self.stop_or_hold();
             }
             self.goal_plans += 1;
             self.stats.plans += 1;
@@ -747,9 +759,8 @@ impl Operator for WaypointOperator {
         let twist = self.pursue(pe, look, remaining);
         if !self.arc_is_safe(pe, twist) {
             self.has_plan = false;
-            if !self.safety_stopped {
+            if !self.stopped {
                 // A person who sees an obstacle right ahead stops first, then plans a way out.
-                self.safety_stopped = true;
                 self.stats.safety_stops += 1;
                 return self.stop();
             }
@@ -764,7 +775,7 @@ impl Operator for WaypointOperator {
             return OperatorAction::Drive(Twist::new(0.0, omega));
         }
         if twist.v > 0.0 {
-            self.safety_stopped = false;
+            self.stopped = false;
         }
         OperatorAction::Drive(twist)
     }
@@ -775,7 +786,11 @@ fn bearing(pe: Pose, look: (f64, f64)) -> f64 {
     let (s, c) = pe.theta.sin_cos();
     let (dx, dy) = (look.0 - pe.x, look.1 - pe.y);
     let (bx, by) = (c * dx + s * dy, -s * dx + c * dy);
-    if bx.hypot(by) > 1e-9 { by.atan2(bx) } else { 0.0 }
+    if bx.hypot(by) > 1e-9 {
+        by.atan2(bx)
+    } else {
+        0.0
+    }
 }
 
 fn dist(a: (f64, f64), b: (f64, f64)) -> f64 {
@@ -1183,6 +1198,46 @@ mod tests {
             assert!(r.steps <= 150, "{show_at}: {} steps", r.steps);
             assert_eq!(r.inflated_samples, 0, "{show_at}");
         }
+    }
+
+    /// The guard holds the real robot in front of a wall the supervisor reported across the
+    /// room: every plan fails, and after give-up-after-replans plans the goal is given up with
+    /// that reason (long before give-up-after-s).
+    #[test]
+    fn waypoint_operator_held_before_an_obstacle_stops_once_then_gives_up_with_a_reason() {
+        let mut view = TestView::new(312.0, 153.0, vec![]);
+        // A wall across the room 4 cm in front of the robot's centre, with no way around.
+        view.reported = (0..153).map(|y| (150.5, f64::from(y) + 0.5)).collect();
+        view.version = 1;
+        let params = WaypointParams {
+            give_up_after_replans: 10,
+            ..WaypointParams::default()
+        };
+        let goals = [Goal::new(280.0, 76.0), Goal::new(40.0, 76.0)];
+        let mut op = WaypointOperator::new(&params, &goals, &view);
+        let held = Pose::new(146.5, 76.0, 0.0);
+        let mut stops = 0;
+        let mut actions = 0;
+        while op.goals_skipped() == 0 && actions < 200 {
+            match op.next_command(actions, held, &view) {
+                OperatorAction::Stop => stops += 1,
+                OperatorAction::Drive(t) => assert!(t.v <= 0.0, "drove on at {t:?}"),
+                OperatorAction::Done => panic!("done before giving up"),
+            }
+            actions += 1;
+        }
+        assert_eq!(op.goals_skipped(), 1, "{:?}", op.stats());
+        assert_eq!(op.last_give_up(), Some(GiveUpReason::TooManyReplans));
+        // Ten failed plans, each answered with Stop as before, then the bound: the goal is
+        // given up without another Stop.
+        assert_eq!(actions, 11, "{:?}", op.stats());
+        assert_eq!(
+            stops,
+            10,
+            "{stops} stops in {actions} steps: {:?}",
+            op.stats()
+        );
+        assert_eq!(op.current_goal(), Some((40.0, 76.0)));
     }
 
     #[test]

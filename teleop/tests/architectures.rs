@@ -42,7 +42,10 @@ fn thesis_sim_architecture_ii_time_difference_is_running_max_delay_plus_t() {
         max_delay > 1_000_000_000,
         "the burst delays commands by more than 1 s"
     );
-    assert!((m.time_diff_final_s.unwrap() - ns_to_s(max_delay + t)).abs() < ns_to_s(trace.remote_period_ns));
+    assert!(
+        (m.time_diff_final_s.unwrap() - ns_to_s(max_delay + t)).abs()
+            < ns_to_s(trace.remote_period_ns)
+    );
 }
 
 /// Architecture III releases the backlog faster (T_p < T) and recovers the time difference.
@@ -56,7 +59,10 @@ fn thesis_sim_architecture_iii_recovers_the_time_difference() {
         iii.time_diff_final_s.unwrap(),
         ii.time_diff_final_s.unwrap()
     );
-    assert!(iii.time_diff_max_s.unwrap() > 1.0, "III still felt the burst");
+    assert!(
+        iii.time_diff_max_s.unwrap() > 1.0,
+        "III still felt the burst"
+    );
     assert!(iii.time_diff_final_s.unwrap() < 0.6);
 }
 
@@ -183,9 +189,16 @@ fn thesis_sim_path_follower_options_show_their_effect() {
         .collect();
     let get = |n: &str| &rows.iter().find(|(name, _)| *name == n).unwrap().1;
     let thesis = get("thesis law");
-    assert!(get("progressive release").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap());
-    assert!(get("speed feed-forward").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap());
-    assert!(get("curvature feed-forward").lateral_error_rms_cm.unwrap() < thesis.lateral_error_rms_cm.unwrap());
+    assert!(
+        get("progressive release").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap()
+    );
+    assert!(
+        get("speed feed-forward").speed_ripple_cm_s.unwrap() < thesis.speed_ripple_cm_s.unwrap()
+    );
+    assert!(
+        get("curvature feed-forward").lateral_error_rms_cm.unwrap()
+            < thesis.lateral_error_rms_cm.unwrap()
+    );
     for (name, m) in &rows {
         assert_eq!(m.collisions, 0, "{name}");
     }
