@@ -231,8 +231,10 @@ fn run_one(
     let netem = Netem::bind(NetemConfig::new(
         "127.0.0.1:0".parse()?,
         gateway,
-        f.link.local_to_remote.clone(),
-        f.link.remote_to_local.clone(),
+        f.link
+            .direction(teleop::delay::OutageDirection::LocalToRemote),
+        f.link
+            .direction(teleop::delay::OutageDirection::RemoteToLocal),
         seed,
     ))?;
     let front = netem.listen_addr()?;

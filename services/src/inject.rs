@@ -89,11 +89,13 @@ pub fn run(args: &InjectArgs) -> anyhow::Result<InjectSummary> {
     let mut links = args.with_delay.then(|| {
         (
             Link::new(
-                &f.link.local_to_remote,
+                &f.link
+                    .direction(teleop::delay::OutageDirection::LocalToRemote),
                 stream_seed(seed, LOCAL_TO_REMOTE_STREAM),
             ),
             Link::new(
-                &f.link.remote_to_local,
+                &f.link
+                    .direction(teleop::delay::OutageDirection::RemoteToLocal),
                 stream_seed(seed, REMOTE_TO_LOCAL_STREAM),
             ),
         )

@@ -39,7 +39,7 @@ use std::thread;
 use std::time::{Duration, Instant};
 use teleop::Link;
 use teleop::delay::{
-    DelayModelSpec, Delivery, LOCAL_TO_REMOTE_STREAM, LinkSpec, REMOTE_TO_LOCAL_STREAM, stream_seed,
+    DelayModelSpec, LOCAL_TO_REMOTE_STREAM, LinkSpec, REMOTE_TO_LOCAL_STREAM, stream_seed,
 };
 use teleop::validate::Violations;
 use thiserror::Error;
@@ -848,9 +848,7 @@ pub fn parse_inline_link(flag: &str, text: &str) -> anyhow::Result<LinkSpec> {
             .map_err(|e| anyhow::anyhow!("{flag}: {}", e.message()))?;
         LinkSpec {
             model,
-            bursts: Vec::new(),
-            loss: 0.0,
-            delivery: Delivery::InOrder,
+            ..LinkSpec::ideal()
         }
     };
     let mut v = Violations::new();
@@ -866,8 +864,14 @@ pub fn config_from_args(args: &NetemArgs) -> anyhow::Result<NetemConfig> {
     let (mut lr, mut rl, mut seed) = (LinkSpec::ideal(), LinkSpec::ideal(), 0);
     if let Some(path) = &args.scenario {
         let s = crate::scenario_io::load_scenario(path)?;
-        lr = s.file.link.local_to_remote.clone();
-        rl = s.file.link.remote_to_local.clone();
+        lr = s
+            .file
+            .link
+            .direction(teleop::delay::OutageDirection::LocalToRemote);
+        rl = s
+            .file
+            .link
+            .direction(teleop::delay::OutageDirection::RemoteToLocal);
         seed = s.file.seed;
     } else if args.lr_model.is_none() && args.rl_model.is_none() {
         bail!(
@@ -929,7 +933,7 @@ pub fn run(args: &NetemArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use teleop::delay::Profile;
+    use teleop::delay::{Delivery, Profile};
     use teleop::stats::quantile;
 
     const MS: i64 = 1_000_000;
@@ -1309,6 +1313,15 @@ mod tests {
         assert!(d.applies(Side::LocalToRemote, 64));
         assert!(!d.applies(Side::RemoteToLocal, 64));
         assert!(!d.applies(Side::LocalToRemote, 65));
+    }
+
+    #[test]
+    fn config_from_scenario_takes_its_link_cuts() {
+        let c = config_from_args(&args(Some("scenarios/link-cut.toml"), None)).unwrap();
+        for spec in [&c.local_to_remote, &c.remote_to_local] {
+            assert_eq!(spec.outages.len(), 1, "{spec:?}");
+            assert_eq!(spec.outages[0].duration_s, 6.0);
+        }
     }
 
     #[test]

@@ -185,6 +185,28 @@ pub struct RemoteSection {
 pub struct LinkSection {
     pub local_to_remote: LinkSpec,
     pub remote_to_local: LinkSpec,
+    /// Link cuts, each for one direction or both, dropping or holding what is sent during it.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub outages: Vec<crate::delay::OutageSpec>,
+}
+
+impl LinkSection {
+    /// The spec of one direction (`LocalToRemote` or `RemoteToLocal`) with the cuts that act
+    /// on it: what the simulation and `yonder netem --scenario` build their links from.
+    pub fn direction(&self, direction: crate::delay::OutageDirection) -> LinkSpec {
+        use crate::delay::OutageDirection;
+        let mut spec = match direction {
+            OutageDirection::RemoteToLocal => self.remote_to_local.clone(),
+            OutageDirection::LocalToRemote | OutageDirection::Both => self.local_to_remote.clone(),
+        };
+        spec.outages = self
+            .outages
+            .iter()
+            .filter(|o| o.cuts(direction))
+            .copied()
+            .collect();
+        spec
+    }
 }
 
 /// A scenario file as written.
@@ -307,6 +329,9 @@ impl ScenarioFile {
         self.link
             .remote_to_local
             .validate("link.remote-to-local", &mut v);
+        for (i, o) in self.link.outages.iter().enumerate() {
+            o.validate(&format!("link.outages[{i}]"), &mut v);
+        }
         match &self.operator {
             OperatorSpec::Script { segments } => {
                 if segments.is_empty() {

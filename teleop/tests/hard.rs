@@ -108,3 +108,36 @@ fn corridor_final_reaches_the_goal_over_seeds_without_collision() {
     }
     assert!(reached >= 11, "{reached} of 12 seeds reached the goal");
 }
+
+/// A link cut is one line of a scenario: `[link] outages` both ways from 12 s for 6 s. Dropped,
+/// nothing sent in the window arrives, in either direction; held and delivered, everything
+/// arrives, none before the cut ends, and every command still runs.
+#[test]
+fn link_cut_drops_or_holds_what_is_sent_during_it() {
+    use teleop::delay::{OutageDirection, OutageMode};
+    let sc = common::load("link-cut");
+    for dir in [
+        OutageDirection::LocalToRemote,
+        OutageDirection::RemoteToLocal,
+    ] {
+        assert_eq!(sc.file.link.direction(dir).outages.len(), 1, "{dir:?}");
+    }
+    let (start, end) = (12_000_000_000i64, 18_000_000_000i64);
+    let inside = |t: i64| (start..end).contains(&t);
+    let trace = run(&sc, Architecture::Final, sc.file.seed);
+    for p in trace.local_to_remote.iter().chain(&trace.remote_to_local) {
+        assert_eq!(p.arrival_ns.is_none(), inside(p.send_ns), "{p:?}");
+    }
+    assert!(trace.local_to_remote.iter().any(|p| inside(p.send_ns)));
+
+    let mut held = sc.clone();
+    held.file.link.outages[0].mode = OutageMode::HoldAndDeliver;
+    let trace = run(&held, Architecture::Final, held.file.seed);
+    for p in trace.local_to_remote.iter().chain(&trace.remote_to_local) {
+        let a = p.arrival_ns.expect("nothing is lost");
+        assert!(!inside(p.send_ns) || a >= end, "{p:?}");
+    }
+    let m = Metrics::from_trace("final", &trace);
+    assert_eq!(m.commands_executed, m.commands_issued);
+    assert_eq!(m.collisions, 0);
+}

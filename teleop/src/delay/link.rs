@@ -6,7 +6,8 @@
 //! [`Link::send`] does not allocate and runs in O(#bursts + log #trace samples).
 
 use super::spec::{
-    BurstSpec, DelayModelSpec, Delivery, LinkSpec, LogNormalSpec, MAX_DELAY_MS, TraceIndex,
+    BurstSpec, DelayModelSpec, Delivery, LinkSpec, LogNormalSpec, MAX_DELAY_MS, OutageMode,
+    TraceIndex,
 };
 use crate::time::{ns_to_s, s_to_ns};
 use crate::validate::Violations;
@@ -19,6 +20,8 @@ use rand_pcg::Pcg64Mcg;
 pub struct LinkCounters {
     /// Packets passed to `send`.
     pub sent: u64,
+    /// Packets sent during a link cut (dropped, or held to its end).
+    pub cut: u64,
     /// Packets lost (Bernoulli loss).
     pub lost: u64,
     /// In-order delivery: delivered packets whose arrival was pushed later by an earlier
@@ -69,6 +72,8 @@ impl SendOutcome {
 pub struct Link {
     model: Model,
     bursts: Vec<BurstSpec>,
+    /// Link cuts: model-time window [start, end) and what they do.
+    outages: Vec<(i64, i64, OutageMode)>,
     loss: f64,
     delivery: Delivery,
     epoch_ns: i64,
@@ -159,6 +164,14 @@ impl Link {
         Ok(Link {
             model,
             bursts: spec.bursts.clone(),
+            outages: spec
+                .outages
+                .iter()
+                .map(|o| {
+                    let (a, b) = o.window_ns();
+                    (a, b, o.mode)
+                })
+                .collect(),
             loss: spec.loss,
             delivery: spec.delivery,
             epoch_ns: 0,
@@ -241,11 +254,23 @@ impl Link {
         if congested {
             c.congested += 1;
         }
+        let cut = self
+            .outages
+            .iter()
+            .find(|(a, b, _)| (*a..*b).contains(&rel_ns))
+            .map(|&(_, b, mode)| (b, mode));
         let arrival_ns = if lost {
             c.lost += 1;
             None
+        } else if let Some((_, OutageMode::Drop)) = cut {
+            c.cut += 1;
+            None
         } else {
-            let direct = send_ns.saturating_add(delay_ns);
+            let mut direct = send_ns.saturating_add(delay_ns);
+            if let Some((end, OutageMode::HoldAndDeliver)) = cut {
+                c.cut += 1;
+                direct = direct.max(end.saturating_add(self.epoch_ns));
+            }
             let arrival = match self.delivery {
                 Delivery::InOrder => {
                     if self.last_arrival_ns > direct {
@@ -509,6 +534,37 @@ mod tests {
                 .len()
                 > 90
         );
+    }
+
+    #[test]
+    fn outages_drop_or_hold_what_is_sent_during_them() {
+        use crate::delay::{OutageDirection, OutageMode, OutageSpec};
+        let cut = |mode| LinkSpec {
+            model: DelayModelSpec::Constant { delay_ms: 100.0 },
+            outages: vec![OutageSpec {
+                start_s: 1.0,
+                duration_s: 2.0,
+                direction: OutageDirection::Both,
+                mode,
+            }],
+            ..LinkSpec::ideal()
+        };
+        let sends: Vec<i64> = (0..40).map(|k| k * 100_000_000).collect();
+        let mut drop = Link::new(&cut(OutageMode::Drop), 1);
+        let mut hold = Link::new(&cut(OutageMode::HoldAndDeliver), 1);
+        for &t in &sends {
+            let (d, h) = (drop.send(t), hold.send(t));
+            if (1_000_000_000..3_000_000_000).contains(&t) {
+                assert_eq!(d, None, "sent at {t} ns");
+                assert_eq!(h, Some(3_000_000_000), "sent at {t} ns");
+            } else {
+                assert_eq!(d, Some(t + 100_000_000));
+                assert_eq!(h, Some(t + 100_000_000));
+            }
+        }
+        assert_eq!(drop.stats().cut, 20);
+        assert_eq!(hold.stats().cut, 20);
+        assert_eq!(drop.stats().lost, 0);
     }
 
     #[test]
@@ -1079,6 +1135,7 @@ mod tests {
                 } else {
                     Delivery::InOrder
                 },
+                outages: Vec::new(),
             })
     }
 

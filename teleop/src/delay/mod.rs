@@ -24,7 +24,8 @@ pub use crate::stats::DelayStats;
 pub use link::{Link, LinkCounters, SendOutcome};
 pub use spec::{
     BurstShape, BurstSpec, DelayModelSpec, Delivery, LinkSpec, LogNormalSpec, MAX_DELAY_MS,
-    MAX_TIME_S, Profile, TraceIndex, fit_shifted_lognormal,
+    MAX_TIME_S, OutageDirection, OutageMode, OutageSpec, Profile, TraceIndex,
+    fit_shifted_lognormal,
 };
 pub use trace::{TraceError, TraceSample, parse_trace_csv};
 

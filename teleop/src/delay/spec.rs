@@ -36,6 +36,66 @@ pub struct LinkSpec {
     /// How arrivals are ordered.
     #[serde(default)]
     pub delivery: Delivery,
+    /// Link cuts of this direction, from the scenario's `[link] outages`
+    /// ([`crate::scenario::LinkSection::direction`] fills them in).
+    #[serde(skip)]
+    pub outages: Vec<OutageSpec>,
+}
+
+/// Which way a link cut acts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutageDirection {
+    Both,
+    LocalToRemote,
+    RemoteToLocal,
+}
+
+/// What a link cut does to the packets sent during it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OutageMode {
+    /// They are lost.
+    #[default]
+    Drop,
+    /// They are held and delivered when the cut ends (a TCP-like or buffering link), in order.
+    HoldAndDeliver,
+}
+
+/// One link cut: `[link] outages = [{ start-s = 20, duration-s = 30, direction = "both",
+/// mode = "drop" }]`. Times are model time, from the link's start.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case", deny_unknown_fields)]
+pub struct OutageSpec {
+    pub start_s: f64,
+    pub duration_s: f64,
+    #[serde(default = "OutageSpec::both")]
+    pub direction: OutageDirection,
+    #[serde(default)]
+    pub mode: OutageMode,
+}
+
+impl OutageSpec {
+    fn both() -> OutageDirection {
+        OutageDirection::Both
+    }
+
+    /// Range-checks the cut; `prefix` names it, e.g. `link.outages[0]`.
+    pub fn validate(&self, prefix: &str, v: &mut Violations) {
+        v.range(prefix, "start-s", self.start_s, 0.0, MAX_TIME_S);
+        v.range_open_low(prefix, "duration-s", self.duration_s, 0.0, MAX_TIME_S);
+    }
+
+    /// Whether the cut acts on `direction` (one of the two directed values).
+    pub fn cuts(&self, direction: OutageDirection) -> bool {
+        self.direction == OutageDirection::Both || self.direction == direction
+    }
+
+    /// Model-time window [start, end) (ns).
+    pub fn window_ns(&self) -> (i64, i64) {
+        let start = (self.start_s * 1e9).round() as i64;
+        (start, start + (self.duration_s * 1e9).round() as i64)
+    }
 }
 
 impl Default for LinkSpec {
@@ -72,6 +132,7 @@ impl LinkSpec {
             }],
             loss: 0.0,
             delivery: Delivery::InOrder,
+            outages: Vec::new(),
         }
     }
 
@@ -86,6 +147,7 @@ impl LinkSpec {
             bursts: Vec::new(),
             loss: 0.0,
             delivery: Delivery::InOrder,
+            outages: Vec::new(),
         }
     }
 
@@ -96,6 +158,7 @@ impl LinkSpec {
             bursts: Vec::new(),
             loss: 0.0,
             delivery: Delivery::InOrder,
+            outages: Vec::new(),
         }
     }
 
@@ -694,6 +757,7 @@ mod tests {
             }],
             loss: 1.5,
             delivery: Delivery::InOrder,
+            outages: Vec::new(),
         };
         spec.validate(p, &mut v);
         let fields: Vec<&str> = v.list.iter().map(|x| x.field.as_str()).collect();
@@ -821,7 +885,8 @@ mod tests {
                 model: DelayModelSpec::Constant { delay_ms: 50.0 },
                 bursts: vec![],
                 loss: 0.01,
-                delivery: Delivery::Reorder
+                delivery: Delivery::Reorder,
+                outages: Vec::new(),
             }
         );
     }

@@ -24,7 +24,9 @@ pub use trace::{
     AnnouncementRecord, CommandRecord, LocalRecord, PacketRecord, StaleRecord, TickRecord, Trace,
 };
 
-use crate::delay::{LOCAL_TO_REMOTE_STREAM, Link, REMOTE_TO_LOCAL_STREAM, stream_seed};
+use crate::delay::{
+    LOCAL_TO_REMOTE_STREAM, Link, OutageDirection, REMOTE_TO_LOCAL_STREAM, stream_seed,
+};
 use crate::env::{Ranges, scan};
 use crate::filter::FilteredCommand;
 use crate::kinematics::{Pose, Twist};
@@ -308,11 +310,11 @@ impl<'a> Simulation<'a> {
             next_local_ns: 0,
             operator_done: false,
             uplink: Link::new(
-                &f.link.local_to_remote,
+                &f.link.direction(OutageDirection::LocalToRemote),
                 stream_seed(seed, LOCAL_TO_REMOTE_STREAM),
             ),
             downlink: Link::new(
-                &f.link.remote_to_local,
+                &f.link.direction(OutageDirection::RemoteToLocal),
                 stream_seed(seed, REMOTE_TO_LOCAL_STREAM),
             ),
             to_remote: InFlight::new(),
