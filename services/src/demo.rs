@@ -22,7 +22,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 use teleop::scenario::Scenario;
-use teleop::sim::{self, Architecture, Metrics};
+use teleop::sim::{self, Architecture, Metrics, fmt_opt};
 
 #[derive(Debug, clap::Args)]
 pub struct DemoArgs {
@@ -231,8 +231,10 @@ fn run_one(
     let netem = Netem::bind(NetemConfig::new(
         "127.0.0.1:0".parse()?,
         gateway,
-        f.link.local_to_remote.clone(),
-        f.link.remote_to_local.clone(),
+        f.link
+            .direction(teleop::delay::OutageDirection::LocalToRemote),
+        f.link
+            .direction(teleop::delay::OutageDirection::RemoteToLocal),
         seed,
     ))?;
     let front = netem.listen_addr()?;
@@ -439,16 +441,16 @@ fn print_summary(report: &DemoReport) {
     for r in &report.results {
         let (m, s) = (&r.metrics, &r.simulated);
         crate::outln!(
-            "{:<7} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>10}",
+            "{:<7} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>7} / {:<6} {:>10}",
             m.arch,
-            m.path_error_rms_cm,
-            s.path_error_rms_cm,
-            m.path_error_max_cm,
-            s.path_error_max_cm,
-            m.time_diff_final_s,
-            s.time_diff_final_s,
-            m.time_diff_max_s,
-            s.time_diff_max_s,
+            fmt_opt(m.path_error_rms_cm, 2),
+            fmt_opt(s.path_error_rms_cm, 2),
+            fmt_opt(m.path_error_max_cm, 2),
+            fmt_opt(s.path_error_max_cm, 2),
+            fmt_opt(m.time_diff_final_s, 2),
+            fmt_opt(s.time_diff_final_s, 2),
+            fmt_opt(m.time_diff_max_s, 2),
+            fmt_opt(s.time_diff_max_s, 2),
             format!("{}/{}", m.commands_executed, m.commands_issued)
         );
     }

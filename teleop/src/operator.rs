@@ -226,6 +226,10 @@ pub struct WaypointParams {
     /// Default: the body half-diagonal 5.3 cm plus 0.7 cm. It only acts when an obstacle is
     /// reported inside the inflation, e.g. right in front of the robot.
     pub stop_clearance_cm: f64,
+    /// Re-plans for one goal after which the operator gives it up
+    /// ([`GiveUpReason::TooManyReplans`]) and goes on to the next: in a narrow room, cells the
+    /// supervisor keeps marking can make every new plan run into the next one. 0: no bound.
+    pub give_up_after_replans: u32,
     /// How many times the goal list is driven, in order: after the last goal the operator
     /// drives to the first again (a long run that loops around the map). 1: once.
     pub laps: u32,
@@ -250,6 +254,7 @@ impl Default for WaypointParams {
             replan_period_s: 4.0,
             give_up_after_s: 20.0,
             stop_clearance_cm: 6.0,
+            give_up_after_replans: 60,
             laps: 1,
             planner: PlannerParams::default(),
         }
@@ -310,6 +315,13 @@ impl WaypointParams {
             0.0,
             100.0,
         );
+        v.range_int(
+            prefix,
+            "give-up-after-replans",
+            i64::from(self.give_up_after_replans),
+            0,
+            100_000,
+        );
         v.range_int(prefix, "laps", i64::from(self.laps), 1, MAX_LAPS);
         self.planner.validate(&join(prefix, "planner"), v);
     }
@@ -339,6 +351,24 @@ pub enum ReplanReason {
     Periodic,
 }
 
+/// Why the operator gave up a goal.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum GiveUpReason {
+    /// No plan existed for `give-up-after-s`.
+    NoPlan,
+    /// `give-up-after-replans` re-plans did not get there.
+    TooManyReplans,
+}
+
+impl std::fmt::Display for GiveUpReason {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            GiveUpReason::NoPlan => "no plan to the goal for give-up-after-s",
+            GiveUpReason::TooManyReplans => "give-up-after-replans re-plans did not reach the goal",
+        })
+    }
+}
+
 /// Counters of what the operator did, for tests and reports.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct OperatorStats {
@@ -358,6 +388,9 @@ pub struct OperatorStats {
     pub stops: u32,
     /// Stops sent because the pursuit arc would have closed in on an obstacle.
     pub safety_stops: u32,
+    /// Steps held in place (turning towards a new plan, no Stop) because the pursuit arc
+    /// would have closed in on an obstacle.
+    pub safety_holds: u32,
     /// Commands that turned in place.
     pub turn_in_place_steps: u32,
 }
@@ -396,6 +429,12 @@ pub struct WaypointOperator {
     done: bool,
     last_reason: Option<ReplanReason>,
     last_plan_error: Option<PlanError>,
+    last_give_up: Option<GiveUpReason>,
+    /// Plans made for the current goal.
+    goal_plans: u32,
+    /// A Stop was sent and the operator has not driven forward since: a further unsafe arc or
+    /// failed plan is held in place instead of stopped again (each Stop starts a new epoch).
+    stopped: bool,
     stats: OperatorStats,
 }
 
@@ -437,6 +476,9 @@ impl WaypointOperator {
             done: false,
             last_reason: None,
             last_plan_error: None,
+            last_give_up: None,
+            goal_plans: 0,
+            stopped: false,
             stats: OperatorStats::default(),
         })
     }
@@ -498,6 +540,21 @@ impl WaypointOperator {
         self.last_plan_error
     }
 
+    /// Why the operator last gave a goal up.
+    pub fn last_give_up(&self) -> Option<GiveUpReason> {
+        self.last_give_up
+    }
+
+    /// Skips the current goal for `reason`.
+    fn give_up(&mut self, reason: GiveUpReason) {
+        self.skipped += 1;
+        self.next_goal += 1;
+        self.failing_steps = 0;
+        self.goal_plans = 0;
+        self.has_plan = false;
+        self.last_give_up = Some(reason);
+    }
+
     /// True while the last command was a turn in place.
     pub fn turning_in_place(&self) -> bool {
         self.turning
@@ -531,8 +588,20 @@ impl WaypointOperator {
     fn stop(&mut self) -> OperatorAction {
         self.prev_v = 0.0;
         self.turning = false;
+        self.stopped = true;
         self.stats.stops += 1;
         OperatorAction::Stop
+    }
+
+    /// Stop, unless already stopped since the last forward drive: then stand still without
+    /// a new epoch.
+    fn stop_or_hold(&mut self) -> OperatorAction {
+        if !self.stopped {
+            return self.stop();
+        }
+        self.prev_v = 0.0;
+        self.turning = false;
+        OperatorAction::Drive(Twist::ZERO)
     }
 
     /// False when driving `twist` for T would bring the centre within `stop-clearance-cm` of
@@ -619,6 +688,7 @@ impl Operator for WaypointOperator {
                 self.next_goal += 1;
                 self.has_plan = false;
                 self.failing_steps = 0;
+                self.goal_plans = 0;
                 continue;
             }
             break goal;
@@ -653,6 +723,12 @@ impl Operator for WaypointOperator {
                 ReplanReason::OffPath => self.stats.replans_off_path += 1,
                 ReplanReason::Periodic => self.stats.replans_periodic += 1,
             }
+            let bound = self.params.give_up_after_replans;
+            if bound > 0 && self.goal_plans >= bound {
+                self.give_up(GiveUpReason::TooManyReplans);
+                return self.stop_or_hold();
+            }
+            self.goal_plans += 1;
             self.stats.plans += 1;
             self.steps_since_plan = 0;
             match self.planner.try_plan(here, goal) {
@@ -669,9 +745,7 @@ impl Operator for WaypointOperator {
                     self.last_plan_error = other.err();
                     self.failing_steps += 1;
                     if self.failing_steps >= self.params.steps(self.params.give_up_after_s) {
-                        self.skipped += 1;
-                        self.next_goal += 1;
-                        self.failing_steps = 0;
+                        self.give_up(GiveUpReason::NoPlan);
                     }
                     return self.stop();
                 }
@@ -684,12 +758,38 @@ impl Operator for WaypointOperator {
         let remaining = remaining_length(wps, self.seg, self.seg_t);
         let twist = self.pursue(pe, look, remaining);
         if !self.arc_is_safe(pe, twist) {
-            // A person who sees an obstacle right ahead stops first, then plans a way out.
-            self.stats.safety_stops += 1;
             self.has_plan = false;
-            return self.stop();
+            if !self.stopped {
+                // A person who sees an obstacle right ahead stops first, then plans a way out.
+                self.stats.safety_stops += 1;
+                return self.stop();
+            }
+            // Already stopped for it (the guard may hold the real robot there too): another
+            // Stop would only start another epoch and resync. Turn in place towards the plan
+            // and plan again from there.
+            self.stats.safety_holds += 1;
+            self.prev_v = 0.0;
+            self.turning = true;
+            let omega = (bearing(pe, look) / self.params.period_s)
+                .clamp(-self.params.max_omega_rad_s, self.params.max_omega_rad_s);
+            return OperatorAction::Drive(Twist::new(0.0, omega));
+        }
+        if twist.v > 0.0 {
+            self.stopped = false;
         }
         OperatorAction::Drive(twist)
+    }
+}
+
+/// Bearing of `look` from `pe`, in the body frame (rad).
+fn bearing(pe: Pose, look: (f64, f64)) -> f64 {
+    let (s, c) = pe.theta.sin_cos();
+    let (dx, dy) = (look.0 - pe.x, look.1 - pe.y);
+    let (bx, by) = (c * dx + s * dy, -s * dx + c * dy);
+    if bx.hypot(by) > 1e-9 {
+        by.atan2(bx)
+    } else {
+        0.0
     }
 }
 
@@ -1098,6 +1198,46 @@ mod tests {
             assert!(r.steps <= 150, "{show_at}: {} steps", r.steps);
             assert_eq!(r.inflated_samples, 0, "{show_at}");
         }
+    }
+
+    /// The guard holds the real robot in front of a wall the supervisor reported across the
+    /// room: every plan fails, and after give-up-after-replans plans the goal is given up with
+    /// that reason (long before give-up-after-s).
+    #[test]
+    fn waypoint_operator_held_before_an_obstacle_stops_once_then_gives_up_with_a_reason() {
+        let mut view = TestView::new(312.0, 153.0, vec![]);
+        // A wall across the room 4 cm in front of the robot's centre, with no way around.
+        view.reported = (0..153).map(|y| (150.5, f64::from(y) + 0.5)).collect();
+        view.version = 1;
+        let params = WaypointParams {
+            give_up_after_replans: 10,
+            ..WaypointParams::default()
+        };
+        let goals = [Goal::new(280.0, 76.0), Goal::new(40.0, 76.0)];
+        let mut op = WaypointOperator::new(&params, &goals, &view);
+        let held = Pose::new(146.5, 76.0, 0.0);
+        let mut stops = 0;
+        let mut actions = 0;
+        while op.goals_skipped() == 0 && actions < 200 {
+            match op.next_command(actions, held, &view) {
+                OperatorAction::Stop => stops += 1,
+                OperatorAction::Drive(t) => assert!(t.v <= 0.0, "drove on at {t:?}"),
+                OperatorAction::Done => panic!("done before giving up"),
+            }
+            actions += 1;
+        }
+        assert_eq!(op.goals_skipped(), 1, "{:?}", op.stats());
+        assert_eq!(op.last_give_up(), Some(GiveUpReason::TooManyReplans));
+        // Ten failed plans, each answered with Stop as before, then the bound: the goal is
+        // given up without another Stop.
+        assert_eq!(actions, 11, "{:?}", op.stats());
+        assert_eq!(
+            stops,
+            10,
+            "{stops} stops in {actions} steps: {:?}",
+            op.stats()
+        );
+        assert_eq!(op.current_goal(), Some((40.0, 76.0)));
     }
 
     #[test]

@@ -451,10 +451,10 @@ fn both_sites_allocate_nothing_in_a_lossy_closed_loop() {
             }
         }
         // The run exercised what it claims to: driving, epochs, announcements again.
-        // (Measured: 518-629 started, moving on 4664-5667 of 6000 ticks, 18-72 resyncs,
-        // 16-79 stale refusals.)
+        // (Measured with the time-scaled follower: 391-629 started, moving on 2800-5667 of
+        // 6000 ticks, 18-107 resyncs, 16-123 stale refusals; final stops most, for its guard.)
         assert!(started > 300, "{arch}: {started} commands started");
-        assert!(moving > 3000, "{arch}: moving on {moving} ticks");
+        assert!(moving > 2000, "{arch}: moving on {moving} ticks");
         assert!(resyncs > 10, "{arch}: {resyncs} resyncs");
         assert!(
             stale > 0 && repeats > 0,

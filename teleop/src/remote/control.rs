@@ -109,6 +109,7 @@ impl ControlTick {
             if let Some(first) = out.started.first() {
                 r.started_first = first;
                 r.started_count = out.started.len();
+                r.pose = out.entry_pose.unwrap_or(pose);
             }
             r.safety_stop = out.safety_stop;
             r.resync = out.resync;

@@ -73,7 +73,9 @@ pub struct TickReport {
     pub stop_ack: u32,
     /// An operator stop holds the robot.
     pub stop_latched: bool,
-    /// The measured posture the tick used (zero without one) and its capture stamp.
+    /// The measured posture the tick used (zero without one) and its capture stamp; when
+    /// commands started, the posture at which the first of them started (interpolated by the
+    /// path follower between this tick and the previous one).
     pub pose: Pose,
     pub pose_ns: i64,
     /// The commands `started_first ..` (`started_count` of them) started at this tick.
