@@ -285,6 +285,9 @@ fn run_one(
         status: !args.json,
         out_dir: None,
         web: None,
+        record: None,
+        foxglove: None,
+        foxglove_public: false,
         link: Default::default(),
         clock: Default::default(),
     };
@@ -426,6 +429,10 @@ fn print_result(r: &DemoResult) {
         command_epochs: Vec::new(),
         issue_lateness: crate::health::new_histogram(),
         wake_lateness: crate::health::new_histogram(),
+        feedback_received: 0,
+        clock_exchanges: 0,
+        recorded: None,
+        record_counts: Default::default(),
     });
     println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

@@ -269,7 +269,7 @@ fn console_snapshot_allocates_nothing() {
     use services::link::fuzz::fuzz_key;
     use services::operator::OperatorCore;
     use services::operator::config::OperatorConfig;
-    use services::operator::snapshot::{Phase, SnapshotBuilder, SnapshotQueue};
+    use services::operator::snapshot::{ConsoleCounts, Phase, SnapshotFanout};
     use teleop::Pose;
     use teleop::local::FeedbackIn;
 
@@ -288,15 +288,20 @@ fn console_snapshot_allocates_nothing() {
     .unwrap();
     let scenario = services::scenario_io::load_scenario(&scenario_path).unwrap();
     let mut core = OperatorCore::new(&cfg, &scenario, (fuzz_key(0x10), None), None).unwrap();
-    let (mut queue, rx) = SnapshotQueue::new();
-    let mut builder = SnapshotBuilder::new(0.4, 1_000_000_000);
+    // Both consumers: the console's queue (newest wins) and the recording's (skipped when
+    // behind, its events kept for later).
+    let mut fanout = SnapshotFanout::new(0.4, 1_000_000_000);
+    let rx = fanout.console();
+    let rec = fanout.recorder();
+    let mut recorded_commands = 0usize;
+    let mut dropped = 0u64;
     let mut out = [0u8; 2048];
     let period = 400_000_000i64;
     let (mut saw_plan, mut saw_backlog) = (false, false);
     for i in 0..40i64 {
         let now = i * period;
         let (step, _) = core.step(now, &mut out);
-        builder.on_step(&step, now);
+        fanout.on_step(&step, now);
         // The real robot sees the box's face ahead of it on every sensor.
         core.local.on_feedback(
             &FeedbackIn {
@@ -314,28 +319,45 @@ fn console_snapshot_allocates_nothing() {
         for k in 0..8 {
             let t = now + k * 33_000_000;
             let ((), n) = counted(|| {
-                if let Some(mut s) = queue.take() {
-                    builder.fill(&mut s, &core, t, Phase::Running);
-                    queue.push(s);
-                }
+                fanout.publish(&core, t, Phase::Running, true, ConsoleCounts::default());
             });
             if i >= 2 {
                 assert_eq!(n, 0, "snapshot {i}/{k} allocated {n} times");
             }
             if i >= 20 {
                 while let Ok(s) = rx.full.try_recv() {
+                    dropped = dropped.max(s.dropped);
                     assert!(!s.cells_fresh || (s.cells_total > 0 && !s.cells.is_empty()));
                     saw_plan |= !s.plan.waypoints.is_empty();
                     saw_backlog |= !s.backlog.is_empty();
                     rx.recycle(s);
                 }
+                while let Ok(s) = rec.full.try_recv() {
+                    recorded_commands += s.record.commands.len();
+                    rec.recycle(s);
+                }
             }
         }
     }
+    assert!(dropped > 0, "the slow phase dropped the oldest snapshots");
     assert!(
-        queue.dropped() > 0,
-        "the slow phase dropped the oldest snapshots"
+        fanout.record_counts().skipped > 0,
+        "the slow phase skipped the recording"
     );
+    // Skipped, not lost: every command reaches the recording.
+    fanout.publish(
+        &core,
+        41 * period,
+        Phase::Running,
+        true,
+        ConsoleCounts::default(),
+    );
+    while let Ok(s) = rec.full.try_recv() {
+        recorded_commands += s.record.commands.len();
+        rec.recycle(s);
+    }
+    assert!(!fanout.record_behind(&core));
+    assert_eq!(recorded_commands, core.commands.len());
     assert!(
         saw_plan && saw_backlog,
         "plan {saw_plan}, backlog {saw_backlog}"

@@ -73,6 +73,18 @@ pub struct OperatorSection {
     /// the safe choice; any other address needs the token printed at start.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub web: Option<String>,
+    /// Record the operator's site into this MCAP file (`--record` overrides it; an existing
+    /// file is never overwritten: `run.1.mcap`, … instead). `docs/recording.md`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub record: Option<PathBuf>,
+    /// Serve the recording's channels live to Foxglove on this address:port (`--foxglove`
+    /// overrides it). Loopback unless `foxglove-public = true`: the view has no access
+    /// control, so anyone who reaches it sees the run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub foxglove: Option<String>,
+    /// Allow `foxglove` on an address other than loopback.
+    #[serde(default)]
+    pub foxglove_public: bool,
     #[serde(default)]
     pub link: LinkParams,
     #[serde(default)]
@@ -117,7 +129,23 @@ pub struct OperatorConfig {
     pub architecture: Architecture,
     /// Where the browser console listens, if anywhere.
     pub web: Option<SocketAddr>,
+    /// Where the live Foxglove view listens, if anywhere (loopback, or allowed elsewhere).
+    pub foxglove: Option<SocketAddr>,
     pub robot_key: PublicKey,
+    /// The file it was read from.
+    pub source: PathBuf,
+}
+
+/// Why the Foxglove view may not listen on `addr`, if it may not: anywhere but loopback
+/// needs `public` (the view has no access control).
+pub fn foxglove_refusal(addr: SocketAddr, public: bool) -> Option<String> {
+    (!addr.ip().is_loopback() && !public).then(|| {
+        format!(
+            "{addr} is not a loopback address and the Foxglove view has no access control: \
+             anyone who reaches it sees the run. Listen on 127.0.0.1 and reach it through \
+             `ssh -L`, or allow it with foxglove-public = true (--foxglove-public)"
+        )
+    })
 }
 
 /// The largest operator config read (bytes).
@@ -157,6 +185,7 @@ impl OperatorConfig {
         s.psk_file = s.psk_file.map(|p| base.join(p));
         s.scenario = base.join(&s.scenario);
         s.out_dir = s.out_dir.map(|d| base.join(d));
+        s.record = s.record.map(|d| base.join(d));
         let mut v = Violations::new();
         let p = "operator";
         let gateway = s.gateway.parse::<SocketAddr>();
@@ -191,6 +220,40 @@ impl OperatorConfig {
                 join(p, "web"),
                 format!("{:?}", s.web.as_deref().unwrap_or_default()),
                 "must be an address:port such as 127.0.0.1:8080",
+            );
+        }
+        let foxglove = match &s.foxglove {
+            None => Ok(None),
+            Some(w) => w.parse::<SocketAddr>().map(Some),
+        };
+        match &foxglove {
+            Err(_) => v.push(
+                join(p, "foxglove"),
+                format!("{:?}", s.foxglove.as_deref().unwrap_or_default()),
+                "must be an address:port such as 127.0.0.1:8765",
+            ),
+            Ok(Some(a)) => {
+                if let Some(why) = foxglove_refusal(*a, s.foxglove_public) {
+                    v.push(join(p, "foxglove"), format!("{a:?}"), why);
+                }
+            }
+            Ok(None) => {}
+        }
+        if s.record
+            .as_ref()
+            .is_some_and(|r| r.as_os_str().is_empty() || r.is_dir())
+        {
+            v.push(
+                join(p, "record"),
+                format!(
+                    "{:?}",
+                    s.record
+                        .as_deref()
+                        .unwrap_or(Path::new(""))
+                        .display()
+                        .to_string()
+                ),
+                "must name a file such as \"operator.mcap\"",
             );
         }
         if let (Ok(g), Ok(b)) = (&gateway, &bind)
@@ -245,15 +308,19 @@ impl OperatorConfig {
         );
         s.link.validate(&join(p, "link"), &mut v);
         s.clock.validate(&join(p, "clock"), &mut v);
-        match (gateway, bind, architecture, web, robot_key) {
-            (Ok(gateway), Ok(bind), Ok(architecture), Ok(web), Ok(robot_key)) if v.is_empty() => {
+        match (gateway, bind, architecture, web, foxglove, robot_key) {
+            (Ok(gateway), Ok(bind), Ok(architecture), Ok(web), Ok(foxglove), Ok(robot_key))
+                if v.is_empty() =>
+            {
                 Ok(Self {
                     section: s,
                     gateway,
                     bind,
                     architecture,
                     web,
+                    foxglove,
                     robot_key,
+                    source: path.to_path_buf(),
                 })
             }
             _ => Err(anyhow::anyhow!("{}:\n{v}", path.display())),

@@ -52,6 +52,17 @@ pub struct OperatorArgs {
     /// `[operator] web`). Any address but loopback needs the token printed at start.
     #[arg(long, value_name = "ADDR")]
     pub web: Option<SocketAddr>,
+    /// Record the operator's site into this MCAP file (overrides `[operator] record`; an
+    /// existing file is never overwritten).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<std::path::PathBuf>,
+    /// Serve the recording's channels live to Foxglove on this address (e.g.
+    /// 127.0.0.1:8765; overrides `[operator] foxglove`). Loopback unless --foxglove-public.
+    #[arg(long, value_name = "ADDR")]
+    pub foxglove: Option<SocketAddr>,
+    /// Allow --foxglove on an address other than loopback (the view has no access control).
+    #[arg(long)]
+    pub foxglove_public: bool,
 }
 
 /// The operator's decision source.
@@ -97,15 +108,28 @@ impl Operator for Driver {
     }
 }
 
-/// One received feedback, kept for the report.
+/// One received feedback, kept for the report and the recording.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeedbackRecord {
     pub j: u32,
+    pub epoch: u64,
     pub pose: Pose,
+    /// The five IR ranges d_r(j) (cm).
+    pub ranges_cm: [f64; 5],
     /// When the robot measured the posture, on this PC's clock (None before clock sync).
     pub measured_local_ns: Option<i64>,
     pub received_ns: i64,
     pub flags: u32,
+}
+
+/// One clock-sync exchange with the gateway: the four stamps of a pong (t1, t4 this PC's
+/// clock; t2, t3 the robot's), its round trip, and the offset estimated after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClockExchange {
+    pub t_ns: [i64; 4],
+    pub rtt_ns: i64,
+    /// Robot clock − operator clock, as estimated after this exchange (None before one).
+    pub offset_ns: Option<i64>,
 }
 
 /// One clock-sync ping to the gateway, and the round trip of its pong.
@@ -215,6 +239,8 @@ pub struct OperatorCore {
     /// The epoch each of `commands` was issued in (the record itself has none).
     pub command_epochs: Vec<u64>,
     pub feedback: Vec<FeedbackRecord>,
+    /// Every usable pong, in arrival order.
+    pub exchanges: Vec<ClockExchange>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
     /// Every ping sent, in send order, with its round trip.
@@ -283,6 +309,7 @@ impl OperatorCore {
             commands: Vec::with_capacity(4096),
             command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
+            exchanges: Vec::with_capacity(4096),
             local_steps: Vec::with_capacity(4096),
             notices: Vec::new(),
             pings: Vec::with_capacity(4096),
@@ -566,7 +593,9 @@ impl OperatorCore {
                 if f.flags & wire::FLAG_RESYNC == 0 {
                     self.feedback.push(FeedbackRecord {
                         j: f.j,
+                        epoch: f.epoch,
                         pose,
+                        ranges_cm: f.ranges_cm,
                         measured_local_ns: measured_local,
                         received_ns: now_ns,
                         flags: f.flags,
@@ -586,11 +615,19 @@ impl OperatorCore {
                 self.seal(&pong, now_ns, out)
             }
             Message::Pong(p) => {
-                if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns) {
+                let sample = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                if let Ok(s) = &sample {
                     self.clock_rtt
                         .saturating_record(u64::try_from(s.rtt_ns).unwrap_or(0));
                 }
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                if let Ok(s) = &sample {
+                    self.exchanges.push(ClockExchange {
+                        t_ns: [p.t1_ns, p.t2_ns, p.t3_ns, now_ns],
+                        rtt_ns: s.rtt_ns,
+                        offset_ns: self.clock.offset_ns(),
+                    });
+                }
                 self.figures
                     .on_exchange([p.t1_ns, p.t2_ns, p.t3_ns, now_ns], self.clock.offset_ns());
                 if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns)
@@ -793,6 +830,13 @@ pub struct OperatorRun {
     pub issue_lateness: Histogram<u64>,
     /// How late the loop woke after each sleep (ns).
     pub wake_lateness: Histogram<u64>,
+    /// Feedback received (resynchronising ones aside) and clock-sync exchanges completed.
+    pub feedback_received: usize,
+    pub clock_exchanges: usize,
+    /// What the site recording wrote, when `record` or `foxglove` was set.
+    pub recorded: Option<crate::recording::operator::Summary>,
+    /// The recording's queue as the loop counted it.
+    pub record_counts: snapshot::RecordCounts,
 }
 
 /// How far the clock may run past the next step before the schedule counts as broken by a
@@ -949,16 +993,34 @@ fn run_driven(
         cfg.gateway,
         cfg.robot_key.fingerprint()
     );
+    let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
+    // The one snapshot source of the loop: the console and the recording take from it.
+    let mut snapshots = snapshot::SnapshotFanout::new(scenario.file.local.period_s, timeout_ns);
+    let mut recording = if s.record.is_some() || cfg.foxglove.is_some() {
+        let settings = crate::recording::operator::Settings {
+            file: s.record.clone(),
+            foxglove: cfg.foxglove,
+            config: cfg.source.clone(),
+        };
+        Some(crate::recording::operator::OperatorRecording::start(
+            &settings,
+            scenario,
+            cfg.architecture,
+            monotonic_ns(),
+            snapshots.recorder(),
+        )?)
+    } else {
+        None
+    };
     let mut web = match console.addr {
         Some(addr) => {
             let limits = console_driver(&mut core, scenario, console.keep_open);
-            let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
             let c = web::Console::start(
                 addr,
                 scenario,
                 cfg.architecture,
                 monotonic_ns(),
-                timeout_ns,
+                snapshots.console(),
                 limits,
             )
             .with_context(|| format!("operator: web = {addr}"))?;
@@ -1018,8 +1080,9 @@ fn run_driven(
         }
         if let Some(w) = web.as_mut() {
             w.drain_inputs(&mut core, now);
-            w.publish(&core, now, snapshot::Phase::Running, false);
         }
+        let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+        snapshots.publish(&core, now, snapshot::Phase::Running, false, counts);
         if core.handshake(now, unix_ns_now(), &mut init)? {
             send(&mut core, &init);
         }
@@ -1129,9 +1192,7 @@ fn run_driven(
             if step.outgoing == Outgoing::Nothing {
                 done_at = Some(now);
             }
-            if let Some(w) = web.as_mut() {
-                w.on_step(&step, next_step);
-            }
+            snapshots.on_step(&step, next_step);
             next_step += period_ns;
         }
         if !issuing && done_at.is_none() {
@@ -1140,9 +1201,13 @@ fn run_driven(
         if done_at.is_some() && now > last_issue + s_to_ns(s.drain_s) {
             break;
         }
-        if let Some(w) = web.as_mut() {
-            let console_active = matches!(&core.driver, Driver::Console(c) if c.active());
-            if console.keep_open && console_active && !w.report_sent() {
+        let console_active = matches!(&core.driver, Driver::Console(c) if c.active());
+        if let Some(w) = web.as_mut()
+            && console.keep_open
+            && console_active
+            && !w.report_sent()
+        {
+            {
                 // The scenario's part of the run is over: its report, while the loop goes on.
                 let label = match &core.driver {
                     Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
@@ -1153,15 +1218,16 @@ fn run_driven(
                 };
                 w.report(core.trace(scenario), label);
             }
-            let phase = if done_at.is_some() {
-                snapshot::Phase::Draining
-            } else if console_active && console.keep_open {
-                snapshot::Phase::ScenarioDone
-            } else {
-                snapshot::Phase::Running
-            };
-            w.publish(&core, now, phase, false);
         }
+        let phase = if done_at.is_some() {
+            snapshot::Phase::Draining
+        } else if console_active && console.keep_open {
+            snapshot::Phase::ScenarioDone
+        } else {
+            snapshot::Phase::Running
+        };
+        let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+        snapshots.publish(&core, now, phase, false, counts);
         if s.status && now >= next_status {
             core.update_status(now);
             if tty {
@@ -1195,13 +1261,29 @@ fn run_driven(
     }
     let trace = core.trace(scenario);
     let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
-    if let Some(mut w) = web.take() {
-        if !w.report_sent() {
-            w.report(trace.clone(), "the run has ended".into());
-        }
-        w.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true);
+    if let Some(w) = web.as_mut()
+        && !w.report_sent()
+    {
+        w.report(trace.clone(), "the run has ended".into());
+    }
+    let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+    snapshots.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true, counts);
+    // The run is over and the loop with it: the recording may be waited for, so that it
+    // gets every event (the last ones may wait for a free buffer), for at most 5 s.
+    let flush_until = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while snapshots.record_behind(&core) && std::time::Instant::now() < flush_until {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        snapshots.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true, counts);
+    }
+    let record_counts = snapshots.record_counts();
+    drop(snapshots);
+    if let Some(w) = web.take() {
         w.finish(std::time::Duration::from_secs(2));
     }
+    let recorded = match recording.take() {
+        Some(r) => Some(r.finish()?),
+        None => None,
+    };
     let rx = core.link().counters();
     Ok(OperatorRun {
         metrics,
@@ -1219,10 +1301,14 @@ fn run_driven(
         foreign: core.foreign,
         clock_rtt_best_ns: core.clock().rtt_ns(),
         clock_offset_ns: core.clock().offset_ns(),
+        feedback_received: core.feedback.len(),
+        clock_exchanges: core.exchanges.len(),
         command_epochs: core.command_epochs,
         clock_rtt: core.clock_rtt,
         issue_lateness,
         wake_lateness,
+        recorded,
+        record_counts,
     })
 }
 
@@ -1241,8 +1327,19 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
     if args.web.is_some() {
         cfg.web = args.web;
     }
+    if let Some(r) = &args.record {
+        cfg.section.record = Some(r.clone());
+    }
+    cfg.section.foxglove_public |= args.foxglove_public;
+    if let Some(a) = args.foxglove {
+        if let Some(why) = config::foxglove_refusal(a, cfg.section.foxglove_public) {
+            anyhow::bail!("operator: --foxglove {why}");
+        }
+        cfg.foxglove = Some(a);
+    }
     let r = run_with(&cfg, args.keyboard, &shutdown)?;
     print_report(&r);
+    print_counts(&r);
     if let Some(dir) = &cfg.section.out_dir {
         write_report(dir, &cfg.section.scenario, cfg.architecture, &r)?;
         println!("wrote the run report, CSV and plots to {}", dir.display());
@@ -1271,6 +1368,43 @@ pub fn print_report(r: &OperatorRun) {
         println!(
             "clock: {} step(s) of the robot's clock offset detected; the issue schedule followed {} jump(s) of this PC's clock",
             r.clock.steps, r.schedule_jumps
+        );
+    }
+}
+
+/// What the operator sent and received, and what its recording wrote, on stdout.
+pub fn print_counts(r: &OperatorRun) {
+    println!(
+        "link: {} commands sent, {} stop datagram(s) sent, {} feedback received, {} clock-sync \
+         exchange(s)",
+        r.trace.commands.len(),
+        r.stop_sends.len(),
+        r.feedback_received,
+        r.clock_exchanges
+    );
+    if let Some(rec) = &r.recorded {
+        let w = &rec.written;
+        for f in &rec.files {
+            println!(
+                "recorded the operator's site to {} ({} messages)",
+                f.path.display(),
+                f.messages
+            );
+        }
+        println!(
+            "recording: {} commands, {} feedback, {} clock-sync exchanges, {} stop datagrams, \
+             {} acknowledgements, {} steps, {} log events; {} snapshot(s) skipped while it was \
+             behind, {} log event(s) lost, {} write error(s)",
+            w.commands,
+            w.feedback,
+            w.clock_exchanges,
+            w.stops_sent,
+            w.stops_acknowledged,
+            w.steps,
+            w.events,
+            rec.snapshots_skipped,
+            rec.events_lost,
+            rec.write_errors
         );
     }
 }

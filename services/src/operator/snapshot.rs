@@ -1,13 +1,24 @@
 //! The operator's state snapshot: what the local site knows at one moment, as a typed value
-//! that leaves the T-loop through a bounded queue. The browser console (`web/`) is its first
-//! consumer; a recorder can be another. Everything in it comes from the real operator core
-//! (teleop's [`LocalSite`](teleop::local::LocalSite), its supervisor and estimator, the link
-//! receiver and clock sync): a consumer formats it, it never recomputes it.
+//! that leaves the T-loop through bounded queues. Everything in it comes from the real
+//! operator core (teleop's [`LocalSite`](teleop::local::LocalSite), its supervisor and
+//! estimator, the link receiver and clock sync): a consumer formats it, it never recomputes it.
 //!
-//! The T-loop must never wait for a consumer, nor allocate per step: [`SnapshotQueue`] keeps a
-//! fixed pool of boxed snapshots whose vectors are reserved at start-up and reused. When every
-//! buffer is queued (the consumer is slow or gone), the loop takes the oldest queued one back
-//! and counts it as dropped. Nothing here reads a clock, locks or does I/O.
+//! One [`SnapshotFanout`] in the loop builds each snapshot once and hands it to up to two
+//! consumers, each through its own [`SnapshotQueue`]:
+//! - the browser console (`web/`) wants the newest state: when its queue is full the loop
+//!   takes the oldest queued snapshot back and counts it as dropped;
+//! - the site recording (`recording::operator`: the MCAP file and the Foxglove view) wants
+//!   every event: its snapshots carry [`RecordEvents`], every command, stop, feedback,
+//!   clock-sync exchange and local step since the previous recorded snapshot, each list
+//!   bounded by [`MAX_RECORD_EVENTS`]. When its queue is full the loop skips it (counted) and
+//!   the events wait in the core for the next snapshot, so a slow recorder delays them and
+//!   loses none; the events of the log ring ([`Event`]) are numbered, so a recorder sees
+//!   any it lost.
+//!
+//! The T-loop must never wait for a consumer, nor allocate per step: each queue keeps a fixed
+//! pool of boxed snapshots whose vectors are reserved at start-up and reused, and the second
+//! consumer's copy reuses its buffer's storage ([`OperatorSnapshot::copy_from`]). Nothing here
+//! reads a clock, locks or does I/O.
 
 use super::{Driver, OperatorCore};
 use crate::link::wire::NoticeReason;
@@ -33,6 +44,13 @@ pub const QUEUE_DEPTH: usize = 4;
 /// Supervisor cells are re-read at most this often (ns); snapshots in between say so with
 /// [`OperatorSnapshot::cells_fresh`] = false and keep the consumer's last set.
 pub const CELLS_PERIOD_NS: i64 = 100_000_000;
+/// Snapshots in flight between the loop and the site recording: about half a second of
+/// snapshots, so that a disk hiccup delays the recording's events instead of skipping.
+pub const RECORD_QUEUE_DEPTH: usize = 16;
+/// Most events of each kind one recorded snapshot carries; the rest go with the next.
+pub const MAX_RECORD_EVENTS: usize = 256;
+/// Snapshots per second at most (plus one after each step and forced ones).
+pub const SNAPSHOT_PERIOD_NS: i64 = 33_333_333;
 
 /// What the last local step did.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
@@ -105,6 +123,103 @@ pub enum Phase {
     Draining,
     /// The run is over.
     Ended,
+}
+
+/// Where the link's handshake stands ([`crate::link::Phase`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LinkPhase {
+    /// No session yet.
+    #[default]
+    Connecting,
+    /// A session is up.
+    Established,
+    /// The robot refused this operator's key.
+    Refused,
+}
+
+impl LinkPhase {
+    /// The name used in recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            LinkPhase::Connecting => "connecting",
+            LinkPhase::Established => "established",
+            LinkPhase::Refused => "refused",
+        }
+    }
+}
+
+impl Phase {
+    /// The name used in recordings.
+    pub fn name(self) -> &'static str {
+        match self {
+            Phase::Running => "running",
+            Phase::ScenarioDone => "scenario-done",
+            Phase::Draining => "draining",
+            Phase::Ended => "ended",
+        }
+    }
+}
+
+/// A command as it was sent: u_r(i) with its index, epoch and issue time, and P_e(i).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CommandEvent {
+    pub index: u32,
+    pub epoch: u64,
+    pub twist: Twist,
+    pub issue_ns: i64,
+    pub virtual_pose: Pose,
+}
+
+/// What happened since the previous snapshot that reached the site recording, in the order
+/// it happened; see the module documentation. Empty in the console's snapshots.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordEvents {
+    /// Local steps i: P_e(i) and when.
+    pub steps: Vec<teleop::sim::LocalRecord>,
+    pub commands: Vec<CommandEvent>,
+    /// Every datagram that carried a stop (first sends and resends).
+    pub stop_sends: Vec<super::StopRecord>,
+    /// Stops the robot acknowledged: (stop id, when the acknowledgement arrived).
+    pub stop_acks: Vec<(u32, i64)>,
+    /// Feedback (j, P_r(j), d_r(j)) as it arrived.
+    pub feedback: Vec<super::FeedbackRecord>,
+    pub exchanges: Vec<super::ClockExchange>,
+    /// Events still waiting in the core after this snapshot (a list was full).
+    pub waiting: u64,
+}
+
+impl RecordEvents {
+    fn with_capacity() -> Self {
+        Self {
+            steps: Vec::with_capacity(MAX_RECORD_EVENTS),
+            commands: Vec::with_capacity(MAX_RECORD_EVENTS),
+            stop_sends: Vec::with_capacity(MAX_RECORD_EVENTS),
+            stop_acks: Vec::with_capacity(MAX_RECORD_EVENTS),
+            feedback: Vec::with_capacity(MAX_RECORD_EVENTS),
+            exchanges: Vec::with_capacity(MAX_RECORD_EVENTS),
+            waiting: 0,
+        }
+    }
+
+    fn clear(&mut self) {
+        self.steps.clear();
+        self.commands.clear();
+        self.stop_sends.clear();
+        self.stop_acks.clear();
+        self.feedback.clear();
+        self.exchanges.clear();
+        self.waiting = 0;
+    }
+}
+
+/// What the loop counted for the site recording's queue.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct RecordCounts {
+    /// Snapshots the loop queued for the recording.
+    pub queued: u64,
+    /// Snapshots due that the loop skipped because every buffer was queued or held.
+    pub skipped: u64,
 }
 
 /// The last feedback P_r(j) applied by the local site: where the real robot was.
@@ -284,6 +399,8 @@ pub struct LinkView {
     pub up: bool,
     /// Best round trip of the clock sync's window.
     pub rtt_ns: Option<i64>,
+    /// Median round trip of every exchange so far.
+    pub rtt_p50_ns: Option<i64>,
     /// Robot clock − operator clock.
     pub offset_ns: Option<i64>,
     /// The newest exchange's one-way delays.
@@ -359,6 +476,14 @@ pub struct OperatorSnapshot {
     pub inputs_dropped: u64,
     /// Console inputs applied (cumulative).
     pub inputs_applied: u64,
+    /// Where the link's handshake stands.
+    pub link_phase: LinkPhase,
+    /// Events for the site recording (empty in the console's snapshots).
+    #[serde(skip)]
+    pub record: RecordEvents,
+    /// The site recording's queue, as the loop counted it when it took this snapshot.
+    #[serde(skip)]
+    pub record_counts: RecordCounts,
 }
 
 impl OperatorSnapshot {
@@ -397,7 +522,85 @@ impl OperatorSnapshot {
             dropped: 0,
             inputs_dropped: 0,
             inputs_applied: 0,
+            link_phase: LinkPhase::Connecting,
+            record: RecordEvents::with_capacity(),
+            record_counts: RecordCounts::default(),
         }
+    }
+
+    /// Makes `self` a copy of `o` without the recording's events, reusing `self`'s storage:
+    /// no allocation while `o`'s vectors are within the bounds every snapshot reserves.
+    pub fn copy_from(&mut self, o: &OperatorSnapshot) {
+        // Every field named, so that a new one cannot be forgotten here.
+        let OperatorSnapshot {
+            seq,
+            t_ns,
+            phase,
+            driver,
+            step,
+            step_ns,
+            step_kind,
+            estimate,
+            command,
+            virtual_pose,
+            feedback,
+            epoch,
+            resyncs,
+            path_error_cm,
+            backlog,
+            backlog_len,
+            cells_fresh,
+            cells,
+            cells_total,
+            plan,
+            link,
+            stop,
+            events,
+            delays,
+            dropped,
+            inputs_dropped,
+            inputs_applied,
+            link_phase,
+            record: _,
+            record_counts,
+        } = o;
+        self.seq = *seq;
+        self.t_ns = *t_ns;
+        self.phase = *phase;
+        self.driver = *driver;
+        self.step = *step;
+        self.step_ns = *step_ns;
+        self.step_kind = *step_kind;
+        self.estimate = *estimate;
+        self.command = *command;
+        self.virtual_pose = *virtual_pose;
+        self.feedback = *feedback;
+        self.epoch = *epoch;
+        self.resyncs = *resyncs;
+        self.path_error_cm = *path_error_cm;
+        self.backlog.clear();
+        self.backlog.extend_from_slice(backlog);
+        self.backlog_len = *backlog_len;
+        self.cells_fresh = *cells_fresh;
+        self.cells.clear();
+        self.cells.extend_from_slice(cells);
+        self.cells_total = *cells_total;
+        self.plan.goals.clear();
+        self.plan.goals.extend_from_slice(&plan.goals);
+        self.plan.waypoints.clear();
+        self.plan.waypoints.extend_from_slice(&plan.waypoints);
+        self.plan.goals_reached = plan.goals_reached;
+        self.plan.plans_failed = plan.plans_failed;
+        self.link = *link;
+        self.stop = *stop;
+        self.events = *events;
+        self.delays = *delays;
+        self.dropped = *dropped;
+        self.inputs_dropped = *inputs_dropped;
+        self.inputs_applied = *inputs_applied;
+        self.link_phase = *link_phase;
+        self.record.clear();
+        self.record_counts = *record_counts;
     }
 }
 
@@ -428,9 +631,15 @@ impl SnapshotReceiver {
 impl SnapshotQueue {
     /// A queue of [`QUEUE_DEPTH`] snapshots, allocated now.
     pub fn new() -> (Self, SnapshotReceiver) {
-        let (full_tx, full_rx) = bounded(QUEUE_DEPTH);
-        let (free_tx, free_rx) = bounded(QUEUE_DEPTH + 1);
-        for _ in 0..QUEUE_DEPTH + 1 {
+        Self::with_depth(QUEUE_DEPTH)
+    }
+
+    /// A queue of `depth` snapshots (and one more buffer for the consumer), allocated now.
+    pub fn with_depth(depth: usize) -> (Self, SnapshotReceiver) {
+        assert!(depth > 0, "a snapshot queue holds at least one snapshot");
+        let (full_tx, full_rx) = bounded(depth);
+        let (free_tx, free_rx) = bounded(depth + 1);
+        for _ in 0..depth + 1 {
             let _ = free_tx.try_send(Box::new(OperatorSnapshot::with_capacity()));
         }
         (
@@ -460,6 +669,16 @@ impl SnapshotQueue {
         }
         self.dropped += 1;
         self.full_rx.try_recv().ok()
+    }
+
+    /// A free buffer, never a queued one: `None` when every buffer is queued or held by the
+    /// consumer (the caller skips this snapshot).
+    pub fn take_free(&mut self) -> Option<Box<OperatorSnapshot>> {
+        // With the queue full, a free buffer would push out the oldest queued snapshot.
+        if self.full_tx.is_full() {
+            return None;
+        }
+        self.free_rx.try_recv().ok()
     }
 
     /// Queues a filled snapshot; never blocks (a full queue loses its oldest).
@@ -493,6 +712,40 @@ pub struct SnapshotBuilder {
     cells_version: Option<u64>,
     cells_total: u32,
     link_timeout_ns: i64,
+    /// How far into the core's records the site recording has been given events.
+    cursors: Cursors,
+}
+
+/// Positions in the core's append-only records.
+#[derive(Debug, Clone, Copy, Default)]
+struct Cursors {
+    steps: usize,
+    commands: usize,
+    stop_sends: usize,
+    stop_acks: usize,
+    feedback: usize,
+    exchanges: usize,
+}
+
+/// Copies `src[*at..]` into `dst` up to its reserved capacity, advancing `at`; returns how
+/// many are left.
+fn take_events<T: Copy, U>(
+    src: &[T],
+    at: &mut usize,
+    dst: &mut Vec<U>,
+    f: impl Fn(usize, &T) -> U,
+) -> u64 {
+    let start = (*at).min(src.len());
+    let room = MAX_RECORD_EVENTS.saturating_sub(dst.len());
+    let end = src.len().min(start + room);
+    dst.extend(
+        src[start..end]
+            .iter()
+            .enumerate()
+            .map(|(k, x)| f(start + k, x)),
+    );
+    *at = end;
+    (src.len() - end) as u64
 }
 
 impl SnapshotBuilder {
@@ -511,7 +764,57 @@ impl SnapshotBuilder {
             cells_version: None,
             cells_total: 0,
             link_timeout_ns,
+            cursors: Cursors::default(),
         }
+    }
+
+    /// Whether the core holds events not yet given to the site recording.
+    pub fn record_behind(&self, core: &OperatorCore) -> bool {
+        let c = &self.cursors;
+        c.steps < core.local_steps.len()
+            || c.commands < core.commands.len()
+            || c.stop_sends < core.stop_sends.len()
+            || c.stop_acks < core.stop_acks.len()
+            || c.feedback < core.feedback.len()
+            || c.exchanges < core.exchanges.len()
+    }
+
+    /// Moves every event the core holds since the last call into `r` (at most
+    /// [`MAX_RECORD_EVENTS`] of each kind; the rest stay for the next call).
+    pub fn fill_record(&mut self, r: &mut RecordEvents, core: &OperatorCore) {
+        r.clear();
+        let c = &mut self.cursors;
+        let mut waiting = 0;
+        waiting += take_events(&core.local_steps, &mut c.steps, &mut r.steps, |_, x| *x);
+        waiting += take_events(&core.commands, &mut c.commands, &mut r.commands, |k, x| {
+            CommandEvent {
+                index: x.k,
+                epoch: core.command_epochs.get(k).copied().unwrap_or(0),
+                twist: x.twist,
+                issue_ns: x.issue_ns,
+                virtual_pose: x.virtual_pose,
+            }
+        });
+        waiting += take_events(
+            &core.stop_sends,
+            &mut c.stop_sends,
+            &mut r.stop_sends,
+            |_, x| *x,
+        );
+        waiting += take_events(
+            &core.stop_acks,
+            &mut c.stop_acks,
+            &mut r.stop_acks,
+            |_, x| *x,
+        );
+        waiting += take_events(&core.feedback, &mut c.feedback, &mut r.feedback, |_, x| *x);
+        waiting += take_events(
+            &core.exchanges,
+            &mut c.exchanges,
+            &mut r.exchanges,
+            |_, x| *x,
+        );
+        r.waiting = waiting;
     }
 
     fn event(&mut self, t_ns: i64, kind: EventKind) {
@@ -727,6 +1030,8 @@ impl SnapshotBuilder {
         s.link = LinkView {
             up,
             rtt_ns: core.clock().rtt_ns(),
+            rtt_p50_ns: (!core.clock_rtt.is_empty())
+                .then(|| i64::try_from(core.clock_rtt.value_at_quantile(0.5)).unwrap_or(i64::MAX)),
             offset_ns: core.clock().offset_ns(),
             up_ns: newest.and_then(|d| d.up_ns),
             down_ns: newest.and_then(|d| d.down_ns),
@@ -742,6 +1047,135 @@ impl SnapshotBuilder {
         s.stop = self.stop;
         s.events = self.events;
         s.delays = f.delays;
+        s.link_phase = match core.link().phase() {
+            crate::link::Phase::Connecting => LinkPhase::Connecting,
+            crate::link::Phase::Established => LinkPhase::Established,
+            crate::link::Phase::Refused => LinkPhase::Refused,
+        };
+        s.record.clear();
+    }
+}
+
+/// What the console adds to its snapshots: its inputs, applied and dropped (cumulative).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub struct ConsoleCounts {
+    pub inputs_applied: u64,
+    pub inputs_dropped: u64,
+}
+
+/// The loop's one snapshot source: builds each snapshot once and queues it for the console
+/// and the site recording, whichever run. See the module documentation.
+#[derive(Debug)]
+pub struct SnapshotFanout {
+    builder: SnapshotBuilder,
+    console: Option<SnapshotQueue>,
+    record: Option<SnapshotQueue>,
+    record_counts: RecordCounts,
+    next_ns: i64,
+}
+
+impl SnapshotFanout {
+    /// No consumer yet; `period_s` is T, `link_timeout_ns` the operator's link timeout.
+    pub fn new(period_s: f64, link_timeout_ns: i64) -> Self {
+        Self {
+            builder: SnapshotBuilder::new(period_s, link_timeout_ns),
+            console: None,
+            record: None,
+            record_counts: RecordCounts::default(),
+            next_ns: i64::MIN,
+        }
+    }
+
+    /// The console's end: the newest snapshots, the oldest dropped when it is behind.
+    pub fn console(&mut self) -> SnapshotReceiver {
+        let (q, rx) = SnapshotQueue::new();
+        self.console = Some(q);
+        rx
+    }
+
+    /// The site recording's end: snapshots with [`RecordEvents`], skipped when it is behind.
+    pub fn recorder(&mut self) -> SnapshotReceiver {
+        let (q, rx) = SnapshotQueue::with_depth(RECORD_QUEUE_DEPTH);
+        self.record = Some(q);
+        rx
+    }
+
+    /// Whether any consumer is attached.
+    pub fn active(&self) -> bool {
+        self.console.is_some() || self.record.is_some()
+    }
+
+    /// The local step that ran at `now_ns`.
+    pub fn on_step(&mut self, step: &LocalStep, now_ns: i64) {
+        self.builder.on_step(step, now_ns);
+        // A consumer sees a step at once, not up to a snapshot period later.
+        self.next_ns = i64::MIN;
+    }
+
+    /// Whether the site recording runs and has not yet been given every event of `core`.
+    pub fn record_behind(&self, core: &OperatorCore) -> bool {
+        self.record.is_some() && self.builder.record_behind(core)
+    }
+
+    /// What the site recording's queue counted.
+    pub fn record_counts(&self) -> RecordCounts {
+        self.record_counts
+    }
+
+    /// Queues a snapshot when one is due (or `force`). Never blocks; allocates nothing while
+    /// the bounds hold.
+    pub fn publish(
+        &mut self,
+        core: &OperatorCore,
+        now_ns: i64,
+        phase: Phase,
+        force: bool,
+        console: ConsoleCounts,
+    ) {
+        if !self.active() || (!force && now_ns < self.next_ns) {
+            return;
+        }
+        self.next_ns = now_ns.saturating_add(SNAPSHOT_PERIOD_NS);
+        let rec = match self.record.as_mut() {
+            Some(q) => {
+                let b = q.take_free();
+                if b.is_none() {
+                    self.record_counts.skipped += 1;
+                }
+                b
+            }
+            None => None,
+        };
+        let con = self.console.as_mut().and_then(SnapshotQueue::take);
+        let console_dropped = self.console.as_ref().map_or(0, SnapshotQueue::dropped);
+        let fill = |b: &mut SnapshotBuilder, s: &mut OperatorSnapshot| {
+            b.fill(s, core, now_ns, phase);
+            s.dropped = console_dropped;
+            s.inputs_applied = console.inputs_applied;
+            s.inputs_dropped = console.inputs_dropped;
+        };
+        match (rec, con) {
+            (Some(mut r), con) => {
+                fill(&mut self.builder, &mut r);
+                self.builder.fill_record(&mut r.record, core);
+                self.record_counts.queued += 1;
+                r.record_counts = self.record_counts;
+                if let (Some(mut c), Some(q)) = (con, self.console.as_mut()) {
+                    c.copy_from(&r);
+                    q.push(c);
+                }
+                if let Some(q) = self.record.as_mut() {
+                    q.push(r);
+                }
+            }
+            (None, Some(mut c)) => {
+                fill(&mut self.builder, &mut c);
+                if let Some(q) = self.console.as_mut() {
+                    q.push(c);
+                }
+            }
+            (None, None) => {}
+        }
     }
 }
 

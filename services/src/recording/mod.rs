@@ -9,13 +9,15 @@
 //! - [`foxglove`]: the read-only live server;
 //! - [`record`]: `yonder record` and the `record` service on the robot PC's bus;
 //! - [`replay`]: `yonder replay` onto an isolated bus;
-//! - [`site`]: the operator's and the simulation's recordings, in one schema.
+//! - [`site`]: the operator's and the simulation's recordings, in one schema;
+//! - [`operator`]: `yonder run operator --record` and `--foxglove`, off the operator's loop.
 //!
 //! [`Outputs`] sends every channel and message to both sinks, so the file and the live view
 //! carry the same channels by construction.
 
 pub mod codec;
 pub mod foxglove;
+pub mod operator;
 pub mod reader;
 pub mod record;
 pub mod replay;

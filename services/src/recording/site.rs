@@ -1,8 +1,15 @@
 //! The operator's site in one schema, for the simulation and for real runs alike: the
 //! virtual robot, the real robot as the operator learns of it, the commands sent, the feedback
 //! received, the supervisor's cells and one-way delays. `yonder experiment
-//! --record DIR` writes each architecture's simulated run with it, so that a simulated and a
-//! real run open side by side with the same topics (`docs/recording.md`).
+//! --record DIR` writes each architecture's simulated run with it, and `yonder run operator
+//! --record FILE` a real run (`recording::operator`), so that a simulated and a real run open
+//! side by side with the same topics (`docs/recording.md`). A real run adds what only it has:
+//! stops, clock-sync exchanges, the link's figures, the log of events, the moving virtual
+//! robot and the recorder's own accounting; a channel with no message is not in the file.
+//!
+//! Log times never go back on a channel: an event older than the channel's last message
+//! (a step that ran late, after a feedback that arrived first) is logged at that message's
+//! time, and its payload keeps its own.
 //!
 //! This module must never read a clock: every message carries the time it is given.
 
@@ -29,7 +36,15 @@ pub struct SiteRecorder {
     delay: ChannelId,
     map: ChannelId,
     real_map: ChannelId,
+    virtual_robot: ChannelId,
+    stop: ChannelId,
+    clock: ChannelId,
+    link: ChannelId,
+    events: ChannelId,
+    stats: ChannelId,
     seq: u32,
+    /// The last log time of each channel, by index.
+    last_ns: Vec<u64>,
 }
 
 impl SiteRecorder {
@@ -45,15 +60,70 @@ impl SiteRecorder {
             delay: out.view_channel("/link/delay", views::ONE_WAY_DELAY),
             map: out.view_channel("/map", views::SCENE_UPDATE),
             real_map: out.view_channel("/map/real", views::SCENE_UPDATE),
+            virtual_robot: out.view_channel("/virtual/robot", views::POSE_IN_FRAME),
+            stop: out.view_channel("/operator/stop", views::STOP_EVENT),
+            clock: out.view_channel("/link/clock", views::CLOCK_EXCHANGE),
+            link: out.view_channel("/link", views::LINK_DELAYS),
+            events: out.view_channel("/operator/events", views::OPERATOR_EVENT),
+            stats: out.view_channel("/recorder/stats", views::SITE_RECORDER_STATS),
             out,
             seq: 0,
+            last_ns: Vec::new(),
         }
     }
 
     fn put(&mut self, ch: ChannelId, ns: i64, v: &Value) -> Result<(), WriteError> {
         self.seq = self.seq.wrapping_add(1);
-        self.out
-            .write_json(ch, self.seq, ipc_types::stamp_u64(ns), v)
+        if self.last_ns.len() <= ch.index() {
+            self.last_ns.resize(ch.index() + 1, 0);
+        }
+        let log = ipc_types::stamp_u64(ns).max(self.last_ns[ch.index()]);
+        self.last_ns[ch.index()] = log;
+        self.out.write_json(ch, self.seq, log, v)
+    }
+
+    /// The outputs (for the live view's counters, and closing chunks on a quiet run).
+    pub fn outputs(&mut self) -> &mut Outputs {
+        &mut self.out
+    }
+
+    /// The virtual robot now: P_e(i) driven with u_r(i) for the time since step i.
+    pub fn virtual_robot(&mut self, ns: i64, p: Pose) -> Result<(), WriteError> {
+        self.put(self.virtual_robot, ns, &views::pose_in_frame(ns, p))
+    }
+
+    /// An operator stop `event` (`sent`, `resent`, `acknowledged`) at `ns`.
+    pub fn stop(&mut self, ns: i64, event: &str, stop_id: u32) -> Result<(), WriteError> {
+        self.put(self.stop, ns, &views::stop_event(event, stop_id, ns))
+    }
+
+    /// A clock-sync exchange, logged at its pong's arrival (t4).
+    pub fn clock_exchange(
+        &mut self,
+        t: [i64; 4],
+        rtt_ns: i64,
+        offset_ns: Option<i64>,
+    ) -> Result<(), WriteError> {
+        self.put(
+            self.clock,
+            t[3],
+            &views::clock_exchange(t, rtt_ns, offset_ns),
+        )
+    }
+
+    /// The link's figures as the operator knows them now.
+    pub fn link(&mut self, ns: i64, l: &views::LinkFigures) -> Result<(), WriteError> {
+        self.put(self.link, ns, &l.json())
+    }
+
+    /// One entry of the operator's log (`yonder.v1.OperatorEvent`).
+    pub fn event(&mut self, ns: i64, v: &Value) -> Result<(), WriteError> {
+        self.put(self.events, ns, v)
+    }
+
+    /// The recorder's accounting (`yonder.v1.SiteRecorderStats`).
+    pub fn stats(&mut self, ns: i64, v: &Value) -> Result<(), WriteError> {
+        self.put(self.stats, ns, v)
     }
 
     /// The operator's map (`/map`) or, in a simulation, the real room's (`/map/real`).
@@ -91,7 +161,7 @@ impl SiteRecorder {
         &mut self,
         ns: i64,
         index: u32,
-        epoch: u32,
+        epoch: u64,
         v: f64,
         omega: f64,
     ) -> Result<(), WriteError> {
@@ -106,16 +176,13 @@ impl SiteRecorder {
     pub fn feedback(
         &mut self,
         ns: i64,
-        j: u32,
-        epoch: u32,
-        p: Pose,
+        f: &views::FeedbackFields,
         measured_ns: Option<i64>,
-        flags: u32,
     ) -> Result<(), WriteError> {
         self.put(
             self.feedback,
             ns,
-            &views::feedback_received(j, epoch, p, measured_ns, ns, flags),
+            &views::feedback_received(f, measured_ns, ns),
         )
     }
 
@@ -226,7 +293,16 @@ pub fn write_trace(
             Event::Virtual(p) => site.virtual_pose(t, p)?,
             Event::Robot(p) => site.robot_pose(t, p)?,
             Event::Command(c) => site.command(t, c.k, 0, c.twist.v, c.twist.omega)?,
-            Event::Feedback(j, p, sent) => site.feedback(t, j, 0, p, Some(sent), 0)?,
+            Event::Feedback(j, pose, sent) => {
+                let f = views::FeedbackFields {
+                    j,
+                    epoch: 0,
+                    pose,
+                    ranges_cm: None,
+                    flags: 0,
+                };
+                site.feedback(t, &f, Some(sent))?
+            }
             Event::Delay(up, i, d) => site.delay(t, up, i, d)?,
             Event::Cells => site.cells(t, &trace.cells_final, cell_cm)?,
         }

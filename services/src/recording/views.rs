@@ -39,6 +39,14 @@ pub const ONE_WAY_DELAY: &str = "yonder.v1.OneWayDelay";
 pub const COMMAND_SENT: &str = "yonder.v1.CommandSent";
 /// A feedback as the operator received it.
 pub const FEEDBACK_RECEIVED: &str = "yonder.v1.FeedbackReceived";
+/// An operator stop sent or acknowledged.
+pub const STOP_EVENT: &str = "yonder.v1.StopEvent";
+/// One clock-sync exchange of the operator with the gateway.
+pub const CLOCK_EXCHANGE: &str = "yonder.v1.ClockExchange";
+/// A notice, a resync, a change of the link or of the run, at the operator.
+pub const OPERATOR_EVENT: &str = "yonder.v1.OperatorEvent";
+/// The operator's site recorder's own accounting.
+pub const SITE_RECORDER_STATS: &str = "yonder.v1.SiteRecorderStats";
 
 const CM: f64 = 0.01;
 
@@ -180,12 +188,57 @@ pub fn loop_timing(service: &str, l: &ipc_types::LoopStatV1) -> Value {
 
 /// `link/state`, flat, for plots.
 pub fn link_delays(l: &ipc_types::LinkStateV2) -> Value {
-    json!({
-        "up": l.up != 0, "rtt_last_ms": ms(l.rtt_last_ns as f64), "rtt_p50_ms": ms(l.rtt_p50_ns as f64),
-        "one_way_local_to_remote_ms": ms(l.one_way_local_to_remote_ns as f64),
-        "one_way_remote_to_local_ms": ms(l.one_way_remote_to_local_ns as f64),
-        "clock_offset_ms": ms(l.clock_offset_ns as f64), "loss_ppm": l.loss_ppm,
-    })
+    LinkFigures {
+        up: l.up != 0,
+        rtt_last_ns: l.rtt_last_ns as f64,
+        rtt_p50_ns: l.rtt_p50_ns as f64,
+        local_to_remote_ns: l.one_way_local_to_remote_ns as f64,
+        remote_to_local_ns: l.one_way_remote_to_local_ns as f64,
+        clock_offset_ns: l.clock_offset_ns as f64,
+        loss_ppm: u64::from(l.loss_ppm),
+    }
+    .json()
+}
+
+/// The figures of a `yonder.v1.LinkDelays` record, ns (what is not known yet: 0).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct LinkFigures {
+    pub up: bool,
+    pub rtt_last_ns: f64,
+    pub rtt_p50_ns: f64,
+    pub local_to_remote_ns: f64,
+    pub remote_to_local_ns: f64,
+    pub clock_offset_ns: f64,
+    pub loss_ppm: u64,
+}
+
+impl LinkFigures {
+    /// The record.
+    pub fn json(&self) -> Value {
+        json!({
+            "up": self.up, "rtt_last_ms": ms(self.rtt_last_ns), "rtt_p50_ms": ms(self.rtt_p50_ns),
+            "one_way_local_to_remote_ms": ms(self.local_to_remote_ns),
+            "one_way_remote_to_local_ms": ms(self.remote_to_local_ns),
+            "clock_offset_ms": ms(self.clock_offset_ns), "loss_ppm": self.loss_ppm,
+        })
+    }
+}
+
+/// An operator stop: `event` is `sent` (its first datagram), `resent` or `acknowledged`.
+pub fn stop_event(event: &str, stop_id: u32, at_ns: i64) -> Value {
+    json!({"event": event, "stop_id": stop_id, "at_ns": at_ns})
+}
+
+/// One clock-sync exchange: the four stamps (t1, t4 the operator's clock; t2, t3 the
+/// robot's), the round trip, the offset (robot − operator) estimated after it, and the
+/// one-way delays it gives with that offset.
+pub fn clock_exchange(t: [i64; 4], rtt_ns: i64, offset_ns: Option<i64>) -> Value {
+    let [t1, t2, t3, t4] = t;
+    let up = offset_ns.map(|o| ms((t2 - (t1 + o)) as f64));
+    let down = offset_ns.map(|o| ms((t4 - (t3 - o)) as f64));
+    json!({"t1_ns": t1, "t2_ns": t2, "t3_ns": t3, "t4_ns": t4, "rtt_ms": ms(rtt_ns as f64),
+           "offset_ms": offset_ns.map(|o| ms(o as f64)), "local_to_remote_ms": up,
+           "remote_to_local_ms": down})
 }
 
 /// One packet's one-way delay: `direction` is `local_to_remote` or `remote_to_local`.
@@ -194,23 +247,28 @@ pub fn one_way_delay(direction: &str, index: u32, delay_ns: i64) -> Value {
 }
 
 /// A command u_r(i) as the operator issued it (issue time on the operator's clock).
-pub fn command_sent(index: u32, epoch: u32, v_cm_s: f64, omega_rad_s: f64, issue_ns: i64) -> Value {
+pub fn command_sent(index: u32, epoch: u64, v_cm_s: f64, omega_rad_s: f64, issue_ns: i64) -> Value {
     json!({"index": index, "epoch": epoch, "v_cm_s": v_cm_s, "omega_rad_s": omega_rad_s,
            "issue_ns": issue_ns})
 }
 
-/// A feedback (j, P_r(j)) as the operator received it; `measured_ns` is the robot's
+/// What a feedback carried: j, P_r(j) and, from a real robot, the ranges d_r(j) (cm).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FeedbackFields {
+    pub j: u32,
+    pub epoch: u64,
+    pub pose: Pose,
+    pub ranges_cm: Option<[f64; 5]>,
+    pub flags: u32,
+}
+
+/// A feedback (j, P_r(j), d_r(j)) as the operator received it; `measured_ns` is the robot's
 /// measurement time on the operator's clock when the clocks were in sync.
-pub fn feedback_received(
-    j: u32,
-    epoch: u32,
-    p: Pose,
-    measured_ns: Option<i64>,
-    received_ns: i64,
-    flags: u32,
-) -> Value {
-    json!({"j": j, "epoch": epoch, "x_cm": p.x, "y_cm": p.y, "theta_rad": p.theta,
-           "measured_ns": measured_ns, "received_ns": received_ns, "flags": flags})
+pub fn feedback_received(f: &FeedbackFields, measured_ns: Option<i64>, received_ns: i64) -> Value {
+    let p = f.pose;
+    json!({"j": f.j, "epoch": f.epoch, "x_cm": p.x, "y_cm": p.y, "theta_rad": p.theta,
+           "ranges_cm": f.ranges_cm, "measured_ns": measured_ns, "received_ns": received_ns,
+           "flags": f.flags})
 }
 
 // ---------------------------------------------------------------------------- the schemas
@@ -302,8 +360,41 @@ pub fn schema(name: &str) -> Option<Value> {
                                       "omega_rad_s": num, "issue_ns": int})),
         FEEDBACK_RECEIVED => object(json!({
             "j": int, "epoch": int, "x_cm": num, "y_cm": num, "theta_rad": num,
+            "ranges_cm": {"type": ["array", "null"], "items": num},
             "measured_ns": {"type": ["integer", "null"]}, "received_ns": int, "flags": int,
         })),
+        STOP_EVENT => object(json!({
+            "event": {"type": "string", "enum": ["sent", "resent", "acknowledged"]},
+            "stop_id": int, "at_ns": int,
+        })),
+        CLOCK_EXCHANGE => {
+            let opt = json!({"type": ["number", "null"]});
+            object(json!({
+                "t1_ns": int, "t2_ns": int, "t3_ns": int, "t4_ns": int, "rtt_ms": num,
+                "offset_ms": opt, "local_to_remote_ms": opt, "remote_to_local_ms": opt,
+            }))
+        }
+        OPERATOR_EVENT => object(json!({
+            "kind": {"type": "string", "enum": ["phase", "link", "notice", "resync", "stop-sent",
+                                                "stop-acknowledged"]},
+            "id": int, "t_ns": int, "link_phase": string, "run_phase": string, "driver": string,
+            "up": {"type": "boolean"}, "reason": string, "index": int, "epoch": int,
+            "detail": int, "stop_id": int, "pose": object(json!({
+                "x": num, "y": num, "theta": num})),
+        })),
+        SITE_RECORDER_STATS => {
+            let counts = object(json!({
+                "steps": int, "commands": int, "stops_sent": int, "stops_acknowledged": int,
+                "feedback": int, "clock_exchanges": int, "events": int,
+            }));
+            object(json!({
+                "final": {"type": "boolean"}, "snapshots": int, "snapshots_skipped": int,
+                "snapshots_missing": int, "events_lost": int, "waiting": int,
+                "written": counts, "write_errors": int,
+                "live": object(json!({"clients_served": int, "refused": int,
+                                      "frames_dropped": int, "bad_requests": int})),
+            }))
+        }
         _ => return None,
     };
     Some(titled(name, s))
@@ -357,7 +448,22 @@ mod tests {
                 one_way_delay("remote_to_local", 3, 1_500_000),
             ),
             (COMMAND_SENT, command_sent(1, 0, 10.0, 0.5, 400_000_000)),
-            (FEEDBACK_RECEIVED, feedback_received(1, 0, p, None, 9, 0)),
+            (
+                FEEDBACK_RECEIVED,
+                feedback_received(
+                    &FeedbackFields {
+                        j: 1,
+                        epoch: 0,
+                        pose: p,
+                        ranges_cm: Some([40.0; 5]),
+                        flags: 0,
+                    },
+                    None,
+                    9,
+                ),
+            ),
+            (STOP_EVENT, stop_event("sent", 1, 5)),
+            (CLOCK_EXCHANGE, clock_exchange([1, 2, 3, 4], 2, Some(1))),
         ];
         for (name, v) in &cases {
             conforms(v, &schema(name).unwrap(), name);

@@ -5,9 +5,11 @@
 //!
 //! Two halves, joined only by bounded queues:
 //! - [`Console`], owned by the T-loop: once per loop iteration it drains at most
-//!   [`INPUTS_PER_ITERATION`] inputs into the [`ConsoleOperator`], and at most every
-//!   [`SNAPSHOT_PERIOD_NS`] (and after each step) it fills an [`OperatorSnapshot`] from the core
-//!   and queues it. It never blocks and allocates nothing per step (`tests/no_alloc.rs`); what
+//!   [`INPUTS_PER_ITERATION`] inputs into the [`ConsoleOperator`]; the loop's
+//!   [`SnapshotFanout`](super::snapshot::SnapshotFanout) queues it an
+//!   [`OperatorSnapshot`](super::snapshot::OperatorSnapshot) at most every
+//!   [`SNAPSHOT_PERIOD_NS`] (and after each step). It never blocks and allocates nothing per
+//!   step (`tests/no_alloc.rs`); what
 //!   allocates happens once per person's action or per run: a clicked goal builds its
 //!   planner when it arrives, and the report copies the run's trace when the run (or the
 //!   demo's scenario) ends.
@@ -25,19 +27,18 @@ pub mod server;
 pub mod state;
 
 use super::keyboard::Key;
-use super::snapshot::{OperatorSnapshot, Phase, SnapshotBuilder, SnapshotQueue};
+use super::snapshot::{ConsoleCounts, SnapshotReceiver};
 use super::{Driver, OperatorCore};
 use crossbeam_channel::{Receiver, Sender, bounded};
 pub use input::{ConsoleInput, ConsoleLimits, ConsoleOperator};
 use server::{ReportJob, Server, ServerParts};
 use std::net::SocketAddr;
 use std::time::Duration;
-use teleop::local::LocalStep;
 use teleop::scenario::Scenario;
 use teleop::sim::{Architecture, Trace};
 
 /// Snapshots per second the page gets, at most (plus one after each step).
-pub const SNAPSHOT_PERIOD_NS: i64 = 33_333_333;
+pub use super::snapshot::SNAPSHOT_PERIOD_NS;
 /// Inputs the loop applies per iteration, at most; the rest wait for the next one.
 pub const INPUTS_PER_ITERATION: usize = 16;
 /// Inputs waiting for the loop, at most; more are dropped and counted by the server.
@@ -46,28 +47,25 @@ pub const INPUT_QUEUE: usize = 64;
 /// The loop's side of the console. See the module documentation.
 #[derive(Debug)]
 pub struct Console {
-    queue: SnapshotQueue,
-    builder: SnapshotBuilder,
     inputs: Receiver<ConsoleInput>,
     reports: Sender<ReportJob>,
     server: Server,
-    next_ns: i64,
     inputs_applied: u64,
     report_sent: bool,
 }
 
 impl Console {
-    /// Starts the server on `addr` for the run of `scenario` under `arch`; `t0_ns` is the
-    /// operator clock now. `hold` is the held-driving limits (v cm/s, ω rad/s).
+    /// Starts the server on `addr` for the run of `scenario` under `arch`, fed by
+    /// `snapshots`; `t0_ns` is the operator clock now. `hold` is the held-driving limits
+    /// (v cm/s, ω rad/s).
     pub fn start(
         addr: SocketAddr,
         scenario: &Scenario,
         arch: Architecture,
         t0_ns: i64,
-        link_timeout_ns: i64,
+        snapshots: SnapshotReceiver,
         hold: ConsoleLimits,
     ) -> anyhow::Result<Self> {
-        let (queue, snapshots) = SnapshotQueue::new();
         let (input_tx, inputs) = bounded(INPUT_QUEUE);
         let (reports, report_rx) = bounded(2);
         let supervisor = arch == Architecture::Final;
@@ -84,12 +82,9 @@ impl Console {
         })
         .map_err(|e| anyhow::anyhow!("operator: console: {e}"))?;
         Ok(Self {
-            queue,
-            builder: SnapshotBuilder::new(scenario.file.local.period_s, link_timeout_ns),
             inputs,
             reports,
             server,
-            next_ns: i64::MIN,
             inputs_applied: 0,
             report_sent: false,
         })
@@ -118,36 +113,17 @@ impl Console {
         stop
     }
 
-    /// The local step that ran at `now_ns`.
-    pub fn on_step(&mut self, step: &LocalStep, now_ns: i64) {
-        self.builder.on_step(step, now_ns);
-        // The page sees a step at once, not up to a snapshot period later.
-        self.next_ns = i64::MIN;
-    }
-
-    /// Queues a snapshot when one is due (or `force`).
-    pub fn publish(&mut self, core: &OperatorCore, now_ns: i64, phase: Phase, force: bool) {
-        if !force && now_ns < self.next_ns {
-            return;
+    /// Inputs applied and dropped so far, for the snapshots.
+    pub fn counts(&self) -> ConsoleCounts {
+        ConsoleCounts {
+            inputs_applied: self.inputs_applied,
+            inputs_dropped: self
+                .server
+                .shared
+                .counters
+                .inputs_dropped
+                .load(std::sync::atomic::Ordering::Relaxed),
         }
-        self.next_ns = now_ns + SNAPSHOT_PERIOD_NS;
-        let Some(mut s) = self.queue.take() else {
-            return;
-        };
-        self.fill(&mut s, core, now_ns, phase);
-        self.queue.push(s);
-    }
-
-    fn fill(&mut self, s: &mut OperatorSnapshot, core: &OperatorCore, now_ns: i64, phase: Phase) {
-        self.builder.fill(s, core, now_ns, phase);
-        s.dropped = self.queue.dropped();
-        s.inputs_applied = self.inputs_applied;
-        s.inputs_dropped = self
-            .server
-            .shared
-            .counters
-            .inputs_dropped
-            .load(std::sync::atomic::Ordering::Relaxed);
     }
 
     /// Whether the run report was published.

@@ -45,7 +45,7 @@ const CONSOLE_NICE: libc::c_int = 10;
 
 /// Lowers the calling thread's priority to [`CONSOLE_NICE`] (raising nice needs no
 /// privilege; if it fails anyway the thread runs as it is).
-fn lower_priority() {
+pub(crate) fn lower_priority() {
     // SAFETY: setpriority on this thread's own id; no memory is passed.
     unsafe {
         libc::setpriority(
