@@ -1046,3 +1046,313 @@ fn experiment_records_each_architecture_in_the_site_schema() {
         }
     }
 }
+
+/// `yonder run operator` as a child process with `args`, driving `stack` through `gateway`
+/// for `seconds` of thesis-sim.
+fn operator_child(stack: &Stack, gateway: SocketAddr, seconds: f64, args: &[&str]) -> Watched {
+    let op = stack.operator_config(
+        "operator.toml",
+        gateway,
+        &repo("scenarios/thesis-sim.toml"),
+        seconds,
+        "",
+    );
+    let mut all = vec!["run", "operator", "--config", op.to_str().unwrap()];
+    all.extend_from_slice(args);
+    Watched::new(
+        Command::new(YONDER)
+            .args(&all)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap(),
+    )
+}
+
+/// The numbers of the operator's `link:` report line: commands, stop datagrams, feedback,
+/// clock-sync exchanges.
+fn operator_counts(stdout: &str) -> [u64; 4] {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with("link: "))
+        .unwrap_or_else(|| panic!("no link: line in\n{stdout}"));
+    let n: Vec<u64> = line
+        .split(|c: char| !c.is_ascii_digit())
+        .filter(|s| !s.is_empty())
+        .map(|s| s.parse().unwrap())
+        .collect();
+    [n[0], n[1], n[2], n[3]]
+}
+
+/// Messages of `topic` as JSON, in file order.
+fn json_of(r: &ReadOutcome, topic: &str) -> Vec<serde_json::Value> {
+    r.messages
+        .iter()
+        .filter(|m| m.topic == topic)
+        .map(|m| serde_json::from_slice(&m.data).unwrap())
+        .collect()
+}
+
+/// The real operator, a child process with `--record` and `--foxglove`, drives the stack with
+/// the gateway: its file holds every channel of the site schema, as many commands, feedback,
+/// stop datagrams and clock-sync exchanges as its own report counts, monotonic clock-sync
+/// stamps and log times, for both readers; a Foxglove client decodes the virtual pose and the
+/// feedback poses live.
+#[test]
+fn operator_records_its_site_and_serves_it_live() {
+    let _turn = one_at_a_time();
+    let (stack, _keys, gateway) = Stack::start_with_gateway("oprec", "");
+    let keep = TempDir::new("oprec-files");
+    let path = keep.0.join("operator.mcap");
+    let mut op = operator_child(
+        &stack,
+        gateway,
+        8.0,
+        &[
+            "--record",
+            path.to_str().unwrap(),
+            "--foxglove",
+            "127.0.0.1:0",
+        ],
+    );
+    op.wait_for_stderr(Duration::from_secs(30), |e| {
+        e.contains("Foxglove view on ws://")
+    });
+    let addr: SocketAddr = op
+        .stderr()
+        .split("Foxglove view on ws://")
+        .nth(1)
+        .unwrap()
+        .split_whitespace()
+        .next()
+        .unwrap()
+        .parse()
+        .unwrap();
+    let mut ws = ws_connect(addr);
+    assert_eq!(read_json(&mut ws)["op"], "serverInfo");
+    let adv = read_json(&mut ws);
+    assert_eq!(adv["op"], "advertise");
+    let id = |topic: &str| {
+        adv["channels"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|c| c["topic"] == topic)
+            .unwrap_or_else(|| panic!("{topic} not advertised: {adv}"))["id"]
+            .as_u64()
+            .unwrap()
+    };
+    ws.send(tungstenite::Message::text(format!(
+        r#"{{"op":"subscribe","subscriptions":[{{"id":1,"channelId":{}}},{{"id":2,"channelId":{}}}]}}"#,
+        id("/virtual/pose"),
+        id("/operator/feedback")
+    )))
+    .unwrap();
+    let (mut virtual_poses, mut feedback) = (0, 0);
+    let t0 = Instant::now();
+    while virtual_poses < 3 || feedback < 3 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "live: {virtual_poses} virtual poses, {feedback} feedback"
+        );
+        if let tungstenite::Message::Binary(b) = ws.read().unwrap() {
+            assert_eq!(b[0], 1, "messageData opcode");
+            let v: serde_json::Value = serde_json::from_slice(&b[13..]).unwrap();
+            match u32::from_le_bytes(b[1..5].try_into().unwrap()) {
+                1 => {
+                    assert_eq!(v["frame_id"], "map");
+                    let x = v["pose"]["position"]["x"].as_f64().unwrap();
+                    // thesis-sim: a 312 × 153 cm room.
+                    assert!((0.0..=3.12).contains(&x), "{v}");
+                    virtual_poses += 1;
+                }
+                2 => {
+                    let (x, y) = (v["x_cm"].as_f64().unwrap(), v["y_cm"].as_f64().unwrap());
+                    assert!(
+                        (0.0..=312.0).contains(&x) && (0.0..=153.0).contains(&y),
+                        "{v}"
+                    );
+                    assert_eq!(v["ranges_cm"].as_array().unwrap().len(), 5, "{v}");
+                    assert!(v["j"].as_u64().is_some(), "{v}");
+                    feedback += 1;
+                }
+                other => panic!("unsubscribed id {other}"),
+            }
+        }
+    }
+    drop(ws);
+    assert!(
+        op.wait(Duration::from_secs(60)).success(),
+        "{}",
+        op.stderr()
+    );
+    let stdout = op.stdout();
+    let [commands, stops, feedback_count, exchanges] = operator_counts(&stdout);
+    assert!(
+        commands > 10 && feedback_count > 5 && exchanges > 3,
+        "{stdout}"
+    );
+    stack.stop();
+
+    let r = read_file(&path).unwrap();
+    assert_eq!(r.torn, None, "a finished operator finishes its file");
+    assert_eq!(r.metadata.get("site").map(String::as_str), Some("operator"));
+    assert_eq!(
+        r.metadata.get("architecture").map(String::as_str),
+        Some("final")
+    );
+    let counts = r.counts();
+    println!("operator recording: {counts:?}");
+    for t in [
+        "/map",
+        "/virtual/pose",
+        "/virtual/robot",
+        "/robot/pose",
+        "/tf",
+        "/operator/command",
+        "/operator/feedback",
+        "/supervisor/cells",
+        "/link/clock",
+        "/link/delay",
+        "/link",
+        "/operator/events",
+        "/recorder/stats",
+    ] {
+        assert!(
+            counts.get(t).copied().unwrap_or(0) > 0,
+            "no {t} in {counts:?}"
+        );
+    }
+    let n = |t: &str| counts.get(t).copied().unwrap_or(0);
+    assert_eq!(n("/operator/command"), commands, "commands: file vs report");
+    assert_eq!(
+        n("/operator/feedback"),
+        feedback_count,
+        "feedback: file vs report"
+    );
+    assert_eq!(n("/operator/stop"), stops, "stop datagrams: file vs report");
+    assert_eq!(
+        n("/link/clock"),
+        exchanges,
+        "clock-sync exchanges: file vs report"
+    );
+    assert_eq!(n("/robot/pose"), feedback_count);
+    assert_eq!(n("/tf"), n("/virtual/pose") + n("/robot/pose"));
+    assert_monotonic_per_channel(&r);
+    // Command indices are consecutive from the first; clock-sync stamps move forward.
+    let idx: Vec<u64> = json_of(&r, "/operator/command")
+        .iter()
+        .map(|c| c["index"].as_u64().unwrap())
+        .collect();
+    assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "{idx:?}");
+    let clock = json_of(&r, "/link/clock");
+    for w in clock.windows(2) {
+        for k in ["t1_ns", "t4_ns"] {
+            assert!(
+                w[1][k].as_i64() > w[0][k].as_i64(),
+                "{k}: {} then {}",
+                w[0],
+                w[1]
+            );
+        }
+    }
+    for c in &clock {
+        let t: Vec<i64> = ["t1_ns", "t2_ns", "t3_ns", "t4_ns"]
+            .iter()
+            .map(|k| c[k].as_i64().unwrap())
+            .collect();
+        assert!(t[3] > t[0] && t[2] >= t[1], "{c}");
+        assert!(c["rtt_ms"].as_f64().unwrap() >= 0.0, "{c}");
+    }
+    assert!(
+        clock.iter().any(|c| c["offset_ms"].is_number()),
+        "no offset estimate"
+    );
+    let stats = json_of(&r, "/recorder/stats");
+    let last = stats.last().unwrap();
+    assert_eq!(last["final"], true, "{last}");
+    assert_eq!(
+        last["written"]["commands"].as_u64(),
+        Some(commands),
+        "{last}"
+    );
+    assert_eq!(
+        last["written"]["feedback"].as_u64(),
+        Some(feedback_count),
+        "{last}"
+    );
+    assert_eq!(last["waiting"].as_u64(), Some(0), "{last}");
+    assert_eq!(last["write_errors"].as_u64(), Some(0), "{last}");
+    assert!(last["live"]["clients_served"].as_u64() >= Some(1), "{last}");
+    let recorded_line = format!(
+        "recorded the operator's site to {} ({} messages)",
+        path.display(),
+        r.messages.len()
+    );
+    assert!(stdout.contains(&recorded_line), "{stdout}");
+    if let Some(py) = python_read(&path) {
+        assert_eq!(py["error"], serde_json::Value::Null, "{py}");
+        assert_eq!(
+            py["summary_message_count"].as_u64(),
+            Some(r.messages.len() as u64)
+        );
+        assert_eq!(py["schemas"]["/virtual/pose"][0], "foxglove.PoseInFrame");
+        assert_eq!(py["schemas"]["/tf"][0], "foxglove.FrameTransform");
+        assert_eq!(
+            py["schemas"]["/supervisor/cells"][0],
+            "foxglove.SceneUpdate"
+        );
+        assert_eq!(py["schemas"]["/link/clock"][0], "yonder.v1.ClockExchange");
+        assert_readers_agree(&r, &py);
+    }
+}
+
+/// A SIGKILLed operator leaves its recording readable up to the last closed chunk (chunks
+/// close every second).
+#[test]
+fn sigkilled_operator_leaves_its_recording_readable_to_its_last_chunk() {
+    let _turn = one_at_a_time();
+    let (stack, _keys, gateway) = Stack::start_with_gateway("opkill", "");
+    let keep = TempDir::new("opkill-files");
+    let path = keep.0.join("killed.mcap");
+    let mut op = operator_child(&stack, gateway, 20.0, &["--record", path.to_str().unwrap()]);
+    op.wait_for_stderr(Duration::from_secs(30), |e| {
+        e.contains("session with the robot")
+    });
+    // Wait until a few chunks are closed (at least 1 s each), then kill.
+    let t0 = Instant::now();
+    while std::fs::metadata(&path).map_or(0, |m| m.len()) < 8192 {
+        assert!(
+            t0.elapsed() < Duration::from_secs(30),
+            "the file does not grow"
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    std::thread::sleep(Duration::from_secs(2));
+    op.signal(libc::SIGKILL);
+    let _ = op.wait(Duration::from_secs(20));
+    stack.stop();
+    let r = read_file(&path).unwrap();
+    assert!(r.torn.is_some(), "a killed operator leaves no footer");
+    assert_eq!(r.metadata.get("site").map(String::as_str), Some("operator"));
+    let counts = r.counts();
+    println!("killed operator's recording: {counts:?} ({:?})", r.torn);
+    assert!(
+        counts.get("/operator/command").copied().unwrap_or(0) > 0,
+        "{counts:?}"
+    );
+    assert_monotonic_per_channel(&r);
+    let idx: Vec<u64> = json_of(&r, "/operator/command")
+        .iter()
+        .map(|c| c["index"].as_u64().unwrap())
+        .collect();
+    assert!(idx.windows(2).all(|w| w[1] == w[0] + 1), "{idx:?}");
+    if let Some(py) = python_read(&path) {
+        assert!(
+            py["error"].is_string(),
+            "the torn chunk ends the reading: {py}"
+        );
+        assert_readers_agree(&r, &py);
+    }
+}
