@@ -7,7 +7,9 @@
 //! * with five WebSocket clients that read every message (as a tab does);
 //! * with five headless Chromium tabs on the page (when Chromium is installed), which also
 //!   give the page's frame rate (`requestAnimationFrame` calls over the window);
-//! * the same with the browser at nice 10, as an operator PC short of cores would run it.
+//! * the same with the browser at nice 10, as an operator PC short of cores would run it;
+//! * without the console but recording the operator's site (`--record`, an MCAP file), and
+//!   recording with a Foxglove client subscribed to every channel (`--foxglove`).
 //!
 //! The cases alternate, round after round, so that a change of the machine's load during the
 //! run spreads over all of them. Each run records the loop's own histograms: how late each step issued after iT (the
@@ -50,6 +52,10 @@ pub struct ConsoleArgs {
     /// The yonder binary for the stack (default: beside this one).
     #[arg(long)]
     pub yonder: Option<PathBuf>,
+    /// Only these cases, comma-separated (off, 0-tabs, 5-clients, 5-chromium,
+    /// 5-chromium-nice, record, record-foxglove); the baseline `off` always runs.
+    #[arg(long, value_delimiter = ',')]
+    pub cases: Vec<String>,
     #[command(flatten)]
     pub out: crate::OutArgs,
 }
@@ -72,6 +78,8 @@ enum Load {
     Clients,
     Chromium,
     ChromiumNice,
+    Record,
+    RecordFoxglove,
 }
 
 impl Load {
@@ -82,8 +90,80 @@ impl Load {
             Load::Clients => "console, 5 WebSocket clients",
             Load::Chromium => "console, 5 Chromium tabs",
             Load::ChromiumNice => "console, 5 Chromium tabs at nice 10",
+            Load::Record => "no console, --record",
+            Load::RecordFoxglove => "no console, --record and --foxglove with 1 client",
         }
     }
+
+    fn slug(self) -> &'static str {
+        match self {
+            Load::Off => "off",
+            Load::NoTab => "0-tabs",
+            Load::Clients => "5-clients",
+            Load::Chromium => "5-chromium",
+            Load::ChromiumNice => "5-chromium-nice",
+            Load::Record => "record",
+            Load::RecordFoxglove => "record-foxglove",
+        }
+    }
+}
+
+/// A Foxglove client subscribed to every channel of `addr`, reading until `stop`; returns
+/// the messages it decoded.
+fn foxglove_client(addr: SocketAddr, stop: Arc<AtomicBool>) -> std::thread::JoinHandle<u64> {
+    std::thread::spawn(move || {
+        use tungstenite::client::IntoClientRequest;
+        let Ok(mut req) = format!("ws://{addr}").into_client_request() else {
+            return 0;
+        };
+        req.headers_mut().insert(
+            "Sec-WebSocket-Protocol",
+            tungstenite::http::HeaderValue::from_static("foxglove.websocket.v1"),
+        );
+        let Ok(stream) = TcpStream::connect(addr) else {
+            return 0;
+        };
+        let _ = stream.set_read_timeout(Some(Duration::from_millis(200)));
+        let Ok((mut ws, _)) = tungstenite::client(req, stream) else {
+            return 0;
+        };
+        let mut messages = 0u64;
+        let mut next_sub = 1u64;
+        while !stop.load(Ordering::Relaxed) {
+            match ws.read() {
+                Ok(tungstenite::Message::Text(t)) => {
+                    let v: serde_json::Value = serde_json::from_str(t.as_str()).unwrap_or_default();
+                    if v["op"] == "advertise" {
+                        let subs: Vec<_> = v["channels"]
+                            .as_array()
+                            .into_iter()
+                            .flatten()
+                            .map(|c| {
+                                next_sub += 1;
+                                serde_json::json!({"id": next_sub, "channelId": c["id"]})
+                            })
+                            .collect();
+                        let msg = serde_json::json!({"op": "subscribe", "subscriptions": subs});
+                        let _ = ws.send(tungstenite::Message::text(msg.to_string()));
+                    }
+                }
+                Ok(tungstenite::Message::Binary(b)) => {
+                    if b.len() > 13 && serde_json::from_slice::<serde_json::Value>(&b[13..]).is_ok()
+                    {
+                        messages += 1;
+                    }
+                }
+                Ok(_) => {}
+                Err(tungstenite::Error::Io(e))
+                    if matches!(
+                        e.kind(),
+                        std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                    ) => {}
+                Err(_) => break,
+            }
+        }
+        messages
+    })
 }
 
 /// What the tabs of one case saw.
@@ -94,6 +174,8 @@ struct Seen {
     /// Animation frames the browser gave the page, and the frames it redrew (on new state).
     fps: Option<f64>,
     redraws_per_s: Option<f64>,
+    /// The operator's recording: messages, snapshots skipped, bytes.
+    recorded: Option<(u64, u64, u64)>,
 }
 
 /// Five WebSocket clients reading every message until `stop`; returns (states, bytes) read.
@@ -172,9 +254,25 @@ fn run_case(
             repo_path("scenarios/soak.toml").display()
         ),
     )?;
-    let cfg = OperatorConfig::load(&op_path)?;
+    let mut cfg = OperatorConfig::load(&op_path)?;
+    let recording = stack_dir.join("bench-operator.mcap");
+    if matches!(load, Load::Record | Load::RecordFoxglove) {
+        let _ = std::fs::remove_file(&recording);
+        cfg.section.record = Some(recording.clone());
+    }
+    let foxglove = match load {
+        Load::RecordFoxglove => {
+            let port = std::net::TcpListener::bind("127.0.0.1:0")?
+                .local_addr()?
+                .port();
+            let a: SocketAddr = format!("127.0.0.1:{port}").parse()?;
+            cfg.foxglove = Some(a);
+            Some(a)
+        }
+        _ => None,
+    };
     let addr: Option<SocketAddr> = match load {
-        Load::Off => None,
+        Load::Off | Load::Record | Load::RecordFoxglove => None,
         _ => {
             let port = std::net::TcpListener::bind("127.0.0.1:0")?
                 .local_addr()?
@@ -246,9 +344,32 @@ fn run_case(
         }
         _ => {}
     }
+    let mut live = None;
+    if let Some(a) = foxglove {
+        // The server is up once the operator has started; connect within its first seconds.
+        let stop = Arc::new(AtomicBool::new(false));
+        let t0 = Instant::now();
+        while TcpStream::connect(a).is_err() && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(50));
+        }
+        live = Some((foxglove_client(a, stop.clone()), stop, Instant::now()));
+    }
     let run = operator
         .join()
         .map_err(|_| anyhow::anyhow!("the operator thread panicked"))??;
+    if let Some((h, stop, t0)) = live {
+        stop.store(true, Ordering::Relaxed);
+        let messages = h.join().unwrap_or(0);
+        seen.states_per_s = messages as f64 / t0.elapsed().as_secs_f64();
+    }
+    if let Some(rec) = &run.recorded {
+        seen.recorded = Some((
+            rec.files.iter().map(|f| f.messages).sum(),
+            rec.snapshots_skipped,
+            std::fs::metadata(&recording).map_or(0, |m| m.len()),
+        ));
+        let _ = std::fs::remove_file(&recording);
+    }
     Ok((run, seen))
 }
 
@@ -290,7 +411,13 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
     report.setting("rounds", args.rounds());
     report.setting("scenario", "scenarios/soak.toml (waypoint laps)");
     report.setting("tabs", TABS);
-    let mut loads = vec![Load::Off, Load::NoTab, Load::Clients];
+    let mut loads = vec![
+        Load::Off,
+        Load::NoTab,
+        Load::Clients,
+        Load::Record,
+        Load::RecordFoxglove,
+    ];
     match &chromium {
         // Five tabs take a few seconds to start and load before anything is measured.
         Some(_) if seconds >= MIN_BROWSER_S => {
@@ -303,6 +430,30 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
             "no chromium: the Chromium cases and the page's frame rate were not measured".into(),
         ),
     }
+    if !args.cases.is_empty() {
+        for c in &args.cases {
+            anyhow::ensure!(
+                [
+                    Load::Off,
+                    Load::NoTab,
+                    Load::Clients,
+                    Load::Chromium,
+                    Load::ChromiumNice,
+                    Load::Record,
+                    Load::RecordFoxglove
+                ]
+                .iter()
+                .any(|l| l.slug() == c),
+                "--cases: unknown case {c:?}"
+            );
+        }
+        loads.retain(|l| *l == Load::Off || args.cases.iter().any(|c| c == l.slug()));
+    }
+    let mut recorded = Table::named(
+        "The operator's recording (last round)",
+        "case",
+        &["messages", "snapshots skipped", "MiB", "live messages/s"],
+    );
     let mut rates = Table::named(
         "What the tabs received (last round)",
         "case",
@@ -313,13 +464,7 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
             "redraws/s per tab",
         ],
     );
-    let slug = |load: Load| match load {
-        Load::Off => "off",
-        Load::NoTab => "0-tabs",
-        Load::Clients => "5-clients",
-        Load::Chromium => "5-chromium",
-        Load::ChromiumNice => "5-chromium-nice",
-    };
+    let slug = Load::slug;
     let mut issue: Vec<_> = loads
         .iter()
         .map(|_| services::health::new_histogram())
@@ -364,9 +509,26 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
             &wake[k],
             1e6,
         );
+        if let Some((messages, skipped, bytes)) = seen_last[k].recorded {
+            recorded.push_named(
+                load.name(),
+                vec![
+                    messages as f64,
+                    skipped as f64,
+                    bytes as f64 / (1024.0 * 1024.0),
+                    if load == Load::RecordFoxglove {
+                        seen_last[k].states_per_s
+                    } else {
+                        f64::NAN
+                    },
+                ],
+            );
+        }
         if load != Load::Off {
             i = i.against("issue lateness, off");
             w = w.against("wake-up lateness, off");
+        }
+        if !matches!(load, Load::Off | Load::Record | Load::RecordFoxglove) {
             let seen = seen_last[k];
             rates.push_named(
                 load.name(),
@@ -387,14 +549,29 @@ pub fn run(args: &ConsoleArgs) -> anyhow::Result<Report> {
         report.cases.push(w);
     }
     report.tables.push(rates);
+    report.tables.push(recorded);
     report.link_baselines();
     let base = report.case("issue lateness, off").map(|c| c.p99);
-    for slug in ["0-tabs", "5-clients", "5-chromium", "5-chromium-nice"] {
+    for slug in [
+        "0-tabs",
+        "5-clients",
+        "5-chromium",
+        "5-chromium-nice",
+        "record",
+        "record-foxglove",
+    ] {
         let name = format!("issue lateness, {slug}");
         if let (Some(b), Some(c)) = (base, report.case(&name)) {
             let delta = c.p99 - b;
             report.goals.push(Goal::at_most(
-                &format!("the console moves the issue-time p99 by ≤ {GOAL_P99_DELTA_MS} ms"),
+                &format!(
+                    "the {} moves the issue-time p99 by ≤ {GOAL_P99_DELTA_MS} ms",
+                    if slug.starts_with("record") {
+                        "recording"
+                    } else {
+                        "console"
+                    }
+                ),
                 &name,
                 delta,
                 GOAL_P99_DELTA_MS,

@@ -184,6 +184,7 @@ fn console_part(ctx: &Ctx) -> anyhow::Result<Report> {
         rounds: None,
         quick: ctx.quick,
         yonder: None,
+        cases: Vec::new(),
         out: OutArgs::default(),
     })
 }

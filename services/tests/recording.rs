@@ -1356,3 +1356,55 @@ fn sigkilled_operator_leaves_its_recording_readable_to_its_last_chunk() {
         assert_readers_agree(&r, &py);
     }
 }
+
+/// The live view has no access control: anywhere but loopback is refused, on the command line
+/// and in the config, unless explicitly allowed; the message says what to do.
+#[test]
+fn operator_foxglove_off_loopback_needs_an_explicit_allowance() {
+    let dir = TempDir::new("opfox-public");
+    let cfg = dir.0.join("operator.toml");
+    let body = format!(
+        "[operator]\ngateway = \"127.0.0.1:9\"\nkey-file = \"missing.key\"\n\
+         robot-public-key = \"{}\"\nscenario = \"{}\"\nstatus = false\n",
+        "8520f0098930a754748b7ddcb43ef75a0dbf3a0d26381af4eba4a98eaa9b4e6a",
+        repo("scenarios/thesis-sim.toml").display()
+    );
+    std::fs::write(&cfg, &body).unwrap();
+    let c = cfg.to_str().unwrap();
+    let (status, _, err) = run_yonder(
+        &[
+            "run",
+            "operator",
+            "--config",
+            c,
+            "--foxglove",
+            "0.0.0.0:8765",
+        ],
+        Duration::from_secs(30),
+    );
+    assert!(!status.success());
+    assert!(
+        err.contains("--foxglove 0.0.0.0:8765 is not a loopback address")
+            && err.contains("--foxglove-public"),
+        "{err}"
+    );
+    std::fs::write(&cfg, format!("{body}foxglove = \"192.0.2.1:8765\"\n")).unwrap();
+    let (status, _, err) = run_yonder(&["run", "operator", "--config", c], Duration::from_secs(30));
+    assert!(!status.success());
+    assert!(
+        err.contains(
+            "operator.foxglove = 192.0.2.1:8765: 192.0.2.1:8765 is not a loopback address"
+        ),
+        "{err}"
+    );
+    // Allowed explicitly: the config is accepted, and the run gets as far as the key file.
+    std::fs::write(
+        &cfg,
+        format!("{body}foxglove = \"192.0.2.1:8765\"\nfoxglove-public = true\n"),
+    )
+    .unwrap();
+    let (status, _, err) = run_yonder(&["run", "operator", "--config", c], Duration::from_secs(30));
+    assert!(!status.success());
+    assert!(err.contains("missing.key"), "{err}");
+    assert!(!err.contains("loopback"), "{err}");
+}

@@ -1533,6 +1533,110 @@ mod tests {
         assert_eq!(op.problem(0, 1_000 * MS), Some(LinkProblem::NoAnswer(1)));
     }
 
+    /// The robot's health summary, acknowledging stop `stop_ack`.
+    fn health_ack(stop_ack: u32) -> Message {
+        Message::Health(wire::Health {
+            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
+            loop_overruns: 0,
+            loop_lateness_p99_us: 0,
+            service_restarts: 0,
+            services_alive: 0,
+            link_rx_ok: 0,
+            link_rx_dropped: 0,
+            link_rtt_us: wire::NO_DATA_US,
+            link_offset_ns: 0,
+            silence_stop_ms: 1500,
+            drive: Drive::You,
+            stop_ack,
+        })
+    }
+
+    /// The site recording gets a stop's first datagram, its resend and its acknowledgement
+    /// from the loop's snapshots, in that order, with the commands around them.
+    #[test]
+    fn the_recording_has_every_stop_datagram_and_the_acknowledgement() {
+        let mut robot = fuzz_robot();
+        let mut op = core(&fuzz_key(0x40).public());
+        connect(&mut op, &mut robot, 0);
+        let scenario = load_scenario(Path::new(&format!(
+            "{}/../scenarios/thesis-sim.toml",
+            env!("CARGO_MANIFEST_DIR")
+        )))
+        .unwrap();
+        let dir = std::env::temp_dir().join(format!(
+            "yonder-op-stop-rec-{}-{}",
+            std::process::id(),
+            crate::clock::monotonic_ns()
+        ));
+        let path = dir.join("stop.mcap");
+        let mut fanout = snapshot::SnapshotFanout::new(0.4, 1_000 * MS);
+        let rec = crate::recording::operator::OperatorRecording::start(
+            &crate::recording::operator::Settings {
+                file: Some(path.clone()),
+                foxglove: None,
+                config: std::path::PathBuf::from("operator.toml"),
+            },
+            &scenario,
+            Architecture::Final,
+            0,
+            fanout.recorder(),
+        )
+        .unwrap();
+        let mut out = [0u8; 2048];
+        let counts = snapshot::ConsoleCounts::default();
+        let (step, _) = op.step(0, &mut out);
+        fanout.on_step(&step, 0);
+        fanout.publish(&op, MS, snapshot::Phase::Running, false, counts);
+        op.stop_now(10 * MS, &mut out).unwrap();
+        fanout.publish(&op, 20 * MS, snapshot::Phase::Running, true, counts);
+        op.stop_due(510 * MS, &mut out).unwrap();
+        let mut rx = [0u8; 2048];
+        let peer = robot.connected(600 * MS).next().unwrap().id;
+        let (n, _) = robot
+            .seal_to(peer, &health_ack(1), 600 * MS, &mut rx)
+            .unwrap();
+        let h = rx[..n].to_vec();
+        op.on_datagram(&h, gateway(), 600 * MS, &mut out);
+        fanout.publish(&op, 700 * MS, snapshot::Phase::Ended, true, counts);
+        assert!(!fanout.record_behind(&op));
+        drop(fanout);
+        let summary = rec.finish().unwrap();
+        assert_eq!(summary.written.stops_sent, 2);
+        assert_eq!(summary.written.stops_acknowledged, 1);
+        let r = crate::recording::reader::read_file(&path).unwrap();
+        let stops: Vec<(String, u64)> = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/operator/stop")
+            .map(|m| {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                (v["event"].as_str().unwrap().to_owned(), m.log_ns)
+            })
+            .collect();
+        let ms = |t: i64| u64::try_from(t * MS).unwrap();
+        assert_eq!(
+            stops,
+            vec![
+                ("sent".to_owned(), ms(10)),
+                ("resent".to_owned(), ms(510)),
+                ("acknowledged".to_owned(), ms(600)),
+            ]
+        );
+        assert_eq!(r.counts().get("/operator/command"), Some(&1));
+        let log: Vec<String> = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/operator/events")
+            .map(|m| {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                v["kind"].as_str().unwrap().to_owned()
+            })
+            .collect();
+        assert!(log.contains(&"stop-sent".to_owned()), "{log:?}");
+        assert!(log.contains(&"stop-acknowledged".to_owned()), "{log:?}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
     #[test]
     fn a_stop_goes_at_once_is_resent_every_ping_period_and_shows_when_acknowledged() {
         let mut robot = fuzz_robot();
@@ -1564,20 +1668,7 @@ mod tests {
         op.update_status(510 * MS);
         assert!(status_line(&op.status).contains("STOPPING, not yet acknowledged"));
         // The robot's health summary acknowledges it.
-        let health = Message::Health(wire::Health {
-            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
-            loop_overruns: 0,
-            loop_lateness_p99_us: 0,
-            service_restarts: 0,
-            services_alive: 0,
-            link_rx_ok: 0,
-            link_rx_dropped: 0,
-            link_rtt_us: wire::NO_DATA_US,
-            link_offset_ns: 0,
-            silence_stop_ms: 1500,
-            drive: Drive::You,
-            stop_ack: 1,
-        });
+        let health = health_ack(1);
         let peer = robot.connected(600 * MS).next().unwrap().id;
         let (n, _) = robot.seal_to(peer, &health, 600 * MS, &mut rx).unwrap();
         let h = rx[..n].to_vec();

@@ -13,7 +13,8 @@
 //! only hands a frame to each client's bounded queue (a slow client loses frames, counted);
 //! each client has a thread of its own with a handshake timeout, a write timeout and a 64 KiB
 //! limit on what it may send; at most [`ServerSettings::max_clients`] at once (others are
-//! closed at once); the listener is loopback unless configured otherwise.
+//! closed at once); the listener is loopback unless configured otherwise. Its threads run at
+//! nice 10: a viewer gets the processor after the recorder's (or the operator's) own work.
 
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
 use serde_json::{Value, json};
@@ -224,6 +225,7 @@ fn accept_loop(
     settings: ServerSettings,
     name: String,
 ) {
+    crate::operator::web::server::lower_priority();
     let active = Arc::new(AtomicUsize::new(0));
     let mut threads: Vec<JoinHandle<()>> = Vec::new();
     while !stop.load(Ordering::Relaxed) {
@@ -246,6 +248,7 @@ fn accept_loop(
                 let spawned = std::thread::Builder::new()
                     .name("foxglove-client".into())
                     .spawn(move || {
+                        crate::operator::web::server::lower_priority();
                         serve_client(stream, &sh, &st, &co, settings, &na);
                         ac.fetch_sub(1, Ordering::Relaxed);
                     });
