@@ -1207,17 +1207,15 @@ fn run_driven(
             && console_active
             && !w.report_sent()
         {
-            {
-                // The scenario's part of the run is over: its report, while the loop goes on.
-                let label = match &core.driver {
-                    Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
-                    _ => format!(
-                        "the scenario was interrupted at command {} when a tab took control",
-                        core.local.next_index()
-                    ),
-                };
-                w.report(core.trace(scenario), label);
-            }
+            // The scenario's part of the run is over: its report, while the loop goes on.
+            let label = match &core.driver {
+                Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
+                _ => format!(
+                    "the scenario was interrupted at command {} when a tab took control",
+                    core.local.next_index()
+                ),
+            };
+            w.report(core.trace(scenario), label);
         }
         let phase = if done_at.is_some() {
             snapshot::Phase::Draining
