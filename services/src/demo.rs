@@ -123,8 +123,11 @@ fn stack_file(
     t.sensors = f.remote.sensors;
     file.control.period_ms = (f.remote.robot.period_s * 1000.0).round() as u64;
     let real_map = dir.join("real-map.toml");
-    std::fs::write(&real_map, map_toml(&scenario.real_map))
-        .context("demo: writing the real map")?;
+    let text = scenario
+        .real_map
+        .to_toml_string()
+        .context("demo: the real map as TOML")?;
+    std::fs::write(&real_map, text).context("demo: writing the real map")?;
     file.plant_sim = PlantSimSection {
         map: Some(real_map),
         start: f.start,
@@ -136,38 +139,6 @@ fn stack_file(
     file.gateway.key_file = keys.robot_key.clone();
     file.gateway.operators = vec![keys.allowed("demo")];
     Ok(file)
-}
-
-/// A map as TOML again (the stack reads its map from a file).
-fn map_toml(m: &teleop::env::Map) -> String {
-    use std::fmt::Write as _;
-    let mut s = format!(
-        "width-cm = {}\nheight-cm = {}\n",
-        m.width_cm(),
-        m.height_cm()
-    );
-    for r in m.rects() {
-        let _ = write!(
-            s,
-            "[[rect]]\nx-cm = {}\ny-cm = {}\nw-cm = {}\nh-cm = {}\n",
-            r.x_cm, r.y_cm, r.w_cm, r.h_cm
-        );
-    }
-    for c in m.circles() {
-        let _ = write!(
-            s,
-            "[[circle]]\nx-cm = {}\ny-cm = {}\nr-cm = {}\n",
-            c.x_cm, c.y_cm, c.r_cm
-        );
-    }
-    for g in m.segments() {
-        let _ = write!(
-            s,
-            "[[segment]]\nx1-cm = {}\ny1-cm = {}\nx2-cm = {}\ny2-cm = {}\n",
-            g.x1_cm, g.y1_cm, g.x2_cm, g.y2_cm
-        );
-    }
-    s
 }
 
 fn yonder(args: &[&str]) -> Command {
@@ -369,7 +340,7 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
     let work = std::env::temp_dir().join(format!("yonder-demo-{}", std::process::id()));
     std::fs::create_dir_all(&work)?;
     let mut results = Vec::new();
-    for arch in args.arch.list() {
+    for arch in crate::experiment::runnable(&args.scenario, &scenario, &args.arch)? {
         if shutdown.is_requested() {
             break;
         }
@@ -395,10 +366,10 @@ pub fn run(args: &DemoArgs) -> anyhow::Result<()> {
         results,
     };
     if args.json {
-        println!("{}", serde_json::to_string_pretty(&report)?);
+        crate::outln!("{}", serde_json::to_string_pretty(&report)?);
     } else {
         print_summary(&report);
-        println!("reports, CSV and plots: {}", args.out.display());
+        crate::outln!("reports, CSV and plots: {}", args.out.display());
     }
     if args.keep {
         tracing::info!("working directory kept at {}", work.display());
@@ -434,9 +405,9 @@ fn print_result(r: &DemoResult) {
         recorded: None,
         record_counts: Default::default(),
     });
-    println!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
+    crate::outln!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {
-        println!(
+        crate::outln!(
             "    {:<18} at {:<16} {:>6.1} Hz  p50 {:>9.3} ms  p99 {:>9.3} ms  max {:>9.3} ms",
             t.name,
             t.service,
@@ -449,21 +420,32 @@ fn print_result(r: &DemoResult) {
 }
 
 fn print_summary(report: &DemoReport) {
-    println!(
+    crate::outln!(
         "\nscenario {} (seed {}): real processes and sockets beside the deterministic simulation",
-        report.scenario, report.seed
+        report.scenario,
+        report.seed
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "arch", "err rms cm", "err max cm", "Δt final s", "Δt max s", "executed"
+        "arch",
+        "err rms cm",
+        "err max cm",
+        "Δt final s",
+        "Δt max s",
+        "executed"
     );
-    println!(
+    crate::outln!(
         "{:<7} {:>15} {:>15} {:>15} {:>15} {:>10}",
-        "", "demo / sim", "demo / sim", "demo / sim", "demo / sim", ""
+        "",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        "demo / sim",
+        ""
     );
     for r in &report.results {
         let (m, s) = (&r.metrics, &r.simulated);
-        println!(
+        crate::outln!(
             "{:<7} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>7.2} / {:<6.2} {:>10}",
             m.arch,
             m.path_error_rms_cm,

@@ -44,10 +44,22 @@ enum Command {
     Version,
 }
 
-fn main() -> anyhow::Result<ExitCode> {
+fn main() -> ExitCode {
     let cli = Cli::parse();
     services::logging::init(process_name(&cli.command));
-    match cli.command {
+    match dispatch(cli.command) {
+        Ok(code) => code,
+        Err(e) => {
+            // Every cause on one line, for a person (no backtrace), and no panic when stderr is
+            // closed.
+            services::errln!("Error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(command: Command) -> anyhow::Result<ExitCode> {
+    match command {
         Command::Demo(a) => services::demo::run(&a)?,
         Command::Experiment(a) => services::experiment::run(&a)?,
         Command::Run(a) => services::run::run(&a)?,
@@ -64,9 +76,9 @@ fn main() -> anyhow::Result<ExitCode> {
             services::recording::replay::run(&a)?;
         }
         Command::Version => {
-            println!("yonder {}", env!("CARGO_PKG_VERSION"));
+            services::outln!("yonder {}", env!("CARGO_PKG_VERSION"));
             for name in message_versions() {
-                println!("  {name}");
+                services::outln!("  {name}");
             }
             println!("  link wire version {}", services::link::wire::VERSION);
         }

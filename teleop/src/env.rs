@@ -11,7 +11,7 @@
 //! closed sets and the map boundary is a wall, so touching counts as a collision.
 //! The file format is documented in `docs/map-format.md`.
 
-use crate::kinematics::Pose;
+use crate::kinematics::{Pose, Twist};
 use crate::validate::{Violations, join};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
@@ -24,6 +24,9 @@ pub const MAX_MAP_SIZE_CM: f64 = 100_000.0;
 /// Smallest accepted obstacle size (rectangle side, circle radius): 0.1 mm, below any sensor
 /// or vision resolution; it only rules out zero and negative sizes.
 pub const MIN_OBSTACLE_CM: f64 = 0.01;
+/// Bound on the samples of one [`Map::sweep`]: a tick at 500 cm/s samples 14 poses; only a
+/// motion longer than 4096 quarter bodies (77 m for the 7.5 cm body) samples more sparsely.
+pub const MAX_SWEEP_SAMPLES: u32 = 4096;
 /// Largest accepted number of obstacles of each kind. Bounds the cost of every query
 /// (a range scan casts 25 rays over all obstacles).
 pub const MAX_OBSTACLES_PER_KIND: usize = 10_000;
@@ -95,6 +98,7 @@ pub struct Map {
     rects: Vec<Rect>,
     circles: Vec<Circle>,
     segments: Vec<Segment>,
+    index: PointIndex,
 }
 
 /// Builds a [`Map`] from code (tests, scenarios); [`MapBuilder::build`] validates like a file.
@@ -168,6 +172,7 @@ impl Map {
     fn from_file(f: MapFile) -> Result<Map, MapError> {
         let v = validate_file(&f);
         v.into_result().map_err(MapError::Invalid)?;
+        let index = PointIndex::new(f.width_cm, f.height_cm, &f.rect, &f.circle, &f.segment);
         Ok(Map {
             name: f.name,
             width_cm: f.width_cm,
@@ -175,11 +180,25 @@ impl Map {
             rects: f.rect,
             circles: f.circle,
             segments: f.segment,
+            index,
         })
     }
 
     pub fn name(&self) -> Option<&str> {
         self.name.as_deref()
+    }
+
+    /// The map in its file format (`docs/map-format.md`): [`Map::from_toml_str`] reads it back
+    /// to an equal map.
+    pub fn to_toml_string(&self) -> Result<String, toml::ser::Error> {
+        toml::to_string(&MapFile {
+            name: self.name.clone(),
+            width_cm: self.width_cm,
+            height_cm: self.height_cm,
+            rect: self.rects.clone(),
+            circle: self.circles.clone(),
+            segment: self.segments.clone(),
+        })
     }
 
     /// E_x (cm).
@@ -245,22 +264,29 @@ impl Map {
     }
 
     /// True when the point is on or outside the boundary, inside a rectangle or circle, or
-    /// exactly on a segment. Non-finite points are blocked.
+    /// exactly on a segment. Non-finite points are blocked. Looks only at the obstacles whose
+    /// bounding box touches the point's bucket (a grid built with the map), so a grid planner
+    /// can sample millions of points of a map with thousands of obstacles.
     pub fn point_blocked(&self, x_cm: f64, y_cm: f64) -> bool {
         if !(x_cm > 0.0 && x_cm < self.width_cm && y_cm > 0.0 && y_cm < self.height_cm) {
             return true;
         }
-        self.rects
+        let blocked_by = |item: u32| {
+            let i = (item & ITEM_INDEX) as usize;
+            match item & ITEM_KIND {
+                ITEM_RECT => rect_distance(&self.rects[i], x_cm, y_cm) <= 0.0,
+                ITEM_CIRCLE => {
+                    let c = &self.circles[i];
+                    (x_cm - c.x_cm).hypot(y_cm - c.y_cm) <= c.r_cm
+                }
+                _ => point_segment_distance(x_cm, y_cm, &self.segments[i]) <= 0.0,
+            }
+        };
+        self.index
+            .candidates(x_cm, y_cm)
             .iter()
-            .any(|r| rect_distance(r, x_cm, y_cm) <= 0.0)
-            || self
-                .circles
-                .iter()
-                .any(|c| (x_cm - c.x_cm).hypot(y_cm - c.y_cm) <= c.r_cm)
-            || self
-                .segments
-                .iter()
-                .any(|s| point_segment_distance(x_cm, y_cm, s) <= 0.0)
+            .any(|&it| blocked_by(it))
+            || self.index.everywhere.iter().any(|&it| blocked_by(it))
     }
 
     /// Distance from the point to the nearest wall or obstacle (cm); 0 when blocked. For a
@@ -318,6 +344,245 @@ impl Map {
         }
         t.min(max_range)
     }
+}
+
+/// What [`Map::sweep`] found along one motion.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sweep {
+    /// The last posture of the motion at which the body touches nothing: the end of the motion
+    /// when nothing was hit, else the last free sample before the hit (the start itself when
+    /// the very first sample collides).
+    pub end: Pose,
+    /// Some sample of the motion touches or overlaps a wall or an obstacle.
+    pub collided: bool,
+    /// Smallest clearance over the samples up to `end` (cm, see [`Map::clearance_cm`]); 0 when
+    /// the motion collided. Only computed when asked for (`f64::INFINITY` otherwise).
+    pub min_clearance_cm: f64,
+    /// Poses tested, the end of the motion included.
+    pub samples: u32,
+}
+
+impl Map {
+    /// Tests the whole motion of the body from `start` with the constant `twist` for `dt_s`,
+    /// not only its end: the exact arc is sampled so that no point of the body moves more than a
+    /// quarter of the body side between two samples (at most [`MAX_SWEEP_SAMPLES`]). A square
+    /// contains the disc of half its side, so consecutive samples overlap and together cover the
+    /// centre line and all but a sliver of the swept band (1.6 % of the side deep at each
+    /// edge): a thin wall in the way is hit however fast the robot moves, where testing the
+    /// tick poses alone lets a body faster than one body length per tick pass through it.
+    ///
+    /// `measure_clearance` also computes the smallest clearance along the motion.
+    pub fn sweep(
+        &self,
+        start: Pose,
+        twist: Twist,
+        dt_s: f64,
+        body_cm: f64,
+        measure_clearance: bool,
+    ) -> Sweep {
+        let travel = twist.v.abs() * dt_s.abs();
+        let corner_travel =
+            twist.omega.abs() * dt_s.abs() * body_cm * std::f64::consts::FRAC_1_SQRT_2;
+        let step = 0.25 * body_cm;
+        let needed = (travel.max(corner_travel) / step).ceil();
+        let samples = if needed.is_finite() && step > 0.0 {
+            (needed as u32).clamp(1, MAX_SWEEP_SAMPLES)
+        } else {
+            1
+        };
+        let mut out = Sweep {
+            end: start,
+            collided: false,
+            min_clearance_cm: f64::INFINITY,
+            samples: 0,
+        };
+        for i in 1..=samples {
+            let tau_s = if i == samples {
+                dt_s
+            } else {
+                dt_s * f64::from(i) / f64::from(samples)
+            };
+            let pose = start.advance(twist, tau_s);
+            out.samples = i;
+            if self.collides(pose, body_cm) {
+                out.collided = true;
+                out.min_clearance_cm = 0.0;
+                return out;
+            }
+            if measure_clearance {
+                out.min_clearance_cm = out.min_clearance_cm.min(self.clearance_cm(pose, body_cm));
+            }
+            out.end = pose;
+        }
+        out
+    }
+}
+
+/// Kind bits of a [`PointIndex`] item; the low 30 bits are the obstacle's index in its list.
+const ITEM_KIND: u32 = 0b11 << 30;
+const ITEM_INDEX: u32 = !ITEM_KIND;
+const ITEM_RECT: u32 = 0;
+const ITEM_CIRCLE: u32 = 1 << 30;
+const ITEM_SEGMENT: u32 = 2 << 30;
+/// Buckets of a [`PointIndex`]: about four per obstacle, at most this many.
+const MAX_BUCKETS: usize = 1 << 16;
+/// Bound on a [`PointIndex`]'s bucket entries (2 MiB of `u32`).
+const MAX_INDEX_ENTRIES: usize = 8 * MAX_BUCKETS;
+
+/// A uniform grid of buckets over the map, each listing the obstacles whose bounding box
+/// (padded by a rounding margin) touches it, for [`Map::point_blocked`]. A point inside an
+/// obstacle lies in its bounding box, hence in a bucket that lists it, so looking only at the
+/// point's bucket gives exactly the answer of looking at every obstacle. Obstacles are listed
+/// smallest first while the entries fit in [`MAX_INDEX_ENTRIES`]; the larger rest (and any that
+/// covers more than an eighth of the map) is kept in one list that every query checks, so the
+/// index stays small whatever the map, and a query is never slower than testing every obstacle.
+#[derive(Clone, PartialEq)]
+struct PointIndex {
+    side_cm: f64,
+    nx: usize,
+    ny: usize,
+    /// Bucket b lists `items[starts[b]..starts[b + 1]]`.
+    starts: Vec<u32>,
+    items: Vec<u32>,
+    /// Obstacles that cover too many buckets to list in each.
+    everywhere: Vec<u32>,
+}
+
+impl std::fmt::Debug for PointIndex {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        // The lists are derived from the obstacles; show the shape only.
+        f.debug_struct("PointIndex")
+            .field("side_cm", &self.side_cm)
+            .field("buckets", &(self.nx, self.ny))
+            .field("entries", &self.items.len())
+            .field("everywhere", &self.everywhere.len())
+            .finish()
+    }
+}
+
+impl PointIndex {
+    fn new(
+        width_cm: f64,
+        height_cm: f64,
+        rects: &[Rect],
+        circles: &[Circle],
+        segments: &[Segment],
+    ) -> Self {
+        let n = rects.len() + circles.len() + segments.len();
+        let target = (4 * n).clamp(1, MAX_BUCKETS) as f64;
+        // Square buckets, about `target` of them over the map.
+        let side_cm = (width_cm * height_cm / target)
+            .sqrt()
+            .max(f64::MIN_POSITIVE);
+        let nx = ((width_cm / side_cm).ceil() as usize).clamp(1, MAX_BUCKETS);
+        let ny = ((height_cm / side_cm).ceil() as usize).clamp(1, MAX_BUCKETS / nx);
+        let mut boxes: Vec<(u32, [f64; 4])> = Vec::with_capacity(n);
+        for (i, r) in rects.iter().enumerate() {
+            boxes.push((
+                ITEM_RECT | i as u32,
+                [r.x_cm, r.y_cm, r.x_cm + r.w_cm, r.y_cm + r.h_cm],
+            ));
+        }
+        for (i, c) in circles.iter().enumerate() {
+            let b = [
+                c.x_cm - c.r_cm,
+                c.y_cm - c.r_cm,
+                c.x_cm + c.r_cm,
+                c.y_cm + c.r_cm,
+            ];
+            boxes.push((ITEM_CIRCLE | i as u32, b));
+        }
+        for (i, s) in segments.iter().enumerate() {
+            let b = [
+                s.x1_cm.min(s.x2_cm),
+                s.y1_cm.min(s.y2_cm),
+                s.x1_cm.max(s.x2_cm),
+                s.y1_cm.max(s.y2_cm),
+            ];
+            boxes.push((ITEM_SEGMENT | i as u32, b));
+        }
+        let mut index = Self {
+            side_cm,
+            nx,
+            ny,
+            starts: vec![0; nx * ny + 1],
+            items: Vec::new(),
+            everywhere: Vec::new(),
+        };
+        let mut ranges: Vec<(usize, u32, [usize; 4])> = boxes
+            .iter()
+            .map(|&(item, b)| {
+                let [x0, y0] = index.bucket(pad_down(b[0]), pad_down(b[1]));
+                let [x1, y1] = index.bucket(pad_up(b[2]), pad_up(b[3]));
+                ((x1 - x0 + 1) * (y1 - y0 + 1), item, [x0, y0, x1, y1])
+            })
+            .collect();
+        ranges.sort_unstable();
+        let mut budget = MAX_INDEX_ENTRIES;
+        let listed = ranges
+            .iter()
+            .take_while(|(covered, _, _)| {
+                let fits = *covered * 8 <= nx * ny && *covered <= budget;
+                budget = budget.saturating_sub(*covered);
+                fits
+            })
+            .count();
+        index.everywhere = ranges[listed..].iter().map(|&(_, item, _)| item).collect();
+        index.everywhere.sort_unstable();
+        let ranges = &ranges[..listed];
+        // Counting pass, prefix sums, filling pass: one allocation of the exact size.
+        let mut counts = vec![0u32; nx * ny];
+        for (_, _, [x0, y0, x1, y1]) in ranges {
+            for by in *y0..=*y1 {
+                for bx in *x0..=*x1 {
+                    counts[by * nx + bx] += 1;
+                }
+            }
+        }
+        let mut total = 0u32;
+        for (b, c) in counts.iter().enumerate() {
+            index.starts[b] = total;
+            total += c;
+        }
+        index.starts[nx * ny] = total;
+        index.items = vec![0; total as usize];
+        let mut fill: Vec<u32> = index.starts[..nx * ny].to_vec();
+        for (_, item, [x0, y0, x1, y1]) in ranges {
+            for by in *y0..=*y1 {
+                for bx in *x0..=*x1 {
+                    let b = by * nx + bx;
+                    index.items[fill[b] as usize] = *item;
+                    fill[b] += 1;
+                }
+            }
+        }
+        index
+    }
+
+    /// The bucket (column, row) holding (x, y), clamped to the grid; monotone in x and y.
+    fn bucket(&self, x_cm: f64, y_cm: f64) -> [usize; 2] {
+        let cell = |v: f64, n: usize| {
+            let k = (v / self.side_cm).floor();
+            if k >= 0.0 { (k as usize).min(n - 1) } else { 0 }
+        };
+        [cell(x_cm, self.nx), cell(y_cm, self.ny)]
+    }
+
+    /// The obstacles listed in the bucket of (x, y) (finite).
+    fn candidates(&self, x_cm: f64, y_cm: f64) -> &[u32] {
+        let [bx, by] = self.bucket(x_cm, y_cm);
+        let b = by * self.nx + bx;
+        &self.items[self.starts[b] as usize..self.starts[b + 1] as usize]
+    }
+}
+
+/// A bounding-box coordinate moved outwards by more than any rounding of the exact tests.
+fn pad_down(v: f64) -> f64 {
+    v - (1e-9 * v.abs() + 1e-9)
+}
+
+fn pad_up(v: f64) -> f64 {
+    v + (1e-9 * v.abs() + 1e-9)
 }
 
 fn validate_file(f: &MapFile) -> Violations {
@@ -783,6 +1048,7 @@ pub fn scan(map: &Map, pose: Pose, params: &RangeSensorParams) -> Ranges {
 mod tests {
     use super::*;
     use proptest::prelude::*;
+    use rand::Rng;
     use std::f64::consts::{FRAC_PI_2, PI};
 
     const W: f64 = 7.5;
@@ -834,6 +1100,22 @@ mod tests {
         let mut m2 = thesis_like();
         m2.name = Some("thesis-sim".into());
         assert_eq!(m, m2);
+    }
+
+    #[test]
+    fn map_round_trips_through_its_file_format() {
+        let m = thesis_like();
+        let back = Map::from_toml_str(&m.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back, m);
+        let odd = Map::builder(100.0, 80.0)
+            .name("odd")
+            .circle(0.1 + 0.2, 1.0 / 3.0, 1e-2)
+            .build()
+            .unwrap();
+        assert_eq!(
+            Map::from_toml_str(&odd.to_toml_string().unwrap()).unwrap(),
+            odd
+        );
     }
 
     #[test]
@@ -1002,6 +1284,58 @@ mod tests {
         // Beyond the segment's end the closest feature is its end point.
         let cl = m.clearance_cm(Pose::new(20.0, 94.0, 0.0), W);
         assert!((cl - 0.25).abs() < 1e-12, "{cl}");
+    }
+
+    /// Issue 14, finding 11: at 500 cm/s a 50 ms tick moves 25 cm, more than three bodies;
+    /// the tick poses are both free of the thin wall in between, the swept motion is not.
+    #[test]
+    fn sweep_finds_a_thin_wall_between_two_free_tick_poses() {
+        let m = Map::builder(200.0, 100.0)
+            .segment(60.0, 10.0, 60.0, 90.0)
+            .build()
+            .unwrap();
+        let start = Pose::new(50.0, 50.0, 0.0);
+        let twist = Twist::new(500.0, 0.0);
+        let end = start.advance(twist, 0.05);
+        assert!(
+            !m.collides(start, W) && !m.collides(end, W),
+            "both tick poses free"
+        );
+        let s = m.sweep(start, twist, 0.05, W, true);
+        assert!(s.collided);
+        assert_eq!(s.min_clearance_cm, 0.0);
+        assert!(
+            s.end.x + W / 2.0 < 60.0,
+            "stopped before the wall: {:?}",
+            s.end
+        );
+        assert!(s.end.x > start.x, "moved up to the wall: {:?}", s.end);
+        assert!(!m.collides(s.end, W));
+        // 25 cm in quarter bodies (1.875 cm): 14 samples 1.79 cm apart; the 4th, at x = 57.1,
+        // is the first whose front (x + 3.75) reaches the wall.
+        assert_eq!(s.samples, 4);
+    }
+
+    #[test]
+    fn sweep_of_a_free_motion_ends_at_the_tick_pose_with_its_smallest_clearance() {
+        let m = Map::builder(200.0, 100.0)
+            .circle(100.0, 62.0, 5.0)
+            .build()
+            .unwrap();
+        let start = Pose::new(50.0, 50.0, 0.0);
+        let twist = Twist::new(400.0, 0.0);
+        let s = m.sweep(start, twist, 0.25, W, true);
+        assert!(!s.collided);
+        assert_eq!(s.end, start.advance(twist, 0.25));
+        // Passing under the circle: 62 − 5 − 50 − 3.75 = 3.25 cm at x = 100, far below the
+        // clearance at either end.
+        assert!(s.min_clearance_cm <= 3.25 + 0.1, "{}", s.min_clearance_cm);
+        assert!(m.clearance_cm(start, W) > 10.0 && m.clearance_cm(s.end, W) > 10.0);
+        // A rotation in place samples by the corners' travel; a standstill tests one pose.
+        assert!(m.sweep(start, Twist::new(0.0, 6.0), 1.0, W, false).samples > 1);
+        let still = m.sweep(start, Twist::ZERO, 0.05, W, false);
+        assert_eq!((still.samples, still.end), (1, start));
+        assert_eq!(still.min_clearance_cm, f64::INFINITY);
     }
 
     #[test]
@@ -1200,6 +1534,130 @@ mod tests {
             t += step;
         }
         max
+    }
+
+    /// `Map::point_blocked` without the index: every obstacle tested.
+    fn point_blocked_reference(m: &Map, x: f64, y: f64) -> bool {
+        if !(x > 0.0 && x < m.width_cm && y > 0.0 && y < m.height_cm) {
+            return true;
+        }
+        m.rects.iter().any(|r| rect_distance(r, x, y) <= 0.0)
+            || m.circles
+                .iter()
+                .any(|c| (x - c.x_cm).hypot(y - c.y_cm) <= c.r_cm)
+            || m.segments
+                .iter()
+                .any(|s| point_segment_distance(x, y, s) <= 0.0)
+    }
+
+    /// Points on and next to every obstacle's boundary, where a bucket error would show.
+    fn boundary_points(m: &Map) -> Vec<(f64, f64)> {
+        let mut pts = Vec::new();
+        let nudge = |v: f64| [v, v.next_up(), v.next_down(), v + 1e-6, v - 1e-6];
+        for r in &m.rects {
+            for x in nudge(r.x_cm).into_iter().chain(nudge(r.x_cm + r.w_cm)) {
+                for y in nudge(r.y_cm).into_iter().chain(nudge(r.y_cm + r.h_cm)) {
+                    pts.push((x, y));
+                }
+            }
+        }
+        for c in &m.circles {
+            for k in 0..16 {
+                let a = k as f64 * PI / 8.0;
+                for x in nudge(c.x_cm + c.r_cm * a.cos()) {
+                    pts.push((x, c.y_cm + c.r_cm * a.sin()));
+                }
+            }
+        }
+        for s in &m.segments {
+            for t in [0.0, 0.25, 0.5, 1.0] {
+                let x = s.x1_cm + t * (s.x2_cm - s.x1_cm);
+                let y = s.y1_cm + t * (s.y2_cm - s.y1_cm);
+                pts.extend(nudge(x).into_iter().map(|x| (x, y)));
+            }
+        }
+        pts
+    }
+
+    /// The index changes nothing: on maps with hundreds of obstacles (several per bucket, and
+    /// map-sized ones in the list every query checks), every point on, next to and between the
+    /// obstacles' boundaries gets the answer of testing every obstacle.
+    #[test]
+    fn point_blocked_with_the_index_equals_testing_every_obstacle() {
+        let mut rng = rand_pcg::Pcg64Mcg::new(14);
+        for n in [0usize, 1, 7, 60, 400] {
+            let mut b = Map::builder(1000.0, 600.0);
+            for _ in 0..n {
+                let (x, y) = (rng.random_range(0.0..990.0), rng.random_range(0.0..590.0));
+                b = match rng.random_range(0..3) {
+                    0 => b.rect(
+                        x,
+                        y,
+                        rng.random_range(0.01..10.0),
+                        rng.random_range(0.01..10.0),
+                    ),
+                    1 => b.circle(x, y, rng.random_range(0.01..8.0)),
+                    _ => b.segment(
+                        x,
+                        y,
+                        (x + rng.random_range(-9.0..9.0)).clamp(0.0, 1000.0),
+                        y + 5.0,
+                    ),
+                };
+            }
+            // A rectangle over a quarter of the map: kept in the list every query checks.
+            if n == 400 {
+                b = b.rect(600.0, 200.0, 300.0, 300.0);
+            }
+            let m = b.build().unwrap();
+            if n == 400 {
+                assert!(!m.index.everywhere.is_empty(), "{:?}", m.index);
+            }
+            let mut pts = boundary_points(&m);
+            for _ in 0..20_000 {
+                pts.push((
+                    rng.random_range(-1.0..1001.0),
+                    rng.random_range(-1.0..601.0),
+                ));
+            }
+            for (x, y) in pts {
+                assert_eq!(
+                    m.point_blocked(x, y),
+                    point_blocked_reference(&m, x, y),
+                    "{n} obstacles, ({x}, {y})"
+                );
+            }
+        }
+    }
+
+    /// Issue 14, finding 12: the waypoint planner samples every cell of a 30 × 30 m map (9 M
+    /// points) and each sample tested all 1 000 circles of the map (76 s). Through the index a
+    /// sample examines only a handful: the work per sample no longer grows with the map's
+    /// obstacles (counted, not timed; the time is `yonder-bench sim`'s planner case).
+    #[test]
+    fn point_queries_on_a_large_map_examine_only_nearby_obstacles() {
+        let mut rng = rand_pcg::Pcg64Mcg::new(12);
+        let mut b = Map::builder(3000.0, 3000.0);
+        for _ in 0..1000 {
+            let (x, y) = (
+                rng.random_range(30.0..2970.0),
+                rng.random_range(30.0..2970.0),
+            );
+            b = b.circle(x, y, rng.random_range(2.0..20.0));
+        }
+        let m = b.build().unwrap();
+        let mut worst = 0;
+        for i in 0..300 {
+            for j in 0..300 {
+                let (x, y) = (5.0 + 10.0 * f64::from(i), 5.0 + 10.0 * f64::from(j));
+                worst = worst.max(m.index.candidates(x, y).len() + m.index.everywhere.len());
+            }
+        }
+        assert!(
+            worst <= 16,
+            "a point query examines up to {worst} of 1000 obstacles: {:?}",
+            m.index
+        );
     }
 
     proptest! {

@@ -106,10 +106,9 @@ impl ControlTick {
             resync: None,
         };
         if let Some(out) = &self.output {
-            let started = out.started.as_slice();
-            if let Some(&first) = started.first() {
+            if let Some(first) = out.started.first() {
                 r.started_first = first;
-                r.started_count = started.len() as u32;
+                r.started_count = out.started.len();
             }
             r.safety_stop = out.safety_stop;
             r.resync = out.resync;
