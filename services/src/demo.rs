@@ -403,7 +403,6 @@ fn print_result(r: &DemoResult) {
         feedback_received: 0,
         clock_exchanges: 0,
         recorded: None,
-        record_counts: Default::default(),
     });
     crate::outln!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

@@ -240,21 +240,11 @@ impl OperatorConfig {
             }
             Ok(None) => {}
         }
-        if s.record
-            .as_ref()
-            .is_some_and(|r| r.as_os_str().is_empty() || r.is_dir())
-        {
+        if let Some(r) = s.record.as_ref().filter(|r| r.is_dir()) {
             v.push(
                 join(p, "record"),
-                format!(
-                    "{:?}",
-                    s.record
-                        .as_deref()
-                        .unwrap_or(Path::new(""))
-                        .display()
-                        .to_string()
-                ),
-                "must name a file such as \"operator.mcap\"",
+                format!("{:?}", r.display().to_string()),
+                "is a directory: name a file such as \"operator.mcap\"",
             );
         }
         if let (Ok(g), Ok(b)) = (&gateway, &bind)

@@ -834,8 +834,6 @@ pub struct OperatorRun {
     pub clock_exchanges: usize,
     /// What the site recording wrote, when `record` or `foxglove` was set.
     pub recorded: Option<crate::recording::operator::Summary>,
-    /// The recording's queue as the loop counted it.
-    pub record_counts: snapshot::RecordCounts,
 }
 
 /// How far the clock may run past the next step before the schedule counts as broken by a
@@ -1275,7 +1273,6 @@ fn run_driven(
         std::thread::sleep(std::time::Duration::from_millis(10));
         snapshots.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true, counts);
     }
-    let record_counts = snapshots.record_counts();
     drop(snapshots);
     if let Some(w) = web.take() {
         w.finish(std::time::Duration::from_secs(2));
@@ -1308,7 +1305,6 @@ fn run_driven(
         issue_lateness,
         wake_lateness,
         recorded,
-        record_counts,
     })
 }
 

@@ -49,7 +49,8 @@ pub const CELLS_PERIOD_NS: i64 = 100_000_000;
 pub const RECORD_QUEUE_DEPTH: usize = 16;
 /// Most events of each kind one recorded snapshot carries; the rest go with the next.
 pub const MAX_RECORD_EVENTS: usize = 256;
-/// Snapshots per second at most (plus one after each step and forced ones).
+/// The shortest time between two snapshots (ns), 30 a second; a step and a forced snapshot
+/// come at once.
 pub const SNAPSHOT_PERIOD_NS: i64 = 33_333_333;
 
 /// What the last local step did.
@@ -171,8 +172,8 @@ pub struct CommandEvent {
     pub virtual_pose: Pose,
 }
 
-/// What happened since the previous snapshot that reached the site recording, in the order
-/// it happened; see the module documentation. Empty in the console's snapshots.
+/// What happened since the previous snapshot that reached the site recording, each list in
+/// the order it happened; see the module documentation. Empty in the console's snapshots.
 #[derive(Debug, Clone, PartialEq)]
 pub struct RecordEvents {
     /// Local steps i: P_e(i) and when.
@@ -216,8 +217,6 @@ impl RecordEvents {
 /// What the loop counted for the site recording's queue.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub struct RecordCounts {
-    /// Snapshots the loop queued for the recording.
-    pub queued: u64,
     /// Snapshots due that the loop skipped because every buffer was queued or held.
     pub skipped: u64,
 }
@@ -1158,7 +1157,6 @@ impl SnapshotFanout {
             (Some(mut r), con) => {
                 fill(&mut self.builder, &mut r);
                 self.builder.fill_record(&mut r.record, core);
-                self.record_counts.queued += 1;
                 r.record_counts = self.record_counts;
                 if let (Some(mut c), Some(q)) = (con, self.console.as_mut()) {
                     c.copy_from(&r);
