@@ -258,6 +258,9 @@ fn run_one(
         status: !args.json,
         out_dir: None,
         web: None,
+        record: None,
+        foxglove: None,
+        foxglove_public: false,
         link: Default::default(),
         clock: Default::default(),
     };
@@ -399,6 +402,9 @@ fn print_result(r: &DemoResult) {
         command_epochs: Vec::new(),
         issue_lateness: crate::health::new_histogram(),
         wake_lateness: crate::health::new_histogram(),
+        feedback_received: 0,
+        clock_exchanges: 0,
+        recorded: None,
     });
     crate::outln!("  per-topic latency on the robot PC (publish → receive at the subscriber):");
     for t in &r.topics {

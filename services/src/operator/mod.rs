@@ -51,6 +51,17 @@ pub struct OperatorArgs {
     /// `[operator] web`). Any address but loopback needs the token printed at start.
     #[arg(long, value_name = "ADDR")]
     pub web: Option<SocketAddr>,
+    /// Record the operator's site into this MCAP file (overrides `[operator] record`; an
+    /// existing file is never overwritten).
+    #[arg(long, value_name = "FILE")]
+    pub record: Option<std::path::PathBuf>,
+    /// Serve the recording's channels live to Foxglove on this address (e.g.
+    /// 127.0.0.1:8765; overrides `[operator] foxglove`). Loopback unless --foxglove-public.
+    #[arg(long, value_name = "ADDR")]
+    pub foxglove: Option<SocketAddr>,
+    /// Allow --foxglove on an address other than loopback (the view has no access control).
+    #[arg(long)]
+    pub foxglove_public: bool,
 }
 
 /// The operator's decision source.
@@ -96,15 +107,28 @@ impl Operator for Driver {
     }
 }
 
-/// One received feedback, kept for the report.
+/// One received feedback, kept for the report and the recording.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct FeedbackRecord {
     pub j: u32,
+    pub epoch: u64,
     pub pose: Pose,
+    /// The five IR ranges d_r(j) (cm).
+    pub ranges_cm: [f64; 5],
     /// When the robot measured the posture, on this PC's clock (None before clock sync).
     pub measured_local_ns: Option<i64>,
     pub received_ns: i64,
     pub flags: u32,
+}
+
+/// One clock-sync exchange with the gateway: the four stamps of a pong (t1, t4 this PC's
+/// clock; t2, t3 the robot's), its round trip, and the offset estimated after it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ClockExchange {
+    pub t_ns: [i64; 4],
+    pub rtt_ns: i64,
+    /// Robot clock − operator clock, as estimated after this exchange (None before one).
+    pub offset_ns: Option<i64>,
 }
 
 /// One clock-sync ping to the gateway, and the round trip of its pong.
@@ -214,6 +238,8 @@ pub struct OperatorCore {
     /// The epoch each of `commands` was issued in (the record itself has none).
     pub command_epochs: Vec<u64>,
     pub feedback: Vec<FeedbackRecord>,
+    /// Every usable pong, in arrival order.
+    pub exchanges: Vec<ClockExchange>,
     pub local_steps: Vec<LocalRecord>,
     pub notices: Vec<(i64, wire::Notice)>,
     /// Every ping sent, in send order, with its round trip.
@@ -282,6 +308,7 @@ impl OperatorCore {
             commands: Vec::with_capacity(4096),
             command_epochs: Vec::with_capacity(4096),
             feedback: Vec::with_capacity(4096),
+            exchanges: Vec::with_capacity(4096),
             local_steps: Vec::with_capacity(4096),
             notices: Vec::new(),
             pings: Vec::with_capacity(4096),
@@ -565,7 +592,9 @@ impl OperatorCore {
                 if f.flags & wire::FLAG_RESYNC == 0 {
                     self.feedback.push(FeedbackRecord {
                         j: f.j,
+                        epoch: f.epoch,
                         pose,
+                        ranges_cm: f.ranges_cm,
                         measured_local_ns: measured_local,
                         received_ns: now_ns,
                         flags: f.flags,
@@ -585,11 +614,19 @@ impl OperatorCore {
                 self.seal(&pong, now_ns, out)
             }
             Message::Pong(p) => {
-                if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns) {
+                let sample = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                if let Ok(s) = &sample {
                     self.clock_rtt
                         .saturating_record(u64::try_from(s.rtt_ns).unwrap_or(0));
                 }
                 self.clock.on_exchange(p.t1_ns, p.t2_ns, p.t3_ns, now_ns);
+                if let Ok(s) = &sample {
+                    self.exchanges.push(ClockExchange {
+                        t_ns: [p.t1_ns, p.t2_ns, p.t3_ns, now_ns],
+                        rtt_ns: s.rtt_ns,
+                        offset_ns: self.clock.offset_ns(),
+                    });
+                }
                 self.figures
                     .on_exchange([p.t1_ns, p.t2_ns, p.t3_ns, now_ns], self.clock.offset_ns());
                 if let Ok(s) = ClockSample::from_stamps(p.t1_ns, p.t2_ns, p.t3_ns, now_ns)
@@ -792,6 +829,11 @@ pub struct OperatorRun {
     pub issue_lateness: Histogram<u64>,
     /// How late the loop woke after each sleep (ns).
     pub wake_lateness: Histogram<u64>,
+    /// Feedback received (resynchronising ones aside) and clock-sync exchanges completed.
+    pub feedback_received: usize,
+    pub clock_exchanges: usize,
+    /// What the site recording wrote, when `record` or `foxglove` was set.
+    pub recorded: Option<crate::recording::operator::Summary>,
 }
 
 /// How far the clock may run past the next step before the schedule counts as broken by a
@@ -948,16 +990,34 @@ fn run_driven(
         cfg.gateway,
         cfg.robot_key.fingerprint()
     );
+    let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
+    // The one snapshot source of the loop: the console and the recording take from it.
+    let mut snapshots = snapshot::SnapshotFanout::new(scenario.file.local.period_s, timeout_ns);
+    let mut recording = if s.record.is_some() || cfg.foxglove.is_some() {
+        let settings = crate::recording::operator::Settings {
+            file: s.record.clone(),
+            foxglove: cfg.foxglove,
+            config: cfg.source.clone(),
+        };
+        Some(crate::recording::operator::OperatorRecording::start(
+            &settings,
+            scenario,
+            cfg.architecture,
+            monotonic_ns(),
+            snapshots.recorder(),
+        )?)
+    } else {
+        None
+    };
     let mut web = match console.addr {
         Some(addr) => {
             let limits = console_driver(&mut core, scenario, console.keep_open);
-            let timeout_ns = i64::try_from(s.link_timeout_ms).unwrap_or(1000) * 1_000_000;
             let c = web::Console::start(
                 addr,
                 scenario,
                 cfg.architecture,
                 monotonic_ns(),
-                timeout_ns,
+                snapshots.console(),
                 limits,
             )
             .with_context(|| format!("operator: web = {addr}"))?;
@@ -1017,8 +1077,9 @@ fn run_driven(
         }
         if let Some(w) = web.as_mut() {
             w.drain_inputs(&mut core, now);
-            w.publish(&core, now, snapshot::Phase::Running, false);
         }
+        let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+        snapshots.publish(&core, now, snapshot::Phase::Running, false, counts);
         if core.handshake(now, unix_ns_now(), &mut init)? {
             send(&mut core, &init);
         }
@@ -1128,9 +1189,7 @@ fn run_driven(
             if step.outgoing == Outgoing::Nothing {
                 done_at = Some(now);
             }
-            if let Some(w) = web.as_mut() {
-                w.on_step(&step, next_step);
-            }
+            snapshots.on_step(&step, next_step);
             next_step += period_ns;
         }
         if !issuing && done_at.is_none() {
@@ -1139,28 +1198,31 @@ fn run_driven(
         if done_at.is_some() && now > last_issue + s_to_ns(s.drain_s) {
             break;
         }
-        if let Some(w) = web.as_mut() {
-            let console_active = matches!(&core.driver, Driver::Console(c) if c.active());
-            if console.keep_open && console_active && !w.report_sent() {
-                // The scenario's part of the run is over: its report, while the loop goes on.
-                let label = match &core.driver {
-                    Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
-                    _ => format!(
-                        "the scenario was interrupted at command {} when a tab took control",
-                        core.local.next_index()
-                    ),
-                };
-                w.report(core.trace(scenario), label);
-            }
-            let phase = if done_at.is_some() {
-                snapshot::Phase::Draining
-            } else if console_active && console.keep_open {
-                snapshot::Phase::ScenarioDone
-            } else {
-                snapshot::Phase::Running
+        let console_active = matches!(&core.driver, Driver::Console(c) if c.active());
+        if let Some(w) = web.as_mut()
+            && console.keep_open
+            && console_active
+            && !w.report_sent()
+        {
+            // The scenario's part of the run is over: its report, while the loop goes on.
+            let label = match &core.driver {
+                Driver::Console(c) if c.base_done() => "the scenario has finished".to_string(),
+                _ => format!(
+                    "the scenario was interrupted at command {} when a tab took control",
+                    core.local.next_index()
+                ),
             };
-            w.publish(&core, now, phase, false);
+            w.report(core.trace(scenario), label);
         }
+        let phase = if done_at.is_some() {
+            snapshot::Phase::Draining
+        } else if console_active && console.keep_open {
+            snapshot::Phase::ScenarioDone
+        } else {
+            snapshot::Phase::Running
+        };
+        let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+        snapshots.publish(&core, now, phase, false, counts);
         if s.status && now >= next_status {
             core.update_status(now);
             if tty {
@@ -1197,13 +1259,28 @@ fn run_driven(
     }
     let trace = core.trace(scenario);
     let metrics = Metrics::from_trace(cfg.architecture.name(), &trace);
-    if let Some(mut w) = web.take() {
-        if !w.report_sent() {
-            w.report(trace.clone(), "the run has ended".into());
-        }
-        w.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true);
+    if let Some(w) = web.as_mut()
+        && !w.report_sent()
+    {
+        w.report(trace.clone(), "the run has ended".into());
+    }
+    let counts = web.as_ref().map(web::Console::counts).unwrap_or_default();
+    snapshots.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true, counts);
+    // The run is over and the loop with it: the recording may be waited for, so that it
+    // gets every event (the last ones may wait for a free buffer), for at most 5 s.
+    let flush_until = std::time::Instant::now() + std::time::Duration::from_secs(5);
+    while snapshots.record_behind(&core) && std::time::Instant::now() < flush_until {
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        snapshots.publish(&core, monotonic_ns(), snapshot::Phase::Ended, true, counts);
+    }
+    drop(snapshots);
+    if let Some(w) = web.take() {
         w.finish(std::time::Duration::from_secs(2));
     }
+    let recorded = match recording.take() {
+        Some(r) => Some(r.finish()?),
+        None => None,
+    };
     let rx = core.link().counters();
     Ok(OperatorRun {
         metrics,
@@ -1221,10 +1298,13 @@ fn run_driven(
         foreign: core.foreign,
         clock_rtt_best_ns: core.clock().rtt_ns(),
         clock_offset_ns: core.clock().offset_ns(),
+        feedback_received: core.feedback.len(),
+        clock_exchanges: core.exchanges.len(),
         command_epochs: core.command_epochs,
         clock_rtt: core.clock_rtt,
         issue_lateness,
         wake_lateness,
+        recorded,
     })
 }
 
@@ -1243,8 +1323,19 @@ pub fn run(config: &Path, args: &OperatorArgs) -> anyhow::Result<()> {
     if args.web.is_some() {
         cfg.web = args.web;
     }
+    if let Some(r) = &args.record {
+        cfg.section.record = Some(r.clone());
+    }
+    cfg.section.foxglove_public |= args.foxglove_public;
+    if let Some(a) = args.foxglove {
+        if let Some(why) = config::foxglove_refusal(a, cfg.section.foxglove_public) {
+            anyhow::bail!("operator: --foxglove {why}");
+        }
+        cfg.foxglove = Some(a);
+    }
     let r = run_with(&cfg, args.keyboard, &shutdown)?;
     print_report(&r);
+    print_counts(&r);
     if let Some(dir) = &cfg.section.out_dir {
         write_report(dir, &cfg.section.scenario, cfg.architecture, &r)?;
         crate::outln!("wrote the run report, CSV and plots to {}", dir.display());
@@ -1274,6 +1365,43 @@ pub fn print_report(r: &OperatorRun) {
             "clock: {} step(s) of the robot's clock offset detected; the issue schedule followed {} jump(s) of this PC's clock",
             r.clock.steps,
             r.schedule_jumps
+        );
+    }
+}
+
+/// What the operator sent and received, and what its recording wrote, on stdout.
+pub fn print_counts(r: &OperatorRun) {
+    println!(
+        "link: {} commands sent, {} stop datagram(s) sent, {} feedback received, {} clock-sync \
+         exchange(s)",
+        r.trace.commands.len(),
+        r.stop_sends.len(),
+        r.feedback_received,
+        r.clock_exchanges
+    );
+    if let Some(rec) = &r.recorded {
+        let w = &rec.written;
+        for f in &rec.files {
+            println!(
+                "recorded the operator's site to {} ({} messages)",
+                f.path.display(),
+                f.messages
+            );
+        }
+        println!(
+            "recording: {} commands, {} feedback, {} clock-sync exchanges, {} stop datagrams, \
+             {} acknowledgements, {} steps, {} log events; {} snapshot(s) skipped while it was \
+             behind, {} log event(s) lost, {} write error(s)",
+            w.commands,
+            w.feedback,
+            w.clock_exchanges,
+            w.stops_sent,
+            w.stops_acknowledged,
+            w.steps,
+            w.events,
+            rec.snapshots_skipped,
+            rec.events_lost,
+            rec.write_errors
         );
     }
 }
@@ -1402,6 +1530,110 @@ mod tests {
         assert_eq!(op.problem(0, 1_000 * MS), Some(LinkProblem::NoAnswer(1)));
     }
 
+    /// The robot's health summary, acknowledging stop `stop_ack`.
+    fn health_ack(stop_ack: u32) -> Message {
+        Message::Health(wire::Health {
+            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
+            loop_overruns: 0,
+            loop_lateness_p99_us: 0,
+            service_restarts: 0,
+            services_alive: 0,
+            link_rx_ok: 0,
+            link_rx_dropped: 0,
+            link_rtt_us: wire::NO_DATA_US,
+            link_offset_ns: 0,
+            silence_stop_ms: 1500,
+            drive: Drive::You,
+            stop_ack,
+        })
+    }
+
+    /// The site recording gets a stop's first datagram, its resend and its acknowledgement
+    /// from the loop's snapshots, in that order, with the commands around them.
+    #[test]
+    fn the_recording_has_every_stop_datagram_and_the_acknowledgement() {
+        let mut robot = fuzz_robot();
+        let mut op = core(&fuzz_key(0x40).public());
+        connect(&mut op, &mut robot, 0);
+        let scenario = load_scenario(Path::new(&format!(
+            "{}/../scenarios/thesis-sim.toml",
+            env!("CARGO_MANIFEST_DIR")
+        )))
+        .unwrap();
+        let dir = std::env::temp_dir().join(format!(
+            "yonder-op-stop-rec-{}-{}",
+            std::process::id(),
+            crate::clock::monotonic_ns()
+        ));
+        let path = dir.join("stop.mcap");
+        let mut fanout = snapshot::SnapshotFanout::new(0.4, 1_000 * MS);
+        let rec = crate::recording::operator::OperatorRecording::start(
+            &crate::recording::operator::Settings {
+                file: Some(path.clone()),
+                foxglove: None,
+                config: std::path::PathBuf::from("operator.toml"),
+            },
+            &scenario,
+            Architecture::Final,
+            0,
+            fanout.recorder(),
+        )
+        .unwrap();
+        let mut out = [0u8; 2048];
+        let counts = snapshot::ConsoleCounts::default();
+        let (step, _) = op.step(0, &mut out);
+        fanout.on_step(&step, 0);
+        fanout.publish(&op, MS, snapshot::Phase::Running, false, counts);
+        op.stop_now(10 * MS, &mut out).unwrap();
+        fanout.publish(&op, 20 * MS, snapshot::Phase::Running, true, counts);
+        op.stop_due(510 * MS, &mut out).unwrap();
+        let mut rx = [0u8; 2048];
+        let peer = robot.connected(600 * MS).next().unwrap().id;
+        let (n, _) = robot
+            .seal_to(peer, &health_ack(1), 600 * MS, &mut rx)
+            .unwrap();
+        let h = rx[..n].to_vec();
+        op.on_datagram(&h, gateway(), 600 * MS, &mut out);
+        fanout.publish(&op, 700 * MS, snapshot::Phase::Ended, true, counts);
+        assert!(!fanout.record_behind(&op));
+        drop(fanout);
+        let summary = rec.finish().unwrap();
+        assert_eq!(summary.written.stops_sent, 2);
+        assert_eq!(summary.written.stops_acknowledged, 1);
+        let r = crate::recording::reader::read_file(&path).unwrap();
+        let stops: Vec<(String, u64)> = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/operator/stop")
+            .map(|m| {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                (v["event"].as_str().unwrap().to_owned(), m.log_ns)
+            })
+            .collect();
+        let ms = |t: i64| u64::try_from(t * MS).unwrap();
+        assert_eq!(
+            stops,
+            vec![
+                ("sent".to_owned(), ms(10)),
+                ("resent".to_owned(), ms(510)),
+                ("acknowledged".to_owned(), ms(600)),
+            ]
+        );
+        assert_eq!(r.counts().get("/operator/command"), Some(&1));
+        let log: Vec<String> = r
+            .messages
+            .iter()
+            .filter(|m| m.topic == "/operator/events")
+            .map(|m| {
+                let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+                v["kind"].as_str().unwrap().to_owned()
+            })
+            .collect();
+        assert!(log.contains(&"stop-sent".to_owned()), "{log:?}");
+        assert!(log.contains(&"stop-acknowledged".to_owned()), "{log:?}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
+
     #[test]
     fn a_stop_goes_at_once_is_resent_every_ping_period_and_shows_when_acknowledged() {
         let mut robot = fuzz_robot();
@@ -1433,20 +1665,7 @@ mod tests {
         op.update_status(510 * MS);
         assert!(status_line(&op.status).contains("STOPPING, not yet acknowledged"));
         // The robot's health summary acknowledges it.
-        let health = Message::Health(wire::Health {
-            topics: [wire::TopicLatency::EMPTY; wire::HEALTH_TOPICS],
-            loop_overruns: 0,
-            loop_lateness_p99_us: 0,
-            service_restarts: 0,
-            services_alive: 0,
-            link_rx_ok: 0,
-            link_rx_dropped: 0,
-            link_rtt_us: wire::NO_DATA_US,
-            link_offset_ns: 0,
-            silence_stop_ms: 1500,
-            drive: Drive::You,
-            stop_ack: 1,
-        });
+        let health = health_ack(1);
         let peer = robot.connected(600 * MS).next().unwrap().id;
         let (n, _) = robot.seal_to(peer, &health, 600 * MS, &mut rx).unwrap();
         let h = rx[..n].to_vec();
