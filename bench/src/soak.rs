@@ -1142,9 +1142,15 @@ fn evaluate(args: &SoakArgs, run: &Run, report: &mut Report) {
         &run.netem.remote_to_local,
         run.op.rx.accepted + run.op.rx.handshakes + op_rx_dropped + run.op.foreign,
     );
+    // Read by the gateway: transport datagrams (accepted or dropped) and the initiations it
+    // answered, with a handshake response or a cookie (dropped ones are among the drops).
+    let link_count = |k: &str| last["link"][k].as_u64().unwrap_or(0);
     let lr = DatagramBalance::of(
         &run.netem.local_to_remote,
-        gw_counter("rx_accepted") + gw_counter("rx_dropped"),
+        gw_counter("rx_accepted")
+            + gw_counter("rx_dropped")
+            + link_count("handshakes")
+            + link_count("cookie_replies"),
     );
     let mut dgrams = Table::named(
         "datagrams per direction: the link emulator's counts against what the other side read",
