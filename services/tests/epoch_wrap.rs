@@ -15,7 +15,7 @@ use common::stack::*;
 use ipc_types::ROBOT_WHEEL_CMD_TOPIC;
 use services::operator::config::OperatorConfig;
 use services::shutdown::Shutdown;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 /// 2³² ms, the old epoch's wrap, in ns.
 const WRAP_NS: i64 = (1i64 << 32) * 1_000_000;
@@ -97,23 +97,7 @@ fn a_control_restarted_after_the_old_32_bit_wrap_announces_a_newer_epoch_and_dri
     // Past the wrap, control dies and the launcher starts it again.
     let past = Duration::from_nanos((WRAP_NS - now_ns) as u64) + Duration::from_secs(1);
     std::thread::sleep(past);
-    let s = stack.stats();
-    let pid = service(&s, "control")["pid"].as_u64().unwrap();
-    // SAFETY: kill on the pid the stack's stats reported for its control service.
-    unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
-    let t0 = Instant::now();
-    loop {
-        let s = stack.stats();
-        let c = service(&s, "control");
-        if c["pid"].as_u64() != Some(pid) && c["state"] == "running" {
-            break;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "control did not come back: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    kill_and_await_restart(&stack, "control", Duration::from_secs(30));
     let stale_before = stale_epochs(&stack);
     let (ran, issued) = drive(&stack, gateway, "after.toml", 6.0);
     let stale = stale_epochs(&stack) - stale_before;

@@ -43,54 +43,6 @@ fn one_at_a_time() -> MutexGuard<'static, ()> {
 /// The pid of `name` once it reports `running`: after the previous kill a service may still
 /// be degraded (control without a pose until plant-sim is back), for as long as the machine
 /// takes. The bound is a watchdog, not a margin.
-fn pid_of(stack: &Stack, name: &str) -> i32 {
-    let t0 = Instant::now();
-    loop {
-        let s = stack.stats();
-        let row = service(&s, name);
-        if row["state"] == "running" {
-            return i32::try_from(row["pid"].as_u64().unwrap()).unwrap();
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(120),
-            "{name} never ran again: {row}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
-}
-
-fn sigkill(pid: i32) {
-    // SAFETY: kill on a pid the stack reported, a child of our launcher.
-    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
-}
-
-/// Kills `name` and waits until the launcher has it running again under a new pid.
-fn kill_and_await_restart(stack: &Stack, name: &str, timeout: Duration) -> Instant {
-    let old = pid_of(stack, name);
-    sigkill(old);
-    let killed = Instant::now();
-    loop {
-        let s = stack.stats();
-        // A service that has not reported since its restart is missing from the report.
-        let row = s["services"]
-            .as_array()
-            .unwrap()
-            .iter()
-            .find(|r| r["name"] == name)
-            .cloned()
-            .unwrap_or_default();
-        if row["state"] == "running" && row["pid"].as_u64() != Some(old as u64) {
-            return killed;
-        }
-        assert!(
-            killed.elapsed() < timeout,
-            "{name} not restarted in {timeout:?}: {row}\n{}",
-            stack.output()
-        );
-        std::thread::sleep(Duration::from_millis(100));
-    }
-}
-
 fn stamp_s(p: &VisionPoseV1) -> f64 {
     p.header.origin_ns as f64 * NS
 }

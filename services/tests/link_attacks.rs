@@ -176,28 +176,9 @@ fn replay(capture: &[Vec<u8>], from: &UdpSocket, gateway: SocketAddr) {
     std::thread::sleep(Duration::from_millis(1500));
 }
 
-fn gateway_pid(stack: &Stack) -> u64 {
-    service(&stack.stats(), "gateway")["pid"].as_u64().unwrap()
-}
-
 /// Kills the gateway (SIGKILL) and waits for the launcher to start a new one.
 fn kill_gateway(stack: &Stack) {
-    let pid = gateway_pid(stack);
-    // SAFETY: kill on a pid the stack's own stats reported for its gateway.
-    unsafe { libc::kill(pid as libc::pid_t, libc::SIGKILL) };
-    let t0 = Instant::now();
-    loop {
-        let s = stack.stats();
-        let g = service(&s, "gateway");
-        if g["pid"].as_u64() != Some(pid) && g["state"] == "running" {
-            return;
-        }
-        assert!(
-            t0.elapsed() < Duration::from_secs(30),
-            "the gateway did not come back: {s}"
-        );
-        std::thread::sleep(Duration::from_millis(200));
-    }
+    kill_and_await_restart(stack, "gateway", Duration::from_secs(30));
 }
 
 fn replay_after_restart(tag: &str, extra: &str, floor: bool) {

@@ -737,3 +737,52 @@ pub fn ticks_to_stop(
         });
     (at + 1, still)
 }
+
+/// The pid of `name` once the stack reports it running (a restart may be under way).
+pub fn pid_of(stack: &Stack, name: &str) -> i32 {
+    let t0 = Instant::now();
+    loop {
+        let s = stack.stats();
+        let row = service(&s, name);
+        if row["state"] == "running" {
+            return i32::try_from(row["pid"].as_u64().unwrap()).unwrap();
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(120),
+            "{name} never ran again: {row}"
+        );
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+pub fn sigkill(pid: i32) {
+    // SAFETY: kill on a pid the stack reported, a child of our launcher.
+    assert_eq!(unsafe { libc::kill(pid, libc::SIGKILL) }, 0, "kill {pid}");
+}
+
+/// Kills `name` and waits until the launcher has it running again under a new pid.
+pub fn kill_and_await_restart(stack: &Stack, name: &str, timeout: Duration) -> Instant {
+    let old = pid_of(stack, name);
+    sigkill(old);
+    let killed = Instant::now();
+    loop {
+        let s = stack.stats();
+        // A service that has not reported since its restart is missing from the report.
+        let row = s["services"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|r| r["name"] == name)
+            .cloned()
+            .unwrap_or_default();
+        if row["state"] == "running" && row["pid"].as_u64() != Some(old as u64) {
+            return killed;
+        }
+        assert!(
+            killed.elapsed() < timeout,
+            "{name} not restarted in {timeout:?}: {row}\n{}",
+            stack.output()
+        );
+        std::thread::sleep(Duration::from_millis(100));
+    }
+}
