@@ -90,6 +90,8 @@ pub struct LocalStep {
     pub occupied_cells: u32,
     /// The virtual robot was re-synchronised to the real one before this step.
     pub resynced: bool,
+    /// The link epoch after this step (the one it issued in, if it issued anything).
+    pub epoch: u64,
 }
 
 /// Counters of feedback the local site refused.
@@ -401,6 +403,7 @@ impl LocalSite {
             feedback_applied,
             occupied_cells: occupied,
             resynced,
+            epoch: self.epoch,
         }
     }
 }

@@ -23,7 +23,7 @@
 use super::{Driver, OperatorCore};
 use crate::link::wire::NoticeReason;
 use crossbeam_channel::{Receiver, Sender, TrySendError, bounded};
-use teleop::local::{LocalStep, Outgoing};
+use teleop::local::LocalStep;
 use teleop::operator::OperatorView as _;
 use teleop::operator::{OperatorAction, WaypointOperator};
 use teleop::sim::ScenarioOperator;
@@ -833,10 +833,7 @@ impl SnapshotBuilder {
             self.event(
                 now_ns,
                 EventKind::Resync {
-                    epoch: match step.outgoing {
-                        Outgoing::Command { epoch, .. } | Outgoing::Stop { epoch, .. } => epoch,
-                        Outgoing::Hold | Outgoing::Nothing => 0,
-                    },
+                    epoch: step.epoch,
                     pose: step.virtual_pose,
                 },
             );
